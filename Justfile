@@ -1,0 +1,28 @@
+# mwl tasks. `just setup` once, then `just demo` (the main job) or `just test`.
+
+venv := ".venv"
+python := venv + "/bin/python"
+
+# Create .venv and install mwl with its dev tools (CPU torch first, so no CUDA build is pulled in).
+setup:
+    test -x {{python}} || python3 -m venv {{venv}}
+    {{python}} -m pip install -q --upgrade pip
+    {{python}} -m pip install -q "torch==2.13.0"
+    {{python}} -m pip install -q -e ".[dev]"
+
+# The main job: synth corpus -> shards -> train tiny -> predict -> summary table.
+demo: setup
+    {{python}} -m data_tools.demo
+
+# The whole test suite (what CI runs).
+test: setup
+    {{python}} -m pytest -q
+
+# Every benchmark; rewrites BENCHMARKS.md.
+bench: setup
+    {{python}} -m benchmarks.run_all
+
+# Ruff lint and format check.
+lint: setup
+    {{venv}}/bin/ruff check mwl data_tools tests benchmarks
+    {{venv}}/bin/ruff format --check mwl data_tools tests benchmarks

@@ -1,0 +1,1 @@
+"""Offline preprocessing and evaluation tools behind the `mwl-data` command."""

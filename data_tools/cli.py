@@ -1,0 +1,45 @@
+"""`mwl-data`: one sub-command per preprocessing or evaluation stage.
+
+Each sub-command lives in its own module of ``data_tools`` that defines
+``add_arguments(parser)`` and ``main(args) -> int``; the module docstring's first
+line is its help. Modules keep heavy imports (torch, matplotlib) inside ``main``
+so that ``mwl-data --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+COMMANDS: dict[str, str] = {
+    "synth": "data_tools.synth",
+    "prepare": "data_tools.prepare",
+    "merge-stats": "data_tools.merge_stats",
+    "inspect": "data_tools.inspect_shards",
+    "bench-tokenizer": "data_tools.bench_tokenizer",
+    "evaluate": "data_tools.evaluate",
+    "baseline": "data_tools.baseline",
+    "render": "data_tools.render",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mwl-data", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, module_name in COMMANDS.items():
+        module = importlib.import_module(module_name)
+        doc = (module.__doc__ or name).strip().splitlines()[0]
+        command = sub.add_parser(name, help=doc, description=module.__doc__)
+        module.add_arguments(command)
+        command.set_defaults(entry=module.main)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.entry(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

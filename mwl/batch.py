@@ -1,0 +1,38 @@
+"""The batch that flows from the DataModule (and prediction inputs) into the model."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import torch
+
+PAD = -1
+
+
+@dataclass
+class MeshBatch:
+    """Padded token grids plus the sparse-voxel and point conditions of B meshes.
+
+    tokens:       (B, T, n_levels) int64, ``PAD = -1`` after each sequence's length
+                  and in the levels >= 1 of BOS/EOS rows.
+    lengths:      (B,) int64, rows used per sequence (EOS row included).
+    voxel_coords: (M, 4) int64 ``[batch_index, x, y, z]`` occupied cells at the
+                  quantisation resolution R, unique per batch item.
+    points:       (B, P, 6) float32 surface samples (xyz in [-0.5, 0.5]^3, unit normals).
+    """
+
+    tokens: torch.Tensor
+    lengths: torch.Tensor
+    voxel_coords: torch.Tensor
+    points: torch.Tensor
+
+    @property
+    def batch_size(self) -> int:
+        return self.points.shape[0]
+
+    def to(self, device: torch.device | str) -> MeshBatch:
+        return MeshBatch(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
+
+    def num_tokens(self) -> int:
+        """Rows that carry a target (what throughput is counted in)."""
+        return int(self.lengths.sum())

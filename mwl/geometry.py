@@ -1,0 +1,162 @@
+"""Geometry conventions shared by every part of mwl (DESIGN §2).
+
+One module owns normalisation, quantisation, cleaning and the canonical order so
+that tokenizer, preprocessing, prediction and evaluation agree bit for bit.
+Pure numpy: preprocessing workers never import torch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+DEFAULT_RESOLUTION = 128
+
+
+@dataclass(frozen=True)
+class Normalization:
+    """The similarity that maps a mesh into the cube [-0.5, 0.5]^3.
+
+    ``normalized = (original - center) / scale``; ``invert`` maps back, so
+    outputs can be written in the input's own frame.
+    """
+
+    center: tuple[float, float, float]
+    scale: float
+
+    def apply(self, vertices: np.ndarray) -> np.ndarray:
+        return (np.asarray(vertices, dtype=np.float64) - np.asarray(self.center)) / self.scale
+
+    def invert(self, vertices: np.ndarray) -> np.ndarray:
+        return np.asarray(vertices, dtype=np.float64) * self.scale + np.asarray(self.center)
+
+
+def validate_mesh(
+    vertices: np.ndarray, faces: np.ndarray, name: str = "mesh"
+) -> tuple[np.ndarray, np.ndarray]:
+    """Check array shapes, finiteness and face indices; return (vertices, int64 faces).
+
+    Raises ``ValueError`` naming ``name`` and what is wrong, so batch tools can
+    report the file and the reason.
+    """
+    vertices = np.asarray(vertices)
+    faces = np.asarray(faces)
+    if vertices.ndim != 2 or vertices.shape[1] != 3:
+        raise ValueError(f"{name}: vertices must have shape (V, 3), got {vertices.shape}")
+    if faces.size == 0:
+        faces = faces.reshape(0, 3)
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise ValueError(f"{name}: faces must have shape (F, 3), got {faces.shape}")
+    if not (np.issubdtype(vertices.dtype, np.integer) or np.issubdtype(vertices.dtype, np.floating)):
+        raise ValueError(f"{name}: vertices must be numeric, got dtype {vertices.dtype}")
+    if np.issubdtype(vertices.dtype, np.floating) and not np.isfinite(vertices).all():
+        bad = int((~np.isfinite(vertices)).any(axis=1).sum())
+        raise ValueError(f"{name}: {bad} vertices have NaN or infinite coordinates")
+    if np.issubdtype(faces.dtype, np.floating):
+        if not np.isfinite(faces).all() or not np.array_equal(faces, np.round(faces)):
+            raise ValueError(f"{name}: face indices must be integers")
+    elif not np.issubdtype(faces.dtype, np.integer):
+        raise ValueError(f"{name}: face indices must be integers, got dtype {faces.dtype}")
+    faces = faces.astype(np.int64)
+    if faces.size and (faces.min() < 0 or faces.max() >= len(vertices)):
+        raise ValueError(
+            f"{name}: face indices must lie in [0, {len(vertices)}), "
+            f"got range [{faces.min()}, {faces.max()}]"
+        )
+    return vertices, faces
+
+
+def normalization_of(vertices: np.ndarray, faces: np.ndarray | None = None) -> Normalization:
+    """Bounding-box centre to 0 and longest side to 1, over referenced vertices only."""
+    vertices = np.asarray(vertices, dtype=np.float64)
+    used = vertices if faces is None or len(faces) == 0 else vertices[np.unique(faces)]
+    if len(used) == 0:
+        raise ValueError("cannot normalise a mesh without vertices")
+    lo, hi = used.min(axis=0), used.max(axis=0)
+    extent = float((hi - lo).max())
+    if not np.isfinite(extent) or extent <= 0:
+        raise ValueError("cannot normalise a mesh whose bounding box has zero extent")
+    center = (lo + hi) / 2
+    return Normalization(center=tuple(float(c) for c in center), scale=extent)
+
+
+def normalize(vertices: np.ndarray, faces: np.ndarray | None = None) -> tuple[np.ndarray, Normalization]:
+    """Map a mesh into [-0.5, 0.5]^3 (DESIGN §2); return the vertices and the transform."""
+    transform = normalization_of(vertices, faces)
+    return transform.apply(vertices), transform
+
+
+def quantize(vertices: np.ndarray, resolution: int = DEFAULT_RESOLUTION) -> np.ndarray:
+    """Cell index per coordinate: ``clip(floor((x + 0.5) R), 0, R - 1)`` as int64."""
+    cells = np.floor((np.asarray(vertices, dtype=np.float64) + 0.5) * resolution)
+    return np.clip(cells, 0, resolution - 1).astype(np.int64)
+
+
+def dequantize(cells: np.ndarray, resolution: int = DEFAULT_RESOLUTION) -> np.ndarray:
+    """Cell centres in [-0.5, 0.5]: ``(q + 0.5) / R - 0.5``."""
+    return (np.asarray(cells, dtype=np.float64) + 0.5) / resolution - 0.5
+
+
+def clean(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Merge equal vertices, drop collapsed and duplicate faces, drop unreferenced vertices.
+
+    Two faces are duplicates when they use the same vertex set (a flipped copy
+    included); the first one is kept. Face order and winding are otherwise kept.
+    """
+    vertices, faces = validate_mesh(vertices, faces)
+    if len(faces) == 0:
+        return vertices[:0], faces
+    unique_vertices, inverse = np.unique(vertices, axis=0, return_inverse=True)
+    faces = inverse.reshape(-1)[faces]
+    collapsed = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2])
+    faces = faces[~collapsed]
+    if len(faces):
+        _, first = np.unique(np.sort(faces, axis=1), axis=0, return_index=True)
+        faces = faces[np.sort(first)]
+    used, remap = np.unique(faces, return_inverse=True)
+    return unique_vertices[used], remap.reshape(-1, 3).astype(np.int64)
+
+
+def canonical_order(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sort vertices by (z, y, x), rotate faces to start at their lowest index, sort faces.
+
+    Winding is kept. Assumes a cleaned mesh (no unreferenced vertices needed,
+    but allowed).
+    """
+    vertices = np.asarray(vertices)
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    order = np.lexsort((vertices[:, 0], vertices[:, 1], vertices[:, 2]))
+    rank = np.empty(len(order), dtype=np.int64)
+    rank[order] = np.arange(len(order))
+    faces = rank[faces]
+    start = faces.argmin(axis=1)
+    rotation = (start[:, None] + np.arange(3)[None, :]) % 3
+    faces = np.take_along_axis(faces, rotation, axis=1)
+    faces = faces[np.lexsort((faces[:, 2], faces[:, 1], faces[:, 0]))]
+    return vertices[order], faces
+
+
+def quantize_mesh(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    resolution: int = DEFAULT_RESOLUTION,
+    normalized: bool = False,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Normalise (unless ``normalized``), quantise, clean and order a mesh.
+
+    Returns int64 grid coordinates ``[V, 3]`` in ``[0, resolution)`` and faces
+    ``[F, 3]`` in the canonical order: the exact mesh every tokenizer encodes.
+    """
+    vertices, faces = validate_mesh(vertices, faces)
+    if len(faces) == 0:
+        return np.zeros((0, 3), dtype=np.int64), faces
+    if np.issubdtype(vertices.dtype, np.integer):
+        cells = vertices.astype(np.int64)
+        if cells.min() < 0 or cells.max() >= resolution:
+            raise ValueError(f"integer vertices must lie in [0, {resolution}), got [{cells.min()}, {cells.max()}]")
+    else:
+        if not normalized:
+            vertices, _ = normalize(vertices, faces)
+        cells = quantize(vertices, resolution)
+    return canonical_order(*clean(cells, faces))
