@@ -1,0 +1,201 @@
+"""Metrics benchmark: cost of one evaluation and the reference figures of EVALUATION.md, reproduced.
+
+``python -m benchmarks.bench_metrics [--quick]`` writes ``benchmarks/results/metrics.md``:
+seconds per pair on one core (100K uncached, 10K with a cached reference), then
+the sampling floor (a mesh against itself, other stream), the 7-bit quantisation
+floor and QEM decimation to 50 % / 25 % on ../shared/meshes (or the synth corpus
+when absent), as means and medians over meshes, per mesh group.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.run_all import machine
+from data_tools.baseline import qem, quantization_floor
+from mwl.io import load_mesh
+from mwl.metrics import evaluate_meshes, protocol_name, reference_samples
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "benchmarks" / "results"
+METRICS = ("cd", "hd", "nc", "abs_nc")
+
+VARIANTS: dict[str, Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]] = {
+    "same mesh, other seed (sampling floor)": lambda v, f: (v, f),
+    "7-bit quantised reference (quantisation floor)": quantization_floor,
+    "quadric decimation to 50 % of the faces": lambda v, f: qem(v, f, 0.5),
+    "quadric decimation to 25 %": lambda v, f: qem(v, f, 0.25),
+}
+# Means of EVALUATION.md (10 classic test meshes | 31 low-poly artist meshes): CD x10, HD, NC, |NC|.
+DOCUMENTED = {
+    "same mesh, other seed (sampling floor)": ((0.072, 0.015, 0.989, 0.992), (0.087, 0.018, 0.951, 0.972)),
+    "7-bit quantised reference (quantisation floor)": (
+        (0.106, 0.017, 0.937, 0.941),
+        (0.120, 0.020, 0.915, 0.946),
+    ),
+    "quadric decimation to 50 % of the faces": ((0.079, 0.026, 0.982, 0.985), (0.117, 0.045, 0.919, 0.950)),
+    "quadric decimation to 25 %": ((0.100, 0.029, 0.969, 0.972), (0.204, 0.071, 0.842, 0.903)),
+}
+# Shared-mesh file prefixes: scanned / CAD test models vs. low-poly game-art assets.
+CLASSIC = ("c3dtm", "igl", "trimesh")
+
+
+def shared_meshes_dir() -> Path:
+    return Path(os.environ.get("MWL_SHARED_MESHES", REPO.parent / "shared" / "meshes"))
+
+
+def corpus(quick: bool) -> tuple[list[tuple[str, str, np.ndarray, np.ndarray]], str]:
+    """(group, name, vertices, faces) per mesh and a description of the source."""
+    folder = shared_meshes_dir()
+    paths = sorted(folder.glob("*.obj")) if folder.is_dir() else []
+    meshes = []
+    if paths:
+        if quick:
+            classic = [p for p in paths if p.name.startswith(CLASSIC)][:3]
+            paths = classic + [p for p in paths if not p.name.startswith(CLASSIC)][:3]
+        for path in paths:
+            try:
+                vertices, faces = load_mesh(path)
+            except ValueError as error:
+                print(f"skipped {error}", file=sys.stderr)
+                continue
+            group = "classic test models" if path.name.startswith(CLASSIC) else "low-poly artist meshes"
+            meshes.append((group, path.stem, vertices, faces))
+        return meshes, f"{len(meshes)} meshes of {os.path.relpath(folder, REPO)}"
+    from data_tools.synth import generate
+
+    count = 4 if quick else 24
+    for index in range(count):
+        vertices, faces, _ = generate(0, index, 1000, 16000)
+        meshes.append(("synth corpus", f"synth-{index:05d}", vertices, faces))
+    return meshes, f"{count} synth meshes (seed 0; ../shared/meshes absent)"
+
+
+def timings(meshes, repeats: int) -> list[tuple[str, float, float]]:
+    """(case, median seconds, pairs timed) on one core."""
+    pairs = [(v, f, *qem(v, f, 0.5)) for _, _, v, f in meshes[:5]]
+    cases = []
+    runs = []
+    for _ in range(repeats):
+        for ref_v, ref_f, pred_v, pred_f in pairs:
+            start = time.perf_counter()
+            evaluate_meshes(pred_v, pred_f, ref_v, ref_f)
+            runs.append(time.perf_counter() - start)
+    cases.append(
+        ("100K samples (`default`), reference sampled each time", statistics.median(runs), len(runs))
+    )
+    runs = []
+    for ref_v, ref_f, pred_v, pred_f in pairs:
+        cached = reference_samples(ref_v, ref_f, "10k")
+        for _ in range(5 * repeats):
+            start = time.perf_counter()
+            evaluate_meshes(pred_v, pred_f, reference=cached)
+            runs.append(time.perf_counter() - start)
+    cases.append(("10K samples (`10k`), reference cached", statistics.median(runs), len(runs)))
+    start = time.perf_counter()
+    for ref_v, ref_f, _, _ in pairs:
+        reference_samples(ref_v, ref_f)
+    cases.append(
+        (
+            "100K reference sampling + k-d tree (what the cache saves)",
+            (time.perf_counter() - start) / len(pairs),
+            len(pairs),
+        )
+    )
+    return cases
+
+
+def figures(meshes) -> dict[str, dict[str, list[dict]]]:
+    """Per variant, per group: the metric rows of every mesh (default protocol, seed 0)."""
+    from rich.progress import track
+
+    out: dict[str, dict[str, list[dict]]] = {name: {} for name in VARIANTS}
+    for group, _, vertices, faces in track(meshes, description="reference figures", transient=True):
+        reference = reference_samples(vertices, faces)
+        for name, make in VARIANTS.items():
+            pred_vertices, pred_faces = make(vertices, faces)
+            result = evaluate_meshes(pred_vertices, pred_faces, reference=reference)
+            out[name].setdefault(group, []).append(result)
+    return out
+
+
+def fmt(values: list[float], cd: bool) -> str:
+    scale = 10 if cd else 1
+    return f"{scale * np.mean(values):.3f} / {scale * np.median(values):.3f}"
+
+
+def report(meshes, source: str, cases, load: float, results, command: str) -> str:
+    groups = sorted({group for group, *_ in meshes})
+    lines = [
+        "## Metrics (mwl-eval-v1)",
+        "",
+        f"Command: `{command}`  ",
+        f"Machine: {machine()}; timed on one core (process pinned)  ",
+        f"Date: {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC  ",
+        f"Meshes: {source}; protocol `{protocol_name('default', 'each', 0)}` (100,000 samples, each mesh normalised to [-0.95, 0.95]).",
+        "",
+        "### Cost of one evaluation (one core)",
+        "",
+        f"Load average of the machine while timing: {load:.1f} (shared machines make these slower).",
+        "",
+        "| case | median seconds | runs |",
+        "| --- | ---: | ---: |",
+        *[f"| {case} | {seconds:.3f} | {n} |" for case, seconds, n in cases],
+        "",
+        "### Reference figures (mean / median over meshes; CD shown ×10)",
+        "",
+        "Deterministic (seeded), so repeated runs give identical numbers; the",
+        '"EVALUATION.md" column is the documented mean for the nearest comparable set',
+        "(classic → its 10 classic test meshes, artist → its 31 low-poly artist meshes).",
+        "",
+        "| variant | meshes | ok | CD×10 | HD | NC | \\|NC\\| | EVALUATION.md (means) |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | --- |",
+    ]
+    for name in VARIANTS:
+        for group in groups:
+            rows = results[name].get(group, [])
+            ok = [row for row in rows if row["ok"]]
+            if not ok:
+                lines.append(f"| {name} | {group} | 0/{len(rows)} | — | — | — | — | |")
+                continue
+            cells = [fmt([row[key] for row in ok], key == "cd") for key in METRICS]
+            documented = ""
+            if group != "synth corpus":
+                doc = DOCUMENTED[name][0 if group.startswith("classic") else 1]
+                documented = " / ".join(f"{x:.3f}" for x in doc)
+            lines.append(f"| {name} | {group} | {len(ok)}/{len(rows)} | {' | '.join(cells)} | {documented} |")
+    lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="6 meshes (3 per group), fewer timing repeats")
+    args = parser.parse_args(argv)
+    if hasattr(os, "sched_setaffinity"):  # the protocol's cost is quoted for one core
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    meshes, source = corpus(args.quick)
+    if not meshes:
+        print("no meshes to benchmark", file=sys.stderr)
+        return 1
+    cases = timings(meshes, repeats=1 if args.quick else 3)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    results = figures(meshes)
+    command = "python -m benchmarks.bench_metrics" + (" --quick" if args.quick else "")
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / "metrics.md").write_text(report(meshes, source, cases, load, results, command))
+    print(f"wrote {RESULTS / 'metrics.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

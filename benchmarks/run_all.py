@@ -1,0 +1,147 @@
+"""Run every benchmark of the project and compose BENCHMARKS.md from their results.
+
+``python -m benchmarks.run_all [--quick] [--only NAME ...] [--no-run]`` (what
+``just bench`` runs) starts each ``benchmarks/bench_*.py`` as its own process,
+``python -m benchmarks.bench_NAME [--quick]``, so one crash or leaked global
+cannot spoil the others, then writes BENCHMARKS.md at the repository root: a
+header (how it was made, machine, date, which benchmarks ran and how long) and
+every ``benchmarks/results/*.md`` in a fixed order, their images linked from
+the root.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import re
+import subprocess
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+BENCHMARKS = REPO / "benchmarks"
+RESULTS = BENCHMARKS / "results"
+# Pipeline order: data first, then the model, then what comes out of it; anything else follows by name.
+ORDER = ("tokenizer", "data", "prepare", "sparse", "model", "train", "generat", "predict", "metrics")
+IMAGE_SUFFIXES = (".png", ".svg", ".jpg", ".jpeg", ".gif")
+LINK = re.compile(r"(!?\[[^\]]*\]\()([^)\s]+)(\))")
+
+
+def rank(name: str) -> tuple[int, str]:
+    """Sort key: position in ORDER (first prefix the name starts with), then name."""
+    for index, prefix in enumerate(ORDER):
+        if name.startswith(prefix):
+            return index, name
+    return len(ORDER), name
+
+
+def benchmark_names() -> list[str]:
+    names = [path.stem.removeprefix("bench_") for path in BENCHMARKS.glob("bench_*.py")]
+    return sorted(names, key=rank)
+
+
+def machine() -> str:
+    """CPU model, core count, GPU (when torch sees one), OS and Python: the line every report carries."""
+    model = platform.processor() or platform.machine()
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.exists():
+        for line in cpuinfo.read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    gpu = ""
+    try:
+        import torch
+
+        if torch.cuda.is_available():
+            gpu = f", GPU {torch.cuda.get_device_name(0)} x{torch.cuda.device_count()}"
+    except ImportError:
+        pass
+    return f"{model}, {os.cpu_count()} cores{gpu}, {platform.system()} {platform.release()}, Python {platform.python_version()}"
+
+
+def run(name: str, quick: bool) -> tuple[int, float]:
+    """Run one benchmark module in its own process; (exit code, seconds)."""
+    command = [sys.executable, "-m", f"benchmarks.bench_{name}"] + (["--quick"] if quick else [])
+    print(f"== {' '.join(command[1:])}", flush=True)
+    start = time.perf_counter()
+    code = subprocess.call(command, cwd=REPO)
+    return code, time.perf_counter() - start
+
+
+def relink(markdown: str) -> str:
+    """Make relative links of a results file (written for benchmarks/results/) work from the repo root."""
+
+    def fix(match: re.Match) -> str:
+        target = match.group(2)
+        if re.match(r"^([a-z]+:|/|#)", target):
+            return match.group(0)
+        return f"{match.group(1)}{(RESULTS / target).resolve().relative_to(REPO).as_posix()}{match.group(3)}"
+
+    return LINK.sub(fix, markdown)
+
+
+def compose(statuses: dict[str, tuple[int, float]], quick: bool) -> str:
+    """BENCHMARKS.md: header, then every results file (ordered like the benchmarks), then stray images."""
+    files = sorted(RESULTS.glob("*.md"), key=lambda p: rank(p.stem))
+    command = "just bench" if not quick else "python -m benchmarks.run_all --quick"
+    lines = [
+        "# Benchmarks",
+        "",
+        f"Made by `{command}` (`python -m benchmarks.run_all`, every `benchmarks/bench_*.py` in its own process),",
+        f"on {machine()}, {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC.",
+        "Each section below names its own command, machine and date; tables report medians over repeated runs.",
+        "",
+    ]
+    if statuses:
+        lines += ["| benchmark | status | seconds |", "| --- | --- | ---: |"]
+        for name, (code, seconds) in statuses.items():
+            lines.append(
+                f"| `bench_{name}` | {'ok' if code == 0 else f'failed (exit {code})'} | {seconds:.0f} |"
+            )
+        lines.append("")
+    linked: set[str] = set()
+    for path in files:
+        text = relink(path.read_text().strip())
+        linked.update(match.group(2) for match in LINK.finditer(text))
+        lines += [text, ""]
+    strays = [p for p in sorted(RESULTS.iterdir()) if p.suffix.lower() in IMAGE_SUFFIXES]
+    strays = [p for p in strays if p.relative_to(REPO).as_posix() not in linked]
+    if strays:
+        lines += (
+            ["## Figures", ""] + [f"![{p.stem}]({p.relative_to(REPO).as_posix()})" for p in strays] + [""]
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="pass --quick to every benchmark")
+    parser.add_argument(
+        "--only", nargs="+", default=None, metavar="NAME", help="run only these (e.g. metrics tokenizer)"
+    )
+    parser.add_argument(
+        "--no-run", action="store_true", help="only recompose BENCHMARKS.md from existing results"
+    )
+    parser.add_argument("--out", type=Path, default=REPO / "BENCHMARKS.md", help="where to write the summary")
+    args = parser.parse_args(argv)
+    names = benchmark_names()
+    if args.only:
+        unknown = sorted(set(args.only) - set(names))
+        if unknown:
+            print(f"unknown benchmarks {', '.join(unknown)}; have {', '.join(names)}", file=sys.stderr)
+            return 2
+        names = [name for name in names if name in args.only]
+    statuses = {} if args.no_run else {name: run(name, args.quick) for name in names}
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(compose(statuses, args.quick))
+    failed = [name for name, (code, _) in statuses.items() if code]
+    print(f"wrote {args.out}" + (f"; failed: {', '.join(failed)}" if failed else ""))
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

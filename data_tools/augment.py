@@ -1,0 +1,63 @@
+"""Random rotation + anisotropic scale for ``mwl-data prepare --augment K``.
+
+Every copy is re-normalised into the unit cube and re-quantised by the caller,
+so an augmented copy is a genuinely different 7-bit mesh, not a moved one.
+Draws come from the per-source generator, so copies are reproducible per file.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+ROTATIONS = ("none", "up", "so3")
+AXES = {"x": 0, "y": 1, "z": 2}
+
+
+@dataclass(frozen=True)
+class Augmentation:
+    """``augmented = (vertices @ rotation.T) * scale``, then re-normalised."""
+
+    rotation: np.ndarray  # (3, 3)
+    scale: np.ndarray  # (3,)
+
+    @classmethod
+    def identity(cls) -> Augmentation:
+        return cls(np.eye(3), np.ones(3))
+
+    def apply(self, vertices: np.ndarray) -> np.ndarray:
+        return (np.asarray(vertices, dtype=np.float64) @ self.rotation.T) * self.scale
+
+    def to_json(self) -> dict:
+        return {"rotation": self.rotation.round(12).tolist(), "scale": self.scale.round(12).tolist()}
+
+
+def random_rotation(rng: np.random.Generator, mode: str, up_axis: str = "y") -> np.ndarray:
+    """``none``: identity; ``up``: uniform angle about the up axis; ``so3``: uniform over all rotations."""
+    if mode == "none":
+        return np.eye(3)
+    if mode == "up":
+        angle = rng.uniform(0, 2 * np.pi)
+        i, j = [a for a in range(3) if a != AXES[up_axis]]
+        rotation = np.eye(3)
+        rotation[i, i] = rotation[j, j] = np.cos(angle)
+        rotation[i, j], rotation[j, i] = -np.sin(angle), np.sin(angle)
+        return rotation
+    if mode == "so3":
+        w, x, y, z = (q := rng.normal(size=4)) / np.linalg.norm(q)  # uniform unit quaternion
+        return np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+            ]
+        )
+    raise ValueError(f"unknown rotation mode {mode!r}; choose one of {', '.join(ROTATIONS)}")
+
+
+def draw(
+    rng: np.random.Generator, rotation: str, scale_min: float, scale_max: float, up_axis: str
+) -> Augmentation:
+    """One random augmentation: rotation per ``rotation`` mode, per-axis scale in ``[scale_min, scale_max]``."""
+    return Augmentation(random_rotation(rng, rotation, up_axis), rng.uniform(scale_min, scale_max, 3))

@@ -1,0 +1,131 @@
+"""Show a prepared dataset in the terminal: totals, drop reasons, histograms, one sample's arrays.
+
+``mwl-data inspect OUT`` reads ``OUT/stats.json`` and ``OUT/index.json``
+(``--sample`` also opens the first record of the first shard and checks its
+keys and dtypes against DESIGN §4). Use ``--json`` for a machine-readable summary.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import tarfile
+from pathlib import Path
+
+import numpy as np
+
+EXPECTED = {"tokens.npy": ("int16", "int32"), "voxels.npy": ("int16",), "points.npy": ("float16",)}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("out", type=Path, help="a prepare output folder (with stats.json and index.json)")
+    parser.add_argument("--sample", action="store_true", help="also open and check the first record")
+    parser.add_argument("--failures", type=int, default=10, help="list this many dropped files (default 10)")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON instead of tables")
+
+
+def first_record(shard: Path) -> dict[str, object]:
+    """The first record of a shard, decoded (npy with allow_pickle=False, json)."""
+    record: dict[str, object] = {}
+    with tarfile.open(shard) as tar:
+        for member in tar:
+            key, _, ext = member.name.partition(".")
+            if record and key != record["__key__"]:
+                break
+            record["__key__"] = key
+            data = tar.extractfile(member).read()
+            record[ext] = (
+                np.load(io.BytesIO(data), allow_pickle=False) if ext.endswith("npy") else json.loads(data)
+            )
+    return record
+
+
+def _bar(count: int, peak: int, width: int = 40) -> str:
+    return "█" * round(width * count / peak) if peak else ""
+
+
+def main(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    stats_path, index_path = args.out / "stats.json", args.out / "index.json"
+    if not stats_path.exists():
+        console.print(
+            f"[red]{stats_path} not found (run `mwl-data prepare`, or `merge-stats` for multi-part jobs)"
+        )
+        return 1
+    stats = json.loads(stats_path.read_text())
+    index = json.loads(index_path.read_text()) if index_path.exists() else {}
+    record = None
+    if args.sample:
+        shards = [args.out / name for split in ("train", "val") for name in index.get(split, {})]
+        record = first_record(shards[0]) if shards else None
+    if args.json:
+        summary = {k: stats[k] for k in ("sources", "samples", "totals", "quality", "tokenizer", "shards")}
+        if record is not None:
+            summary["sample"] = {
+                k: [str(v.dtype), list(v.shape)] for k, v in record.items() if hasattr(v, "dtype")
+            }
+        print(json.dumps(summary, indent=1))
+        return 0
+
+    table = Table(title=f"{args.out}", show_header=False)
+    sources, samples, totals = stats["sources"], stats["samples"], stats["totals"]
+    rows = [
+        ("sources", f"{sources['total']} ({sources['kept']} kept, {sources['dropped']} dropped)"),
+        ("samples", f"{samples['total']} ({samples['train']} train, {samples['val']} val)"),
+        ("shards", ", ".join(f"{len(index.get(s, {}))} {s}" for s in ("train", "val"))),
+        ("faces / tokens", f"{totals['faces']:,} / {totals['tokens']:,}"),
+        ("compression ratio", f"{totals['compression_ratio']:.4f}" if totals["compression_ratio"] else "-"),
+        ("tokenizer", json.dumps(stats["tokenizer"])),
+    ]
+    rows += [(f"quality: {k}", str(v)) for k, v in stats["quality"].items()]
+    for name, value in rows:
+        table.add_row(name, value)
+    console.print(table)
+    for title, reasons in (
+        ("dropped sources", sources["dropped_by_reason"]),
+        ("dropped copies", samples["dropped_by_reason"]),
+    ):
+        if reasons:
+            drops = Table(title=title)
+            drops.add_column("reason")
+            drops.add_column("count", justify="right")
+            for reason, count in sorted(reasons.items(), key=lambda item: -item[1]):
+                drops.add_row(reason, str(count))
+            console.print(drops)
+    for name, hist in stats["histograms"].items():
+        counts, edges = hist["counts"], hist["edges"]
+        nonzero = [i for i, c in enumerate(counts) if c]
+        if not nonzero:
+            continue
+        chart = Table(title=f"{name} per sample")
+        chart.add_column("bin")
+        chart.add_column("count", justify="right")
+        chart.add_column("")
+        for i in range(nonzero[0], nonzero[-1] + 1):
+            label = f"{edges[i]}–{edges[i + 1]}" if i + 1 < len(edges) else f">= {edges[i]}"
+            chart.add_row(label, str(counts[i]), _bar(counts[i], max(counts)))
+        console.print(chart)
+    for failure in stats["failures"][: args.failures]:
+        console.print(f"[yellow]dropped[/] {failure['source']}: {failure['reason']} ({failure['message']})")
+    if record is not None:
+        check = Table(title=f"first record {record['__key__']}")
+        for column in ("key", "dtype", "shape", "ok"):
+            check.add_column(column)
+        for key, dtypes in EXPECTED.items():
+            value = record.get(key)
+            ok = value is not None and str(value.dtype) in dtypes
+            check.add_row(
+                key, str(getattr(value, "dtype", "-")), str(getattr(value, "shape", "-")), "✓" if ok else "✗"
+            )
+        check.add_row(
+            "meta.json",
+            "json",
+            str(len(record.get("meta.json", {}))) + " keys",
+            "✓" if "meta.json" in record else "✗",
+        )
+        console.print(check)
+    return 0

@@ -1,0 +1,74 @@
+"""Mesh topology checks and the optional ``--repair`` step of ``mwl-data prepare``.
+
+``edge_report`` counts open-boundary edges (used by one face) and non-manifold
+edges (used by three or more) so a corpus's state of repair is visible in
+``stats.json``. ``repair`` uses manifold3d where it provably helps: assets made
+of several overlapping closed parts (a very common modelling habit) are unioned
+into one watertight solid, removing the hidden interior faces that would waste
+tokens; parts that are not closed manifolds are kept as they are.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+
+def edge_report(faces: np.ndarray) -> dict[str, int]:
+    """``boundary_edges`` (one incident face) and ``non_manifold_edges`` (three or more)."""
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    if len(edges) == 0:
+        return {"boundary_edges": 0, "non_manifold_edges": 0}
+    _, counts = np.unique(edges[:, 0] * (edges.max() + 1) + edges[:, 1], return_counts=True)
+    return {"boundary_edges": int((counts == 1).sum()), "non_manifold_edges": int((counts > 2).sum())}
+
+
+def _components(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Connected-component label per face (faces sharing a vertex are connected)."""
+    # components of the bipartite face-vertex incidence graph, read off at the face nodes
+    size = len(faces) + n_vertices
+    rows = np.repeat(np.arange(len(faces)), 3)
+    graph = coo_matrix((np.ones(len(rows)), (rows, len(faces) + faces.reshape(-1))), shape=(size, size))
+    _, labels = connected_components(graph.tocsr(), directed=False)
+    return np.unique(labels[: len(faces)], return_inverse=True)[1]
+
+
+def repair(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Union overlapping closed parts with manifold3d; return (vertices, faces, changed).
+
+    Vertices must already be merged (``geometry.clean``) so closed parts are
+    recognised. A mesh with a single part, or fewer than two closed parts, is
+    returned unchanged.
+    """
+    from manifold3d import Manifold, Mesh, OpType
+
+    labels = _components(faces, len(vertices))
+    if labels.max(initial=0) == 0:
+        return vertices, faces, False
+    solids, others = [], []
+    for label in range(labels.max() + 1):
+        part = faces[labels == label]
+        used, local = np.unique(part, return_inverse=True)
+        mesh = Mesh(
+            vert_properties=vertices[used].astype(np.float32),
+            tri_verts=local.reshape(-1, 3).astype(np.uint32),
+        )
+        solid = Manifold(mesh)
+        if solid.status().name == "NoError" and not solid.is_empty() and solid.volume() > 0:
+            solids.append(solid)
+        else:
+            others.append(part)
+    if len(solids) < 2:
+        return vertices, faces, False
+    union = Manifold.batch_boolean(solids, OpType.Add).to_mesh()
+    union_vertices = np.asarray(union.vert_properties, dtype=np.float64)[:, :3]
+    pieces_v, pieces_f = [union_vertices], [np.asarray(union.tri_verts, dtype=np.int64)]
+    offset = len(union_vertices)
+    for part in others:
+        used, local = np.unique(part, return_inverse=True)
+        pieces_v.append(vertices[used])
+        pieces_f.append(local.reshape(-1, 3) + offset)
+        offset += len(used)
+    return np.concatenate(pieces_v), np.concatenate(pieces_f), True

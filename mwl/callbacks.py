@@ -1,0 +1,149 @@
+"""Lightning callbacks: generation quality (CD, HD, NC, |NC|, success) measured during validation.
+
+Token loss says little about whether sampled meshes look right; ``GenerationEval``
+samples meshes for a few validation inputs every N epochs and scores them with
+``mwl.metrics`` against the mesh decoded from the same sample's own tokens.
+
+DDP: every rank generates for its own validation samples (``ceil(K / world)``
+each), per-rank sums and counts are all-reduced once at the end of the epoch,
+and every rank logs the same global means with ``sync_dist=False`` (no second
+reduction). All ranks take part in the reduction, so none can hang.
+"""
+
+from __future__ import annotations
+
+import math
+
+import lightning.pytorch as pl
+import numpy as np
+import torch
+from lightning.pytorch.trainer.states import TrainerFn
+
+from mwl.batch import MeshBatch
+from mwl.geometry import dequantize
+from mwl.metrics import ReferenceCache, evaluate_meshes
+
+LOGGED = ("cd", "hd", "nc", "abs_nc")
+
+
+class GenerationEval(pl.Callback):
+    """Generate meshes for ``num_samples`` validation inputs every ``every_n_epochs`` epochs and log metrics.
+
+    Logs ``{prefix}/cd``, ``/hd``, ``/nc``, ``/abs_nc`` (means over meshes that
+    could be scored; NaN when none could), ``{prefix}/success`` (share of
+    generated meshes with at least one face) and ``{prefix}/count``. References
+    are sampled once and cached (``preset="10k"`` by default: ~30 ms a mesh).
+    The results of the last run are kept in ``self.results`` (one dict per mesh).
+
+    Args:
+        every_n_epochs: run after every n-th training epoch (never in the sanity check;
+            always in a stand-alone ``validate``).
+        num_samples: validation inputs to generate for, over all ranks together.
+        preset: ``mwl.metrics`` preset (``default``, ``10k``, ``bpt``).
+        normalize: ``each`` (protocol default) or ``reference``.
+        max_steps: generation limit in rows; ``None`` = twice the longest reference of the batch.
+        temperature, top_k, top_p: sampling settings passed to ``generate`` (temperature 0 = greedy).
+        seed: generation and sampling seed (rank added), so runs are comparable.
+        prefix: metric name prefix.
+    """
+
+    def __init__(
+        self,
+        every_n_epochs: int = 1,
+        num_samples: int = 4,
+        preset: str = "10k",
+        normalize: str = "each",
+        max_steps: int | None = None,
+        temperature: float = 0.5,
+        top_k: int | None = None,
+        top_p: float | None = None,
+        seed: int = 0,
+        prefix: str = "val_gen",
+    ) -> None:
+        if every_n_epochs < 1 or num_samples < 1:
+            raise ValueError("every_n_epochs and num_samples must be at least 1")
+        self.every_n_epochs, self.num_samples = every_n_epochs, num_samples
+        self.normalize, self.max_steps = normalize, max_steps
+        self.temperature, self.top_k, self.top_p = temperature, top_k, top_p
+        self.seed, self.prefix = seed, prefix
+        self.cache = ReferenceCache(preset=preset, seed=seed)
+        self.results: list[dict] = []
+        self._active = False
+        self._generator: torch.Generator | None = None
+
+    def _quota(self, trainer: pl.Trainer) -> int:
+        return math.ceil(self.num_samples / max(trainer.world_size, 1))
+
+    def on_validation_epoch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        due = (trainer.current_epoch + 1) % self.every_n_epochs == 0 or trainer.state.fn != TrainerFn.FITTING
+        self._active = due and not trainer.sanity_checking
+        self.results = []
+        if self._active:
+            self._generator = torch.Generator(device=pl_module.device).manual_seed(
+                self.seed + trainer.global_rank
+            )
+
+    def on_validation_batch_end(
+        self,
+        trainer: pl.Trainer,
+        pl_module: pl.LightningModule,
+        outputs,
+        batch: MeshBatch,
+        batch_idx: int,
+        dataloader_idx: int = 0,
+    ) -> None:
+        take = min(self._quota(trainer) - len(self.results), batch.batch_size) if self._active else 0
+        if take <= 0:
+            return
+        lengths = batch.lengths[:take].tolist()
+        keep = batch.voxel_coords[:, 0] < take
+        generated = pl_module.model.generate(
+            batch.voxel_coords[keep],  # (M', 4) cells of the first `take` items
+            batch.points[:take],  # (take, P, 6)
+            max_steps=self.max_steps or 2 * max(lengths),
+            temperature=self.temperature,
+            top_k=self.top_k,
+            top_p=self.top_p,
+            generator=self._generator,
+        )
+        tokenizer = pl_module.tokenizer
+        for i, tokens in enumerate(generated):
+            reference = batch.tokens[i, : lengths[i]].cpu().numpy()
+            tokens = tokens.cpu().numpy() if isinstance(tokens, torch.Tensor) else np.asarray(tokens)
+            self.results.append(self.score(tokenizer, tokens, reference))
+
+    def score(self, tokenizer, tokens: np.ndarray, reference_tokens: np.ndarray) -> dict:
+        """Metrics of one generated token array against the mesh of the reference tokens."""
+        ref_cells, ref_faces = tokenizer.decode(reference_tokens)
+        pred_cells, pred_faces = tokenizer.decode(tokens)
+        row = {"faces": len(pred_faces), "ref_faces": len(ref_faces), "tokens": len(tokens)}
+        if len(ref_faces) == 0:  # a sample whose own tokens hold no face cannot be a reference
+            return {**row, "ok": False, "reference_ok": False}
+        reference = self.cache.get(dequantize(ref_cells, tokenizer.resolution), ref_faces)
+        result = evaluate_meshes(
+            dequantize(pred_cells, tokenizer.resolution),
+            pred_faces,
+            reference=reference,
+            normalize=self.normalize,
+        )
+        return {**row, **result, "reference_ok": True}
+
+    def on_validation_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if not self._active:
+            return
+        rows = [row for row in self.results if row["reference_ok"]]
+        ok = [row for row in rows if row["ok"]]
+        # [count, with faces, scored, sum cd, sum hd, sum nc, sum abs_nc], summed over ranks.
+        local = [len(rows), sum(row["faces"] > 0 for row in rows), len(ok)]
+        local += [sum(row[key] for row in ok) for key in LOGGED]
+        totals = torch.tensor(local, dtype=torch.float32, device=pl_module.device)  # float64: not on every backend
+        totals = trainer.strategy.reduce(totals, reduce_op="sum").cpu().tolist()
+        count, with_faces, scored = totals[:3]
+        values = {
+            key: (total / scored if scored else float("nan"))
+            for key, total in zip(LOGGED, totals[3:], strict=True)
+        }
+        values["success"] = with_faces / count if count else float("nan")
+        values["count"] = count
+        for key, value in values.items():
+            pl_module.log(f"{self.prefix}/{key}", float(value), sync_dist=False, on_epoch=True, on_step=False)

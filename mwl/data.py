@@ -1,0 +1,589 @@
+"""`MeshDataModule`: token-budget batches of prepared samples from webdataset shards (DESIGN §4, §6).
+
+Why random access instead of streaming: every rank must see the same number of
+batches per epoch (or DDP deadlocks in the gradient all-reduce), batches are
+bounded by a token budget, and ``--ckpt_path last`` must resume the data order
+exactly. All three need the per-sample sequence lengths before the epoch starts,
+so the shards are indexed once (tar headers + the 128-byte ``tokens.npy`` header
+of every sample, no payload is read) and then read by offset. Shards must lie on
+a file system (local disk, NFS, a mounted bucket); brace patterns name them.
+
+Per epoch, every rank computes the same global plan from ``(seed, epoch)``:
+shuffle, sort by length inside buffers of ``bucket_size`` samples, pack greedily
+into batches whose padded size ``B * max(L)`` stays within ``max_tokens`` (and
+``B <= max_batch_size``), shuffle the batches, cycle or truncate the list to a
+fixed ``world_size * batches_per_rank`` and deal batch ``i`` to rank
+``i % world_size``. Worker ``w`` of a rank loads that rank's batches ``w, w +
+num_workers, …``; the DataLoader's round-robin over workers keeps the plan order.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import tarfile
+import warnings
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import torch
+from braceexpand import braceexpand
+from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+
+from mwl.batch import PAD, MeshBatch
+
+FIELDS = ("tokens.npy", "voxels.npy", "points.npy")
+_KEY_EXT = re.compile(r"^((?:.*/|)[^./]+)[.]([^/]*)$")  # webdataset's key/extension split
+
+
+# --------------------------------------------------------------------------- shard discovery
+
+
+def _as_list(spec: str | Sequence[str]) -> list[str]:
+    return [spec] if isinstance(spec, str | os.PathLike) else [str(s) for s in spec]
+
+
+def _index_json(directory: Path) -> dict:
+    path = directory / "index.json"
+    if not path.is_file():
+        return {}
+    return json.loads(path.read_text())
+
+
+def resolve_shards(spec: str | Sequence[str], split: str) -> list[Path]:
+    """Shard paths of ``split`` ("train" or "val") named by ``spec``.
+
+    ``spec`` is a brace pattern (``shards/train-{000000..000009}.tar``), a plain
+    path, a directory (its ``index.json`` lists the split's shards, else
+    ``<split>-*.tar`` inside it), or a list of these.
+    """
+    paths: list[Path] = []
+    for item in _as_list(spec):
+        path = Path(item)
+        if path.is_dir():
+            listed = _index_json(path).get(split)
+            names = sorted(listed) if listed is not None else sorted(p.name for p in path.glob(f"{split}-*.tar"))
+            paths += [path / name for name in names]
+        else:
+            paths += [Path(p) for p in braceexpand(str(item))]
+    missing = [str(p) for p in paths if not p.is_file()]
+    if missing:
+        raise ValueError(f"{split} shards not found: {', '.join(missing[:5])}{' …' if len(missing) > 5 else ''}")
+    return paths
+
+
+def sibling_val_spec(train: str | Sequence[str]) -> list[str]:
+    """The ``val-*`` shards beside the train shards: what validation reads by default."""
+    directories = {Path(p) if Path(p).is_dir() else Path(p).parent for p in _as_list(train)}
+    return [str(d) for d in sorted(directories)]
+
+
+def _canonical(config: dict) -> str:
+    return json.dumps(config, sort_keys=True)
+
+
+def shard_tokenizer_config(directory: Path, first_shard: Path | None = None) -> dict | None:
+    """The tokenizer config shards in ``directory`` were written with (stats.json, else a meta.json)."""
+    stats = directory / "stats.json"
+    if stats.is_file():
+        config = json.loads(stats.read_text()).get("tokenizer")
+        if config is not None:
+            return config
+    if first_shard is None:
+        return None
+    with tarfile.open(first_shard) as tar:
+        for member in tar:
+            if member.name.endswith(".meta.json"):
+                return json.loads(tar.extractfile(member).read()).get("tokenizer")
+    return None
+
+
+def check_tokenizer(shards: Sequence[Path], expected: dict) -> None:
+    """Refuse shards whose tokenizer config differs from the model's, printing both."""
+    by_directory: dict[Path, Path] = {}
+    for shard in shards:
+        by_directory.setdefault(shard.parent, shard)
+    for directory, first in by_directory.items():
+        found = shard_tokenizer_config(directory, first)
+        if found is None:
+            raise ValueError(f"{directory}: no tokenizer config in stats.json or meta.json; re-run `mwl-data prepare`")
+        if _canonical(found) != _canonical(expected):
+            raise ValueError(
+                f"{directory}: shards were tokenized with {_canonical(found)}, but the model's tokenizer is "
+                f"{_canonical(expected)}; re-run `mwl-data prepare` with the model's partition/center_vocab "
+                "or change the model config to match the shards"
+            )
+
+
+# --------------------------------------------------------------------------- index
+
+
+@dataclass
+class ShardIndex:
+    """Where every sample's arrays lie inside the shards, and its token length.
+
+    Compact numpy arrays so that worker processes get it cheaply.
+    shard:   (N,) int32 index into ``paths``
+    offsets: (N, 3) int64 byte offsets of tokens/voxels/points payloads
+    sizes:   (N, 3) int64 payload sizes
+    lengths: (N,) int64 token rows L per sample
+    keys:    (N,) str ``__key__`` per sample
+    """
+
+    paths: list[str]
+    shard: np.ndarray
+    offsets: np.ndarray
+    sizes: np.ndarray
+    lengths: np.ndarray
+    keys: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.lengths)
+
+    @classmethod
+    def build(cls, shards: Sequence[Path], max_length: int | None = None) -> ShardIndex:
+        """Scan tar headers and the ``tokens.npy`` headers; drop samples longer than ``max_length``."""
+        shard_ids, offsets, sizes, lengths, keys = [], [], [], [], []
+        for shard_id, path in enumerate(shards):
+            members: dict[str, dict[str, tarfile.TarInfo]] = {}
+            with tarfile.open(path) as tar:
+                for member in tar:
+                    match = _KEY_EXT.match(member.name)
+                    if member.isfile() and match and match.group(2) in FIELDS:
+                        members.setdefault(match.group(1), {})[match.group(2)] = member
+            with open(path, "rb") as handle:
+                for key, fields in members.items():
+                    absent = [f for f in FIELDS if f not in fields]
+                    if absent:
+                        raise ValueError(f"{path}: sample {key!r} lacks {', '.join(absent)}")
+                    handle.seek(fields["tokens.npy"].offset_data)
+                    shape = _npy_shape(handle, f"{path}:{key}.tokens.npy")
+                    shard_ids.append(shard_id)
+                    offsets.append([fields[f].offset_data for f in FIELDS])
+                    sizes.append([fields[f].size for f in FIELDS])
+                    lengths.append(shape[0])
+                    keys.append(key)
+        index = cls(
+            paths=[str(p) for p in shards],
+            shard=np.asarray(shard_ids, dtype=np.int32),
+            offsets=np.asarray(offsets, dtype=np.int64).reshape(-1, 3),
+            sizes=np.asarray(sizes, dtype=np.int64).reshape(-1, 3),
+            lengths=np.asarray(lengths, dtype=np.int64),
+            keys=np.asarray(keys, dtype=str),
+        )
+        if max_length is not None:
+            keep = index.lengths <= max_length
+            if not keep.all():
+                rank_zero_warn(f"dropping {(~keep).sum()} of {len(keep)} samples longer than max_length={max_length}")
+            index = index.subset(np.flatnonzero(keep))
+        return index
+
+    def subset(self, rows: np.ndarray) -> ShardIndex:
+        return ShardIndex(
+            self.paths, self.shard[rows], self.offsets[rows], self.sizes[rows], self.lengths[rows], self.keys[rows]
+        )
+
+
+def _npy_shape(handle, name: str) -> tuple[int, ...]:
+    try:
+        fmt = np.lib.format
+        version = fmt.read_magic(handle)
+        read_header = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
+        shape, _, dtype = read_header(handle)
+    except ValueError as error:
+        raise ValueError(f"{name}: not a .npy array ({error})") from error
+    if dtype.hasobject:
+        raise ValueError(f"{name}: object arrays are refused (nothing is unpickled)")
+    return shape
+
+
+class _ShardFiles:
+    """Open shard files once per process (worker processes get their own handles)."""
+
+    def __init__(self, paths: Sequence[str]) -> None:
+        self.paths = list(paths)
+        self._handles: dict[int, object] = {}
+        self._pid = os.getpid()
+
+    def read(self, shard: int, offset: int, size: int):
+        if self._pid != os.getpid():  # forked: never share file positions with the parent
+            self._handles, self._pid = {}, os.getpid()
+        handle = self._handles.get(shard)
+        if handle is None:
+            handle = self._handles[shard] = open(self.paths[shard], "rb")  # noqa: SIM115 (kept open on purpose)
+        handle.seek(offset)
+        return handle.read(size)
+
+    def __getstate__(self) -> dict:
+        return {"paths": self.paths}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["paths"])
+
+
+def _load_npy(data: bytes, name: str) -> np.ndarray:
+    import io
+
+    try:
+        return np.load(io.BytesIO(data), allow_pickle=False)
+    except ValueError as error:
+        raise ValueError(f"{name}: cannot decode .npy ({error})") from error
+
+
+# --------------------------------------------------------------------------- batching
+
+
+def pack_batches(
+    lengths: np.ndarray,
+    *,
+    max_tokens: int,
+    max_batch_size: int,
+    bucket_size: int,
+    shuffle: bool,
+    seed: int,
+    epoch: int,
+) -> list[np.ndarray]:
+    """The global batch plan of one epoch: lists of sample rows, identical on every rank.
+
+    Within each buffer of ``bucket_size`` samples (after an epoch-seeded shuffle)
+    samples are sorted by length and packed greedily while ``B * max(L) <=
+    max_tokens`` and ``B <= max_batch_size``, so long and short meshes end up in
+    different batches and padding stays small. A sample longer than the budget
+    gets a batch of its own.
+    """
+    n = len(lengths)
+    rng = np.random.default_rng([seed, epoch])
+    order = rng.permutation(n) if shuffle else np.arange(n)
+    batches: list[np.ndarray] = []
+    for start in range(0, n, bucket_size):
+        bucket = order[start : start + bucket_size]
+        bucket = bucket[np.argsort(lengths[bucket], kind="stable")]
+        begin = 0
+        for i in range(1, len(bucket) + 1):
+            size = i - begin
+            if i == len(bucket) or size + 1 > max_batch_size or (size + 1) * lengths[bucket[i]] > max_tokens:
+                batches.append(bucket[begin:i])
+                begin = i
+    if shuffle:
+        batches = [batches[i] for i in rng.permutation(len(batches))]
+    return batches
+
+
+def deal_batches(batches: list[np.ndarray], world_size: int, rank: int, per_rank: int) -> list[np.ndarray]:
+    """This rank's share: cycle/truncate the plan to ``world_size * per_rank`` batches, deal round-robin.
+
+    Every rank gets exactly ``per_rank`` batches, so DDP never waits on a rank
+    that ran out; a short plan repeats its first batches.
+    """
+    if not batches:
+        return []
+    total = world_size * per_rank
+    cycled = [batches[i % len(batches)] for i in range(total)]
+    return cycled[rank::world_size]
+
+
+def collate(samples: Sequence[dict[str, np.ndarray]]) -> MeshBatch:
+    """Stack samples into a ``MeshBatch`` (tokens padded with PAD, voxels with their batch index)."""
+    n_levels = samples[0]["tokens"].shape[1]
+    lengths = [len(s["tokens"]) for s in samples]
+    tokens = np.full((len(samples), max(lengths), n_levels), PAD, dtype=np.int64)  # (B, T, n_levels)
+    for i, sample in enumerate(samples):
+        tokens[i, : lengths[i]] = sample["tokens"]
+    voxels = np.concatenate(  # (M, 4) [batch_index, x, y, z]
+        [np.column_stack([np.full(len(s["voxels"]), i), s["voxels"]]) for i, s in enumerate(samples)]
+    ).astype(np.int64)
+    n_points = min(len(s["points"]) for s in samples)
+    points = np.stack([s["points"][:n_points] for s in samples]).astype(np.float32)  # (B, P, 6)
+    return MeshBatch(
+        tokens=torch.from_numpy(tokens),
+        lengths=torch.as_tensor(lengths, dtype=torch.int64),
+        voxel_coords=torch.from_numpy(voxels),
+        points=torch.from_numpy(points),
+    )
+
+
+class ShardBatches(IterableDataset):
+    """Yields this rank's ``MeshBatch``es of one epoch; ``epoch`` and ``skip`` are set before each iteration.
+
+    ``len()`` is the fixed number of batches per rank and epoch.
+    """
+
+    def __init__(
+        self,
+        index: ShardIndex,
+        *,
+        max_tokens: int,
+        max_batch_size: int,
+        bucket_size: int,
+        shuffle: bool,
+        seed: int,
+        num_points: int | None,
+        world_size: int = 1,
+        rank: int = 0,
+    ) -> None:
+        if len(index) == 0:
+            raise ValueError(f"no samples in {', '.join(index.paths) or 'an empty shard list'}")
+        self.index = index
+        self.files = _ShardFiles(index.paths)
+        self.plan_args = dict(
+            max_tokens=max_tokens, max_batch_size=max_batch_size, bucket_size=bucket_size, shuffle=shuffle, seed=seed
+        )
+        self.seed = seed
+        self.shuffle = shuffle
+        self.num_points = num_points
+        self.world_size = world_size
+        self.rank = rank
+        self.per_rank = -(-len(self.plan(0)) // world_size)
+        self.epoch = 0
+        self.skip = 0
+
+    def plan(self, epoch: int) -> list[np.ndarray]:
+        return pack_batches(self.index.lengths, epoch=epoch, **self.plan_args)
+
+    def rank_batches(self, epoch: int) -> list[np.ndarray]:
+        """This rank's batches (sample rows) for ``epoch``, before skipping."""
+        return deal_batches(self.plan(epoch), self.world_size, self.rank, self.per_rank)
+
+    def __len__(self) -> int:
+        return self.per_rank
+
+    def load(self, row: int, epoch: int) -> dict[str, np.ndarray]:
+        """Decode one sample (``allow_pickle=False``), subsampling points when ``num_points`` is set."""
+        index = self.index
+        name = f"{index.paths[index.shard[row]]}:{index.keys[row]}"
+        arrays = {
+            field.split(".")[0]: _load_npy(
+                self.files.read(int(index.shard[row]), int(index.offsets[row, i]), int(index.sizes[row, i])),
+                f"{name}.{field}",
+            )
+            for i, field in enumerate(FIELDS)
+        }
+        if self.num_points is not None:
+            points = arrays["points"]
+            rng = np.random.default_rng([self.seed, epoch, row])
+            pick = rng.choice(len(points), self.num_points, replace=len(points) < self.num_points)
+            arrays["points"] = points[np.sort(pick)] if self.shuffle else points[: self.num_points]
+        return arrays
+
+    def __iter__(self) -> Iterator[MeshBatch]:
+        batches = self.rank_batches(self.epoch)[self.skip :]
+        worker = get_worker_info()
+        if worker is not None:
+            batches = batches[worker.id :: worker.num_workers]
+        for rows in batches:
+            yield collate([self.load(int(row), self.epoch) for row in rows])
+
+
+class _PositionedLoader(DataLoader):
+    """A DataLoader that asks its owner for (epoch, batches to skip) each time an epoch starts."""
+
+    def __init__(self, dataset: ShardBatches, position: Callable[[], tuple[int, int]], **kwargs) -> None:
+        super().__init__(dataset, batch_size=None, **kwargs)
+        self._position = position
+
+    def __iter__(self):
+        self.dataset.epoch, self.dataset.skip = self._position()
+        return super().__iter__()
+
+
+# --------------------------------------------------------------------------- the DataModule
+
+
+class MeshDataModule(L.LightningDataModule):
+    """Train/val/test batches from prepared shards, plus prediction inputs for ``mwl predict``.
+
+    Args:
+        train: Train shards: a directory holding ``index.json`` (or ``train-*.tar``), a brace
+            pattern such as ``shards/train-{000000..000009}.tar``, or a list of these.
+        val: Validation shards; default: the ``val-*`` shards beside the train shards.
+        test: Test shards; default: the validation shards.
+        predict: Prediction inputs (meshes or point clouds): files, folders, globs or a
+            ``.txt`` list; read by ``mwl predict`` (see ``mwl.predict``).
+        max_tokens: Token budget per batch: ``batch size * longest sequence`` stays within it.
+        max_batch_size: At most this many meshes per batch.
+        max_length: Drop samples with more token rows than this (``None``: keep all).
+        num_points: Points per sample fed to the point encoder (random subset for training;
+            ``None``: all stored points).
+        bucket_size: Samples sorted by length together before packing (larger: less padding,
+            less randomness in batch composition).
+        shuffle: Shuffle training samples (seeded by ``seed`` and the epoch).
+        seed: Seed of the data order; with the epoch it fixes every batch.
+        num_workers: DataLoader worker processes per rank.
+    """
+
+    def __init__(
+        self,
+        train: str | list[str] | None = None,
+        val: str | list[str] | None = None,
+        test: str | list[str] | None = None,
+        predict: str | list[str] | None = None,
+        max_tokens: int = 8192,
+        max_batch_size: int = 4,
+        max_length: int | None = None,
+        num_points: int | None = 4096,
+        bucket_size: int = 256,
+        shuffle: bool = True,
+        seed: int = 0,
+        num_workers: int = 2,
+    ) -> None:
+        super().__init__()
+        if max_tokens < 1 or max_batch_size < 1 or bucket_size < 1:
+            raise ValueError("max_tokens, max_batch_size and bucket_size must be positive")
+        self.save_hyperparameters()
+        self.train = train
+        self.val = val
+        self.test = test
+        self.predict = predict
+        self.max_tokens = max_tokens
+        self.max_batch_size = max_batch_size
+        self.max_length = max_length
+        self.num_points = num_points
+        self.bucket_size = bucket_size
+        self.shuffle = shuffle
+        self.seed = seed
+        self.num_workers = num_workers
+        self.expected_tokenizer: dict | None = None  # set by hand when used without a Trainer
+        self._indexes: dict[str, ShardIndex] = {}
+        self._resume: dict | None = None
+        self._train_batches: ShardBatches | None = None
+
+    # ---- shards
+
+    def split_spec(self, split: str) -> str | list[str] | None:
+        """What the user named for ``split``, with the defaults (val beside train, test = val)."""
+        if split == "train":
+            return self.train
+        if split == "val":
+            return self.val if self.val is not None else (sibling_val_spec(self.train) if self.train else None)
+        return self.test if self.test is not None else self.split_spec("val")
+
+    def _tokenizer_config(self) -> dict | None:
+        trainer = self.trainer
+        module = trainer.lightning_module if trainer is not None else None
+        if module is not None and hasattr(module, "tokenizer"):
+            return module.tokenizer.config()
+        return self.expected_tokenizer
+
+    def index(self, split: str) -> ShardIndex | None:
+        """The (cached) index of ``split``; ``None`` when the split has no shards."""
+        if split not in self._indexes:
+            spec = self.split_spec(split)
+            if spec is None:
+                if split == "train":
+                    raise ValueError("MeshDataModule: no train shards given (--data.train DIR_OR_PATTERN)")
+                return None
+            shards = resolve_shards(spec, "train" if split == "train" else "val")
+            if not shards:
+                if split == "train":
+                    raise ValueError(f"no train shards in {spec}")
+                return None
+            expected = self._tokenizer_config()
+            if expected is not None:
+                check_tokenizer(shards, expected)
+            self._indexes[split] = ShardIndex.build(shards, self.max_length)
+            rank_zero_info(f"{split}: {len(self._indexes[split])} samples in {len(shards)} shards")
+        return self._indexes[split]
+
+    def setup(self, stage: str) -> None:
+        splits = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",)}.get(stage, ())
+        for split in splits:
+            self.index(split)
+
+    # ---- loaders
+
+    def _distributed(self) -> tuple[int, int]:
+        trainer = self.trainer
+        if trainer is not None:
+            return trainer.world_size, trainer.global_rank
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            return torch.distributed.get_world_size(), torch.distributed.get_rank()
+        return 1, 0
+
+    def batches(self, split: str) -> ShardBatches | None:
+        """This rank's batch stream of ``split`` (training shuffles, evaluation does not)."""
+        index = self.index(split)
+        if index is None:
+            return None
+        world_size, rank = self._distributed()
+        return ShardBatches(
+            index,
+            max_tokens=self.max_tokens,
+            max_batch_size=self.max_batch_size,
+            bucket_size=self.bucket_size,
+            shuffle=self.shuffle and split == "train",
+            seed=self.seed,
+            num_points=self.num_points,
+            world_size=world_size,
+            rank=rank,
+        )
+
+    def _loader(self, dataset: ShardBatches, position: Callable[[], tuple[int, int]]) -> DataLoader:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*IterableDataset.*__len__.*")
+            return _PositionedLoader(dataset, position, num_workers=self.num_workers)
+
+    def train_dataloader(self) -> DataLoader:
+        self._train_batches = self.batches("train")
+        return self._loader(self._train_batches, self._train_position)
+
+    def val_dataloader(self) -> DataLoader | list:
+        dataset = self.batches("val")
+        return [] if dataset is None else self._loader(dataset, lambda: (0, 0))
+
+    def test_dataloader(self) -> DataLoader | list:
+        dataset = self.batches("test")
+        return [] if dataset is None else self._loader(dataset, lambda: (0, 0))
+
+    def predict_dataloader(self) -> DataLoader:
+        from mwl.predict import prediction_loader
+
+        if self.predict is None:
+            raise ValueError("MeshDataModule: no prediction inputs given (--data.predict FILES_OR_FOLDERS)")
+        return prediction_loader(
+            self.predict,
+            self.trainer,
+            num_points=self.num_points,
+            num_workers=self.num_workers,
+            batch_size=self.max_batch_size,
+        )
+
+    # ---- resumable data order
+
+    def _train_position(self) -> tuple[int, int]:
+        """(epoch, batches already trained in it) for the epoch about to start."""
+        trainer = self.trainer
+        epoch = trainer.current_epoch if trainer is not None else 0
+        resume, self._resume = self._resume, None
+        if resume is None:
+            return epoch, 0
+        world_size, _ = self._distributed()
+        if resume["world_size"] != world_size or resume["seed"] != self.seed:
+            warnings.warn(
+                f"resuming with world_size={world_size}, seed={self.seed} instead of "
+                f"{resume['world_size']}, {resume['seed']}: the data order differs from the interrupted run",
+                stacklevel=2,
+            )
+        if resume["batches"] >= len(self._train_batches):
+            return resume["epoch"] + 1, 0
+        return resume["epoch"], resume["batches"]
+
+    def state_dict(self) -> dict:
+        """Where the training data order stands: saved in every checkpoint."""
+        trainer = self.trainer
+        if trainer is None or self._train_batches is None:
+            return {}
+        world_size, _ = self._distributed()
+        return {
+            "epoch": trainer.current_epoch,
+            "batches": trainer.fit_loop.epoch_loop.batch_progress.current.processed,
+            "world_size": world_size,
+            "seed": self.seed,
+        }
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        self._resume = dict(state_dict) if state_dict else None

@@ -1,0 +1,153 @@
+"""Mesh and point-cloud files in and out, with errors that name the file and the reason.
+
+``load_mesh`` reads obj/ply/stl/off/glb/gltf through trimesh and flattens scenes
+with their node transforms, so a multi-part asset becomes one triangle soup in
+the frame it is displayed in. ``load_points`` reads point clouds (npy/xyz/ply).
+``save_mesh`` writes atomically (temp file + rename) so an interrupted batch
+never leaves a half-written mesh behind. Pure numpy + trimesh, no torch.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from mwl.geometry import validate_mesh
+
+MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
+POINT_SUFFIXES = (".npy", ".xyz", ".txt", ".pts", ".ply")
+
+
+def _check_file(path: Path, suffixes: tuple[str, ...], max_bytes: int | None) -> str:
+    """Common checks before parsing: exists, supported suffix, not empty, not gigantic."""
+    if not path.is_file():
+        raise ValueError(f"{path}: not a file")
+    suffix = path.suffix.lower()
+    if suffix not in suffixes:
+        raise ValueError(
+            f"{path}: unsupported format {suffix or '(no suffix)'!r}; supported: {', '.join(suffixes)}"
+        )
+    size = path.stat().st_size
+    if size == 0:
+        raise ValueError(f"{path}: empty file")
+    if max_bytes is not None and size > max_bytes:
+        raise ValueError(f"{path}: file too large ({size / 2**20:.1f} MiB > {max_bytes / 2**20:.1f} MiB)")
+    return suffix
+
+
+def _triangles_of(geometry, name: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """(vertices, faces) of a trimesh geometry, or None for non-surface geometry (points, paths)."""
+    faces = getattr(geometry, "faces", None)
+    if faces is None or len(faces) == 0:
+        return None
+    return np.asarray(geometry.vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
+
+
+def load_mesh(path: str | os.PathLike, max_bytes: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Read a triangle mesh: float64 vertices ``[V, 3]`` and int64 faces ``[F, 3]``.
+
+    Scenes (glb/gltf, multi-object obj) are flattened: every node's geometry is
+    transformed by its world transform and concatenated. Raises ``ValueError``
+    naming the file for missing, unsupported, empty, oversized (``max_bytes``),
+    unparsable, face-less or NaN-carrying files.
+    """
+    import trimesh
+
+    path = Path(path)
+    suffix = _check_file(path, MESH_SUFFIXES, max_bytes)
+    try:
+        loaded = trimesh.load(str(path), file_type=suffix[1:], process=False, force=None)
+    except Exception as error:  # trimesh raises many types for corrupt input
+        raise ValueError(f"{path}: cannot parse {suffix} file ({type(error).__name__}: {error})") from error
+    parts: list[tuple[np.ndarray, np.ndarray]] = []
+    if isinstance(loaded, trimesh.Scene):
+        for node in loaded.graph.nodes_geometry:
+            transform, geometry_name = loaded.graph[node]
+            part = _triangles_of(loaded.geometry[geometry_name], str(path))
+            if part is not None:
+                vertices = trimesh.transformations.transform_points(part[0], transform)
+                parts.append((vertices, part[1]))
+    else:
+        part = _triangles_of(loaded, str(path))
+        if part is not None:
+            parts.append(part)
+    if not parts:
+        raise ValueError(f"{path}: no triangles in file")
+    offsets = np.cumsum([0] + [len(v) for v, _ in parts[:-1]])
+    vertices = np.concatenate([v for v, _ in parts])
+    faces = np.concatenate([f + o for (_, f), o in zip(parts, offsets, strict=True)])
+    vertices, faces = validate_mesh(vertices, faces, name=str(path))
+    return vertices.astype(np.float64), faces
+
+
+def _ply_points(path: Path) -> np.ndarray:
+    """xyz (+ normals when the PLY has nx, ny, nz) of a PLY point cloud or mesh."""
+    import trimesh
+
+    try:
+        loaded = trimesh.load(str(path), file_type="ply", process=False)
+    except Exception as error:
+        raise ValueError(f"{path}: cannot parse ply file ({type(error).__name__}: {error})") from error
+    xyz = np.asarray(getattr(loaded, "vertices", np.zeros((0, 3))), dtype=np.float64)
+    raw = loaded.metadata.get("_ply_raw", {}).get("vertex", {}).get("data") if loaded.metadata else None
+    if raw is not None and raw.dtype.names and {"nx", "ny", "nz"} <= set(raw.dtype.names):
+        normals = np.stack([raw["nx"], raw["ny"], raw["nz"]], axis=1).astype(np.float64).reshape(-1, 3)
+        if len(normals) == len(xyz):
+            return np.concatenate([xyz, normals], axis=1)
+    return xyz
+
+
+def load_points(path: str | os.PathLike, max_bytes: int | None = None) -> np.ndarray:
+    """Read a point cloud: float64 ``[N, 3]`` (xyz) or ``[N, 6]`` (xyz + normals).
+
+    npy: an ``[N, 3]`` or ``[N, 6]`` array, loaded with ``allow_pickle=False``;
+    xyz/txt/pts: whitespace- or comma-separated rows with 3 or 6 columns;
+    ply: the vertices, with normals when the file has ``nx ny nz``.
+    """
+    path = Path(path)
+    suffix = _check_file(path, POINT_SUFFIXES, max_bytes)
+    try:
+        if suffix == ".npy":
+            points = np.load(path, allow_pickle=False)
+        elif suffix == ".ply":
+            points = _ply_points(path)
+        else:
+            text = path.read_text().replace(",", " ")
+            points = np.loadtxt(text.splitlines(), dtype=np.float64, ndmin=2)
+    except ValueError as error:
+        if str(path) in str(error):
+            raise
+        raise ValueError(f"{path}: cannot parse {suffix} point cloud ({error})") from error
+    except Exception as error:
+        raise ValueError(
+            f"{path}: cannot parse {suffix} point cloud ({type(error).__name__}: {error})"
+        ) from error
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] not in (3, 6):
+        raise ValueError(f"{path}: point cloud must have shape (N, 3) or (N, 6), got {points.shape}")
+    if len(points) == 0:
+        raise ValueError(f"{path}: point cloud has no points")
+    if not np.issubdtype(points.dtype, np.number) or not np.isfinite(points).all():
+        raise ValueError(f"{path}: point cloud has NaN, infinite or non-numeric values")
+    return points.astype(np.float64)
+
+
+def save_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray) -> None:
+    """Write a mesh in the format its suffix names, atomically (temp file in the same folder + rename)."""
+    import trimesh
+
+    path = Path(path)
+    vertices, faces = validate_mesh(vertices, faces, name=str(path))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    mesh = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), faces, process=False)
+    descriptor, temp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(descriptor, "wb") as handle:
+            mesh.export(handle, file_type=path.suffix.lower().lstrip("."))
+        os.replace(temp, path)
+    except BaseException:
+        Path(temp).unlink(missing_ok=True)
+        raise

@@ -1,0 +1,165 @@
+"""`MeshWeaverModule`: the LightningModule that trains, evaluates and samples a `MeshWeaver`.
+
+The architecture is a named preset plus field overrides (``ModelConfig.preset``),
+so a YAML config stays short and ``--print_config`` shows exactly what was
+chosen; unknown fields fail at start-up. Subvolume pruning is the model's
+``prune_subvolumes`` switch: the loss the model returns is already the pruned one
+(DESIGN §6), and every per-level loss and accuracy it reports is logged.
+
+Sampling settings for ``predict`` are deliberately *not* hyper-parameters of
+this module: LightningCLI restores a checkpoint's hyper-parameters over the
+command line, so they live on the prediction writer (``mwl.predict``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from functools import cached_property
+from typing import Any, Literal
+
+import lightning as L
+import torch
+
+from mwl.batch import MeshBatch
+from mwl.model import MeshWeaver, ModelConfig
+from mwl.predict import PredictBatch, SamplingConfig, sampling_of
+
+
+class MeshWeaverModule(L.LightningModule):
+    """MeshWeaver with AdamW, linear warm-up and cosine decay (paper: 1e-4 -> 1e-5).
+
+    Args:
+        preset: Model size: ``tiny`` (CPU minutes), ``small`` or ``paper`` (about 600M parameters).
+        overrides: ``ModelConfig`` fields that replace the preset's, e.g.
+            ``{dim: 128, prune_subvolumes: null, partition: [8, 16]}``.
+        lr: Peak learning rate, reached after ``warmup_steps``.
+        min_lr: Final learning rate of the cosine decay.
+        warmup_steps: Linear warm-up steps from 0 to ``lr``.
+        decay_steps: Steps of the cosine decay after warm-up; ``None``: until the end of training
+            (``trainer.max_steps``, else the estimate from epochs x batches).
+        weight_decay: AdamW weight decay of matrices (norms, biases and 1-D parameters get none).
+        betas: AdamW betas.
+    """
+
+    def __init__(
+        self,
+        preset: Literal["tiny", "small", "paper"] = "tiny",
+        overrides: dict[str, Any] | None = None,
+        lr: float = 1e-4,
+        min_lr: float = 1e-5,
+        warmup_steps: int = 1000,
+        decay_steps: int | None = None,
+        weight_decay: float = 0.1,
+        betas: tuple[float, float] = (0.9, 0.95),
+    ) -> None:
+        super().__init__()
+        if not 0 <= min_lr <= lr:
+            raise ValueError(f"need 0 <= min_lr <= lr, got min_lr={min_lr}, lr={lr}")
+        self.save_hyperparameters()
+        self.config = ModelConfig.preset(preset, **(overrides or {}))
+        self.model = MeshWeaver(self.config)
+
+    @cached_property
+    def tokenizer(self):
+        """The tokenizer this model reads and writes (must match the shards' ``stats.json``)."""
+        return self.config.tokenizer()
+
+    # ---- training and evaluation
+
+    def _step(self, batch: MeshBatch, stage: str) -> torch.Tensor:
+        out = self.model(batch)
+        train = stage == "train"
+        for name, value in out.items():
+            key = f"{stage}/{name}"
+            self.log(
+                key,
+                value.detach() if name != "loss" else value,
+                batch_size=batch.batch_size,
+                on_step=train,
+                on_epoch=not train,
+                prog_bar=name == "loss",
+                sync_dist=not train,
+            )
+        if train:
+            self.log("train/tokens", float(batch.num_tokens()), batch_size=batch.batch_size, on_step=True, reduce_fx="sum")
+        return out["loss"]
+
+    def training_step(self, batch: MeshBatch, batch_idx: int) -> torch.Tensor:
+        return self._step(batch, "train")
+
+    def validation_step(self, batch: MeshBatch, batch_idx: int) -> torch.Tensor:
+        return self._step(batch, "val")
+
+    def test_step(self, batch: MeshBatch, batch_idx: int) -> torch.Tensor:
+        return self._step(batch, "test")
+
+    # ---- prediction
+
+    def predict_step(self, batch: PredictBatch, batch_idx: int) -> list[dict[str, Any]]:
+        """Generate token arrays for the valid inputs of ``batch`` with the writer's sampling settings.
+
+        Returns one dict per valid input: ``tokens`` (int array ``[L, n_levels]``), ``steps``,
+        ``seconds`` (the batch's generation time) and ``batch_size``.
+        """
+        if batch.batch_size == 0:
+            return []
+        sampling = sampling_of(self.trainer) if self._trainer is not None else SamplingConfig()
+        generator = torch.Generator(device=self.device).manual_seed(sampling.seed + 1000003 * batch.first_index)
+        start = time.perf_counter()
+        tokens = self.model.generate(
+            batch.voxel_coords,  # (M, 4)
+            batch.points,  # (B, P, 6)
+            max_steps=sampling.steps_limit,
+            temperature=sampling.temperature,
+            top_k=sampling.top_k,
+            top_p=sampling.top_p,
+            generator=generator,
+            scaffold=sampling.scaffold,
+        )
+        seconds = time.perf_counter() - start
+        return [
+            {"tokens": t, "steps": len(t), "seconds": seconds, "batch_size": batch.batch_size} for t in tokens
+        ]
+
+    # ---- optimisation
+
+    def configure_optimizers(self):
+        hp = self.hparams
+        decay, no_decay = [], []
+        for parameter in self.model.parameters():
+            if parameter.requires_grad:
+                (decay if parameter.ndim >= 2 else no_decay).append(parameter)
+        optimizer = torch.optim.AdamW(
+            [{"params": decay, "weight_decay": hp.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+            lr=hp.lr,
+            betas=tuple(hp.betas),
+            fused=torch.cuda.is_available() and self.device.type == "cuda" or None,
+        )
+        total = hp.decay_steps if hp.decay_steps is not None else self._total_steps() - hp.warmup_steps
+        scheduler = torch.optim.lr_scheduler.LambdaLR(
+            optimizer, lambda step: lr_factor(step, hp.warmup_steps, max(total, 1), hp.min_lr / hp.lr)
+        )
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+
+    def _total_steps(self) -> int:
+        trainer = self._trainer
+        if trainer is None:
+            return self.hparams.warmup_steps + 1
+        if trainer.max_steps and trainer.max_steps > 0:
+            return trainer.max_steps
+        estimate = trainer.estimated_stepping_batches
+        return int(estimate) if math.isfinite(estimate) else self.hparams.warmup_steps + 1
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Store the resolved architecture and tokenizer beside the weights (for tools that read checkpoints)."""
+        checkpoint["model_config"] = self.config.to_dict()
+        checkpoint["tokenizer"] = self.tokenizer.config()
+
+
+def lr_factor(step: int, warmup_steps: int, decay_steps: int, floor: float) -> float:
+    """Multiplier of the peak rate: linear warm-up, then cosine from 1 down to ``floor``, then ``floor``."""
+    if step < warmup_steps:
+        return (step + 1) / warmup_steps
+    progress = min(1.0, (step - warmup_steps) / decay_steps)
+    return floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * progress))

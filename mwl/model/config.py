@@ -1,0 +1,159 @@
+"""Model hyper-parameters: one typed dataclass (LightningCLI prints and validates it) and
+named size presets ``tiny`` (CPU minutes), ``small`` and ``paper`` (≈ 600M parameters)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any, Literal
+
+
+@dataclass
+class ModelConfig:
+    """MeshWeaver architecture; every field can be set from a YAML config or the command line."""
+
+    partition: tuple[int, ...] = (16, 8)
+    """Space partition D_0..D_{L-1}; its product is the quantisation resolution R. Powers of two."""
+    center_vocab: bool = False
+    """Patch centres use a second level-0 id range instead of BOS rows (must match the shards)."""
+    dim: int = 1024
+    """Decoder width (also the point-cloud encoder's width)."""
+    heads: int = 16
+    """Attention heads in the decoder, its cross-attention heads and the point-cloud encoder."""
+    layers: tuple[int, ...] = (16, 8)
+    """Decoder self-attention blocks per level (one entry per partition level)."""
+    mlp_ratio: float = 4.0
+    """SwiGLU hidden width as a multiple of the block width."""
+    encoder_dim: int = 768
+    """Channels of the sparse-voxel encoder, i.e. of every feature level F[l]."""
+    encoder_heads: int = 12
+    """Heads of the shifted-window sparse attention."""
+    encoder_depth: int = 2
+    """Window-attention blocks at each resolution R, R/2, ..., D_0 (shift alternates)."""
+    window: int = 8
+    """Window edge, in cells, of the sparse window attention."""
+    pointnet_dim: int = 128
+    """Hidden width of the per-voxel PointNet."""
+    cond_tokens: int = 256
+    """Global point-cloud tokens prepended to the decoder sequence."""
+    cond_layers: int = 5
+    """Self-attention blocks over the point-cloud tokens (after one cross-attention to the points)."""
+    fourier_freqs: int = 8
+    """Frequencies of the sin/cos coordinate features in the encoders."""
+    rope_base: float = 10000.0
+    """RoPE base of the decoder."""
+    vertex_repr: Literal["voxel", "vocab"] = "voxel"
+    """Vertex input embedding: concat of F[l] at the vertex's cells (paper) or static per-level tables."""
+    cross_attention: bool = True
+    """Each level head cross-attends to F[l] (within the chosen parent for l > 0); off = linear head."""
+    scaffold: bool = True
+    """Default of ``generate(scaffold=None)``: mask empty voxels at every level (inference only)."""
+    prune_subvolumes: int | None = 8
+    """Training: level-l>0 loss only for rows in K random parent cells per sample; null = all rows."""
+    grad_checkpointing: bool = False
+    """Recompute decoder blocks in the backward pass (less activation memory, ~30 % more time)."""
+
+    def __post_init__(self) -> None:
+        self.partition = tuple(int(d) for d in self.partition)
+        self.layers = tuple(int(n) for n in self.layers)
+        if not self.partition or any(d < 2 or d & (d - 1) for d in self.partition):
+            raise ValueError(f"partition entries must be powers of two >= 2, got {self.partition}")
+        if len(self.layers) != len(self.partition) or any(n < 1 for n in self.layers):
+            raise ValueError(
+                f"layers {self.layers} must give >= 1 block for each of the {len(self.partition)} levels"
+            )
+        if self.vertex_repr not in ("voxel", "vocab"):
+            raise ValueError(f"vertex_repr must be 'voxel' or 'vocab', got {self.vertex_repr!r}")
+        if self.dim % self.heads or (self.dim // self.heads) % 2:
+            raise ValueError(f"dim {self.dim} must split into {self.heads} heads of even width")
+        if self.encoder_dim % self.encoder_heads:
+            raise ValueError(f"encoder_dim {self.encoder_dim} is not divisible by {self.encoder_heads}")
+        if self.prune_subvolumes is not None and self.prune_subvolumes < 1:
+            raise ValueError(f"prune_subvolumes must be >= 1 or null, got {self.prune_subvolumes}")
+        if self.cond_tokens < 1:
+            raise ValueError("cond_tokens must be >= 1")
+
+    @property
+    def resolution(self) -> int:
+        return math.prod(self.partition)
+
+    @property
+    def n_levels(self) -> int:
+        return len(self.partition)
+
+    def mlp_hidden(self, width: int) -> int:
+        """SwiGLU hidden size for a block of ``width`` (rounded up to a multiple of 8)."""
+        return 8 * math.ceil(self.mlp_ratio * width / 8)
+
+    def tokenizer(self):
+        """The :class:`mwl.tokenizer.MeshTokenizer` whose tokens this model reads and writes."""
+        from mwl.tokenizer import MeshTokenizer
+
+        return MeshTokenizer(partition=self.partition, center_vocab=self.center_vocab)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["partition"], d["layers"] = list(self.partition), list(self.layers)
+        return d
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> ModelConfig:
+        """A named size (``tiny``, ``small``, ``paper``) with field overrides.
+
+        When ``partition`` is overridden to another number of levels and ``layers`` is not,
+        the preset's level-0 depth is kept and the rest is split over the finer levels.
+        """
+        if name not in PRESETS:
+            raise ValueError(f"unknown model preset {name!r}; choose from {sorted(PRESETS)}")
+        unknown = set(overrides) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown ModelConfig fields: {sorted(unknown)}")
+        base = PRESETS[name]
+        n_levels = len(overrides.get("partition", cls.partition))
+        if "layers" not in overrides and n_levels != len(base["layers"]):
+            first, rest = base["layers"][0], sum(base["layers"][1:])
+            overrides["layers"] = (first,) + (max(1, rest // max(1, n_levels - 1)),) * (n_levels - 1)
+        return replace(cls(**base), **overrides)
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "tiny": dict(
+        dim=64,
+        heads=4,
+        layers=(2, 1),
+        mlp_ratio=2.0,
+        encoder_dim=32,
+        encoder_heads=2,
+        encoder_depth=1,
+        pointnet_dim=32,
+        cond_tokens=8,
+        cond_layers=1,
+        fourier_freqs=4,
+    ),
+    "small": dict(
+        dim=256,
+        heads=8,
+        layers=(6, 3),
+        mlp_ratio=3.0,
+        encoder_dim=128,
+        encoder_heads=4,
+        encoder_depth=1,
+        pointnet_dim=64,
+        cond_tokens=64,
+        cond_layers=2,
+        fourier_freqs=6,
+    ),
+    "paper": dict(
+        dim=1024,
+        heads=16,
+        layers=(16, 8),
+        mlp_ratio=4.0,
+        encoder_dim=768,
+        encoder_heads=12,
+        encoder_depth=2,
+        pointnet_dim=128,
+        cond_tokens=256,
+        cond_layers=5,
+        fourier_freqs=8,
+    ),
+}

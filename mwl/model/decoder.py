@@ -1,0 +1,131 @@
+"""The hierarchical next-vertex decoder (paper §3.3, DESIGN §5).
+
+One LLaMA-style causal stack per partition level. Level 0 reads vertex embeddings;
+level l + 1 reads ``proj(concat(hidden_l, embed(choice_l)))``. Each level's head
+cross-attends to F[l] (for l > 0 only to the occupied cells inside the parent cell the
+previous levels chose) and ends in a linear layer over that level's vocabulary.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
+
+from mwl.model.config import ModelConfig
+from mwl.model.grid import Grid
+from mwl.model.layers import Block, CrossAttention, KVCache, rope_tables
+from mwl.sparse import SparseTensor
+
+START, BOS_ROW, END_ROW = 0, 1, 2  # rows of VertexEmbedding.special
+
+
+class VertexEmbedding(nn.Module):
+    """Decoder input of a token row ``[n_levels]``.
+
+    ``vertex_repr = "voxel"``: concat of F[l] at the vertex's level-l cell (a learned
+    per-level vector where the cell is not occupied), projected; ``"vocab"``: concat of
+    static per-level embeddings. BOS/EOS/PAD rows and the sequence start have learned
+    vectors; with ``center_vocab`` patch centres add a learned role vector.
+    """
+
+    def __init__(self, config: ModelConfig, grid: Grid) -> None:
+        super().__init__()
+        self.grid = grid
+        self.voxel = config.vertex_repr == "voxel"
+        self.special = nn.Embedding(3, config.dim)
+        if self.voxel:
+            self.empty = nn.Parameter(torch.zeros(grid.n_levels, config.encoder_dim))
+            self.proj = nn.Linear(grid.n_levels * config.encoder_dim, config.dim)
+        else:
+            sizes = (grid.vocab_sizes[0] - 1,) + grid.vocab_sizes[1:]  # level 0: vertex (+ centre) ids
+            self.tables = nn.ModuleList(nn.Embedding(n, config.dim) for n in sizes)
+            self.proj = nn.Linear(grid.n_levels * config.dim, config.dim)
+        self.centre = nn.Parameter(torch.zeros(config.dim)) if grid.center_vocab else None
+
+    def start(self, batch: int) -> Tensor:
+        """The input that predicts the first row: ``[B, 1, dim]``."""
+        return self.special.weight[START].expand(batch, 1, -1)
+
+    def forward(self, rows: Tensor, batch: Tensor, feats: list[SparseTensor]) -> Tensor:
+        """``rows`` ``[N, n_levels]``, ``batch`` ``[N]`` -> ``[N, dim]``."""
+        tok0 = rows[:, 0]
+        vertex = self.grid.is_vertex(tok0)  # (N,)
+        if self.voxel:
+            parts = []
+            for l, xyz in enumerate(self.grid.cells(rows)):
+                idx = feats[l].lookup(torch.cat([batch[:, None], xyz], dim=1))  # (N,)
+                found = feats[l].feats[idx.clamp(min=0)]  # (N, C)
+                parts.append(torch.where((idx >= 0)[:, None], found, self.empty[l].to(found.dtype)))
+        else:
+            safe = torch.where(vertex[:, None], rows, 0).clamp(min=0)
+            parts = [table(safe[:, l]) for l, table in enumerate(self.tables)]
+        x = self.proj(torch.cat(parts, dim=-1))  # (N, dim)
+        if self.centre is not None:
+            x = x + self.grid.is_centre(tok0)[:, None] * self.centre
+        bos = tok0 == self.grid.bos if self.grid.bos is not None else torch.zeros_like(vertex)
+        special = self.special(torch.where(bos, BOS_ROW, END_ROW))  # (N, dim)
+        return torch.where(vertex[:, None], x, special)
+
+
+class LevelHead(nn.Module):
+    """``hidden -> [cross-attention to F[l] ->] logits over vocab_sizes[l]``."""
+
+    def __init__(self, dim: int, feat_dim: int, heads: int, vocab: int, cross_attention: bool) -> None:
+        super().__init__()
+        self.cross = CrossAttention(dim, feat_dim, heads) if cross_attention else None
+        self.norm_q = nn.RMSNorm(dim) if cross_attention else None
+        self.norm = nn.RMSNorm(dim)
+        self.out = nn.Linear(dim, vocab, bias=False)
+
+    def forward(self, h: Tensor, kv: Tensor | None = None, mask: Tensor | None = None) -> Tensor:
+        """``h`` ``[G, Q, dim]`` (+ ``kv`` ``[G, S, 2, H, hd]``, ``mask`` ``[G, S]``) -> ``[G, Q, V]``."""
+        if self.cross is not None:
+            h = h + self.cross(self.norm_q(h), kv, mask)
+        return self.out(self.norm(h))
+
+
+class Decoder(nn.Module):
+    """Per-level causal stacks, level-to-level input projections and the level heads."""
+
+    def __init__(self, config: ModelConfig, grid: Grid) -> None:
+        super().__init__()
+        d = config.dim
+        self.heads_n = config.heads
+        self.rope_base = config.rope_base
+        self.checkpointing = config.grad_checkpointing
+        hidden = config.mlp_hidden(d)
+        self.levels = nn.ModuleList(
+            nn.ModuleList(Block(d, config.heads, hidden) for _ in range(n)) for n in config.layers
+        )
+        # Level l's choice (index V_l = none: condition tokens, BOS/EOS rows) feeds level l + 1.
+        self.choice = nn.ModuleList(nn.Embedding(v + 1, d) for v in grid.vocab_sizes[:-1])
+        self.level_in = nn.ModuleList(nn.Linear(2 * d, d, bias=False) for _ in grid.vocab_sizes[1:])
+        self.heads = nn.ModuleList(
+            LevelHead(d, config.encoder_dim, config.heads, v, config.cross_attention) for v in grid.vocab_sizes
+        )
+
+    def new_caches(self, batch: int, capacity: int, like: Tensor) -> list[list[KVCache]]:
+        """Empty self-attention caches for every block of every level."""
+        hd = self.levels[0][0].attn.qkv.in_features // self.heads_n
+        return [[KVCache(batch, self.heads_n, capacity, hd, like) for _ in level] for level in self.levels]
+
+    def run_level(self, level: int, x: Tensor, start: int = 0, caches: list[KVCache] | None = None) -> Tensor:
+        """Level ``level``'s causal stack on positions ``start .. start + n``: ``[B, n, D] -> [B, n, D]``."""
+        hd = x.shape[-1] // self.heads_n
+        rope = rope_tables(torch.arange(start, start + x.shape[1], device=x.device), hd, self.rope_base)
+        for i, block in enumerate(self.levels[level]):
+            if caches is not None:
+                x = block(x, rope, True, caches[i])
+            elif self.checkpointing and torch.is_grad_enabled():
+                x = checkpoint(block, x, rope, True, use_reentrant=False)
+            else:
+                x = block(x, rope, True)
+        return x
+
+    def next_input(self, level: int, h: Tensor, choice: Tensor) -> Tensor:
+        """Input of level ``level + 1`` from level-``level`` hidden ``[B, n, D]`` and choices
+        ``[B, n]`` (PAD = none)."""
+        none = self.choice[level].num_embeddings - 1
+        e = self.choice[level](torch.where(choice >= 0, choice, none))  # (B, n, D)
+        return self.level_in[level](torch.cat([h, e], dim=-1))

@@ -1,0 +1,136 @@
+"""The two condition encoders (paper §3.3, DESIGN §5).
+
+``SparseVoxelEncoder``: a per-voxel PointNet over the points inside each occupied cell at
+resolution R, shifted-window sparse attention, then stride-2 down-sampling interleaved
+with attention down to D_0; it returns the features F[l] at each partition level's
+resolution r_l = D_0 ... D_l. ``PointCloudEncoder``: a fixed number of global tokens
+(learned queries cross-attending to the points, then self-attention).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from mwl.model.config import ModelConfig
+from mwl.model.layers import Block, CrossAttention, SwiGLU, fourier_features
+from mwl.sparse import SparseDownsample, SparseTensor, SparseWindowAttention
+
+
+class SparseBlock(nn.Module):
+    """Pre-norm block on a sparse tensor: window attention then SwiGLU, both residual."""
+
+    def __init__(self, dim: int, heads: int, window: int, shifted: bool, mlp_hidden: int) -> None:
+        super().__init__()
+        self.norm1 = nn.RMSNorm(dim)
+        self.attn = SparseWindowAttention(dim, heads, window, shifted)
+        self.norm2 = nn.RMSNorm(dim)
+        self.mlp = SwiGLU(dim, mlp_hidden)
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        h = x.feats + self.attn(x.replace(self.norm1(x.feats)))
+        return x.replace(h + self.mlp(self.norm2(h)))
+
+
+class VoxelPointNet(nn.Module):
+    """Max-pooled MLP over the points that fall in each occupied voxel.
+
+    Point input: offset from the cell centre (in cell units, x2) and the normal; voxels
+    with no sample get zeros (their coordinate features still tell them apart).
+    """
+
+    def __init__(self, hidden: int, out_dim: int) -> None:
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Linear(6, hidden), nn.GELU(), nn.Linear(hidden, hidden))
+        self.out = nn.Linear(hidden, out_dim)
+
+    def forward(self, voxels: SparseTensor, points: Tensor) -> Tensor:
+        """``points`` ``[B, P, 6]`` -> per-voxel features ``[M, out_dim]``."""
+        b, p, _ = points.shape
+        r = voxels.resolution
+        grid = (points[..., :3] + 0.5) * r  # (B, P, 3) in cell units
+        cell = grid.floor().clamp(0, r - 1)
+        batch = torch.arange(b, device=points.device)[:, None, None].expand(b, p, 1)
+        row = voxels.lookup(torch.cat([batch, cell.long()], dim=-1)).reshape(-1)  # (B*P,)
+        local = torch.cat([(grid - cell - 0.5) * 2, points[..., 3:]], dim=-1).reshape(-1, 6)
+        keep = row >= 0
+        h = self.mlp(local[keep])  # (N, hidden)
+        pooled = h.new_zeros(voxels.coords.shape[0], h.shape[1])
+        pooled = pooled.scatter_reduce(0, row[keep, None].expand_as(h), h, "amax", include_self=False)
+        return self.out(pooled)
+
+
+class SparseVoxelEncoder(nn.Module):
+    """Voxels ``[M, 4]`` at resolution R + points -> ``[F_0, ..., F_{L-1}]`` sparse features."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        c = config.encoder_dim
+        self.resolution = config.resolution
+        self.level_res = [math.prod(config.partition[: l + 1]) for l in range(config.n_levels)]
+        self.freqs = config.fourier_freqs
+        self.pointnet = VoxelPointNet(config.pointnet_dim, c)
+        stages = []
+        r = config.resolution
+        while r >= self.level_res[0]:
+            stages.append(r)
+            r //= 2
+        self.stage_res = stages  # R, R/2, ..., D_0
+        hidden = config.mlp_hidden(c)
+        self.pos = nn.ModuleList(nn.Linear(6 * self.freqs, c) for _ in stages)
+        self.down = nn.ModuleList(SparseDownsample(c, c) for _ in stages[1:])
+        self.blocks = nn.ModuleList(
+            nn.ModuleList(
+                SparseBlock(c, config.encoder_heads, config.window, i % 2 == 1, hidden)
+                for i in range(config.encoder_depth)
+            )
+            for _ in stages
+        )
+        self.norms = nn.ModuleList(nn.RMSNorm(c) for _ in self.level_res)
+
+    def forward(self, voxel_coords: Tensor, points: Tensor) -> list[SparseTensor]:
+        b = points.shape[0]
+        empty = points.new_zeros(voxel_coords.shape[0], 0)
+        x = SparseTensor.from_coords(voxel_coords, empty, self.resolution, b)
+        x = x.replace(self.pointnet(x, points))  # (M, C)
+        out = []
+        for i, r in enumerate(self.stage_res):
+            if i > 0:
+                x = self.down[i - 1](x)
+            u = (x.coords[:, 1:].to(x.feats.dtype) + 0.5) / r  # (M, 3) in (0, 1)
+            x = x.replace(x.feats + self.pos[i](fourier_features(u, self.freqs)))
+            for block in self.blocks[i]:
+                x = block(x)
+            if r in self.level_res:
+                out.append((self.level_res.index(r), x))
+        out.sort(key=lambda item: item[0])
+        return [x.replace(self.norms[l](x.feats)) for l, x in out]
+
+
+class PointCloudEncoder(nn.Module):
+    """Points ``[B, P, 6]`` -> ``cond_tokens`` global tokens ``[B, G, dim]``."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        d = config.dim
+        self.freqs = config.fourier_freqs
+        self.embed = nn.Linear(6 * self.freqs + 3, d)
+        self.latents = nn.Parameter(torch.randn(config.cond_tokens, d) * 0.02)
+        self.norm_q = nn.RMSNorm(d)
+        self.norm_kv = nn.RMSNorm(d)
+        self.cross = CrossAttention(d, d, config.heads, null_slot=False)
+        self.blocks = nn.ModuleList(Block(d, config.heads, config.mlp_hidden(d)) for _ in range(config.cond_layers))
+        self.norm = nn.RMSNorm(d)
+
+    def forward(self, points: Tensor) -> Tensor:
+        b = points.shape[0]
+        feats = torch.cat([fourier_features(points[..., :3] + 0.5, self.freqs), points[..., 3:]], dim=-1)
+        kv = self.cross.project(self.norm_kv(self.embed(feats)))  # (B, P, 2, H, hd)
+        mask = torch.ones(kv.shape[:2], dtype=torch.bool, device=points.device)
+        x = self.latents.expand(b, -1, -1)  # (B, G, D)
+        x = x + self.cross(self.norm_q(x), kv, mask)
+        for block in self.blocks:
+            x = block(x)
+        return self.norm(x)

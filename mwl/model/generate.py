@@ -1,0 +1,204 @@
+"""Batched autoregressive generation (paper §3.3–3.4, DESIGN §5).
+
+Each step emits one row (a whole vertex, coarse to fine). Speed-ups: a self-attention
+KV cache in every layer of every level (``use_cache``) and a cross-attention KV cache
+(F[l] projected once, the chosen parent's keys/values gathered per step,
+``use_cross_cache``). Masks: the scaffold (cells without voxels get -inf, at level l > 0
+within the chosen parent) and the token grammar, so every output decodes:
+
+* BOS form: ``BOS, centre, ring, ring, [ring ...], (BOS ... | EOS)``; the first row is BOS.
+* center_vocab: ``centre', ring, ring, [ring ...], (centre' ... | EOS)``.
+* A ring vertex differs from the patch centre and from the previous vertex; a patch
+  has >= 2 ring vertices before the next patch or EOS. A cell whose every (occupied)
+  completion is forbidden is masked at the coarser levels already, so a finer level
+  never runs out of choices. EOS is the fallback when nothing else is allowed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from mwl.model.grid import PAD, VoxelLevels
+
+NEG_INF = float("-inf")
+
+
+@dataclass
+class Sampled:
+    """Generated rows ``tokens`` ``[B, L, n_levels]`` (PAD after each length), ``lengths`` ``[B]``
+    (EOS row included) and, when asked for, the raw (unmasked) logits of every level
+    ``[B, L, V_l]`` (levels > 0 of BOS/EOS rows hold the logits of a null parent)."""
+
+    tokens: Tensor
+    lengths: Tensor
+    logits: list[Tensor] | None
+
+
+@dataclass
+class _Grammar:
+    """Per-sample patch state: ``ring`` = -2 before the first patch, -1 after a BOS (centre
+    expected), else ring vertices emitted since the centre; centre / previous fine cells."""
+
+    ring: Tensor
+    centre: Tensor
+    prev: Tensor
+
+
+def sample(
+    model,
+    voxel_coords: Tensor,
+    points: Tensor,
+    *,
+    max_steps: int,
+    temperature: float = 0.5,
+    top_k: int | None = None,
+    top_p: float | None = None,
+    generator: torch.Generator | None = None,
+    scaffold: bool = True,
+    use_cache: bool = True,
+    use_cross_cache: bool = True,
+    return_logits: bool = False,
+) -> Sampled:
+    """Generate up to ``max_steps`` rows for each of the ``B = points.shape[0]`` conditions.
+
+    ``voxel_coords`` ``[M, 4]`` (batch index, cell at resolution R) and ``points``
+    ``[B, P, 6]`` as in :class:`mwl.batch.MeshBatch`. ``temperature = 0`` is greedy;
+    ``top_k`` / ``top_p`` filter before sampling; ``generator`` makes it reproducible.
+    """
+    if max_steps < 1:
+        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    grid, dec = model.grid, model.decoder
+    n = grid.n_levels
+    b = points.shape[0]
+    device = points.device
+    voxels, prefix = model.encode(voxel_coords, points)
+    g = prefix.shape[1]
+    arange_b = torch.arange(b, device=device)
+    kv = [model.project_kv(l, voxels) if use_cross_cache else None for l in range(n)]
+    caches = dec.new_caches(b, g + max_steps, prefix) if use_cache else None
+    history: list[Tensor | None] = [None] * n
+
+    def run(level: int, x: Tensor, start: int) -> Tensor:
+        if caches is not None:
+            return dec.run_level(level, x, start, caches[level])
+        history[level] = x if history[level] is None else torch.cat([history[level], x], dim=1)
+        return dec.run_level(level, history[level])[:, -x.shape[1] :]
+
+    # Prefill the condition tokens through every level (their choices are "none").
+    x = prefix
+    for l in range(n):
+        h = run(l, x, 0)
+        if l < n - 1:
+            x = dec.next_input(l, h, torch.full(h.shape[:2], PAD, dtype=torch.long, device=device))
+
+    tokens = torch.full((b, max_steps, n), PAD, dtype=torch.long, device=device)
+    lengths = torch.zeros(b, dtype=torch.long, device=device)
+    done = torch.zeros(b, dtype=torch.bool, device=device)
+    logits_out = [[] for _ in range(n)] if return_logits else None
+    fine_zero = torch.zeros(b, 3, dtype=torch.long, device=device)
+    state = _Grammar(torch.full((b,), -2, dtype=torch.long, device=device), fine_zero, fine_zero)
+    x = model.embedding.start(b)  # (B, 1, D)
+    for step in range(max_steps):
+        row = torch.full((b, n), PAD, dtype=torch.long, device=device)
+        special = torch.zeros(b, dtype=torch.bool, device=device)
+        parent = torch.zeros(b, 3, dtype=torch.long, device=device)  # root for level 0
+        for l in range(n):
+            if l > 0:
+                x = dec.next_input(l - 1, h, row[:, l - 1 : l])
+            h = run(l, x, g + step)  # (B, 1, D)
+            group = voxels.group_of(l, arange_b, parent if l > 0 else None)
+            if l > 0:
+                group = torch.where(special, voxels.feats[l - 1].coords.shape[0], group)
+            logits = model.head_logits(l, h[:, 0], group, voxels, kv[l])  # (B, V_l)
+            if logits_out is not None:
+                logits_out[l].append(logits)
+            allowed = _allowed(grid, voxels, l, parent, state, scaffold)  # (B, V_l)
+            if l == 0:
+                allowed[~allowed.any(-1), grid.eos] = True
+            else:
+                allowed |= special[:, None]
+            choice = _pick(logits.masked_fill(~allowed, NEG_INF), temperature, top_k, top_p, generator)
+            if l == 0:
+                special = ~grid.is_vertex(choice)
+                parent = grid.digits(choice % grid.cells0, grid.partition[0])
+            else:
+                choice = torch.where(special, PAD, choice)
+                parent = parent * grid.partition[l] + grid.digits(choice.clamp(min=0), grid.partition[l])
+            row[:, l] = choice
+        live = ~done
+        tokens[live, step] = row[live]
+        lengths = torch.where(live, step + 1, lengths)
+        done |= row[:, 0] == grid.eos
+        state = _advance(grid, state, row, parent)
+        if bool(done.all()):
+            break
+        x = model.embedding(row, arange_b, voxels.feats)[:, None]  # (B, 1, D)
+    steps = int(lengths.max())
+    tokens = tokens[:, :steps]
+    logits = [torch.stack(ls, dim=1)[:, :steps] for ls in logits_out] if logits_out is not None else None
+    return Sampled(tokens, lengths, logits)
+
+
+def _allowed(grid, voxels: VoxelLevels, level: int, parent: Tensor, state: _Grammar, scaffold: bool) -> Tensor:
+    """Bool mask ``[B, V_level]`` of the choices the scaffold and the grammar allow."""
+    b = parent.shape[0]
+    batch = torch.arange(b, device=parent.device)
+    cells = grid.children(parent, level)  # (B, D^3, 3) at level resolution
+    if scaffold:
+        capacity = voxels.occupancy(level, batch, cells)  # (B, D^3)
+    else:
+        finer = 1
+        for d in grid.partition[level + 1 :]:
+            finer *= d**3
+        capacity = torch.full(cells.shape[:2], finer, dtype=torch.long, device=parent.device)
+    # Forbidden vertices: the centre and the previous vertex while a ring is being emitted.
+    scale = grid.resolution // grid.resolutions[level]
+    ring = state.ring[:, None]
+    hits = (state.centre[:, None] // scale == cells).all(-1) & (ring >= 0)
+    hits = hits.long() + ((state.prev[:, None] // scale == cells).all(-1) & (ring >= 1)).long()
+    vertex_ok = capacity - hits > 0  # (B, D^3)
+    if level > 0:
+        return vertex_ok
+    vertex_state = ring >= (0 if grid.center_vocab else -1)
+    patch_start = (ring == -2) | (ring >= 2)
+    parts = [vertex_ok & vertex_state]
+    if grid.center_vocab:
+        parts.append((capacity > 0) & patch_start)
+    else:
+        parts.append(patch_start)  # BOS
+    parts.append(ring >= 2)  # EOS
+    return torch.cat(parts, dim=1)
+
+
+def _advance(grid, state: _Grammar, row: Tensor, fine: Tensor) -> _Grammar:
+    """Patch state after emitting ``row`` ``[B, n_levels]`` whose finest cell is ``fine`` ``[B, 3]``."""
+    tok0 = row[:, 0]
+    vertex = grid.is_vertex(tok0)
+    if grid.center_vocab:
+        centre = grid.is_centre(tok0)
+        ring = torch.where(centre, 0, torch.where(vertex, state.ring + 1, state.ring))
+    else:
+        centre = vertex & (state.ring == -1)
+        ring = torch.where(tok0 == grid.bos, -1, torch.where(centre, 0, torch.where(vertex, state.ring + 1, state.ring)))
+    pick = centre[:, None]
+    return _Grammar(ring, torch.where(pick, fine, state.centre), torch.where(vertex[:, None], fine, state.prev))
+
+
+def _pick(logits: Tensor, temperature: float, top_k: int | None, top_p: float | None, generator) -> Tensor:
+    """One choice per row of masked logits ``[B, V]``: greedy at temperature 0, else sampled."""
+    if temperature == 0:
+        return logits.argmax(-1)
+    logits = logits.float() / temperature
+    if top_k is not None:
+        kth = torch.topk(logits, min(top_k, logits.shape[-1]), dim=-1).values[:, -1:]
+        logits = logits.masked_fill(logits < kth, NEG_INF)
+    if top_p is not None:
+        sorted_logits, order = torch.sort(logits, descending=True, dim=-1)
+        probs = sorted_logits.softmax(-1)
+        drop = probs.cumsum(-1) - probs > top_p  # keeps the first token always
+        logits = logits.scatter(-1, order, sorted_logits.masked_fill(drop, NEG_INF))
+    probs = logits.softmax(-1)
+    return torch.multinomial(probs, 1, generator=generator)[:, 0]

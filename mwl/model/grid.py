@@ -1,0 +1,140 @@
+"""Token <-> cell maths of a space partition, in torch (twin of ``mwl.tokenizer.levels``),
+and the per-batch voxel hierarchy the decoder heads and the scaffold read from."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from mwl.sparse import SparseTensor, group_table
+
+PAD = -1
+
+
+class Grid:
+    """Level vocabularies and cell coordinates of ``partition`` (DESIGN §3).
+
+    Level ``l`` has resolution ``r_l = D_0 ... D_l``; a level-``l`` index is
+    ``(dx * D + dy) * D + dz`` of the digits inside the parent cell.
+    """
+
+    def __init__(self, partition: tuple[int, ...], center_vocab: bool) -> None:
+        self.partition = tuple(partition)
+        self.n_levels = len(partition)
+        self.resolutions = tuple(math.prod(partition[: l + 1]) for l in range(self.n_levels))
+        self.resolution = self.resolutions[-1]
+        self.cells0 = partition[0] ** 3
+        self.center_vocab = center_vocab
+        if center_vocab:
+            self.bos, self.eos, self.center_offset = None, 2 * self.cells0, self.cells0
+        else:
+            self.bos, self.eos, self.center_offset = self.cells0, self.cells0 + 1, None
+        self.vocab_sizes = (self.eos + 1,) + tuple(d**3 for d in partition[1:])
+
+    @staticmethod
+    def digits(index: Tensor, d: int) -> Tensor:
+        """Level index ``[...]`` -> digits ``[..., 3]``."""
+        return torch.stack([index // (d * d), (index // d) % d, index % d], dim=-1)
+
+    @staticmethod
+    def index(digits: Tensor, d: int) -> Tensor:
+        """Digits ``[..., 3]`` -> level index ``[...]``."""
+        return (digits[..., 0] * d + digits[..., 1]) * d + digits[..., 2]
+
+    def is_vertex(self, tok0: Tensor) -> Tensor:
+        """Rows that carry a vertex (ring vertex or, with center_vocab, a centre)."""
+        top = 2 * self.cells0 if self.center_vocab else self.cells0
+        return (tok0 >= 0) & (tok0 < top)
+
+    def is_centre(self, tok0: Tensor) -> Tensor:
+        """center_vocab rows that start a patch (always false in the BOS form)."""
+        if not self.center_vocab:
+            return torch.zeros_like(tok0, dtype=torch.bool)
+        return (tok0 >= self.cells0) & (tok0 < 2 * self.cells0)
+
+    def cells(self, rows: Tensor, upto: int | None = None) -> list[Tensor]:
+        """Cell coordinates ``[..., 3]`` at each level ``< upto`` of vertex rows ``[..., n_levels]``.
+
+        Entries of non-vertex rows are meaningless but in range.
+        """
+        upto = self.n_levels if upto is None else upto
+        cell0 = rows[..., 0] % self.cells0  # centre ids (second range) fold onto their cell
+        xyz = self.digits(cell0.clamp(min=0), self.partition[0])
+        out = [xyz]
+        for l in range(1, upto):
+            d = self.partition[l]
+            xyz = xyz * d + self.digits(rows[..., l].clamp(0, d**3 - 1), d)
+            out.append(xyz)
+        return out
+
+    def children(self, parent: Tensor, level: int) -> Tensor:
+        """All level-``level`` cells ``[..., D^3, 3]`` inside parent cells ``[..., 3]`` (level - 1).
+
+        For ``level = 0`` pass parents of shape ``[..., 3]`` filled with zeros (the root)."""
+        d = self.partition[level]
+        offsets = self.digits(torch.arange(d**3, device=parent.device), d)  # (D^3, 3)
+        return parent[..., None, :] * d + offsets
+
+
+@dataclass
+class VoxelLevels:
+    """Encoder features of one batch, one :class:`SparseTensor` per level, plus lookups.
+
+    ``tables[l]`` ``[G_l, S_l]`` lists the feature rows a level-l head may attend to, one
+    table row per group (level 0: one group per batch item; level l > 0: one group per
+    occupied level-(l-1) cell, plus a final empty group for unoccupied parents). Column 0
+    is the null slot (index ``M_l``); padding also points at ``M_l`` with ``masks`` False.
+    ``capacity[l]`` ``[M_l]`` counts the finest occupied voxels inside each level-l cell.
+    """
+
+    feats: list[SparseTensor]
+    tables: list[Tensor]
+    masks: list[Tensor]
+    capacity: list[Tensor]
+
+    @classmethod
+    def build(cls, feats: list[SparseTensor], partition: tuple[int, ...]) -> VoxelLevels:
+        tables, masks = [], []
+        for l, f in enumerate(feats):
+            if l == 0:
+                groups, n_groups = f.coords[:, 0], f.batch_size
+            else:
+                parent = feats[l - 1].lookup(parent_coords(f.coords, partition[l]))  # (M_l,)
+                groups, n_groups = parent, feats[l - 1].coords.shape[0] + 1
+            table = group_table(groups, n_groups)  # (G, n)
+            null = torch.full((n_groups, 1), -1, dtype=torch.long, device=table.device)
+            table = torch.cat([null, table], dim=1)  # (G, 1 + n)
+            mask = table >= 0
+            mask[:, 0] = True
+            tables.append(torch.where(table >= 0, table, f.coords.shape[0]))
+            masks.append(mask)
+        capacity = [torch.ones(feats[-1].coords.shape[0], dtype=torch.long, device=feats[-1].coords.device)]
+        for l in range(len(feats) - 1, 0, -1):
+            parent = feats[l - 1].lookup(parent_coords(feats[l].coords, partition[l]))
+            coarse = torch.zeros(feats[l - 1].coords.shape[0], dtype=torch.long, device=parent.device)
+            capacity.insert(0, coarse.index_add_(0, parent, capacity[0]))
+        return cls(feats, tables, masks, capacity)
+
+    def group_of(self, level: int, batch: Tensor, parent_xyz: Tensor | None) -> Tensor:
+        """Head group of queries ``[N]``: the batch item (level 0) or the row of the parent cell
+        ``parent_xyz`` ``[N, 3]`` in level ``level - 1`` (the empty group where unoccupied)."""
+        if level == 0:
+            return batch
+        prev = self.feats[level - 1]
+        row = prev.lookup(torch.cat([batch[:, None], parent_xyz], dim=1))
+        return torch.where(row >= 0, row, prev.coords.shape[0])
+
+    def occupancy(self, level: int, batch: Tensor, cells: Tensor) -> Tensor:
+        """Fine voxels inside each query cell ``[N, K, 3]`` at level ``level`` (0 = empty): ``[N, K]``."""
+        query = torch.cat([batch[:, None, None].expand(*cells.shape[:2], 1), cells], dim=-1)
+        row = self.feats[level].lookup(query)  # (N, K)
+        cap = self.capacity[level][row.clamp(min=0)]
+        return torch.where(row >= 0, cap, 0)
+
+
+def parent_coords(coords: Tensor, factor: int) -> Tensor:
+    """``[M, 4]`` cells -> their parent cells ``[M, 4]`` one level up (``xyz // factor``)."""
+    return torch.cat([coords[:, :1], coords[:, 1:] // factor], dim=1)

@@ -1,0 +1,202 @@
+"""MeshWeaver: encoders + hierarchical decoder, the teacher-forced training forward with
+subvolume pruning (paper §3.4), and the entry point of generation."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from mwl.batch import MeshBatch
+from mwl.model.config import ModelConfig
+from mwl.model.decoder import Decoder, VertexEmbedding
+from mwl.model.encoder import PointCloudEncoder, SparseVoxelEncoder
+from mwl.model.grid import Grid, VoxelLevels
+from mwl.sparse import SparseTensor, group_table
+
+
+class MeshWeaver(nn.Module):
+    """Point cloud + sparse voxels -> multi-level vertex tokens (see ``mwl.model`` docs)."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.grid = Grid(config.partition, config.center_vocab)
+        # Without VF and CA nothing reads voxel features; the scaffold only needs occupancy.
+        needs_feats = config.vertex_repr == "voxel" or config.cross_attention
+        self.voxel_encoder = SparseVoxelEncoder(config) if needs_feats else None
+        self.point_encoder = PointCloudEncoder(config)
+        self.embedding = VertexEmbedding(config, self.grid)
+        self.decoder = Decoder(config, self.grid)
+        self.apply(_init_weights)
+
+    # ------------------------------------------------------------------ conditions
+    def encode(self, voxel_coords: Tensor, points: Tensor) -> tuple[VoxelLevels, Tensor]:
+        """Voxel hierarchy with features F[l], and the global condition tokens ``[B, G, dim]``."""
+        if self.voxel_encoder is not None:
+            feats = self.voxel_encoder(voxel_coords, points)
+        else:
+            feats = occupancy_pyramid(voxel_coords, self.config.partition, points.shape[0], points)
+        return VoxelLevels.build(feats, self.config.partition), self.point_encoder(points)
+
+    def head_logits(
+        self, level: int, h: Tensor, group: Tensor, voxels: VoxelLevels, kv_cache: Tensor | None = None
+    ) -> Tensor:
+        """Level-``level`` logits ``[N, V_l]`` of hidden rows ``[N, D]`` whose cross-attention groups
+        (batch item at level 0, parent cell above) are ``group`` ``[N]``.
+
+        Rows of one group attend together to that group's feature rows only. ``kv_cache``
+        (``[M_l + 1, 2, H, hd]``, from :meth:`project_kv`) skips re-projecting F[l].
+        """
+        head = self.decoder.heads[level]
+        if head.cross is None:
+            return head(h[None])[0]
+        unique, inverse = torch.unique(group, return_inverse=True)
+        queries = group_table(inverse, unique.shape[0])  # (U, Q)
+        filled = queries >= 0
+        table, mask = voxels.tables[level][unique], voxels.masks[level][unique]  # (U, S)
+        if kv_cache is None:
+            kv = head.cross.project(head.cross.with_null(voxels.feats[level].feats)[table])  # (U, S, 2, H, hd)
+        else:
+            kv = kv_cache[table]
+        out = head(h[queries.clamp(min=0)], kv, mask)  # (U, Q, V)
+        logits = out.new_empty(h.shape[0], out.shape[-1])
+        logits[queries[filled]] = out[filled]
+        return logits
+
+    def project_kv(self, level: int, voxels: VoxelLevels) -> Tensor | None:
+        """The cross-attention KV cache of level ``level``: F[l] projected once, null slot last."""
+        cross = self.decoder.heads[level].cross
+        return None if cross is None else cross.project(cross.with_null(voxels.feats[level].feats))
+
+    # ------------------------------------------------------------------ training
+    def forward(self, batch: MeshBatch) -> dict[str, Tensor]:
+        """Teacher-forced losses: ``loss`` (sum over levels), ``loss_l{i}``, ``acc_l{i}``.
+
+        In training mode level-l>0 rows are pruned to ``prune_subvolumes`` random parent
+        cells per sample; in eval mode every row counts.
+        """
+        prune = self.config.prune_subvolumes if self.training else None
+        out: dict[str, Tensor] = {}
+        total = 0.0
+        for l, (logits, target, _) in enumerate(self.level_logits(batch, prune)):
+            if target.numel():
+                loss = F.cross_entropy(logits.float(), target)
+                acc = (logits.argmax(-1) == target).float().mean()
+            else:
+                loss = logits.sum() * 0.0
+                acc = loss.detach()
+            out[f"loss_l{l}"], out[f"acc_l{l}"] = loss, acc.detach()
+            total = total + loss
+        out["loss"] = total
+        return out
+
+    def level_logits(self, batch: MeshBatch, prune: int | None) -> list[tuple[Tensor, Tensor, Tensor]]:
+        """Per level: (logits ``[N_l, V_l]``, targets ``[N_l]``, rows ``[N_l, 2]`` as (b, t)).
+
+        The level-l head at row t sees rows < t and row t's levels < l (teacher forcing).
+        Level 0 covers every row < length; level l > 0 the vertex rows, pruned to ``prune``
+        random parent cells per sample when given.
+        """
+        tokens, lengths = batch.tokens, batch.lengths
+        b, t, n = tokens.shape
+        voxels, prefix = self.encode(batch.voxel_coords, batch.points)
+        g = prefix.shape[1]
+        batch_idx = torch.arange(b, device=tokens.device)
+        prev_rows = tokens[:, :-1].reshape(-1, n)  # rows 0..T-2 are the inputs of rows 1..T-1
+        prev_batch = batch_idx.repeat_interleave(t - 1)
+        emb = self.embedding(prev_rows, prev_batch, voxels.feats).view(b, t - 1, -1)
+        x = torch.cat([prefix, self.embedding.start(b), emb], dim=1)  # (B, G + T, D)
+        valid = torch.arange(t, device=tokens.device)[None] < lengths[:, None]  # (B, T)
+        none = torch.full((b, g), -1, dtype=tokens.dtype, device=tokens.device)
+        results = []
+        h = None
+        for l in range(n):
+            if l > 0:
+                x = self.decoder.next_input(l - 1, h, torch.cat([none, tokens[:, :, l - 1]], dim=1))
+            h = self.decoder.run_level(l, x)  # (B, G + T, D)
+            target = tokens[:, :, l]
+            rows = (valid & (target >= 0)).nonzero()  # (N, 2)
+            parent = None
+            if l > 0:
+                parent = self.grid.cells(tokens[rows[:, 0], rows[:, 1]], upto=l)[l - 1]  # (N, 3)
+            group = voxels.group_of(l, rows[:, 0], parent)
+            if l > 0 and prune is not None:
+                keep = sample_groups(group, rows[:, 0], prune)
+                rows, group = rows[keep], group[keep]
+            hidden = h[rows[:, 0], g + rows[:, 1]]  # (N, D)
+            logits = self.head_logits(l, hidden, group, voxels)
+            results.append((logits, target[rows[:, 0], rows[:, 1]], rows))
+        return results
+
+    # ------------------------------------------------------------------ inference
+    @torch.no_grad()
+    def generate(
+        self,
+        voxel_coords: Tensor,
+        points: Tensor,
+        *,
+        max_steps: int,
+        temperature: float = 0.5,
+        top_k: int | None = None,
+        top_p: float | None = None,
+        generator: torch.Generator | None = None,
+        scaffold: bool | None = None,
+        use_cache: bool = True,
+        use_cross_cache: bool = True,
+    ) -> list[np.ndarray]:
+        """Sample token arrays ``[L, n_levels]`` (int64), one per batch item, each ending with
+        its EOS row when one was produced within ``max_steps`` rows. See :func:`mwl.model.generate.sample`."""
+        from mwl.model.generate import sample
+
+        out = sample(
+            self,
+            voxel_coords,
+            points,
+            max_steps=max_steps,
+            temperature=temperature,
+            top_k=top_k,
+            top_p=top_p,
+            generator=generator,
+            scaffold=self.config.scaffold if scaffold is None else scaffold,
+            use_cache=use_cache,
+            use_cross_cache=use_cross_cache,
+        )
+        tokens = out.tokens.cpu().numpy()
+        return [tokens[i, : int(n)] for i, n in enumerate(out.lengths.cpu())]
+
+
+def sample_groups(group: Tensor, batch: Tensor, k: int) -> Tensor:
+    """Subvolume pruning: keep the rows ``[N]`` whose group is among ``k`` distinct groups drawn
+    uniformly per batch item. Returns a bool mask ``[N]``."""
+    unique, inverse = torch.unique(group, return_inverse=True)
+    owner = torch.zeros_like(unique).scatter_(0, inverse, batch)  # (U,) batch item of each group
+    score = owner.double() + torch.rand(unique.shape[0], device=group.device, dtype=torch.float64)
+    order = torch.argsort(score)
+    counts = torch.bincount(owner, minlength=int(owner.max()) + 1 if owner.numel() else 0)
+    starts = torch.cumsum(counts, 0) - counts
+    rank = torch.empty_like(order)
+    rank[order] = torch.arange(order.shape[0], device=group.device) - starts[owner[order]]
+    return (rank < k)[inverse]
+
+
+def occupancy_pyramid(voxel_coords: Tensor, partition: tuple[int, ...], batch: int, like: Tensor) -> list[SparseTensor]:
+    """Occupied cells at every level's resolution, with zero-width features (scaffold only)."""
+    r = int(np.prod(partition))
+    fine = SparseTensor.from_coords(voxel_coords, like.new_zeros(voxel_coords.shape[0], 0), r, batch)
+    out = [fine]
+    for d in reversed(partition[1:]):
+        coords, _ = out[0].coarsen(d)
+        r //= d
+        out.insert(0, SparseTensor(coords, like.new_zeros(coords.shape[0], 0), r, batch))
+    return out
+
+
+def _init_weights(module: nn.Module) -> None:
+    if isinstance(module, nn.Linear):
+        nn.init.normal_(module.weight, std=0.02)
+        if module.bias is not None:
+            nn.init.zeros_(module.bias)
+    elif isinstance(module, nn.Embedding):
+        nn.init.normal_(module.weight, std=0.02)

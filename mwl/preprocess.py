@@ -1,0 +1,176 @@
+"""One mesh (or point cloud) to the model's inputs: used by ``mwl-data prepare`` and by prediction.
+
+Training and prediction build their conditions here, in one place, so the
+sparse voxels and surface points a model is trained on are computed exactly as
+the ones it later sees:
+
+- ``prepare_sample``: a normalised mesh -> tokens (the quantised, cleaned mesh),
+  voxels (cells the *input* surface touches, plus every quantised vertex cell)
+  and surface points with normals (DESIGN §4).
+- ``condition_from_mesh`` / ``condition_from_points``: a raw mesh or point
+  cloud -> ``Condition`` (voxels, points and the normalisation to map the
+  generated mesh back to the input's frame).
+
+Pure numpy (+ scipy for the point-cloud normals); no torch.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+import numpy as np
+
+from mwl.geometry import Normalization, normalize, quantize_mesh, validate_mesh
+from mwl.voxels import sample_surface, voxelize_points, voxelize_surface
+
+NORMAL_NEIGHBOURS = 16
+
+
+class SampleRejected(ValueError):
+    """A mesh that is valid but filtered out (``reason`` is a short, stable key for statistics)."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+@dataclass
+class Condition:
+    """What the model is conditioned on for one input.
+
+    voxels:        int16 ``[M, 3]`` occupied cells at resolution R, unique and sorted.
+    points:        float32 ``[P, 6]`` xyz in the normalised cube and unit normals.
+    normalization: maps the input into the cube; ``normalization.invert`` maps outputs back.
+    """
+
+    voxels: np.ndarray
+    points: np.ndarray
+    normalization: Normalization
+
+
+@contextmanager
+def _timed(timings: dict[str, float] | None, stage: str) -> Iterator[None]:
+    """Add the block's wall time to ``timings[stage]`` (no-op when ``timings`` is None)."""
+    start = time.perf_counter()
+    yield
+    if timings is not None:
+        timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - start
+
+
+def _union_cells(a: np.ndarray, b: np.ndarray, resolution: int) -> np.ndarray:
+    """Sorted unique union of two int cell arrays ``[N, 3]`` as int16 (order of ``np.unique(axis=0)``)."""
+    cells = np.concatenate([a, b]).astype(np.int64)
+    index = np.unique((cells[:, 0] * resolution + cells[:, 1]) * resolution + cells[:, 2])
+    return np.stack(
+        [index // resolution**2, (index // resolution) % resolution, index % resolution], 1
+    ).astype(np.int16)
+
+
+def prepare_sample(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    tokenizer,
+    n_points: int,
+    rng: np.random.Generator,
+    *,
+    min_faces: int | None = None,
+    max_faces: int | None = None,
+    timings: dict[str, float] | None = None,
+) -> dict[str, np.ndarray]:
+    """One training record from a mesh already normalised into ``[-0.5, 0.5]^3``.
+
+    Returns ``tokens`` (tokenizer dtype ``[L, n_levels]``), ``voxels`` (int16
+    ``[M, 3]``), ``points`` (float16 ``[n_points, 6]``), and the quantised mesh
+    ``vertices`` (int64 cells ``[V, 3]``) and ``faces`` (int64 ``[F, 3]``) that
+    the tokens encode. Raises ``SampleRejected`` ("too_few_faces",
+    "too_many_faces") when the face count after quantising and cleaning lies
+    outside ``[min_faces, max_faces]``, before the expensive stages run.
+    ``timings`` (optional) accumulates seconds per stage: quantize, tokenize,
+    voxelize, sample.
+    """
+    resolution = tokenizer.resolution
+    with _timed(timings, "quantize"):
+        cells, qfaces = quantize_mesh(vertices, faces, resolution, normalized=True)
+    if min_faces is not None and len(qfaces) < min_faces:
+        raise SampleRejected("too_few_faces", f"{len(qfaces)} faces after quantisation < {min_faces}")
+    if max_faces is not None and len(qfaces) > max_faces:
+        raise SampleRejected("too_many_faces", f"{len(qfaces)} faces after quantisation > {max_faces}")
+    if len(qfaces) == 0:
+        raise SampleRejected("no_faces", "no faces left after quantisation")
+    with _timed(timings, "tokenize"):
+        tokens = tokenizer.encode(cells, qfaces)
+    with _timed(timings, "voxelize"):
+        voxels = _union_cells(voxelize_surface(vertices, faces, resolution), cells, resolution)
+    with _timed(timings, "sample"):
+        points = sample_surface(vertices, faces, n_points, rng).astype(np.float16)
+    return {"tokens": tokens, "voxels": voxels, "points": points, "vertices": cells, "faces": qfaces}
+
+
+def condition_from_mesh(
+    vertices: np.ndarray, faces: np.ndarray, resolution: int, n_points: int, rng: np.random.Generator
+) -> Condition:
+    """Prediction input from a mesh in any frame: normalise, voxelize its surface, sample points."""
+    vertices, faces = validate_mesh(vertices, faces)
+    if len(faces) == 0:
+        raise ValueError("cannot condition on a mesh without faces")
+    normalized, transform = normalize(vertices, faces)
+    voxels = voxelize_surface(normalized, faces, resolution)
+    points = sample_surface(normalized, faces, n_points, rng).astype(np.float32)
+    return Condition(voxels=voxels, points=points, normalization=transform)
+
+
+def estimate_normals(xyz: np.ndarray, k: int = NORMAL_NEIGHBOURS) -> np.ndarray:
+    """Unit normals ``[N, 3]`` of a point cloud by PCA over each point's ``k`` nearest neighbours.
+
+    The normal is the eigenvector of the neighbourhood covariance with the
+    smallest eigenvalue. PCA leaves the sign open; it is chosen to point away
+    from the cloud's centroid, which is right for closed, roughly star-shaped
+    objects (most scans) and the best a local method can do without a viewpoint.
+    """
+    from scipy.spatial import cKDTree
+
+    xyz = np.asarray(xyz, dtype=np.float64)
+    k = max(3, min(k, len(xyz)))
+    _, neighbours = cKDTree(xyz).query(xyz, k=k)  # (N, k)
+    normals = np.empty_like(xyz)
+    for start in range(0, len(xyz), 65536):  # bounded memory for large scans
+        group = xyz[neighbours[start : start + 65536]]  # (n, k, 3)
+        centred = group - group.mean(axis=1, keepdims=True)
+        covariance = np.einsum("nki,nkj->nij", centred, centred)  # (n, 3, 3)
+        normals[start : start + 65536] = np.linalg.eigh(covariance)[1][:, :, 0]
+    outward = ((xyz - xyz.mean(axis=0)) * normals).sum(axis=1) < 0
+    normals[outward] *= -1
+    return normals
+
+
+def condition_from_points(
+    points: np.ndarray, resolution: int, n_points: int, rng: np.random.Generator
+) -> Condition:
+    """Prediction input from a point cloud ``[N, 3]`` (normals estimated) or ``[N, 6]`` (normals given).
+
+    Voxels are the cells holding at least one point (a scan has no surface to
+    voxelize); points are ``n_points`` drawn from the cloud (with replacement
+    only when it has fewer). Given normals are rescaled to unit length; zero
+    ones are re-estimated.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] not in (3, 6) or len(points) == 0:
+        raise ValueError(f"point cloud must have shape (N, 3) or (N, 6) with N > 0, got {points.shape}")
+    if not np.isfinite(points).all():
+        raise ValueError("point cloud has NaN or infinite values")
+    normalized, transform = normalize(points[:, :3])
+    if points.shape[1] == 6:
+        normals = points[:, 3:].copy()
+        length = np.linalg.norm(normals, axis=1)
+        if (length == 0).any():
+            normals[length == 0] = estimate_normals(normalized)[length == 0]
+            length = np.linalg.norm(normals, axis=1)
+        normals /= length[:, None]
+    else:
+        normals = estimate_normals(normalized)
+    chosen = rng.choice(len(points), size=n_points, replace=len(points) < n_points)
+    sampled = np.concatenate([normalized[chosen], normals[chosen]], axis=1).astype(np.float32)
+    return Condition(voxels=voxelize_points(normalized, resolution), points=sampled, normalization=transform)

@@ -1,0 +1,110 @@
+"""The sparse voxel tensor: occupied cells of a batch of grids and one feature row per cell.
+
+Cells are identified by a linearised key ``((b * R + x) * R + y) * R + z``; rows are kept
+sorted by key, so neighbour and parent lookups are one ``searchsorted`` (no hash table,
+no CUDA extension), in the style of ocnn's octree keys.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+
+def linear_keys(coords: Tensor, resolution: int) -> Tensor:
+    """``[..., 4]`` int ``[b, x, y, z]`` -> ``[...]`` int64 keys, ordered by (b, x, y, z)."""
+    c = coords.long()
+    r = resolution
+    return ((c[..., 0] * r + c[..., 1]) * r + c[..., 2]) * r + c[..., 3]
+
+
+def keys_to_coords(keys: Tensor, resolution: int) -> Tensor:
+    """Inverse of :func:`linear_keys`: ``[N]`` int64 -> ``[N, 4]`` int64."""
+    r = resolution
+    z = keys % r
+    y = (keys // r) % r
+    x = (keys // (r * r)) % r
+    b = keys // (r * r * r)
+    return torch.stack([b, x, y, z], dim=-1)
+
+
+def group_table(group: Tensor, n_groups: int) -> Tensor:
+    """Pad a grouping into a table: ``[N]`` group ids in ``[0, G)`` -> ``[G, n_max]`` int64.
+
+    Row ``g`` lists the element indices of group ``g`` in ascending order, then ``-1``.
+    This is how variable-size sets (windows, subvolumes, sequences) become dense
+    batches for ``scaled_dot_product_attention``.
+    """
+    n = group.shape[0]
+    counts = torch.bincount(group, minlength=n_groups)  # (G,)
+    width = int(counts.max()) if n > 0 else 0
+    order = torch.argsort(group, stable=True)  # (N,)
+    starts = torch.cumsum(counts, 0) - counts  # (G,)
+    sorted_group = group[order]
+    rank = torch.arange(n, device=group.device) - starts[sorted_group]
+    table = torch.full((n_groups, width), -1, dtype=torch.long, device=group.device)
+    table[sorted_group, rank] = order
+    return table
+
+
+@dataclass
+class SparseTensor:
+    """Occupied cells ``coords`` ``[M, 4]`` int64 ``[b, x, y, z]`` (unique, sorted by key) at
+    ``resolution`` per axis, with features ``feats`` ``[M, C]``, for ``batch_size`` grids."""
+
+    coords: Tensor
+    feats: Tensor
+    resolution: int
+    batch_size: int
+
+    @classmethod
+    def from_coords(cls, coords: Tensor, feats: Tensor, resolution: int, batch_size: int) -> SparseTensor:
+        """Sort unsorted unique ``coords`` (and ``feats`` with them); ValueError on duplicates
+        or cells outside the grid."""
+        coords = coords.long()
+        if coords.ndim != 2 or coords.shape[1] != 4:
+            raise ValueError(f"sparse coords must have shape (M, 4), got {tuple(coords.shape)}")
+        if coords.numel() and (
+            coords[:, 1:].min() < 0
+            or coords[:, 1:].max() >= resolution
+            or coords[:, 0].min() < 0
+            or coords[:, 0].max() >= batch_size
+        ):
+            raise ValueError(f"sparse coords outside the {batch_size} x {resolution}^3 grid")
+        keys = linear_keys(coords, resolution)
+        order = torch.argsort(keys)
+        keys = keys[order]
+        if keys.numel() > 1 and bool((keys[1:] == keys[:-1]).any()):
+            raise ValueError("sparse coords contain duplicate cells")
+        return cls(coords[order], feats[order], resolution, batch_size)
+
+    @property
+    def keys(self) -> Tensor:
+        return linear_keys(self.coords, self.resolution)  # (M,)
+
+    def replace(self, feats: Tensor) -> SparseTensor:
+        """Same cells, new features ``[M, C']``."""
+        return SparseTensor(self.coords, feats, self.resolution, self.batch_size)
+
+    def lookup(self, coords: Tensor) -> Tensor:
+        """Row index of each query cell ``[..., 4]``, ``-1`` where the cell is empty or outside."""
+        inside = (coords[..., 1:] >= 0).all(-1) & (coords[..., 1:] < self.resolution).all(-1)
+        inside &= (coords[..., 0] >= 0) & (coords[..., 0] < self.batch_size)
+        if self.coords.shape[0] == 0:
+            return torch.full(coords.shape[:-1], -1, dtype=torch.long, device=coords.device)
+        keys = self.keys
+        query = linear_keys(coords.clamp(min=0), self.resolution)
+        pos = torch.searchsorted(keys, query).clamp(max=keys.shape[0] - 1)
+        found = inside & (keys[pos] == query)
+        return torch.where(found, pos, torch.full_like(pos, -1))
+
+    def coarsen(self, factor: int) -> tuple[Tensor, Tensor]:
+        """Parent cells at ``resolution // factor``: (coords ``[Mp, 4]`` sorted, parent row of
+        every cell ``[M]``). Coarse occupancy is exactly the integer division of fine cells."""
+        if self.resolution % factor:
+            raise ValueError(f"resolution {self.resolution} is not divisible by {factor}")
+        coarse = torch.cat([self.coords[:, :1], self.coords[:, 1:] // factor], dim=1)
+        keys, inverse = torch.unique(linear_keys(coarse, self.resolution // factor), return_inverse=True)
+        return keys_to_coords(keys, self.resolution // factor), inverse

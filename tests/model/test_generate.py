@@ -1,0 +1,119 @@
+"""Generation: caches match the full forward, scaffold and grammar masks, sampling controls."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from mwl.batch import MeshBatch
+from mwl.model import MeshWeaver, ModelConfig
+from mwl.model.generate import sample
+
+
+def tiny(**overrides) -> MeshWeaver:
+    torch.manual_seed(0)
+    return MeshWeaver(ModelConfig.preset("tiny", **overrides)).eval()
+
+
+def _run(model, batch, steps, **kwargs):
+    kwargs.setdefault("temperature", 1.0)
+    generator = torch.Generator().manual_seed(7)
+    return sample(model, batch.voxel_coords, batch.points, max_steps=steps, generator=generator, **kwargs)
+
+
+@pytest.mark.parametrize("config", [{}, {"partition": (8, 4, 4), "center_vocab": True}])
+def test_cached_generation_logits_equal_the_full_forward(batch_of, config):
+    model = tiny(**config)
+    batch = batch_of(model.config)
+    out = _run(model, batch, 25, return_logits=True, use_cache=True, use_cross_cache=True)
+    generated = MeshBatch(out.tokens, out.lengths, batch.voxel_coords, batch.points)
+    with torch.no_grad():
+        forward = model.level_logits(generated, prune=None)
+    for level, (logits, _, rows) in enumerate(forward):
+        assert rows.shape[0] > 0
+        step_logits = out.logits[level][rows[:, 0], rows[:, 1]]
+        torch.testing.assert_close(step_logits, logits, atol=1e-4, rtol=1e-4)
+    slow = _run(model, batch, 25, return_logits=True, use_cache=False, use_cross_cache=False)
+    assert torch.equal(slow.tokens, out.tokens)
+    for a, b in zip(slow.logits, out.logits, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+
+
+def _check_grammar(grid, rows):
+    """Patches of >= 2 ring vertices; no ring vertex equal to its centre or its predecessor."""
+    cells = torch.stack(grid.cells(rows)[-1:], 0)[0]  # (L, 3)
+    vertex = grid.is_vertex(rows[:, 0])
+    starts = grid.is_centre(rows[:, 0]) if grid.center_vocab else torch.roll(rows[:, 0] == grid.bos, 1)
+    if not grid.center_vocab:
+        assert rows[0, 0] == grid.bos
+    patch_ring, centre, prev = None, None, None
+    for i in range(rows.shape[0]):
+        if not vertex[i]:
+            assert patch_ring is None or patch_ring >= 2, "patch closed with < 2 ring vertices"
+            if rows[i, 0] == grid.eos:
+                return
+            continue
+        if starts[i] and (grid.center_vocab or i > 0):
+            patch_ring, centre, prev = 0, cells[i], cells[i]
+            continue
+        assert not torch.equal(cells[i], centre) and not torch.equal(cells[i], prev)
+        patch_ring, prev = patch_ring + 1, cells[i]
+
+
+@pytest.mark.parametrize("config", [{}, {"center_vocab": True}, {"partition": (8, 4, 4)}])
+def test_scaffold_puts_every_vertex_in_an_occupied_cell_and_grammar_holds(batch_of, config):
+    model = tiny(**config)
+    batch = batch_of(model.config)
+    occupied = {tuple(c) for c in batch.voxel_coords.tolist()}
+    out = _run(model, batch, 80, scaffold=True, temperature=1.5)
+    n_vertices = 0
+    for b in range(2):
+        rows = out.tokens[b, : out.lengths[b]]
+        vertex = model.grid.is_vertex(rows[:, 0])
+        cells = model.grid.cells(rows[vertex])[-1]
+        assert all((b, *c) in occupied for c in cells.tolist())
+        n_vertices += int(vertex.sum())
+        _check_grammar(model.grid, rows)
+    assert n_vertices > 40
+    free = _run(model, batch, 40, scaffold=False, temperature=1.5)
+    outside = [
+        (b, *c) not in occupied
+        for b in range(2)
+        for c in model.grid.cells(free.tokens[b][model.grid.is_vertex(free.tokens[b, :, 0])])[-1].tolist()
+    ]
+    assert any(outside)  # the test can fail: without the scaffold random weights leave the surface
+
+
+def test_generate_returns_decodable_arrays_and_respects_controls(batch_of):
+    model = tiny()
+    batch = batch_of(model.config)
+    greedy = [model.generate(batch.voxel_coords, batch.points, max_steps=15, temperature=0) for _ in range(2)]
+    assert all((a == b).all() for a, b in zip(*greedy, strict=True))
+    g = [torch.Generator().manual_seed(3) for _ in range(2)]
+    runs = [
+        model.generate(batch.voxel_coords, batch.points, max_steps=15, top_k=5, top_p=0.9, generator=x) for x in g
+    ]
+    assert all((a == b).all() for a, b in zip(*runs, strict=True))
+    tokenizer = model.config.tokenizer()
+    for tokens in runs[0]:
+        assert tokens.ndim == 2 and tokens.shape[1] == 2 and len(tokens) <= 15
+        cells, faces = tokenizer.decode(tokens)
+        assert len(faces) > 0 and (faces[:, 0] != faces[:, 1]).all()
+
+
+@pytest.mark.parametrize("center_vocab", [False, True])
+def test_generation_stops_each_sample_at_the_first_allowed_eos(batch_of, center_vocab):
+    model = tiny(center_vocab=center_vocab)
+    batch = batch_of(model.config)
+    eos = model.grid.eos
+
+    def favour_eos(module, args, logits):  # EOS wins wherever the grammar allows it
+        logits[..., eos] += 1e4
+        return logits
+
+    model.decoder.heads[0].register_forward_hook(favour_eos)
+    out = _run(model, batch, 40)
+    # BOS, centre, two ring vertices, EOS (center_vocab: centre', two ring vertices, EOS)
+    shortest = 4 if center_vocab else 5
+    assert out.lengths.tolist() == [shortest, shortest]
+    assert (out.tokens[:, -1, 0] == eos).all()

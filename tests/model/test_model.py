@@ -1,0 +1,107 @@
+"""Training forward: losses, teacher-forcing causality, subvolume pruning, head locality."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from mwl.model import MeshWeaver, ModelConfig
+
+
+def tiny(**overrides) -> MeshWeaver:
+    torch.manual_seed(0)
+    return MeshWeaver(ModelConfig.preset("tiny", **overrides))
+
+
+@pytest.mark.parametrize("partition", [(16, 8), (8, 16), (8, 4, 4)])
+@pytest.mark.parametrize("center_vocab", [False, True])
+def test_forward_backward_all_partitions(batch_of, partition, center_vocab):
+    model = tiny(partition=partition, center_vocab=center_vocab)
+    out = model(batch_of(model.config))
+    n = len(partition)
+    assert set(out) == {"loss"} | {f"loss_l{i}" for i in range(n)} | {f"acc_l{i}" for i in range(n)}
+    assert torch.isclose(out["loss"], sum(out[f"loss_l{i}"] for i in range(n)))
+    out["loss"].backward()
+    missing = [name for name, p in model.named_parameters() if p.grad is None]
+    assert not missing, missing  # every parameter is in the graph (DDP without find_unused_parameters)
+
+
+def _logits(model, batch):
+    model.eval()
+    with torch.no_grad():
+        return model.level_logits(batch, prune=None)
+
+
+def test_a_later_row_never_changes_an_earlier_logit(batch_of):
+    model = tiny(partition=(8, 4, 4))
+    batch = batch_of(model.config)
+    before = _logits(model, batch)
+    cut = 30
+    changed = dataclasses.replace(batch, tokens=batch.tokens.clone())
+    vertex = model.grid.is_vertex(changed.tokens[:, cut:, 0])
+    changed.tokens[:, cut:, 1:][vertex] = (changed.tokens[:, cut:, 1:][vertex] + 5) % 64
+    changed.tokens[:, cut - 1, -1] = (changed.tokens[:, cut - 1, -1] + 1) % 64  # own last level: not an input
+    after = _logits(model, changed)
+    for (lb, _, rows), (la, _, rows_a) in zip(before, after, strict=True):
+        assert torch.equal(rows, rows_a)
+        early = rows[:, 1] < cut
+        torch.testing.assert_close(lb[early], la[early], atol=1e-5, rtol=1e-5)
+        assert not torch.allclose(lb[rows[:, 1] > cut], la[rows[:, 1] > cut], atol=1e-4)
+
+
+def test_level_head_sees_only_the_chosen_parent(batch_of):
+    model = tiny()
+    model.eval()
+    batch = batch_of(model.config)
+    with torch.no_grad():
+        voxels, _ = model.encode(batch.voxel_coords, batch.points)
+        f1 = voxels.feats[1]
+        parent = voxels.feats[0].coords[5]  # (4,) an occupied level-0 cell
+        group = voxels.group_of(1, parent[:1], parent[None, 1:])
+        h = torch.randn(3, model.config.dim)
+        groups = group.expand(3)
+        ref = model.head_logits(1, h, groups, voxels)
+        inside = (f1.coords[:, 0] == parent[0]) & (f1.coords[:, 1:] // 8 == parent[1:]).all(1)
+        assert 0 < int(inside.sum()) < f1.coords.shape[0]
+        noise = torch.randn_like(f1.feats) * 10
+        outside = dataclasses.replace(voxels, feats=[voxels.feats[0], f1.replace(f1.feats + noise * ~inside[:, None])])
+        torch.testing.assert_close(model.head_logits(1, h, groups, outside), ref)
+        cache = model.project_kv(1, outside)
+        torch.testing.assert_close(model.head_logits(1, h, groups, outside, cache), ref, atol=1e-5, rtol=1e-5)
+        moved = dataclasses.replace(voxels, feats=[voxels.feats[0], f1.replace(f1.feats + noise * inside[:, None])])
+        assert not torch.allclose(model.head_logits(1, h, groups, moved), ref, atol=1e-3)
+
+
+def test_pruning_keeps_k_parents_per_sample(batch_of):
+    model = tiny(partition=(8, 4, 4), prune_subvolumes=2)
+    batch = batch_of(model.config)
+    full = model.level_logits(batch, prune=None)
+    pruned = model.level_logits(batch, prune=2)
+    assert torch.equal(full[0][2], pruned[0][2])  # level 0 is never pruned
+    for level in (1, 2):
+        rows = pruned[level][2]
+        assert 0 < rows.shape[0] < full[level][2].shape[0]
+        for b in range(2):
+            cells = model.grid.cells(batch.tokens[b, rows[rows[:, 0] == b, 1]], upto=level)[level - 1]
+            assert torch.unique(cells, dim=0).shape[0] == 2
+    model.train()
+    assert torch.isfinite(model(batch)["loss"])
+
+
+@pytest.mark.parametrize(
+    "switch",
+    [{"vertex_repr": "vocab"}, {"cross_attention": False}, {"vertex_repr": "vocab", "cross_attention": False}],
+)
+def test_ablations_forward_backward_generate(batch_of, switch):
+    model = tiny(**switch)
+    batch = batch_of(model.config)
+    out = model(batch)
+    out["loss"].backward()
+    assert all(p.grad is not None for p in model.parameters())
+    if not model.config.cross_attention and model.config.vertex_repr == "vocab":
+        assert model.voxel_encoder is None  # nothing reads voxel features; the scaffold still works
+    model.eval()
+    tokens = model.generate(batch.voxel_coords, batch.points, max_steps=12, scaffold=True)
+    assert len(tokens) == 2 and all(t.shape[1] == 2 for t in tokens)

@@ -1,0 +1,272 @@
+"""MeshDataModule: shard discovery, token-budget batching, DDP-equal batch counts, resumable order."""
+
+from __future__ import annotations
+
+import io
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import webdataset as wds
+
+from mwl.batch import PAD, MeshBatch
+from mwl.data import MeshDataModule, ShardBatches, ShardIndex, deal_batches, pack_batches, resolve_shards
+
+TOKENIZER = {"scheme": "meshweaver", "partition": [16, 8], "resolution": 128, "center_vocab": False, "version": 1}
+
+
+def write_random_shards(root: Path, counts: dict[str, list[int]], seed: int = 0, tokenizer: dict = TOKENIZER) -> Path:
+    """Shards in the DESIGN §4 layout with random arrays (lengths 3..40), stats.json and index.json."""
+    rng = np.random.default_rng(seed)
+    root.mkdir(parents=True, exist_ok=True)
+    index: dict[str, dict[str, int]] = {}
+    for split, per_shard in counts.items():
+        index[split] = {}
+        for shard, count in enumerate(per_shard):
+            name = f"{split}-{shard:06d}.tar"
+            with wds.TarWriter(str(root / name)) as writer:
+                for i in range(count):
+                    length = int(rng.integers(3, 40))
+                    voxels = np.unique(rng.integers(0, 128, (int(rng.integers(5, 30)), 3)), axis=0)
+                    writer.write(
+                        {
+                            "__key__": f"{split}{shard}_{i:04d}",
+                            "tokens.npy": rng.integers(0, 64, (length, 2)).astype(np.int16),
+                            "voxels.npy": voxels.astype(np.int16),
+                            "points.npy": rng.uniform(-0.5, 0.5, (64, 6)).astype(np.float16),
+                            "meta.json": {"faces": length, "tokenizer": tokenizer},
+                        }
+                    )
+            index[split][name] = count
+    (root / "stats.json").write_text(json.dumps({"tokenizer": tokenizer}))
+    (root / "index.json").write_text(json.dumps(index))
+    return root
+
+
+def small_meshes(count: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Small closed meshes (12-130 faces) in the normalised cube: primitives with random proportions."""
+    import trimesh
+
+    from mwl.geometry import normalize
+
+    rng = np.random.default_rng(seed)
+    makers = [
+        lambda: trimesh.creation.icosphere(1),
+        lambda: trimesh.creation.cylinder(0.3, 1.0, sections=int(rng.integers(6, 16))),
+        lambda: trimesh.creation.cone(0.4, 1.0, sections=int(rng.integers(6, 16))),
+        lambda: trimesh.creation.box(rng.uniform(0.3, 1.0, 3)),
+        lambda: trimesh.creation.annulus(0.2, 0.5, 0.3, sections=int(rng.integers(6, 14))),
+    ]
+    meshes = []
+    for i in range(count):
+        mesh = makers[i % len(makers)]()
+        vertices = mesh.vertices * rng.uniform(0.6, 1.0, 3)
+        meshes.append((normalize(vertices, mesh.faces)[0], np.asarray(mesh.faces)))
+    return meshes
+
+
+def write_mesh_shards(
+    root: Path,
+    splits: dict[str, list[list[tuple[np.ndarray, np.ndarray]]]],
+    partition: tuple[int, ...] = (4, 8),
+    n_points: int = 256,
+) -> Path:
+    """Real prepared samples (``mwl.preprocess.prepare_sample``) of normalised meshes, one list per shard."""
+    from mwl.preprocess import prepare_sample
+    from mwl.tokenizer import MeshTokenizer
+
+    tokenizer = MeshTokenizer(partition=partition)
+    rng = np.random.default_rng(0)
+    root.mkdir(parents=True, exist_ok=True)
+    index: dict[str, dict[str, int]] = {}
+    for split, shards in splits.items():
+        index[split] = {}
+        for number, meshes in enumerate(shards):
+            name = f"{split}-{number:06d}.tar"
+            with wds.TarWriter(str(root / name)) as writer:
+                for i, (vertices, faces) in enumerate(meshes):
+                    sample = prepare_sample(vertices, faces, tokenizer, n_points, rng)
+                    meta = {"faces": len(sample["faces"]), "tokenizer": tokenizer.config()}
+                    writer.write(
+                        {
+                            "__key__": f"{split}{number}_{i:04d}",
+                            "tokens.npy": sample["tokens"],
+                            "voxels.npy": sample["voxels"],
+                            "points.npy": sample["points"],
+                            "meta.json": meta,
+                        }
+                    )
+            index[split][name] = len(meshes)
+    (root / "stats.json").write_text(json.dumps({"tokenizer": tokenizer.config()}))
+    (root / "index.json").write_text(json.dumps(index))
+    return root
+
+
+@pytest.fixture
+def shards(tmp_path: Path) -> Path:
+    return write_random_shards(tmp_path / "shards", {"train": [7, 2, 4], "val": [3]})
+
+
+def keys_of(dataset: ShardBatches, epoch: int) -> list[list[str]]:
+    return [list(dataset.index.keys[rows]) for rows in dataset.rank_batches(epoch)]
+
+
+def test_pack_batches_respects_budget_and_covers_every_sample_once() -> None:
+    lengths = np.random.default_rng(1).integers(1, 100, 500)
+    batches = pack_batches(lengths, max_tokens=300, max_batch_size=6, bucket_size=64, shuffle=True, seed=3, epoch=0)
+    rows = np.concatenate(batches)
+    assert np.array_equal(np.sort(rows), np.arange(500))
+    for batch in batches:
+        assert 1 <= len(batch) <= 6
+        assert len(batch) * lengths[batch].max() <= 300 or len(batch) == 1
+    # sorting inside buckets keeps padding small: most rows carry a target
+    padded = sum(len(b) * lengths[b].max() for b in batches)
+    assert lengths.sum() / padded > 0.8
+
+
+def test_pack_batches_is_seeded_and_epoch_dependent() -> None:
+    lengths = np.random.default_rng(2).integers(1, 50, 200)
+    plan = dict(max_tokens=200, max_batch_size=8, bucket_size=32, shuffle=True, seed=5)
+    first = pack_batches(lengths, epoch=0, **plan)
+    again = pack_batches(lengths, epoch=0, **plan)
+    other = pack_batches(lengths, epoch=1, **plan)
+    assert all(np.array_equal(a, b) for a, b in zip(first, again, strict=True))
+    assert [list(b) for b in first] != [list(b) for b in other]
+
+
+def test_oversized_sample_gets_its_own_batch() -> None:
+    lengths = np.array([5, 500, 5, 5])
+    batches = pack_batches(lengths, max_tokens=20, max_batch_size=4, bucket_size=4, shuffle=False, seed=0, epoch=0)
+    assert [sorted(b.tolist()) for b in batches] == [[0, 2, 3], [1]]
+
+
+@pytest.mark.parametrize("n_batches, world_size", [(7, 2), (1, 2), (10, 3), (4, 4)])
+def test_deal_batches_gives_every_rank_the_same_count(n_batches: int, world_size: int) -> None:
+    batches = [np.array([i]) for i in range(n_batches)]
+    per_rank = -(-n_batches // world_size)
+    shares = [deal_batches(batches, world_size, rank, per_rank) for rank in range(world_size)]
+    assert {len(s) for s in shares} == {per_rank}
+    dealt = {int(b[0]) for share in shares for b in share}
+    assert dealt == set(range(n_batches))
+
+
+def test_resolve_shards_by_directory_pattern_and_list(shards: Path) -> None:
+    by_dir = resolve_shards(shards, "train")
+    assert [p.name for p in by_dir] == ["train-000000.tar", "train-000001.tar", "train-000002.tar"]
+    by_pattern = resolve_shards(str(shards / "train-{000000..000002}.tar"), "train")
+    assert by_pattern == by_dir
+    assert resolve_shards([str(shards / "val-000000.tar")], "val") == [shards / "val-000000.tar"]
+    with pytest.raises(ValueError, match="train-000009.tar"):
+        resolve_shards(str(shards / "train-{000008..000009}.tar"), "train")
+
+
+def test_index_reads_lengths_without_payloads(shards: Path) -> None:
+    index = ShardIndex.build(resolve_shards(shards, "train"))
+    assert len(index) == 13
+    with open(index.paths[0], "rb") as handle:
+        handle.seek(index.offsets[0, 0])
+        tokens = np.load(io.BytesIO(handle.read(index.sizes[0, 0])), allow_pickle=False)
+    assert index.lengths[0] == len(tokens)
+    shorter = ShardIndex.build(resolve_shards(shards, "train"), max_length=20)
+    assert 0 < len(shorter) < 13 and (shorter.lengths <= 20).all()
+
+
+def test_batches_are_padded_mesh_batches(shards: Path) -> None:
+    data = MeshDataModule(shards, max_tokens=100, max_batch_size=3, num_points=32, num_workers=0)
+    data.setup("fit")
+    dataset = data.batches("train")
+    total = 0
+    for batch in dataset:
+        assert isinstance(batch, MeshBatch)
+        B, T, n_levels = batch.tokens.shape
+        assert n_levels == 2 and B <= 3 and B * T <= 100 or B == 1
+        assert int(batch.lengths.max()) == T
+        for i, length in enumerate(batch.lengths.tolist()):
+            assert (batch.tokens[i, :length] >= 0).all() and (batch.tokens[i, length:] == PAD).all()
+        assert batch.points.shape == (B, 32, 6) and batch.points.dtype == torch.float32
+        assert set(batch.voxel_coords[:, 0].tolist()) == set(range(B))
+        total += B
+    assert total == 13
+
+
+def test_workers_keep_the_plan_order(shards: Path) -> None:
+    def first_rows(num_workers: int) -> list[list[int]]:
+        data = MeshDataModule(shards, max_tokens=60, max_batch_size=2, num_points=16, num_workers=num_workers)
+        data.setup("fit")
+        loader = data.train_dataloader()
+        return [batch.lengths.tolist() for batch in loader]
+
+    assert first_rows(0) == first_rows(2)
+
+
+def test_ddp_ranks_get_equal_batches_with_uneven_shards(tmp_path: Path) -> None:
+    root = write_random_shards(tmp_path / "uneven", {"train": [9, 1], "val": [1]})
+    datasets = []
+    for rank in range(2):
+        data = MeshDataModule(root, max_tokens=80, max_batch_size=2, num_workers=0)
+        data.setup("fit")
+        dataset = data.batches("train")
+        dataset.world_size, dataset.rank = 2, rank
+        dataset.per_rank = -(-len(dataset.plan(0)) // 2)
+        datasets.append(dataset)
+    for epoch in range(3):
+        shares = [keys_of(d, epoch) for d in datasets]
+        assert len(shares[0]) == len(shares[1]) == len(datasets[0])
+        seen = {key for share in shares for batch in share for key in batch}
+        assert len(seen) >= 9  # cycling/truncating to the fixed count keeps nearly every sample
+    # a single validation sample is still served to both ranks (no rank waits on another)
+    val = MeshDataModule(root, num_workers=0)
+    val.setup("validate")
+    val_set = val.batches("val")
+    assert len(val_set) == 1 and len(deal_batches(val_set.plan(0), 2, 1, 1)) == 1
+
+
+def test_refuses_shards_of_another_tokenizer(tmp_path: Path) -> None:
+    other = dict(TOKENIZER, partition=[8, 16])
+    root = write_random_shards(tmp_path / "other", {"train": [2], "val": [1]}, tokenizer=other)
+    data = MeshDataModule(root, num_workers=0)
+    data.expected_tokenizer = TOKENIZER
+    with pytest.raises(ValueError) as error:
+        data.setup("fit")
+    assert "[8, 16]" in str(error.value) and "[16, 8]" in str(error.value)
+
+
+@pytest.mark.parametrize("field", ["tokens.npy", "voxels.npy"])
+def test_pickled_arrays_are_refused(tmp_path: Path, field: str) -> None:
+    buffer = io.BytesIO()
+    np.save(buffer, np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    sample = {
+        "__key__": "x",
+        "tokens.npy": np.zeros((3, 2), np.int16),
+        "voxels.npy": np.zeros((1, 3), np.int16),
+        "points.npy": np.zeros((4, 6), np.float16),
+    }
+    sample[field] = buffer.getvalue()
+    root = tmp_path / "evil"
+    root.mkdir()
+    with wds.TarWriter(str(root / "train-000000.tar")) as writer:
+        writer.write(sample)
+    data = MeshDataModule(str(root), num_workers=0, num_points=None)
+    with pytest.raises(ValueError, match=re.escape(f"x.{field}") + ".*(object|pickle)"):
+        data.setup("fit")
+        next(iter(data.batches("train")))
+
+
+def test_resume_position_continues_the_interrupted_epoch(shards: Path) -> None:
+    data = MeshDataModule(shards, max_tokens=60, max_batch_size=2, num_workers=0)
+    data.setup("fit")
+    data.train_dataloader()
+    n = len(data._train_batches)
+    data.load_state_dict({"epoch": 2, "batches": 3, "world_size": 1, "seed": 0})
+    assert data._train_position() == (2, 3)
+    assert data._train_position() == (0, 0)  # consumed: later epochs follow the trainer
+    data.load_state_dict({"epoch": 2, "batches": n, "world_size": 1, "seed": 0})
+    assert data._train_position() == (3, 0)
+    dataset = data._train_batches
+    dataset.epoch, dataset.skip = 1, 2
+    assert [b.lengths.tolist() for b in dataset] == [
+        [int(dataset.index.lengths[r]) for r in rows] for rows in dataset.rank_batches(1)[2:]
+    ]
