@@ -84,14 +84,13 @@ def relink(markdown: str) -> str:
     return LINK.sub(fix, markdown)
 
 
-def compose(statuses: dict[str, tuple[int, float]], quick: bool) -> str:
+def compose(statuses: dict[str, tuple[int, float]], command: str) -> str:
     """BENCHMARKS.md: header, then every results file (ordered like the benchmarks), then stray images."""
     files = sorted(RESULTS.glob("*.md"), key=lambda p: rank(p.stem))
-    command = "just bench" if not quick else "python -m benchmarks.run_all --quick"
     lines = [
         "# Benchmarks",
         "",
-        f"Made by `{command}` (`python -m benchmarks.run_all`, every `benchmarks/bench_*.py` in its own process),",
+        f"Made by `{command}` (every `benchmarks/bench_*.py` run in its own process),",
         f"on {machine()}, {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC.",
         "Each section below names its own command, machine and date; tables report medians over repeated runs.",
         "",
@@ -137,7 +136,13 @@ def main(argv: list[str] | None = None) -> int:
         names = [name for name in names if name in args.only]
     statuses = {} if args.no_run else {name: run(name, args.quick) for name in names}
     RESULTS.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(compose(statuses, args.quick))
+    flags = (
+        " --quick" * args.quick
+        + (f" --only {' '.join(names)}" if args.only else "")
+        + " --no-run" * args.no_run
+    )
+    command = f"python -m benchmarks.run_all{flags}" if flags else "just bench"
+    args.out.write_text(compose(statuses, command))
     failed = [name for name, (code, _) in statuses.items() if code]
     print(f"wrote {args.out}" + (f"; failed: {', '.join(failed)}" if failed else ""))
     return 1 if failed else 0

@@ -117,7 +117,8 @@ def print_report(report: dict, unmatched: list[str]) -> None:
 
     table = Table(title=f"protocol {report['protocol']}  (CD shown x10)")
     for column in ("mesh", "faces pred/ref", "CD×10", "HD", "NC", "|NC|", "status"):
-        table.add_column(column, justify="left" if column in ("mesh", "status") else "right")
+        left = column in ("mesh", "status")
+        table.add_column(column, justify="left" if left else "right", overflow="fold", no_wrap=not left)
     for row in report["per_mesh"]:
         status = "[green]ok[/]" if row["ok"] else f"[red]{row['error']}[/]"
         faces = f"{row['pred_faces']}/{row['ref_faces']}"

@@ -64,8 +64,8 @@ COMPANION_SUFFIXES = {
     ".hdr",
     ".dds",
 }
-# Fields of the arguments that do not change the output (left out of the resume signature).
-RUNTIME_ONLY = {"workers", "quiet", "overwrite", "entry", "command"}
+# Arguments that do not change the content (left out of stats.json and the resume signature).
+RUNTIME_ONLY = {"workers", "quiet", "overwrite", "entry", "command", "out"}
 
 
 # ----------------------------------------------------------------------------- sources

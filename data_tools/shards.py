@@ -117,6 +117,7 @@ class ShardWriter:
     def abort(self) -> None:
         """Drop the unfinished shard (on errors/interrupts), leaving only whole shards behind."""
         if self._tar is not None:
+            self._tar.close()
             self._file.close()
             self._temp.unlink(missing_ok=True)
             self._tar = None

@@ -26,12 +26,13 @@ BASES = ("revolve", "extrude", "box", "sphere", "cylinder")
 
 
 def _segments(rng: np.random.Generator, low: int = 12, high: int = 96) -> int:
-    return int(rng.integers(low, high + 1))
+    """A circular segment count, log-uniform in [low, high] (coarse and fine parts equally likely)."""
+    return int(np.exp(rng.uniform(np.log(low), np.log(high + 1))))
 
 
 def _profile(rng: np.random.Generator) -> list[list[float]]:
     """A random x > 0 profile for revolution: a stack of radii with heights (vase, knob, wheel...)."""
-    n = int(rng.integers(3, 8))
+    n = int(rng.integers(3, 13))
     heights = np.sort(rng.uniform(-0.5, 0.5, n))
     heights[0], heights[-1] = -0.5, 0.5
     radii = rng.uniform(0.12, 0.5, n)
@@ -58,7 +59,7 @@ def _polygon(rng: np.random.Generator):
         r = float(rng.uniform(0.02, 0.15))
         rect = CrossSection.square((w, h), center=True).offset(-r, circular_segments=_segments(rng, 8, 48))
         return rect.offset(r, circular_segments=_segments(rng, 8, 48))
-    disc = CrossSection.circle(0.5, _segments(rng, 24, 96))  # slotted disc
+    disc = CrossSection.circle(0.5, _segments(rng, 24, 192))  # slotted disc
     slot = CrossSection.square((float(rng.uniform(0.1, 0.3)), 0.6), center=True)
     return disc - slot.translate((0.3, 0.0))
 
@@ -67,7 +68,7 @@ def _base(rng: np.random.Generator, kind: str):
     from manifold3d import CrossSection, Manifold
 
     if kind == "revolve":
-        return CrossSection([np.asarray(_profile(rng))]).revolve(_segments(rng, 16, 128))
+        return CrossSection([np.asarray(_profile(rng))]).revolve(_segments(rng, 16, 256))
     if kind == "extrude":
         twist = float(rng.uniform(0, 90)) if rng.random() < 0.3 else 0.0
         divisions = int(rng.integers(4, 24)) if twist else int(rng.integers(0, 3))
@@ -78,7 +79,7 @@ def _base(rng: np.random.Generator, kind: str):
         rounding = Manifold.sphere(float(rng.uniform(0.03, 0.1)), _segments(rng, 8, 32))
         return Manifold.cube(tuple(float(s) for s in size), center=True).minkowski_sum(rounding)
     if kind == "sphere":
-        return Manifold.sphere(0.5, _segments(rng, 16, 72)).scale(
+        return Manifold.sphere(0.5, _segments(rng, 16, 128)).scale(
             tuple(float(s) for s in rng.uniform(0.5, 1.0, 3))
         )
     radius = float(rng.uniform(0.15, 0.5))
@@ -86,7 +87,7 @@ def _base(rng: np.random.Generator, kind: str):
         float(rng.uniform(0.3, 1.0)),
         radius,
         radius * float(rng.uniform(0.5, 1.0)),
-        _segments(rng),
+        _segments(rng, 12, 192),
         center=True,
     )
 
@@ -99,12 +100,12 @@ def _feature(rng: np.random.Generator):
     if kind == 0:
         radius = float(rng.uniform(0.03, 0.2))
         tool = Manifold.cylinder(
-            float(rng.uniform(0.3, 1.4)), radius, radius, _segments(rng, 8, 64), center=True
+            float(rng.uniform(0.3, 1.4)), radius, radius, _segments(rng, 8, 128), center=True
         )
     elif kind == 1:
         tool = Manifold.cube(tuple(float(s) for s in rng.uniform(0.05, 0.5, 3)), center=True)
     else:
-        tool = Manifold.sphere(float(rng.uniform(0.05, 0.25)), _segments(rng, 8, 40))
+        tool = Manifold.sphere(float(rng.uniform(0.05, 0.25)), _segments(rng, 8, 64))
     angles = tuple(float(a) for a in rng.choice([0.0, 90.0, 45.0, float(rng.uniform(0, 360))], 3))
     return tool.rotate(angles).translate(tuple(float(t) for t in rng.uniform(-0.45, 0.45, 3)))
 
@@ -114,7 +115,7 @@ def synth_mesh(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, dict]:
     base_kind = str(rng.choice(BASES))
     solid = _base(rng, base_kind)
     operations = []
-    for _ in range(int(rng.integers(1, 7))):
+    for _ in range(int(rng.integers(1, 10))):
         op = str(rng.choice(["union", "difference", "difference", "intersection"]))
         tool = _feature(rng)
         candidate = {

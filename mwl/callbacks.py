@@ -136,7 +136,8 @@ class GenerationEval(pl.Callback):
         # [count, with faces, scored, sum cd, sum hd, sum nc, sum abs_nc], summed over ranks.
         local = [len(rows), sum(row["faces"] > 0 for row in rows), len(ok)]
         local += [sum(row[key] for row in ok) for key in LOGGED]
-        totals = torch.tensor(local, dtype=torch.float32, device=pl_module.device)  # float64: not on every backend
+        # float32: float64 collectives are not supported on every backend (e.g. MPS).
+        totals = torch.tensor(local, dtype=torch.float32, device=pl_module.device)
         totals = trainer.strategy.reduce(totals, reduce_op="sum").cpu().tolist()
         count, with_faces, scored = totals[:3]
         values = {

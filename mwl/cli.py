@@ -14,8 +14,6 @@ optimiser); sampling settings are the writer's, so the command line decides them
 
 from __future__ import annotations
 
-import sys
-
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
@@ -41,8 +39,8 @@ class MeshWeaverCLI(LightningCLI):
         parser.add_lightning_class_args(MeshPredictionWriter, "writer")
 
 
-def main(args: list[str] | None = None) -> MeshWeaverCLI:
-    """Entry point of the ``mwl`` console script (``args`` for tests; default: ``sys.argv``)."""
+def cli(args: list[str] | None = None, run: bool = True) -> MeshWeaverCLI:
+    """Build (and with ``run``, execute) the CLI on ``args`` (default: ``sys.argv[1:]``)."""
     return MeshWeaverCLI(
         MeshWeaverModule,
         MeshDataModule,
@@ -50,9 +48,15 @@ def main(args: list[str] | None = None) -> MeshWeaverCLI:
         seed_everything_default=0,
         save_config_kwargs={"overwrite": True},
         args=args,
+        run=run,
         parser_kwargs={"description": "MeshWeaver: train, evaluate and sample artist-style meshes."},
     )
 
 
+def main() -> None:
+    """Entry point of the ``mwl`` console script."""
+    cli()
+
+
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    main()

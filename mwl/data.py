@@ -38,6 +38,8 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from mwl.batch import PAD, MeshBatch
 
 FIELDS = ("tokens.npy", "voxels.npy", "points.npy")
+# Each worker loads its own slice of this rank's batch plan, so the length Lightning warns about is exact.
+warnings.filterwarnings("ignore", message=r"Your `IterableDataset` has `__len__` defined")
 _KEY_EXT = re.compile(r"^((?:.*/|)[^./]+)[.]([^/]*)$")  # webdataset's key/extension split
 
 
@@ -523,9 +525,7 @@ class MeshDataModule(L.LightningDataModule):
         )
 
     def _loader(self, dataset: ShardBatches, position: Callable[[], tuple[int, int]]) -> DataLoader:
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message=".*IterableDataset.*__len__.*")
-            return _PositionedLoader(dataset, position, num_workers=self.num_workers)
+        return _PositionedLoader(dataset, position, num_workers=self.num_workers)
 
     def train_dataloader(self) -> DataLoader:
         self._train_batches = self.batches("train")

@@ -60,15 +60,6 @@ def _timed(timings: dict[str, float] | None, stage: str) -> Iterator[None]:
         timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - start
 
 
-def _union_cells(a: np.ndarray, b: np.ndarray, resolution: int) -> np.ndarray:
-    """Sorted unique union of two int cell arrays ``[N, 3]`` as int16 (order of ``np.unique(axis=0)``)."""
-    cells = np.concatenate([a, b]).astype(np.int64)
-    index = np.unique((cells[:, 0] * resolution + cells[:, 1]) * resolution + cells[:, 2])
-    return np.stack(
-        [index // resolution**2, (index // resolution) % resolution, index % resolution], 1
-    ).astype(np.int16)
-
-
 def prepare_sample(
     vertices: np.ndarray,
     faces: np.ndarray,
@@ -103,7 +94,8 @@ def prepare_sample(
     with _timed(timings, "tokenize"):
         tokens = tokenizer.encode(cells, qfaces)
     with _timed(timings, "voxelize"):
-        voxels = _union_cells(voxelize_surface(vertices, faces, resolution), cells, resolution)
+        # voxelize_surface includes every vertex's cell, hence every quantised vertex
+        voxels = voxelize_surface(vertices, faces, resolution)
     with _timed(timings, "sample"):
         points = sample_surface(vertices, faces, n_points, rng).astype(np.float16)
     return {"tokens": tokens, "voxels": voxels, "points": points, "vertices": cells, "faces": qfaces}

@@ -114,12 +114,19 @@ def _z_dominant_cells(triangles: np.ndarray, resolution: int) -> np.ndarray:
     return np.stack([column[owner] // resolution, column[owner] % resolution, k_low[owner] + offset], axis=1)
 
 
-def _linear(cells: np.ndarray, resolution: int) -> np.ndarray:
-    return (cells[:, 0] * resolution + cells[:, 1]) * resolution + cells[:, 2]
+def unique_cells(cells: np.ndarray, resolution: int) -> np.ndarray:
+    """Distinct cells ``int16 [M, 3]`` of int cells ``[N, 3]`` in ``[0, R)``, in ``np.unique(axis=0)`` order.
 
-
-def _unlinear(index: np.ndarray, resolution: int) -> np.ndarray:
-    return np.stack([index // resolution**2, (index // resolution) % resolution, index % resolution], axis=1)
+    An occupancy grid of ``R^3`` flags is much faster than sorting or hashing
+    the hundreds of thousands of candidate cells a mesh yields.
+    """
+    cells = np.asarray(cells, dtype=np.int64)
+    occupied = np.zeros(resolution**3, dtype=bool)
+    occupied[(cells[:, 0] * resolution + cells[:, 1]) * resolution + cells[:, 2]] = True
+    index = np.flatnonzero(occupied)
+    return np.stack([index // resolution**2, (index // resolution) % resolution, index % resolution], 1).astype(
+        np.int16
+    )
 
 
 def voxelize_surface(vertices: np.ndarray, faces: np.ndarray, resolution: int) -> np.ndarray:
@@ -133,21 +140,21 @@ def voxelize_surface(vertices: np.ndarray, faces: np.ndarray, resolution: int) -
     triangles = grid[faces]  # (F, 3, 3)
     normal = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
     dominant = np.abs(normal).argmax(axis=1)
-    found = [np.floor(grid[np.unique(faces)]).astype(np.int64)]
+    referenced = np.zeros(len(grid), dtype=bool)
+    referenced[faces.ravel()] = True
+    found = [np.floor(grid[referenced]).astype(np.int64)]
     for axis in range(3):
         if not (dominant == axis).any():
             continue
         permutation = [(axis + 1) % 3, (axis + 2) % 3, axis]  # dominant axis last
         cells = _z_dominant_cells(triangles[dominant == axis][:, :, permutation], resolution)
         found.append(cells[:, np.argsort(permutation)])
-    cells = np.concatenate(found).clip(0, resolution - 1)
-    return _unlinear(np.unique(_linear(cells, resolution)), resolution).astype(np.int16)
+    return unique_cells(np.concatenate(found).clip(0, resolution - 1), resolution)
 
 
 def voxelize_points(points: np.ndarray, resolution: int) -> np.ndarray:
     """Cells ``int16 [M, 3]`` holding at least one point (xyz in the normalised cube), unique and sorted."""
-    cells = quantize(np.asarray(points)[:, :3], resolution)
-    return _unlinear(np.unique(_linear(cells, resolution)), resolution).astype(np.int16)
+    return unique_cells(quantize(np.asarray(points)[:, :3], resolution), resolution)
 
 
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -28,7 +28,12 @@ def test_round_trip_formats(tmp_path, suffix):
 def test_scene_is_flattened_with_transforms(tmp_path):
     scene = trimesh.Scene()
     scene.add_geometry(_box(), node_name="a", geom_name="box")
-    scene.add_geometry(_box(), node_name="b", geom_name="box", transform=trimesh.transformations.translation_matrix([10, 0, 0]))
+    scene.add_geometry(
+        _box(),
+        node_name="b",
+        geom_name="box",
+        transform=trimesh.transformations.translation_matrix([10, 0, 0]),
+    )
     path = tmp_path / "scene.glb"
     scene.export(path)
     vertices, faces = load_mesh(path)

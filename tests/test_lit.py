@@ -71,7 +71,6 @@ def test_fit_logs_per_level_losses_and_validates(tmp_path: Path) -> None:
         enable_model_summary=False,
         num_sanity_val_steps=0,
         limit_val_batches=1,
-        val_check_interval=3,
         gradient_clip_val=1.0,
     )
     trainer.fit(module, data)

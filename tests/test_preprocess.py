@@ -95,4 +95,6 @@ def test_shared_meshes_prepare(shared_meshes, rng):
         vertices, faces = load_mesh(path)
         vertices, _ = normalize(vertices, faces)
         sample = prepare_sample(vertices, faces, MeshTokenizer(), 64, rng)
-        assert len(sample["tokens"]) > 0 and len(sample["voxels"]) >= len(np.unique(sample["vertices"], axis=0))
+        assert len(sample["tokens"]) > 0 and len(sample["voxels"]) >= len(
+            np.unique(sample["vertices"], axis=0)
+        )

@@ -47,6 +47,7 @@ class _Grammar:
     prev: Tensor
 
 
+@torch.no_grad()
 def sample(
     model,
     voxel_coords: Tensor,

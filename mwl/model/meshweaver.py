@@ -131,7 +131,6 @@ class MeshWeaver(nn.Module):
         return results
 
     # ------------------------------------------------------------------ inference
-    @torch.no_grad()
     def generate(
         self,
         voxel_coords: Tensor,

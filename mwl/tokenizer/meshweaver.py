@@ -92,23 +92,37 @@ def faces_from_rows(
     centre = np.where(valid, cell_id[np.maximum(row_centre, 0)], -1)
     pair = np.flatnonzero(valid[1:] & valid[:-1] & (patch[1:] == patch[:-1])) + 1  # second row of each pair
     tri = np.stack([centre[pair], cell_id[pair - 1], cell_id[pair]], axis=1)  # (F, 3)
-    position = 2 * pair
     if close:
         key = (cells[:, 2] * resolution + cells[:, 1]) * resolution + cells[:, 0]  # canonical (z, y, x) order
         extra, after = _closing_faces(cell_id, key, valid & (cell_id != centre), patch, centre)
-        tri = np.concatenate([tri, extra])
-        position = np.concatenate([position, 2 * after + 1])
-        tri = tri[np.argsort(position, kind="stable")]
+        tri = np.insert(tri, np.searchsorted(pair, after, side="right"), extra, axis=0)  # each after its row
     tri = tri[(tri[:, 0] != tri[:, 1]) & (tri[:, 1] != tri[:, 2]) & (tri[:, 0] != tri[:, 2])]
     if len(tri) == 0:
         return empty, empty
-    _, first = np.unique(np.sort(tri, axis=1), axis=0, return_index=True)
-    tri = tri[np.sort(first)]
     ids, faces = np.unique(tri, return_inverse=True)
+    faces = faces.reshape(-1, 3)
+    ordered = np.sort(faces, axis=1)
+    n = np.int64(len(ids))
+    if n**3 < np.iinfo(np.int64).max:
+        key = (ordered[:, 0] * n + ordered[:, 1]) * n + ordered[:, 2]
+        order = np.argsort(key, kind="stable")
+        sorted_key = key[order]
+        first = np.ones(len(key), dtype=bool)
+        first[1:] = sorted_key[1:] != sorted_key[:-1]
+        keep = np.zeros(len(key), dtype=bool)
+        keep[order[first]] = True  # the first copy of every vertex set, in sequence order
+    else:
+        keep = np.zeros(len(faces), dtype=bool)
+        keep[np.unique(ordered, axis=0, return_index=True)[1]] = True
+    faces = faces[keep]
+    used = np.unique(faces)  # a vertex of dropped faces only
+    if len(used) < len(ids):
+        ids = ids[used]
+        faces = np.searchsorted(used, faces)
     z = ids % resolution
     y = (ids // resolution) % resolution
     x = ids // (resolution * resolution)
-    return canonical_order(np.stack([x, y, z], axis=1), faces.reshape(-1, 3))
+    return canonical_order(np.stack([x, y, z], axis=1), faces)
 
 
 class MeshTokenizer:

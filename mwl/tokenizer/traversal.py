@@ -52,43 +52,90 @@ PATCH = -1
 _NON_MANIFOLD = -2  # a corner whose neighbour around its vertex is ambiguous
 
 
-def _neighbour(keys: np.ndarray, queries: np.ndarray) -> np.ndarray:
-    """Index of ``queries`` in ``keys`` (-1 if absent, ``_NON_MANIFOLD`` if ambiguous)."""
-    order = np.argsort(keys, kind="stable")
-    sorted_keys = keys[order]
-    lo = np.searchsorted(sorted_keys, queries, side="left")
-    hi = np.searchsorted(sorted_keys, queries, side="right")
-    found = order[np.minimum(lo, len(keys) - 1)]
-    return np.where(hi - lo == 1, found, np.where(hi == lo, -1, _NON_MANIFOLD))
+def _twins(tail: np.ndarray, head: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Twin of every half-edge ``tail -> head``: -1 on a boundary, ``_NON_MANIFOLD`` when ambiguous.
+
+    An edge is manifold when exactly two half-edges use it, in opposite
+    directions; one sort of the undirected edge keys finds them.
+    """
+    key = np.minimum(tail, head) * np.int64(n_vertices) + np.maximum(tail, head)
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+    new = np.ones(len(key), dtype=bool)
+    new[1:] = sorted_key[1:] != sorted_key[:-1]
+    group = np.cumsum(new) - 1
+    count = np.bincount(group)[group]  # half-edges on this edge, per sorted position
+    twin = np.where(count == 1, -1, _NON_MANIFOLD)
+    first = np.flatnonzero(new & (count == 2))
+    h0, h1 = order[first], order[first + 1]
+    opposite = tail[h0] != tail[h1]
+    result = np.empty(len(key), dtype=np.int64)
+    result[order] = twin
+    result[h0[opposite]] = h1[opposite]
+    result[h1[opposite]] = h0[opposite]
+    return result
 
 
-class _Corners:
-    """Corner tables of a mesh: corner ``k = 3 f + j`` is vertex ``faces[f, j]`` of face ``f``.
+class _Fans:
+    """Corners (a face's vertex) grouped by vertex, in winding order around it.
 
-    For the corner of ``c`` in face ``(c, a, b)`` (winding order), ``a[k] -> b[k]``
-    is the opposite edge; ``next[k]`` is the corner of ``c`` in the face that
-    follows around ``c`` (the one whose opposite edge starts at ``b[k]``),
-    ``prev[k]`` the one before. ``start``/``ends``: corners per vertex (CSR).
+    Corner ``k = 3 f + j`` is vertex ``faces[f, j]``; for the corner of ``c`` in
+    face ``(c, a, b)`` the opposite edge is ``a -> b`` and the next face around
+    ``c`` is the one whose opposite edge starts at ``b``. Per vertex ``v``, the
+    positions ``offsets[v]:offsets[v + 1]`` hold its corners' face, ``a`` and
+    ``b`` in that order: from the first face after a boundary, or (``closed[v]``)
+    around a closed fan. ``manifold[v]`` is False when the corners do not form
+    one fan (rule 7); their order is then arbitrary. Built with vectorised list
+    ranking (pointer doubling), so the Python loop never walks around a vertex.
     """
 
     def __init__(self, faces: np.ndarray, n_vertices: int) -> None:
-        flat = faces.reshape(-1)
+        vertex = faces.reshape(-1)
+        n_corners = len(vertex)
         a = np.roll(faces, -1, axis=1).reshape(-1)
         b = np.roll(faces, -2, axis=1).reshape(-1)
-        n = np.int64(n_vertices)
-        key_a, key_b = flat * n + a, flat * n + b
-        if len(flat):
-            self.next = _neighbour(key_a, key_b).tolist()
-            self.prev = _neighbour(key_b, key_a).tolist()
-        else:
-            self.next = self.prev = []
-        by_vertex = np.argsort(flat, kind="stable")
+        degree = np.bincount(vertex, minlength=n_vertices)
+        bad = np.zeros(n_vertices, dtype=bool)
+        position = np.zeros(n_corners, dtype=np.int64)
+        closed = np.zeros(n_vertices, dtype=bool)
+        if n_corners:
+            # half-edge h = 3 f + j runs faces[f, j] -> faces[f, j + 1]; its twin runs back
+            twin = _twins(vertex, a, n_vertices)
+            corner = np.arange(n_corners)
+            # next face around c: across c's incoming edge b -> c (half-edge 3 f + j + 2); the twin
+            # starts at c. Previous face: across c's outgoing edge; c is the twin's second corner.
+            nxt = twin[corner - corner % 3 + (corner + 2) % 3]
+            prv = np.where(twin >= 0, twin - twin % 3 + (twin + 1) % 3, twin)
+            bad[vertex[(nxt == _NON_MANIFOLD) | (prv == _NON_MANIFOLD)]] = True
+            starts = np.bincount(vertex[prv == -1], minlength=n_vertices)
+            bad |= starts > 1
+            closed = (starts == 0) & (degree > 0)
+            head = np.full(n_vertices, n_corners, dtype=np.int64)
+            head[vertex[::-1]] = corner[::-1]  # the lowest corner of each vertex (last write wins)
+            succ = np.where(nxt >= 0, nxt, -1)
+            succ[closed[vertex] & (succ == head[vertex])] = -1  # open each closed fan at its lowest corner
+            dist = (succ >= 0).astype(np.int64)  # list ranking: hops to the fan's last corner
+            ptr = succ.copy()
+            for _ in range(int(degree.max()).bit_length() + 1):
+                live = ptr >= 0
+                if not live.any():
+                    break
+                dist[live] += dist[ptr[live]]
+                ptr[live] = ptr[ptr[live]]
+            bad[vertex[ptr >= 0]] = True  # a cycle that never reaches the end: several fans
+            position = degree[vertex] - 1 - dist
+        span = int(degree.max(initial=0)) + 1
+        order = np.argsort(vertex * span + np.clip(position, 0, span - 1), kind="stable")
         offsets = np.zeros(n_vertices + 1, dtype=np.int64)
-        np.cumsum(np.bincount(flat, minlength=n_vertices), out=offsets[1:])
+        np.cumsum(degree, out=offsets[1:])
+        expected = np.arange(n_corners) - offsets[vertex[order]]
+        bad[vertex[order][position[order] != expected]] = True
         self.offsets = offsets.tolist()
-        self.by_vertex = by_vertex.tolist()
-        self.a = a.tolist()
-        self.b = b.tolist()
+        self.face = (order // 3).tolist()
+        self.a = a[order].tolist()
+        self.b = b[order].tolist()
+        self.manifold = (~bad).tolist()
+        self.closed = (closed & ~bad).tolist()
 
 
 def _trails(edges: list[tuple[int, int]]) -> list[list[int]]:
@@ -124,53 +171,23 @@ def traverse(faces: np.ndarray, n_vertices: int, improved: bool = True) -> list[
     degenerate or duplicate faces. Returns ``[PATCH, centre, ring..., PATCH, ...]``.
     """
     faces = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
-    corners = _Corners(faces, n_vertices)
-    nxt, prv, ca, cb = corners.next, corners.prev, corners.a, corners.b
-    offsets, by_vertex = corners.offsets, corners.by_vertex
+    fans = _Fans(faces, n_vertices)
+    offsets, fan_face, fan_a, fan_b = fans.offsets, fans.face, fans.a, fans.b
+    manifold, closed_fan = fans.manifold, fans.closed
     degree = np.bincount(faces.reshape(-1), minlength=n_vertices).tolist()
     unvisited = list(degree)
     flat = faces.reshape(-1).tolist()
     visited = bytearray(len(faces))
 
-    def fan(k0: int) -> list[int] | None:
-        """All corners around the vertex of corner ``k0`` in winding order; None if not one fan.
-
-        The list starts at the fan's first corner (after a boundary), or at
-        ``k0`` when the fan is closed; a closed fan is marked by a trailing -1.
-        """
-        k = k0
-        closed = False
-        while True:
-            p = prv[k]
-            if p == -1:
-                break
-            if p < 0:
-                return None
-            k = p
-            if k == k0:
-                closed = True
-                break
-        ring = [k]
-        x = nxt[k]
-        while x >= 0 and x != k:
-            ring.append(x)
-            x = nxt[x]
-        if x == _NON_MANIFOLD or len(ring) != degree[flat[k0]]:
-            return None
-        if closed:
-            ring.append(-1)
-        return ring
-
-    def general(centre: int) -> tuple[list[int], list[int]]:
-        """Ring rows and faces of a non-manifold centre (rules 7 and 8)."""
+    def general(centre: int) -> tuple[list, list[int]]:
+        """Ring rows (improved) or chains (plain) and faces of a non-manifold centre (rules 7, 8)."""
         edges, taken, emitted = [], [], set()
-        for i in range(offsets[centre], offsets[centre + 1]):
-            k = by_vertex[i]
-            if visited[k // 3]:
-                emitted.add((ca[k], cb[k]))
+        for p in range(offsets[centre], offsets[centre + 1]):
+            if visited[fan_face[p]]:
+                emitted.add((fan_a[p], fan_b[p]))
             else:
-                edges.append((ca[k], cb[k]))
-                taken.append(k // 3)
+                edges.append((fan_a[p], fan_b[p]))
+                taken.append(fan_face[p])
         chains = _trails(edges)
         if not improved:
             return chains, taken
@@ -193,66 +210,64 @@ def traverse(faces: np.ndarray, n_vertices: int, improved: bool = True) -> list[
                 ring.append(centre)
         return ring, taken
 
-    def patch(centre: int, k0: int) -> tuple[list[int] | list[list[int]], list[int]]:
+    def patch(centre: int) -> tuple[list, list[int]]:
         """Ring rows (improved) or chains (plain) and the faces of the patch around ``centre``."""
-        around = fan(k0)
-        if around is None:
+        if not manifold[centre]:
             return general(centre)
-        closed = around[-1] == -1
+        lo, hi = offsets[centre], offsets[centre + 1]
+        ff = fan_face[lo:hi]
+        flags = bytes(map(visited.__getitem__, ff))
+        fa, fb = fan_a[lo:hi], fan_b[lo:hi]
+        closed = closed_fan[centre]
         if closed:
-            around.pop()
-        # arcs of unvisited corners and the visited gaps between them, in winding order
-        arcs: list[list[int]] = []
-        gaps: list[int] = []
-        run: list[int] = []
-        gap = 0
-        for k in around:
-            if visited[k // 3]:
-                if run:
-                    arcs.append(run)
-                    run = []
-                gap += 1
-            else:
-                if not run:
-                    gaps.append(gap)
-                    gap = 0
-                run.append(k)
-        if run:
-            arcs.append(run)
-        taken = [k // 3 for arc in arcs for k in arc]
-        if closed and gaps:
-            if len(arcs) > 1 or gaps[0] or gap:
-                # a cyclic fan: the gap before the first arc continues the trailing one
-                gaps[0] += gap
-                cut = max(range(len(arcs)), key=lambda i: gaps[i])
-                arcs = arcs[cut:] + arcs[:cut]
-                gaps = gaps[cut:] + gaps[:cut]
-            else:  # every face around the centre is unvisited: a closed fan
-                k = arcs[0][0]
-                cycle = [ca[k]] + [cb[k] for k in arcs[0]]
+            cut = flags.find(1) + 1  # start after a visited face
+            if not cut:  # every face around the centre is unvisited: a closed fan
                 if not improved:
-                    return [cycle], taken
-                top = cycle.index(max(cycle))
-                return cycle[top:-1] + cycle[:top], taken
-        chains = [[ca[arc[0]]] + [cb[k] for k in arc] for arc in arcs]
+                    return [fb[-1:] + fb], ff
+                top = fb.index(max(fb))
+                return fb[top:] + fb[:top], ff
+            ff, fa, fb, flags = ff[cut:] + ff[:cut], fa[cut:] + fa[:cut], fb[cut:] + fb[:cut], flags[cut:] + flags[:cut]
+        # arcs [i, j) of unvisited faces and the visited gap before each, in winding order
+        arcs: list[tuple[int, int]] = []
+        gaps: list[int] = []
+        d = len(flags)
+        j = 0
+        taken: list[int] = []
+        while True:
+            i = flags.find(0, j)
+            if i < 0:
+                break
+            gaps.append(i - j)
+            j = flags.find(1, i)
+            if j < 0:
+                j = d
+            arcs.append((i, j))
+            taken += ff[i:j]
+        gap = d - j
+        if closed:  # cyclic: the trailing gap continues the first; open the ring at the widest gap
+            gaps[0] += gap
+            cut = max(range(len(arcs)), key=gaps.__getitem__)
+            arcs = arcs[cut:] + arcs[:cut]
+            gaps = gaps[cut:] + gaps[:cut]
         if not improved:
-            return chains, taken
-        ring = chains[0]
+            return [[fa[i]] + fb[i:j] for i, j in arcs], taken
+        i, j = arcs[0]
+        ring = [fa[i]] + fb[i:j]
         segment = 0  # where the last segment starts in ring
-        for i in range(1, len(chains)):
-            g = gaps[i]
-            if g <= 2:
-                if g == 2:
-                    ring.append(cb[nxt[arcs[i - 1][-1]]])
-            else:
+        for n in range(1, len(arcs)):
+            i, j = arcs[n]
+            g = gaps[n]
+            if g == 2:
+                ring.append(fa[i - 1])
+            elif g > 2:
                 ring.append(centre)
                 segment = len(ring)
-            ring += chains[i]
-        last = ring[segment:]
-        s = last[0]
-        if len(last) >= 3 and s == max(last):
-            after = nxt[arcs[-1][-1]]
-            if after < 0 or not visited[after // 3] or cb[after] != s:
+            ring.append(fa[i])
+            ring += fb[i:j]
+        s = ring[segment]
+        if len(ring) - segment >= 3 and s == max(ring[segment:]):
+            after = arcs[-1][1] % d if closed else arcs[-1][1]
+            if after == d or not flags[after] or fb[after] != s:  # the closing face is not the one after the ring
                 ring.append(centre)
         return ring, taken
 
@@ -260,23 +275,27 @@ def traverse(faces: np.ndarray, n_vertices: int, improved: bool = True) -> list[
     for first in range(len(faces)):
         if visited[first]:
             continue
-        k = 3 * first
+        corners = flat[3 * first : 3 * first + 3]
         if improved:
             best = None
-            for j in range(3):
-                ring, taken = patch(flat[k + j], k + j)
-                n = len(taken)
+            for centre in sorted(corners, key=unvisited.__getitem__, reverse=True):
+                n = unvisited[centre]
+                if best is not None:
+                    # the cheapest patch possible here: a closed fan (2 extra rows), else one chain (3)
+                    least = 2 if n == degree[centre] and closed_fan[centre] else 3
+                    if (least / (n + 1), -n) > best[0]:
+                        continue
+                ring, taken = patch(centre)
                 score = ((len(ring) + 2 - n) / (n + 1), -n)
                 if best is None or score < best[0]:
-                    best = (score, flat[k + j], ring, taken)
+                    best = (score, centre, ring, taken)
             _, centre, ring, taken = best
             out.append(PATCH)
             out.append(centre)
             out += ring
         else:
-            j = max(range(3), key=lambda j: (unvisited[flat[k + j]], -j))
-            centre = flat[k + j]
-            chains, taken = patch(centre, k + j)
+            centre = max(corners, key=unvisited.__getitem__)
+            chains, taken = patch(centre)
             for chain in chains:
                 out.append(PATCH)
                 out.append(centre)

@@ -1,0 +1,136 @@
+"""Benchmark `mwl-data prepare` end to end: faces/s per core, scaling with --workers, memory, time per stage.
+
+Runs ``prepare`` with ``--augment 1`` on ../shared/meshes (``MWL_SHARED_MESHES``),
+or on a synth corpus when they are absent, with ``--workers 1`` and ``2``, and
+writes ``benchmarks/results/prepare.md``. Because the benchmark machine may be
+shared, it reports CPU seconds (this process + its workers) next to wall time:
+faces per CPU-second is the per-core throughput, independent of other load.
+
+    python -m benchmarks.bench_prepare [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import shutil
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "benchmarks" / "results" / "prepare.md"
+STAGES = ("load", "quantize", "tokenize", "voxelize", "sample")
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _corpus(quick: bool, scratch: Path) -> tuple[Path, str]:
+    shared = Path(os.environ.get("MWL_SHARED_MESHES", REPO.parent / "shared" / "meshes"))
+    meshes = sorted(shared.glob("*.obj")) if shared.is_dir() else []
+    if meshes:
+        chosen = meshes[::4] if quick else meshes
+        listing = scratch / "meshes.txt"
+        listing.write_text("\n".join(str(p) for p in chosen) + "\n")
+        return listing, f"{len(chosen)} meshes of {shared}"
+    from data_tools import synth
+
+    parser = argparse.ArgumentParser()
+    synth.add_arguments(parser)
+    synth.main(parser.parse_args([str(scratch / "synth"), "--count", "12" if quick else "48", "--quiet"]))
+    return scratch / "synth", "synth corpus (../shared/meshes absent)"
+
+
+def _run(source: Path, out: Path, workers: int) -> dict:
+    """One prepare run in-process; wall and CPU seconds (self + children) and its timings file."""
+    from data_tools import prepare
+
+    shutil.rmtree(out, ignore_errors=True)
+    parser = argparse.ArgumentParser()
+    prepare.add_arguments(parser)
+    args = parser.parse_args([str(source), str(out), "--augment", "1", "--workers", str(workers), "--quiet"])
+    cpu = [resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+    start = time.perf_counter()
+    code = prepare.main(args)
+    wall = time.perf_counter() - start
+    after = [resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+    cpu_seconds = sum(
+        a.ru_utime + a.ru_stime - b.ru_utime - b.ru_stime for a, b in zip(after, cpu, strict=True)
+    )
+    timings = json.loads((out / ".prepare" / "timings.json").read_text())
+    stats = json.loads((out / "stats.json").read_text())
+    return {"code": code, "wall": wall, "cpu": cpu_seconds, "timings": timings, "stats": stats}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="a quarter of the meshes, one repeat")
+    parser.add_argument("--repeats", type=int, default=None, help="runs per setting (default 2, --quick 1)")
+    options = parser.parse_args()
+    repeats = options.repeats or (1 if options.quick else 2)
+    scratch = Path(tempfile.mkdtemp(prefix="bench_prepare_"))
+    try:
+        source, description = _corpus(options.quick, scratch)
+        runs = {w: [_run(source, scratch / f"out{w}", w) for _ in range(repeats)] for w in (1, 2)}
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+
+    first = runs[1][0]
+    faces = first["timings"]["faces"]
+    kept = first["stats"]["samples"]["total"]
+    lines = [
+        "## prepare (mwl-data prepare)",
+        "",
+        f"Command: `python -m benchmarks.bench_prepare{' --quick' if options.quick else ''}` — runs "
+        "`mwl-data prepare IN OUT --augment 1 --workers W` (defaults otherwise: 7-bit, partition (16, 8), "
+        "8192 points, 1K–16K faces).",
+        "",
+        f"Machine: {_cpu_model()}, {os.cpu_count()} cores; date {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.",
+        f"Input: {description}; {first['stats']['sources']['total']} sources, {kept} samples kept, "
+        f"{faces:,} faces written. Medians over {repeats} run(s).",
+        "",
+        "faces/CPU-s is the per-core throughput (CPU seconds of the process and its workers, so it does",
+        "not depend on other load on a shared machine); faces/s wall is what a user waits for.",
+        "",
+        "| workers | wall s | CPU s | faces/s wall | faces/CPU-s (per core) | meshes/s wall | peak RSS per worker MiB |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for workers, results in runs.items():
+        wall = statistics.median(r["wall"] for r in results)
+        cpu = statistics.median(r["cpu"] for r in results)
+        rss = max(r["timings"]["peak_rss_mib"] for r in results)
+        sources = first["stats"]["sources"]["total"]
+        lines.append(
+            f"| {workers} | {wall:.1f} | {cpu:.1f} | {faces / wall:,.0f} | {faces / cpu:,.0f} | "
+            f"{sources / wall:.2f} | {rss:.0f} |"
+        )
+    stage_runs = runs[1]
+    totals = {s: statistics.median(r["timings"]["stages"].get(s, 0.0) for r in stage_runs) for s in STAGES}
+    stage_sum = sum(totals.values())
+    lines += [
+        "",
+        "Time split by stage (`--workers 1`, seconds summed over all meshes; load includes hashing and cleaning):",
+        "",
+        "| stage | seconds | share |",
+        "| --- | --- | --- |",
+    ]
+    lines += [f"| {s} | {t:.2f} | {t / stage_sum:.0%} |" for s, t in totals.items()]
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

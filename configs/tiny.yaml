@@ -1,0 +1,40 @@
+# Tiny MeshWeaver on CPU (2 cores, minutes): what `just demo` trains.
+# Reads the shards the demo writes (work/demo/shards, 6-bit grid: partition 8x8), so right after
+# `just demo` this works as is:   mwl fit -c configs/tiny.yaml
+# Resume:                         mwl fit -c configs/tiny.yaml --ckpt_path last
+# Predict:                        mwl predict -c configs/tiny.yaml --ckpt_path last --data.predict MESHES_OR_DIR
+seed_everything: 0
+trainer:
+  accelerator: cpu
+  devices: 1
+  precision: 32-true
+  max_steps: 300
+  gradient_clip_val: 1.0
+  log_every_n_steps: 5
+  check_val_every_n_epoch: 5
+  enable_model_summary: false
+  logger:
+    class_path: lightning.pytorch.loggers.CSVLogger
+    init_args:
+      save_dir: work/demo/runs
+      name: tiny
+model:
+  preset: tiny
+  overrides:
+    partition: [8, 8]
+  lr: 3.0e-3
+  min_lr: 3.0e-4
+  warmup_steps: 20
+  weight_decay: 0.01
+data:
+  train: work/demo/shards
+  max_tokens: 3000
+  max_batch_size: 4
+  num_points: 1024
+  num_workers: 1
+checkpoint:
+  dirpath: work/demo/runs/tiny/checkpoints
+writer:
+  output_dir: work/demo/predictions
+  temperature: 0.5
+  max_faces: 1500

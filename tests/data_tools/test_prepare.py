@@ -1,0 +1,230 @@
+"""mwl-data prepare / merge-stats / inspect: shards per DESIGN §4, bad files skipped, resume is byte-identical."""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import tarfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+import webdataset as wds
+
+from data_tools import inspect_shards, merge_stats, prepare, synth
+from data_tools.shards import ShardWriter
+from mwl.tokenizer import MeshTokenizer
+from mwl.tokenizer.levels import levels_to_cells
+
+FAST = ["--points", "32", "--samples-per-shard", "3", "--val-fraction", "0.3", "--augment", "2", "--quiet"]
+BROKEN = {
+    "corrupt.ply": "parse_error",
+    "truncated.glb": "parse_error",
+    "model.fbx": "unsupported_format",
+    "empty.obj": "empty_file",
+    "nan.obj": "nan_or_inf",
+    "gigantic.stl": "file_too_large",
+}
+
+
+def _call(module, *argv: str) -> int:
+    parser = argparse.ArgumentParser()
+    module.add_arguments(parser)
+    return module.main(parser.parse_args([str(a) for a in argv]))
+
+
+def _write_broken(folder: Path, good: Path) -> None:
+    (folder / "corrupt.ply").write_bytes(
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 9\n\x00\xff" * 3
+    )
+    import trimesh
+
+    box = trimesh.creation.box()
+    (folder / "truncated.glb").write_bytes(box.export(file_type="glb")[:200])
+    (folder / "model.fbx").write_bytes(b"Kaydara FBX Binary  \x00")
+    (folder / "empty.obj").write_bytes(b"")
+    (folder / "nan.obj").write_text("v nan 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    with open(folder / "gigantic.stl", "wb") as handle:  # sparse 3 MiB file, over --max-file-mb 2
+        handle.truncate(3 * 2**20)
+    (folder / "copy.obj").write_bytes(good.read_bytes())  # exact duplicate of a source
+    (folder / "notes.txt").write_text("companion files are ignored")
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("corpus")
+    assert _call(synth, folder / "meshes", "--count", "5", "--seed", "1", "--quiet") == 0
+    _write_broken(folder, next(iter(sorted((folder / "meshes").glob("*.obj")))))
+    return folder
+
+
+@pytest.fixture(scope="module")
+def baseline(corpus, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("baseline")
+    assert _call(prepare, corpus, out, "--max-file-mb", "2", *FAST) == 0
+    return out
+
+
+def _outputs(out: Path) -> dict[str, bytes]:
+    names = [p for p in out.iterdir() if p.suffix in (".tar", ".json")]
+    return {p.name: p.read_bytes() for p in sorted(names)}
+
+
+def _records(out: Path, split: str) -> list[dict]:
+    index = json.loads((out / "index.json").read_text())
+    urls = [str(out / name) for name in index[split]]
+    return list(wds.WebDataset(urls, shardshuffle=False).decode()) if urls else []
+
+
+def test_bad_files_are_skipped_with_reasons(baseline):
+    stats = json.loads((baseline / "stats.json").read_text())
+    reasons = stats["sources"]["dropped_by_reason"]
+    for reason in set(BROKEN.values()):
+        assert reasons.get(reason, 0) >= 1, (reason, reasons)
+    assert reasons.get("duplicate") == 1
+    failed = {Path(f["source"]).name for f in stats["failures"]}
+    assert set(BROKEN) <= failed
+    assert stats["sources"]["kept"] == 5 and stats["samples"]["total"] <= 10
+    assert stats["tokenizer"] == MeshTokenizer().config()
+    assert not any("notes.txt" in f["source"] for f in stats["failures"])
+
+
+def test_shards_have_design_keys_dtypes_and_consistent_content(baseline):
+    index = json.loads((baseline / "index.json").read_text())
+    tokenizer = MeshTokenizer()
+    total = 0
+    for split in ("train", "val"):
+        records = _records(baseline, split)
+        assert len(records) == sum(index[split].values())
+        total += len(records)
+        for record in records:
+            assert {"__key__", "tokens.npy", "voxels.npy", "points.npy", "meta.json"} <= set(record)
+            tokens, voxels, points, meta = (
+                record[k] for k in ("tokens.npy", "voxels.npy", "points.npy", "meta.json")
+            )
+            assert tokens.dtype == np.int16 and tokens.shape[1] == 2
+            assert voxels.dtype == np.int16 and voxels.shape[1] == 3
+            assert points.dtype == np.float16 and points.shape == (32, 6)
+            assert np.array_equal(voxels, np.unique(voxels, axis=0))
+            assert meta["split"] == split and meta["tokenizer"] == tokenizer.config()
+            assert {"source", "faces", "vertices", "augmentation", "version"} <= set(meta)
+            assert 1000 <= meta["faces"] <= 16000
+            rows = tokens[(tokens[:, 1:] >= 0).all(axis=1)].astype(np.int64)
+            occupied = {tuple(c) for c in voxels.tolist()}
+            assert all(tuple(c) in occupied for c in levels_to_cells(rows, tokenizer.partition).tolist())
+            assert len(tokenizer.decode(tokens)[1]) == meta["faces"]
+    stats = json.loads((baseline / "stats.json").read_text())
+    assert total == stats["samples"]["total"] > 0
+
+
+def test_only_npy_and_json_members(baseline):
+    for shard in baseline.glob("*.tar"):
+        with tarfile.open(shard) as tar:
+            for member in tar:
+                assert member.name.endswith((".npy", ".json")), member.name
+                if member.name.endswith(".npy"):
+                    np.load(io.BytesIO(tar.extractfile(member).read()), allow_pickle=False)
+
+
+def test_train_and_val_are_disjoint_by_source(baseline):
+    train = {r["meta.json"]["source_hash"] for r in _records(baseline, "train")}
+    val = {r["meta.json"]["source_hash"] for r in _records(baseline, "val")}
+    assert train and val and not train & val
+
+
+@pytest.mark.slow
+def test_interrupted_run_resumes_byte_identical(corpus, baseline, tmp_path, monkeypatch):
+    out = tmp_path / "out"
+    real_write = ShardWriter.write
+    calls = {"n": 0}
+
+    def interrupting_write(self, record):
+        calls["n"] += 1
+        if calls["n"] == 5:  # half-way: after one full shard, inside the next
+            raise KeyboardInterrupt
+        real_write(self, record)
+
+    monkeypatch.setattr(ShardWriter, "write", interrupting_write)
+    with pytest.raises(KeyboardInterrupt):
+        _call(prepare, corpus, out, "--max-file-mb", "2", *FAST)
+    monkeypatch.setattr(ShardWriter, "write", real_write)
+    assert not (out / "stats.json").exists() and list(out.glob("*.tar"))
+    assert not list(out.glob(".*.tmp"))
+    with open(out / ".prepare" / "journal.jsonl", "a") as journal:
+        journal.write('{"index": 99, "torn')  # a line cut by a hard kill
+    (out / ".train-000009.tar.tmp").write_bytes(b"partial")
+    assert _call(prepare, corpus, out, "--max-file-mb", "2", *FAST) == 0
+    assert _outputs(out) == _outputs(baseline)
+    assert not list(out.glob(".*.tmp"))
+    # a finished run re-run is a no-op with the same result; other settings are refused
+    assert _call(prepare, corpus, out, "--max-file-mb", "2", *FAST) == 0
+    assert _outputs(out) == _outputs(baseline)
+    assert _call(prepare, corpus, out, "--max-file-mb", "2", *FAST, "--seed", "9") == 2
+
+
+@pytest.mark.slow
+def test_two_workers_and_two_parts_match_one_run(corpus, baseline, tmp_path):
+    assert _call(prepare, corpus, tmp_path / "w2", "--max-file-mb", "2", *FAST, "--workers", "2") == 0
+    assert _outputs(tmp_path / "w2") == _outputs(baseline)
+    parts = tmp_path / "parts"
+    for part in ("0", "1"):
+        code = _call(
+            prepare, corpus, parts, "--max-file-mb", "2", *FAST, "--shard-index", part, "--num-shards", "2"
+        )
+        assert code == 0
+    assert _call(merge_stats, parts) == 0
+    merged = json.loads((parts / "stats.json").read_text())
+    single = json.loads((baseline / "stats.json").read_text())
+    assert merged["samples"]["total"] == single["samples"]["total"]
+    assert merged["histograms"]["faces"]["counts"] == single["histograms"]["faces"]["counts"]
+    index = json.loads((parts / "index.json").read_text())
+    names = [name for split in index.values() for name in split]
+    assert len(names) == len(set(names)) and all((parts / name).exists() for name in names)
+    assert sum(n for split in index.values() for n in split.values()) == merged["samples"]["total"]
+
+
+def test_nothing_written_exits_non_zero(tmp_path, caplog):
+    folder = tmp_path / "bad"
+    folder.mkdir()
+    (folder / "empty.obj").write_bytes(b"")
+    (folder / "nan.obj").write_text("v nan 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    assert _call(prepare, folder, tmp_path / "out", "--quiet") == 1
+    assert "no samples written" in caplog.text
+    assert "skip" in caplog.text and "empty.obj" in caplog.text
+
+
+def test_list_file_with_shared_meshes_and_options(shared_meshes, tmp_path):
+    listing = tmp_path / "list.txt"
+    listing.write_text("# two real meshes\n" + "\n".join(str(p) for p in shared_meshes[:2]) + "\n")
+    out = tmp_path / "out"
+    args = [
+        "--points",
+        "16",
+        "--min-faces",
+        "1",
+        "--max-faces",
+        "100000",
+        "--tokenizer-partition",
+        "8,4,4",
+        "--center-vocab",
+        "--val-fraction",
+        "0",
+        "--quiet",
+        "--repair",
+    ]
+    assert _call(prepare, listing, out, *args) == 0
+    stats = json.loads((out / "stats.json").read_text())
+    assert stats["tokenizer"] == MeshTokenizer((8, 4, 4), center_vocab=True).config()
+    records = _records(out, "train")
+    assert len(records) == stats["samples"]["train"] == 2
+    assert records[0]["tokens.npy"].shape[1] == 3
+
+
+def test_inspect_prints_summary(baseline, capsys):
+    assert _call(inspect_shards, baseline, "--sample") == 0
+    printed = capsys.readouterr().out
+    assert "sources" in printed and "file_too_large" in printed and "tokens.npy" in printed
+    assert _call(inspect_shards, baseline, "--json") == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["samples"]["total"] > 0
