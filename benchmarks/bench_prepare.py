@@ -74,6 +74,14 @@ def _run(source: Path, out: Path, workers: int) -> dict:
     return {"code": code, "wall": wall, "cpu": cpu_seconds, "timings": timings, "stats": stats}
 
 
+def _warm_up(source: Path, scratch: Path) -> None:
+    """Prepare one mesh untimed, so library imports and first-call costs do not land in the first run."""
+    first = source.read_text().splitlines()[0] if source.is_file() else str(sorted(source.glob("*.obj"))[0])
+    listing = scratch / "warm.txt"
+    listing.write_text(first + "\n")
+    _run(listing, scratch / "warm", 1)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="a quarter of the meshes, one repeat")
@@ -83,7 +91,13 @@ def main() -> None:
     scratch = Path(tempfile.mkdtemp(prefix="bench_prepare_"))
     try:
         source, description = _corpus(options.quick, scratch)
-        runs = {w: [_run(source, scratch / f"out{w}", w) for _ in range(repeats)] for w in (1, 2)}
+        _warm_up(source, scratch)
+        runs: dict[int, list[dict]] = {1: [], 2: []}
+        load_before = os.getloadavg()[0]
+        for _ in range(repeats):  # interleaved, so both settings see the same background load
+            for workers in runs:
+                runs[workers].append(_run(source, scratch / f"out{workers}", workers))
+        load_after = os.getloadavg()[0]
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
 
@@ -97,7 +111,8 @@ def main() -> None:
         "`mwl-data prepare IN OUT --augment 1 --workers W` (defaults otherwise: 7-bit, partition (16, 8), "
         "8192 points, 1K–16K faces).",
         "",
-        f"Machine: {_cpu_model()}, {os.cpu_count()} cores; date {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.",
+        f"Machine: {_cpu_model()}, {os.cpu_count()} cores; date {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; "
+        f"1-minute load average {load_before:.1f} before, {load_after:.1f} after (wall-time scaling needs idle cores).",
         f"Input: {description}; {first['stats']['sources']['total']} sources, {kept} samples kept, "
         f"{faces:,} faces written. Medians over {repeats} run(s).",
         "",
@@ -121,7 +136,7 @@ def main() -> None:
     stage_sum = sum(totals.values())
     lines += [
         "",
-        "Time split by stage (`--workers 1`, seconds summed over all meshes; load includes hashing and cleaning):",
+        "Time split by stage (`--workers 1`, CPU seconds summed over all meshes; load includes reading, hashing, parsing):",
         "",
         "| stage | seconds | share |",
         "| --- | --- | --- |",

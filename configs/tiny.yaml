@@ -1,5 +1,7 @@
 # Tiny MeshWeaver on CPU (2 cores, minutes): what `just demo` trains.
-# Reads the shards the demo writes (work/demo/shards, 6-bit grid: partition 8x8), so right after
+# A 32^3 grid (partition 4x8) instead of the paper's 128^3 (16x8) keeps the sparse-voxel encoder cheap on
+# CPU; the shards must be prepared with the same partition (`mwl-data prepare ... --tokenizer-partition 4,8`).
+# Reads the shards the demo writes (work/demo/shards), so right after
 # `just demo` this works as is:   mwl fit -c configs/tiny.yaml
 # Resume:                         mwl fit -c configs/tiny.yaml --ckpt_path last
 # Predict:                        mwl predict -c configs/tiny.yaml --ckpt_path last --data.predict MESHES_OR_DIR
@@ -21,7 +23,7 @@ trainer:
 model:
   preset: tiny
   overrides:
-    partition: [8, 8]
+    partition: [4, 8]
   lr: 3.0e-3
   min_lr: 3.0e-4
   warmup_steps: 20
@@ -37,4 +39,4 @@ checkpoint:
 writer:
   output_dir: work/demo/predictions
   temperature: 0.5
-  max_faces: 1500
+  max_faces: 1000

@@ -29,11 +29,17 @@ SCHEME_CHOICES = ("meshweaver", "center_vocab", "bpt", "naive", "all")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("input", type=Path, help="folder of meshes, one mesh file, or a text file of paths")
-    parser.add_argument("--scheme", choices=SCHEME_CHOICES, default="all", help="scheme to measure (default: all)")
+    parser.add_argument(
+        "--scheme", choices=SCHEME_CHOICES, default="all", help="scheme to measure (default: all)"
+    )
     parser.add_argument("--json", type=Path, default=None, help="write the results as JSON here")
-    parser.add_argument("--plot", type=Path, default=None, help="write a PNG of the ratio per mesh per scheme")
+    parser.add_argument(
+        "--plot", type=Path, default=None, help="write a PNG of the ratio per mesh per scheme"
+    )
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per mesh and scheme (median)")
-    parser.add_argument("--limit", type=int, default=None, help="use only the first N meshes (sorted by path)")
+    parser.add_argument(
+        "--limit", type=int, default=None, help="use only the first N meshes (sorted by path)"
+    )
 
 
 def mesh_paths(source: Path) -> list[Path]:
@@ -97,8 +103,12 @@ def benchmark(
                     cells, clean = quantize_mesh(vertices, faces, tokenizer.resolution, normalized=True)
                     if len(clean) == 0:
                         raise ValueError(f"{path}: no faces left after quantisation")
-                    tokens, encode_s = _median_cpu(lambda t=tokenizer: t.encode(vertices, faces), repeats)
-                    (dec_cells, dec_faces), decode_s = _median_cpu(lambda t=tokenizer: t.decode(tokens), repeats)
+                    tokens, encode_s = _median_cpu(
+                        lambda t=tokenizer, v=vertices, f=faces: t.encode(v, f), repeats
+                    )
+                    (dec_cells, dec_faces), decode_s = _median_cpu(
+                        lambda t=tokenizer, x=tokens: t.decode(x), repeats
+                    )
                 except ValueError as error:
                     failed[name][str(path)] = str(error)
                     continue
@@ -148,8 +158,19 @@ def print_table(results: dict[str, dict[str, Any]]) -> None:
     from rich.table import Table
 
     table = Table(title="tokenizer benchmark (ratio = tokens / 9 faces)")
-    for column in ("scheme", "meshes", "faces", "tokens", "ratio", "mean ratio", "exact", "enc faces/s", "dec faces/s", "failed"):
-        table.add_column(column, justify="left" if column == "scheme" else "right")
+    for column in (
+        "scheme",
+        "meshes",
+        "faces",
+        "tokens",
+        "ratio",
+        "mean",
+        "exact",
+        "enc f/s",
+        "dec f/s",
+        "failed",
+    ):
+        table.add_column(column, justify="left" if column == "scheme" else "right", no_wrap=True)
     for name, r in results.items():
         table.add_row(
             name,
@@ -163,7 +184,9 @@ def print_table(results: dict[str, dict[str, Any]]) -> None:
             _fmt(r["decode_faces_per_s"], ",.0f"),
             str(len(r["failed"])),
         )
-    Console().print(table)
+    console = Console()
+    console.width = max(console.width, 112)  # pipes and CI logs default to 80 columns
+    console.print(table)
 
 
 def plot_ratios(results: dict[str, dict[str, Any]], path: Path) -> None:
@@ -206,9 +229,12 @@ def main(args: argparse.Namespace) -> int:
     schemes = list(SCHEMES) if args.scheme == "all" else [args.scheme]
     results = benchmark(paths, schemes, repeats=args.repeats)
     print_table(results)
+    skipped: dict[tuple[str, str], list[str]] = {}
     for name, r in results.items():
         for file, reason in r["failed"].items():
-            print(f"{name}: skipped {file}: {reason}")
+            skipped.setdefault((file, reason), []).append(name)
+    for (file, reason), names in skipped.items():
+        print(f"skipped {file} ({', '.join(names)}): {reason}")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(results, indent=1))

@@ -11,11 +11,10 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import re
 from pathlib import Path
 
-from data_tools.stats import merge
+from data_tools.stats import merge, write_json
 
 log = logging.getLogger("mwl.merge_stats")
 PART = re.compile(r"^stats\.part-(\d+)-of-(\d+)\.json$")
@@ -33,12 +32,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="stats.part-*.json files (default: all in OUT); index files are found beside them",
     )
     parser.add_argument("--allow-missing", action="store_true", help="merge even when some parts are absent")
-
-
-def _write(path: Path, value: dict) -> None:
-    temp = path.with_name(f".{path.name}.tmp")
-    temp.write_text(json.dumps(value, indent=1, sort_keys=True) + "\n")
-    os.replace(temp, path)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -70,8 +63,8 @@ def main(args: argparse.Namespace) -> int:
             index.setdefault(split, {}).update(shards)
     index = {split: dict(sorted(shards.items())) for split, shards in index.items()}
     merged["missing_parts"] = missing
-    _write(args.out / "stats.json", merged)
-    _write(args.out / "index.json", index)
+    write_json(args.out / "stats.json", merged)
+    write_json(args.out / "index.json", index)
     log.info(
         "merged %d parts: %d samples (%d train, %d val) in %d shards",
         len(parts),

@@ -19,27 +19,23 @@ import argparse
 import hashlib
 import json
 import logging
-import os
-import resource
 import sys
 import time
 from collections import Counter, deque
 from pathlib import Path
 
-import numpy as np
-
 from data_tools import stats as stats_lib
-from data_tools.augment import ROTATIONS, Augmentation, draw
+from data_tools.augment import ROTATIONS
+from data_tools.journal import Journal, resume_point
+from data_tools.prepare_worker import init_worker, mark_dropped, safe_process
 from data_tools.shards import (
     SPLITS,
     ShardWriter,
     finished_shards,
-    global_shard_number,
-    json_bytes,
-    npy_bytes,
+    remove_shards,
     remove_temporaries,
-    shard_name,
 )
+from data_tools.stats import write_json
 
 log = logging.getLogger("mwl.prepare")
 
@@ -65,7 +61,7 @@ COMPANION_SUFFIXES = {
     ".dds",
 }
 # Arguments that do not change the content (left out of stats.json and the resume signature).
-RUNTIME_ONLY = {"workers", "quiet", "overwrite", "entry", "command", "out"}
+RUNTIME_ONLY = {"workers", "timeout", "quiet", "overwrite", "entry", "command", "out"}
 
 
 # ----------------------------------------------------------------------------- sources
@@ -91,240 +87,6 @@ def list_sources(input_path: Path) -> list[str]:
         paths = [line for line in lines if line and not line.startswith("#")]
         return [str(p if Path(p).is_absolute() else input_path.parent / p) for p in paths]
     raise ValueError(f"{input_path}: input is neither a folder nor a list file")
-
-
-def classify(message: str) -> str:
-    """A stable drop-reason key from a loader's ``ValueError`` message."""
-    for needle, reason in (
-        ("unsupported format", "unsupported_format"),
-        ("empty file", "empty_file"),
-        ("file too large", "file_too_large"),
-        ("not a file", "missing_file"),
-        ("cannot parse", "parse_error"),
-        ("no triangles", "no_triangles"),
-        ("NaN", "nan_or_inf"),
-        ("zero extent", "degenerate"),
-        ("without vertices", "degenerate"),
-    ):
-        if needle in message:
-            return reason
-    return "invalid_mesh"
-
-
-# ----------------------------------------------------------------------------- worker
-
-_CONFIG: dict = {}
-
-
-def _init_worker(config: dict) -> None:
-    """Per-process setup: the run's settings and a tokenizer (built once per worker)."""
-    from mwl.tokenizer import MeshTokenizer
-
-    _CONFIG.clear()
-    _CONFIG.update(config)
-    _CONFIG["tokenizer_object"] = MeshTokenizer.from_config(config["tokenizer"])
-
-
-def _dropped(entry: dict, reason: str, message: str) -> dict:
-    entry.update(status="dropped", reason=reason, message=message, samples=[])
-    return entry
-
-
-def process_source(index: int, source: str) -> tuple[dict, list[tuple[str, dict]], dict]:
-    """One source file -> (journal entry, records for the shards, per-stage seconds + peak RSS).
-
-    Never raises for bad input: the entry says why the file was dropped.
-    """
-    from data_tools.mesh_repair import edge_report, repair
-    from mwl.geometry import clean, normalize
-    from mwl.io import load_mesh
-    from mwl.preprocess import SampleRejected, prepare_sample
-
-    config, tokenizer = _CONFIG, _CONFIG["tokenizer_object"]
-    timings: dict[str, float] = {}
-    entry = {"index": index, "source": source, "copy_drops": {}}
-    start = time.perf_counter()
-    try:
-        path = Path(source)
-        size = path.stat().st_size if path.is_file() else None
-        if size is not None and size > config["max_file_bytes"]:
-            return _dropped(entry, "file_too_large", f"{size / 2**20:.1f} MiB > --max-file-mb"), [], timings
-        digest = hashlib.sha1(path.read_bytes()).hexdigest() if size is not None else None
-        entry["hash"] = digest
-        vertices, faces = load_mesh(path, max_bytes=config["max_file_bytes"])
-        if len(faces) > config["max_input_faces"]:
-            return (
-                _dropped(
-                    entry,
-                    "too_many_input_faces",
-                    f"{len(faces)} faces > --max-input-faces {config['max_input_faces']}",
-                ),
-                [],
-                timings,
-            )
-        vertices, faces = clean(vertices, faces)
-        entry["input_faces"] = int(len(faces))
-        vertices, source_norm = normalize(vertices, faces)
-    except ValueError as error:
-        timings["load"] = time.perf_counter() - start
-        return _dropped(entry, classify(str(error)), str(error)), [], timings
-    timings["load"] = time.perf_counter() - start
-
-    if config["repair"]:
-        start = time.perf_counter()
-        vertices, faces, entry["repaired"] = repair(vertices, faces)
-        if entry["repaired"]:
-            vertices, faces = clean(vertices, faces)
-        timings["repair"] = time.perf_counter() - start
-    if config["decimate_above"] and len(faces) > config["decimate_above"]:
-        import fast_simplification
-
-        start = time.perf_counter()
-        reduction = 1 - config["decimate_above"] / len(faces)
-        vertices, faces = fast_simplification.simplify(
-            vertices.astype(np.float64), faces, target_reduction=reduction
-        )
-        vertices, faces = clean(np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64))
-        entry["decimated"] = True
-        timings["decimate"] = time.perf_counter() - start
-
-    digest = entry["hash"]
-    rng = np.random.default_rng([config["seed"], int(digest[:16], 16)])
-    split = "val" if int(digest[-8:], 16) / 2**32 < config["val_fraction"] else "train"
-    entry.update(split=split, samples=[])
-    records = []
-    drops: Counter = Counter()
-    for copy in range(config["augment"]):
-        if copy == 0 and config["keep_original"]:
-            augmentation = Augmentation.identity()
-        else:
-            augmentation = draw(
-                rng, config["rotation"], config["scale_min"], config["scale_max"], config["up_axis"]
-            )
-        try:
-            copy_vertices, copy_norm = normalize(augmentation.apply(vertices), faces)
-            sample = prepare_sample(
-                copy_vertices,
-                faces,
-                tokenizer,
-                config["points"],
-                rng,
-                min_faces=config["min_faces"],
-                max_faces=config["max_faces"],
-                timings=timings,
-            )
-        except SampleRejected as rejected:
-            drops[rejected.reason] += 1
-            continue
-        except ValueError as error:
-            drops[classify(str(error))] += 1
-            continue
-        key = f"{digest[:16]}_{copy:03d}"
-        topology = edge_report(sample["faces"])
-        summary = {
-            "key": key,
-            "faces": int(len(sample["faces"])),
-            "tokens": int(len(sample["tokens"])),
-            "voxels": int(len(sample["voxels"])),
-            **topology,
-        }
-        meta = {
-            "source": source,
-            "source_hash": digest,
-            "key": key,
-            "split": split,
-            "copy": copy,
-            "faces": summary["faces"],
-            "vertices": int(len(sample["vertices"])),
-            "tokens": summary["tokens"],
-            "augmentation": augmentation.to_json(),
-            "normalization": {
-                "source": {"center": list(source_norm.center), "scale": source_norm.scale},
-                "copy": {"center": list(copy_norm.center), "scale": copy_norm.scale},
-            },
-            "tokenizer": config["tokenizer"],
-            "version": config["version"],
-            **topology,
-        }
-        records.append(
-            (
-                split,
-                {
-                    "__key__": key,
-                    "tokens.npy": npy_bytes(sample["tokens"]),
-                    "voxels.npy": npy_bytes(sample["voxels"]),
-                    "points.npy": npy_bytes(sample["points"]),
-                    "meta.json": json_bytes(meta),
-                },
-            )
-        )
-        entry["samples"].append(summary)
-    entry["copy_drops"] = dict(sorted(drops.items()))
-    if not records:
-        reason = drops.most_common(1)[0][0] if drops else "no_copies"
-        entry.update(status="dropped", reason=reason, message=f"every copy was filtered out ({dict(drops)})")
-    else:
-        entry.update(status="ok", reason=None, message=None)
-    timings["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    return entry, records, timings
-
-
-def _safe_process(index: int, source: str) -> tuple[dict, list, dict]:
-    """``process_source`` that turns any unexpected exception into a dropped entry (the run goes on)."""
-    try:
-        return process_source(index, source)
-    except Exception as error:  # a bug or a library crash on one file must not stop a 100K-file job
-        entry = {"index": index, "source": source, "copy_drops": {}}
-        return _dropped(entry, "error", f"{type(error).__name__}: {error}"), [], {}
-
-
-# ----------------------------------------------------------------------------- journal / resume
-
-
-class Journal:
-    """Append-only JSON lines, one per processed source, in source order; the basis of resume and stats."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-
-    def read(self, sources: list[str]) -> list[dict]:
-        """Entries that match ``sources`` in order; stops at the first torn or mismatching line."""
-        entries = []
-        if not self.path.exists():
-            return entries
-        for line in self.path.read_text().splitlines():
-            try:
-                entry = json.loads(line)
-            except json.JSONDecodeError:
-                break
-            if entry.get("index") != len(entries) or entry.get("source") != sources[len(entries)]:
-                break
-            entries.append(entry)
-        return entries
-
-    def rewrite(self, entries: list[dict]) -> None:
-        temp = self.path.with_suffix(".tmp")
-        temp.write_text("".join(json.dumps(e, sort_keys=True) + "\n" for e in entries))
-        os.replace(temp, self.path)
-        self._handle = open(self.path, "a")  # noqa: SIM115 - closed in close()
-
-    def append(self, entry: dict) -> None:
-        self._handle.write(json.dumps(entry, sort_keys=True) + "\n")
-        self._handle.flush()
-
-    def close(self) -> None:
-        self._handle.close()
-
-
-def resume_point(entries: list[dict], skip: dict[str, int]) -> int:
-    """First source whose records are not all in finished shards (sources before it are kept as done)."""
-    written = dict.fromkeys(SPLITS, 0)
-    for position, entry in enumerate(entries):
-        if entry["status"] == "ok":
-            written[entry["split"]] += len(entry["samples"])
-            if written[entry["split"]] > skip[entry["split"]]:
-                return position
-    return len(entries)
 
 
 # ----------------------------------------------------------------------------- command
@@ -387,7 +149,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--seed", type=int, default=0, help="augmentation/sampling seed (with each file's hash)"
     )
-    group.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    group.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="worker processes (default 1; 0 = in this process, for debugging)",
+    )
+    group.add_argument(
+        "--timeout", type=float, default=600.0, help="seconds per file before it is dropped (default 600)"
+    )
     group.add_argument("--shard-index", type=int, default=0, help="this part of a multi-node job (0-based)")
     group.add_argument(
         "--num-shards", type=int, default=1, help="parts of a multi-node job (SLURM array size)"
@@ -440,40 +210,48 @@ def _arguments(args: argparse.Namespace) -> dict:
 def _check_args(args: argparse.Namespace) -> None:
     if not 0 <= args.shard_index < args.num_shards:
         raise ValueError(f"--shard-index {args.shard_index} must lie in [0, --num-shards {args.num_shards})")
-    if args.augment < 1 or args.samples_per_shard < 1 or args.workers < 1 or args.points < 1:
-        raise ValueError("--augment, --samples-per-shard, --workers and --points must be >= 1")
+    if args.augment < 1 or args.samples_per_shard < 1 or args.workers < 0 or args.points < 1:
+        raise ValueError("--augment, --samples-per-shard and --points must be >= 1, --workers >= 0")
     if not 0 <= args.val_fraction <= 1:
         raise ValueError("--val-fraction must lie in [0, 1]")
     if not 0 < args.scale_min <= args.scale_max:
         raise ValueError("need 0 < --scale-min <= --scale-max")
 
 
-def _write_json(path: Path, value: dict) -> None:
-    temp = path.with_name(f".{path.name}.tmp")
-    temp.write_text(json.dumps(value, indent=1, sort_keys=True) + "\n")
-    os.replace(temp, path)
+def _results(sources: list[str], first: int, workers: int, config: dict, timeout: float):
+    """(entry, records, timings) per source from ``first`` on, in order, with a bounded look-ahead.
 
-
-def _results(sources: list[str], first: int, workers: int, config: dict):
-    """(entry, records, timings) per source from ``first`` on, in order, with a bounded look-ahead."""
-    if workers == 1:
-        _init_worker(config)
+    ``workers == 0`` runs in this process (for debugging). Otherwise each file is
+    handled in a worker process, so a crash or an out-of-memory kill on one file
+    costs that file only: it is dropped with reason ``timeout`` after ``timeout``
+    seconds, like a file that takes too long, and the pool replaces the worker.
+    """
+    if workers == 0:
+        init_worker(config)
         for index in range(first, len(sources)):
-            yield _safe_process(index, sources[index])
+            yield safe_process(index, sources[index])
         return
     import multiprocessing
 
     window = 4 * workers  # bounded memory: at most this many finished-but-unwritten sources
     with multiprocessing.get_context("fork").Pool(
-        workers, _init_worker, (config,), maxtasksperchild=200
+        workers, init_worker, (config,), maxtasksperchild=200
     ) as pool:
         pending: deque = deque()
         index = first
         while index < len(sources) or pending:
             while index < len(sources) and len(pending) < window:
-                pending.append(pool.apply_async(_safe_process, (index, sources[index])))
+                pending.append((index, pool.apply_async(safe_process, (index, sources[index]))))
                 index += 1
-            yield pending.popleft().get()
+            position, result = pending.popleft()
+            try:
+                yield result.get(timeout=timeout)
+            except multiprocessing.TimeoutError:
+                entry = {"index": position, "source": sources[position], "copy_drops": {}}
+                message = (
+                    f"no result after {timeout:g} s (worker crashed, was killed, or the file is too slow)"
+                )
+                yield mark_dropped(entry, "timeout", message), [], {}
 
 
 def _progress(quiet: bool):
@@ -499,6 +277,51 @@ def _progress(quiet: bool):
     )
 
 
+def _open_run(
+    args: argparse.Namespace, sources: list[str], config: dict
+) -> tuple[Journal, list[dict], dict[str, ShardWriter]] | None:
+    """Start or resume the run in OUT: (journal, entries kept from before, writers); None if refused.
+
+    A run in OUT with another signature (settings, inputs, version) is refused
+    unless ``--overwrite``. Otherwise finished shards are kept, the journal is cut
+    back to the first source whose records are not all in finished shards, and
+    the writers skip the records that are already on disk.
+    """
+    out, state, suffix = args.out, args.out / ".prepare", _part_suffix(args)
+    state.mkdir(parents=True, exist_ok=True)
+    parts = (args.shard_index, args.num_shards)
+    signature = {
+        "arguments": _arguments(args),
+        "config": config,
+        "sources": hashlib.sha1("\n".join(sources).encode()).hexdigest(),
+    }
+    signature_path = state / f"signature{suffix}.json"
+    journal = Journal(state / f"journal{suffix}.jsonl")
+    if signature_path.exists() and json.loads(signature_path.read_text()) != signature:
+        if not args.overwrite:
+            log.error("%s holds a run with other settings or inputs; use --overwrite or another OUT", out)
+            return None
+        remove_shards(out, *parts)
+        journal.path.unlink(missing_ok=True)
+    write_json(signature_path, signature)
+    remove_temporaries(out)
+
+    skip = {s: finished_shards(out, s, args.samples_per_shard, *parts) for s in SPLITS}
+    entries = journal.read(sources)
+    entries = entries[: resume_point(entries, skip)]
+    journal.rewrite(entries)
+    start = {
+        s: sum(len(e["samples"]) for e in entries if e["status"] == "ok" and e["split"] == s) for s in SPLITS
+    }
+    writers = {
+        s: ShardWriter(out, s, args.samples_per_shard, *parts, start=start[s], skip=skip[s]) for s in SPLITS
+    }
+    if entries:
+        kept = ", ".join(f"{skip[s] // args.samples_per_shard} {s}" for s in SPLITS)
+        log.info("resuming at source %d of %d (%s shards kept)", len(entries), len(sources), kept)
+    return journal, entries, writers
+
+
 def main(args: argparse.Namespace) -> int:
     if not logging.getLogger().handlers:
         logging.basicConfig(
@@ -513,61 +336,26 @@ def main(args: argparse.Namespace) -> int:
         return 2
     sources = all_sources[args.shard_index :: args.num_shards]
     out: Path = args.out
-    state = out / ".prepare"
-    state.mkdir(parents=True, exist_ok=True)
-    suffix = _part_suffix(args)
-    signature = {
-        "arguments": _arguments(args),
-        "config": config,
-        "sources": hashlib.sha1("\n".join(sources).encode()).hexdigest(),
-    }
-    signature_path = state / f"signature{suffix}.json"
-    journal = Journal(state / f"journal{suffix}.jsonl")
-    if signature_path.exists() and json.loads(signature_path.read_text()) != signature:
-        if not args.overwrite:
-            log.error("%s holds a run with other settings or inputs; use --overwrite or another OUT", out)
-            return 2
-        for split in SPLITS:
-            for local in range(10**6):
-                shard = out / shard_name(split, global_shard_number(local, args.shard_index, args.num_shards))
-                if not shard.exists():
-                    break
-                shard.unlink()
-        journal.path.unlink(missing_ok=True)
-    _write_json(signature_path, signature)
-    remove_temporaries(out)
-
-    parts = (args.shard_index, args.num_shards)
-    skip = {s: finished_shards(out, s, args.samples_per_shard, *parts) for s in SPLITS}
-    entries = journal.read(sources)
-    first = resume_point(entries, skip)
-    entries = entries[:first]
-    journal.rewrite(entries)
-    start = {
-        s: sum(len(e["samples"]) for e in entries if e["status"] == "ok" and e["split"] == s) for s in SPLITS
-    }
-    writers = {
-        s: ShardWriter(out, s, args.samples_per_shard, *parts, start=start[s], skip=skip[s]) for s in SPLITS
-    }
+    resumed = _open_run(args, sources, config)
+    if resumed is None:
+        return 2
+    journal, entries, writers = resumed
+    first = len(entries)
     seen = {e["hash"] for e in entries if e["status"] == "ok"}
-    if first:
-        log.info(
-            "resuming at source %d of %d (%s shards kept)",
-            first,
-            len(sources),
-            ", ".join(f"{skip[s] // args.samples_per_shard} {s}" for s in SPLITS),
-        )
+    suffix = _part_suffix(args)
+    state = out / ".prepare"
 
     stage_seconds: Counter = Counter()
+    worker_cpu = 0.0
     peak_rss = 0.0
     faces_done = 0
     began = time.perf_counter()
     try:
         with _progress(args.quiet) as progress:
             task = progress.add_task("prepare", total=len(sources), completed=first, rate="")
-            for entry, records, timings in _results(sources, first, args.workers, config):
+            for entry, records, timings in _results(sources, first, args.workers, config, args.timeout):
                 if entry["status"] == "ok" and entry["hash"] in seen:
-                    _dropped(entry, "duplicate", "same content as an earlier source")
+                    mark_dropped(entry, "duplicate", "same content as an earlier source")
                     records = []
                 if entry["status"] == "ok":
                     seen.add(entry["hash"])
@@ -578,6 +366,7 @@ def main(args: argparse.Namespace) -> int:
                 for split, record in records:
                     writers[split].write(record)
                 peak_rss = max(peak_rss, timings.pop("peak_rss_mib", 0.0))
+                worker_cpu += timings.pop("cpu", 0.0)
                 stage_seconds.update(timings)
                 faces_done += sum(sample["faces"] for sample in entry["samples"])
                 elapsed = time.perf_counter() - began
@@ -599,13 +388,14 @@ def main(args: argparse.Namespace) -> int:
         arguments=_arguments(args),
         shards={s: len(index[s]) for s in SPLITS},
     )
-    _write_json(out / f"stats{suffix}.json", summary)
-    _write_json(out / f"index{suffix}.json", index)
-    _write_json(
+    write_json(out / f"stats{suffix}.json", summary)
+    write_json(out / f"index{suffix}.json", index)
+    write_json(
         state / f"timings{suffix}.json",
         {
             "seconds": elapsed,
             "stages": dict(stage_seconds),
+            "worker_cpu_seconds": worker_cpu,
             "peak_rss_mib": peak_rss,
             "workers": args.workers,
             "sources_processed": len(sources) - first,
@@ -623,6 +413,8 @@ def main(args: argparse.Namespace) -> int:
         elapsed,
         summary["sources"]["dropped_by_reason"] or "none",
     )
+    if total and args.val_fraction > 0 and summary["samples"]["val"] == 0:
+        log.warning("no validation samples: too few sources for --val-fraction %g", args.val_fraction)
     if total == 0:
         log.error(
             "no samples written: all %d sources were dropped (%s); see %s",

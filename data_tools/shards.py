@@ -131,6 +131,15 @@ def finished_shards(out: Path, split: str, samples_per_shard: int, part: int, pa
     return local * samples_per_shard
 
 
+def remove_shards(out: Path, part: int, parts: int) -> None:
+    """Delete this part's finished shards (``--overwrite`` of a run with other settings)."""
+    for split in SPLITS:
+        local = 0
+        while (shard := out / shard_name(split, global_shard_number(local, part, parts))).exists():
+            shard.unlink()
+            local += 1
+
+
 def remove_temporaries(out: Path) -> None:
     """Delete unfinished shards a killed run left behind."""
     for temp in Path(out).glob(".*.tar.tmp"):

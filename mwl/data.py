@@ -69,13 +69,17 @@ def resolve_shards(spec: str | Sequence[str], split: str) -> list[Path]:
         path = Path(item)
         if path.is_dir():
             listed = _index_json(path).get(split)
-            names = sorted(listed) if listed is not None else sorted(p.name for p in path.glob(f"{split}-*.tar"))
+            names = (
+                sorted(listed) if listed is not None else sorted(p.name for p in path.glob(f"{split}-*.tar"))
+            )
             paths += [path / name for name in names]
         else:
             paths += [Path(p) for p in braceexpand(str(item))]
     missing = [str(p) for p in paths if not p.is_file()]
     if missing:
-        raise ValueError(f"{split} shards not found: {', '.join(missing[:5])}{' …' if len(missing) > 5 else ''}")
+        raise ValueError(
+            f"{split} shards not found: {', '.join(missing[:5])}{' …' if len(missing) > 5 else ''}"
+        )
     return paths
 
 
@@ -113,7 +117,9 @@ def check_tokenizer(shards: Sequence[Path], expected: dict) -> None:
     for directory, first in by_directory.items():
         found = shard_tokenizer_config(directory, first)
         if found is None:
-            raise ValueError(f"{directory}: no tokenizer config in stats.json or meta.json; re-run `mwl-data prepare`")
+            raise ValueError(
+                f"{directory}: no tokenizer config in stats.json or meta.json; re-run `mwl-data prepare`"
+            )
         if _canonical(found) != _canonical(expected):
             raise ValueError(
                 f"{directory}: shards were tokenized with {_canonical(found)}, but the model's tokenizer is "
@@ -181,13 +187,20 @@ class ShardIndex:
         if max_length is not None:
             keep = index.lengths <= max_length
             if not keep.all():
-                rank_zero_warn(f"dropping {(~keep).sum()} of {len(keep)} samples longer than max_length={max_length}")
+                rank_zero_warn(
+                    f"dropping {(~keep).sum()} of {len(keep)} samples longer than max_length={max_length}"
+                )
             index = index.subset(np.flatnonzero(keep))
         return index
 
     def subset(self, rows: np.ndarray) -> ShardIndex:
         return ShardIndex(
-            self.paths, self.shard[rows], self.offsets[rows], self.sizes[rows], self.lengths[rows], self.keys[rows]
+            self.paths,
+            self.shard[rows],
+            self.offsets[rows],
+            self.sizes[rows],
+            self.lengths[rows],
+            self.keys[rows],
         )
 
 
@@ -333,7 +346,11 @@ class ShardBatches(IterableDataset):
         self.index = index
         self.files = _ShardFiles(index.paths)
         self.plan_args = dict(
-            max_tokens=max_tokens, max_batch_size=max_batch_size, bucket_size=bucket_size, shuffle=shuffle, seed=seed
+            max_tokens=max_tokens,
+            max_batch_size=max_batch_size,
+            bucket_size=bucket_size,
+            shuffle=shuffle,
+            seed=seed,
         )
         self.seed = seed
         self.shuffle = shuffle
@@ -461,7 +478,9 @@ class MeshDataModule(L.LightningDataModule):
         if split == "train":
             return self.train
         if split == "val":
-            return self.val if self.val is not None else (sibling_val_spec(self.train) if self.train else None)
+            return (
+                self.val if self.val is not None else (sibling_val_spec(self.train) if self.train else None)
+            )
         return self.test if self.test is not None else self.split_spec("val")
 
     def _tokenizer_config(self) -> dict | None:

@@ -82,7 +82,13 @@ class MeshWeaverModule(L.LightningModule):
                 sync_dist=not train,
             )
         if train:
-            self.log("train/tokens", float(batch.num_tokens()), batch_size=batch.batch_size, on_step=True, reduce_fx="sum")
+            self.log(
+                "train/tokens",
+                float(batch.num_tokens()),
+                batch_size=batch.batch_size,
+                on_step=True,
+                reduce_fx="sum",
+            )
         return out["loss"]
 
     def training_step(self, batch: MeshBatch, batch_idx: int) -> torch.Tensor:
@@ -105,7 +111,9 @@ class MeshWeaverModule(L.LightningModule):
         if batch.batch_size == 0:
             return []
         sampling = sampling_of(self.trainer) if self._trainer is not None else SamplingConfig()
-        generator = torch.Generator(device=self.device).manual_seed(sampling.seed + 1000003 * batch.first_index)
+        generator = torch.Generator(device=self.device).manual_seed(
+            sampling.seed + 1000003 * batch.first_index
+        )
         start = time.perf_counter()
         tokens = self.model.generate(
             batch.voxel_coords,  # (M, 4)

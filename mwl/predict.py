@@ -87,9 +87,13 @@ def find_inputs(spec: str | Sequence[str]) -> list[Path]:
             found += sorted(p for p in path.rglob("*") if p.is_file() and p.suffix.lower() in INPUT_SUFFIXES)
         elif path.suffix.lower() == ".txt" and path.is_file() and not _is_point_text(path):
             lines = [line.strip() for line in path.read_text().splitlines()]
-            found += find_inputs([str(path.parent / line) for line in lines if line and not line.startswith("#")])
+            found += find_inputs(
+                [str(path.parent / line) for line in lines if line and not line.startswith("#")]
+            )
         elif glob.has_magic(item):
-            found += sorted(Path(p) for p in glob.glob(item, recursive=True) if Path(p).suffix.lower() in INPUT_SUFFIXES)
+            found += sorted(
+                Path(p) for p in glob.glob(item, recursive=True) if Path(p).suffix.lower() in INPUT_SUFFIXES
+            )
         else:
             found.append(path)
     unique = list(dict.fromkeys(p.resolve() if p.exists() else p for p in found))
@@ -216,7 +220,11 @@ class PredictionInputs(IterableDataset):
             message = str(error)
             item.error = message if str(path) in message else f"{path}: {message}"
             return item
-        item.voxels, item.points, item.normalization = condition.voxels, condition.points, condition.normalization
+        item.voxels, item.points, item.normalization = (
+            condition.voxels,
+            condition.points,
+            condition.normalization,
+        )
         return item
 
     def __iter__(self) -> Iterator[PredictItem]:
@@ -242,7 +250,9 @@ def prediction_loader(
         raise ValueError(f"no prediction inputs found in {spec}")
     names = input_names(paths)
     world_size, rank = (trainer.world_size, trainer.global_rank) if trainer is not None else (1, 0)
-    writers = [c for c in trainer.callbacks if isinstance(c, MeshPredictionWriter)] if trainer is not None else []
+    writers = (
+        [c for c in trainer.callbacks if isinstance(c, MeshPredictionWriter)] if trainer is not None else []
+    )
     module = trainer.lightning_module if trainer is not None else None
     resolution = module.tokenizer.resolution if module is not None else 128
     pending = [i for i in range(len(paths)) if not (writers and writers[0].is_done(names[i]))]
@@ -364,7 +374,9 @@ class MeshPredictionWriter(BasePredictionWriter):
         for item, result in zip(batch.items, prediction, strict=True):
             self.written.append(self.write(item, result, pl_module))
 
-    def write(self, item: PredictItem, result: dict[str, Any], pl_module: L.LightningModule) -> dict[str, Any]:
+    def write(
+        self, item: PredictItem, result: dict[str, Any], pl_module: L.LightningModule
+    ) -> dict[str, Any]:
         """Decode, map back to the input's frame, write the mesh, the JSON and (optionally) a preview."""
         from mwl.io import save_mesh
 
@@ -401,7 +413,9 @@ class MeshPredictionWriter(BasePredictionWriter):
         from mwl.metrics import evaluate_meshes, failed_result, protocol_name
 
         if len(faces) == 0:
-            return failed_result(protocol_name(self.metrics_preset, "each", self.sampling.seed), "prediction has no faces")
+            return failed_result(
+                protocol_name(self.metrics_preset, "each", self.sampling.seed), "prediction has no faces"
+            )
         reference = input_reference(Path(item.path), self.metrics_preset, self.sampling.seed)
         result = evaluate_meshes(vertices, faces, reference=reference)
         if item.kind == "points":
@@ -413,10 +427,16 @@ class MeshPredictionWriter(BasePredictionWriter):
 
         kind, data, ref_faces = read_input(Path(item.path))
         reference = (data, ref_faces) if ref_faces is not None else None
-        return render_preview(vertices, faces, self.output_dir / f"{item.name}.png", reference=reference, title=item.name)
+        return render_preview(
+            vertices, faces, self.output_dir / f"{item.name}.png", reference=reference, title=item.name
+        )
 
     def on_predict_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         rank = f"rank {trainer.global_rank}: " if trainer.world_size > 1 else ""
         log.warning(
-            "%swrote %d meshes to %s, skipped %d bad inputs", rank, len(self.written), self.output_dir, len(self.failed)
+            "%swrote %d meshes to %s, skipped %d bad inputs",
+            rank,
+            len(self.written),
+            self.output_dir,
+            len(self.failed),
         )

@@ -53,11 +53,14 @@ class Condition:
 
 @contextmanager
 def _timed(timings: dict[str, float] | None, stage: str) -> Iterator[None]:
-    """Add the block's wall time to ``timings[stage]`` (no-op when ``timings`` is None)."""
-    start = time.perf_counter()
+    """Add the block's CPU time to ``timings[stage]`` (no-op when ``timings`` is None).
+
+    CPU rather than wall time, so the split by stage is meaningful on a busy machine.
+    """
+    start = time.process_time()
     yield
     if timings is not None:
-        timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - start
+        timings[stage] = timings.get(stage, 0.0) + time.process_time() - start
 
 
 def prepare_sample(
@@ -79,7 +82,7 @@ def prepare_sample(
     the tokens encode. Raises ``SampleRejected`` ("too_few_faces",
     "too_many_faces") when the face count after quantising and cleaning lies
     outside ``[min_faces, max_faces]``, before the expensive stages run.
-    ``timings`` (optional) accumulates seconds per stage: quantize, tokenize,
+    ``timings`` (optional) accumulates CPU seconds per stage: quantize, tokenize,
     voxelize, sample.
     """
     resolution = tokenizer.resolution

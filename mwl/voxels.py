@@ -124,9 +124,9 @@ def unique_cells(cells: np.ndarray, resolution: int) -> np.ndarray:
     occupied = np.zeros(resolution**3, dtype=bool)
     occupied[(cells[:, 0] * resolution + cells[:, 1]) * resolution + cells[:, 2]] = True
     index = np.flatnonzero(occupied)
-    return np.stack([index // resolution**2, (index // resolution) % resolution, index % resolution], 1).astype(
-        np.int16
-    )
+    return np.stack(
+        [index // resolution**2, (index // resolution) % resolution, index % resolution], 1
+    ).astype(np.int16)
 
 
 def voxelize_surface(vertices: np.ndarray, faces: np.ndarray, resolution: int) -> np.ndarray:

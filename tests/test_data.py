@@ -15,10 +15,18 @@ import webdataset as wds
 from mwl.batch import PAD, MeshBatch
 from mwl.data import MeshDataModule, ShardBatches, ShardIndex, deal_batches, pack_batches, resolve_shards
 
-TOKENIZER = {"scheme": "meshweaver", "partition": [16, 8], "resolution": 128, "center_vocab": False, "version": 1}
+TOKENIZER = {
+    "scheme": "meshweaver",
+    "partition": [16, 8],
+    "resolution": 128,
+    "center_vocab": False,
+    "version": 1,
+}
 
 
-def write_random_shards(root: Path, counts: dict[str, list[int]], seed: int = 0, tokenizer: dict = TOKENIZER) -> Path:
+def write_random_shards(
+    root: Path, counts: dict[str, list[int]], seed: int = 0, tokenizer: dict = TOKENIZER
+) -> Path:
     """Shards in the DESIGN §4 layout with random arrays (lengths 3..40), stats.json and index.json."""
     rng = np.random.default_rng(seed)
     root.mkdir(parents=True, exist_ok=True)
@@ -116,7 +124,9 @@ def keys_of(dataset: ShardBatches, epoch: int) -> list[list[str]]:
 
 def test_pack_batches_respects_budget_and_covers_every_sample_once() -> None:
     lengths = np.random.default_rng(1).integers(1, 100, 500)
-    batches = pack_batches(lengths, max_tokens=300, max_batch_size=6, bucket_size=64, shuffle=True, seed=3, epoch=0)
+    batches = pack_batches(
+        lengths, max_tokens=300, max_batch_size=6, bucket_size=64, shuffle=True, seed=3, epoch=0
+    )
     rows = np.concatenate(batches)
     assert np.array_equal(np.sort(rows), np.arange(500))
     for batch in batches:
@@ -139,7 +149,9 @@ def test_pack_batches_is_seeded_and_epoch_dependent() -> None:
 
 def test_oversized_sample_gets_its_own_batch() -> None:
     lengths = np.array([5, 500, 5, 5])
-    batches = pack_batches(lengths, max_tokens=20, max_batch_size=4, bucket_size=4, shuffle=False, seed=0, epoch=0)
+    batches = pack_batches(
+        lengths, max_tokens=20, max_batch_size=4, bucket_size=4, shuffle=False, seed=0, epoch=0
+    )
     assert [sorted(b.tolist()) for b in batches] == [[0, 2, 3], [1]]
 
 

@@ -27,7 +27,9 @@ def test_lr_factor_warms_up_then_decays_to_the_floor() -> None:
 
 
 def test_preset_and_overrides_build_the_model() -> None:
-    module = MeshWeaverModule("tiny", overrides={"dim": 32, "heads": 2, "partition": [8, 8], "layers": [1, 1]})
+    module = MeshWeaverModule(
+        "tiny", overrides={"dim": 32, "heads": 2, "partition": [8, 8], "layers": [1, 1]}
+    )
     assert module.config.dim == 32 and module.config.partition == (8, 8)
     assert module.tokenizer.config()["partition"] == [8, 8]
     assert module.hparams.overrides["dim"] == 32
@@ -75,7 +77,15 @@ def test_fit_logs_per_level_losses_and_validates(tmp_path: Path) -> None:
     )
     trainer.fit(module, data)
     metrics = trainer.callback_metrics
-    for key in ("train/loss", "train/loss_l0", "train/loss_l1", "train/acc_l0", "train/acc_l1", "val/loss", "val/acc_l1"):
+    for key in (
+        "train/loss",
+        "train/loss_l0",
+        "train/loss_l1",
+        "train/acc_l0",
+        "train/acc_l1",
+        "val/loss",
+        "val/acc_l1",
+    ):
         assert key in metrics and math.isfinite(float(metrics[key])), key
     assert trainer.global_step == 3
     assert float(metrics["val/loss"]) == pytest.approx(

@@ -37,6 +37,19 @@ def test_matches_brute_force_on_random_triangles(seed):
     assert {tuple(int(x) for x in c) for c in cells} == _reference_cells(vertices, faces, 16)
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_matches_brute_force_with_vertices_on_grid_planes(seed):
+    """Vertices exactly on cell boundaries (edges along grid lines, faces in grid planes) hit every tie."""
+    rng = np.random.default_rng(seed)
+    vertices = rng.integers(0, 8, (24, 3)) / 8 - 0.5  # (not 8/8: clipping into the last cell rounds ties)
+    vertices[:8, 2] = vertices[0, 2]  # some triangles lie in one grid plane
+    faces = rng.integers(0, 24, (14, 3))
+    faces[:4] = rng.integers(0, 8, (4, 3))
+    faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])]
+    cells = voxelize_surface(vertices, faces, 8)
+    assert {tuple(int(x) for x in c) for c in cells} == _reference_cells(vertices, faces, 8)
+
+
 def test_axis_aligned_and_exact_grid_cases():
     box = trimesh.creation.box(extents=(1, 1, 1))  # faces on the cube's boundary planes
     cells = voxelize_surface(np.asarray(box.vertices), box.faces, 8)

@@ -8,6 +8,7 @@ no CUDA extension), in the style of ocnn's octree keys.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import torch
 from torch import Tensor
@@ -80,9 +81,10 @@ class SparseTensor:
             raise ValueError("sparse coords contain duplicate cells")
         return cls(coords[order], feats[order], resolution, batch_size)
 
-    @property
+    @cached_property
     def keys(self) -> Tensor:
-        return linear_keys(self.coords, self.resolution)  # (M,)
+        """Linearised keys ``[M]`` (ascending), computed once per tensor."""
+        return linear_keys(self.coords, self.resolution)
 
     def replace(self, feats: Tensor) -> SparseTensor:
         """Same cells, new features ``[M, C']``."""

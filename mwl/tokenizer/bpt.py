@@ -43,7 +43,12 @@ class BptTokenizer:
         self.eos = self.offsets + 2 * self.blocks**3
 
     def config(self) -> dict[str, Any]:
-        return {"scheme": self.scheme, "resolution": self.resolution, "block_size": self.block_size, "version": 1}
+        return {
+            "scheme": self.scheme,
+            "resolution": self.resolution,
+            "block_size": self.block_size,
+            "version": 1,
+        }
 
     def _index(self, q: np.ndarray, base: int) -> np.ndarray:
         """``(x * base + y) * base + z`` of int ``[N, 3]``."""

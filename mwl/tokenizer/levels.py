@@ -28,7 +28,7 @@ def check_partition(partition: Sequence[int]) -> tuple[int, ...]:
 
 def _strides(partition: tuple[int, ...]) -> np.ndarray:
     """``prod(partition[l+1:])`` per level, int64 ``[n_levels]``."""
-    return np.array([int(np.prod(partition[l + 1 :], dtype=np.int64)) for l in range(len(partition))])
+    return np.array([int(np.prod(partition[level + 1 :], dtype=np.int64)) for level in range(len(partition))])
 
 
 def cells_to_levels(cells: np.ndarray, partition: Sequence[int]) -> np.ndarray:

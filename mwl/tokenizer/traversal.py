@@ -49,14 +49,15 @@ from __future__ import annotations
 import numpy as np
 
 PATCH = -1
-_NON_MANIFOLD = -2  # a corner whose neighbour around its vertex is ambiguous
+NON_MANIFOLD = -2  # the twin of a half-edge on a non-manifold edge
 
 
 def _twins(tail: np.ndarray, head: np.ndarray, n_vertices: int) -> np.ndarray:
-    """Twin of every half-edge ``tail -> head``: -1 on a boundary, ``_NON_MANIFOLD`` when ambiguous.
+    """Twin of every half-edge ``tail -> head``; -1 on a boundary, ``NON_MANIFOLD`` otherwise.
 
     An edge is manifold when exactly two half-edges use it, in opposite
-    directions; one sort of the undirected edge keys finds them.
+    directions; one sort of the undirected edge keys finds them. Three or more
+    faces on an edge, or two of opposite winding, make it non-manifold.
     """
     key = np.minimum(tail, head) * np.int64(n_vertices) + np.maximum(tail, head)
     order = np.argsort(key, kind="stable")
@@ -65,77 +66,81 @@ def _twins(tail: np.ndarray, head: np.ndarray, n_vertices: int) -> np.ndarray:
     new[1:] = sorted_key[1:] != sorted_key[:-1]
     group = np.cumsum(new) - 1
     count = np.bincount(group)[group]  # half-edges on this edge, per sorted position
-    twin = np.where(count == 1, -1, _NON_MANIFOLD)
     first = np.flatnonzero(new & (count == 2))
     h0, h1 = order[first], order[first + 1]
     opposite = tail[h0] != tail[h1]
     result = np.empty(len(key), dtype=np.int64)
-    result[order] = twin
+    result[order] = np.where(count == 1, -1, NON_MANIFOLD)
     result[h0[opposite]] = h1[opposite]
     result[h1[opposite]] = h0[opposite]
     return result
 
 
 class _Fans:
-    """Corners (a face's vertex) grouped by vertex, in winding order around it.
+    """Corners (a face's vertex) grouped by vertex, fan by fan, in winding order around it.
 
     Corner ``k = 3 f + j`` is vertex ``faces[f, j]``; for the corner of ``c`` in
     face ``(c, a, b)`` the opposite edge is ``a -> b`` and the next face around
-    ``c`` is the one whose opposite edge starts at ``b``. Per vertex ``v``, the
+    ``c`` is the one across the manifold edge ``c - b``. Per vertex ``v``, the
     positions ``offsets[v]:offsets[v + 1]`` hold its corners' face, ``a`` and
-    ``b`` in that order: from the first face after a boundary, or (``closed[v]``)
-    around a closed fan. ``manifold[v]`` is False when the corners do not form
-    one fan (rule 7); their order is then arbitrary. Built with vectorised list
-    ranking (pointer doubling), so the Python loop never walks around a vertex.
+    ``b``: one closed fan (``closed[v]``), or one or more open fans, each from
+    its first face after a boundary to its last (``fans[v]``: where each starts,
+    for vertices with more than one). ``manifold[v]`` is False when the corners
+    form no such structure (a closed fan beside others; rule 7). Built with
+    vectorised list ranking (pointer doubling), so Python never walks a fan.
     """
 
     def __init__(self, faces: np.ndarray, n_vertices: int) -> None:
         vertex = faces.reshape(-1)
         n_corners = len(vertex)
+        corner = np.arange(n_corners)
         a = np.roll(faces, -1, axis=1).reshape(-1)
         b = np.roll(faces, -2, axis=1).reshape(-1)
         degree = np.bincount(vertex, minlength=n_vertices)
+        # half-edge h = 3 f + j runs faces[f, j] -> faces[f, j + 1]; its twin runs back
+        twin = _twins(vertex, a, n_vertices)
+        # next face around c: across c's incoming edge b -> c (half-edge 3 f + j + 2); the twin
+        # starts at c. Previous face: across c's outgoing edge; c is the twin's second corner.
+        succ = twin[corner - corner % 3 + (corner + 2) % 3]
+        prv = np.where(twin >= 0, twin - twin % 3 + (twin + 1) % 3, twin)
+        touches = np.zeros(n_vertices, dtype=bool)
+        touches[vertex[(succ == NON_MANIFOLD) | (prv == NON_MANIFOLD)]] = True
         bad = np.zeros(n_vertices, dtype=bool)
-        position = np.zeros(n_corners, dtype=np.int64)
-        closed = np.zeros(n_vertices, dtype=bool)
-        if n_corners:
-            # half-edge h = 3 f + j runs faces[f, j] -> faces[f, j + 1]; its twin runs back
-            twin = _twins(vertex, a, n_vertices)
-            corner = np.arange(n_corners)
-            # next face around c: across c's incoming edge b -> c (half-edge 3 f + j + 2); the twin
-            # starts at c. Previous face: across c's outgoing edge; c is the twin's second corner.
-            nxt = twin[corner - corner % 3 + (corner + 2) % 3]
-            prv = np.where(twin >= 0, twin - twin % 3 + (twin + 1) % 3, twin)
-            bad[vertex[(nxt == _NON_MANIFOLD) | (prv == _NON_MANIFOLD)]] = True
-            starts = np.bincount(vertex[prv == -1], minlength=n_vertices)
-            bad |= starts > 1
-            closed = (starts == 0) & (degree > 0)
-            head = np.full(n_vertices, n_corners, dtype=np.int64)
-            head[vertex[::-1]] = corner[::-1]  # the lowest corner of each vertex (last write wins)
-            succ = np.where(nxt >= 0, nxt, -1)
-            succ[closed[vertex] & (succ == head[vertex])] = -1  # open each closed fan at its lowest corner
-            dist = (succ >= 0).astype(np.int64)  # list ranking: hops to the fan's last corner
-            ptr = succ.copy()
-            for _ in range(int(degree.max()).bit_length() + 1):
-                live = ptr >= 0
-                if not live.any():
-                    break
-                dist[live] += dist[ptr[live]]
-                ptr[live] = ptr[ptr[live]]
-            bad[vertex[ptr >= 0]] = True  # a cycle that never reaches the end: several fans
-            position = degree[vertex] - 1 - dist
-        span = int(degree.max(initial=0)) + 1
-        order = np.argsort(vertex * span + np.clip(position, 0, span - 1), kind="stable")
+        succ[succ < 0] = -1  # a non-manifold edge ends the fans around it, like a boundary
+        opens = prv < 0
+        starts = np.bincount(vertex[opens], minlength=n_vertices)
+        closed = (starts == 0) & (degree > 0)
+        head = np.full(n_vertices, n_corners, dtype=np.int64)
+        head[vertex[::-1]] = corner[::-1]  # the lowest corner of each vertex (last write wins)
+        succ[closed[vertex] & (succ == head[vertex])] = -1  # open each closed fan at its lowest corner
+        # list ranking: hops to the last corner of the fan (dist) and that corner (end)
+        dist = (succ >= 0).astype(np.int64)
+        end = np.where(succ >= 0, succ, corner)
+        ptr = succ.copy()
+        for _ in range(int(degree.max(initial=0)).bit_length() + 1):
+            live = np.flatnonzero(ptr >= 0)
+            if not len(live):
+                break
+            step = ptr[live]
+            dist[live] += dist[step]
+            end[live] = end[step]
+            ptr[live] = ptr[step]
+        bad[vertex[ptr >= 0]] = True  # a cycle beside other fans never reaches an end
+        order = np.lexsort((-dist, end, vertex))
         offsets = np.zeros(n_vertices + 1, dtype=np.int64)
         np.cumsum(degree, out=offsets[1:])
-        expected = np.arange(n_corners) - offsets[vertex[order]]
-        bad[vertex[order][position[order] != expected]] = True
         self.offsets = offsets.tolist()
         self.face = (order // 3).tolist()
         self.a = a[order].tolist()
         self.b = b[order].tolist()
         self.manifold = (~bad).tolist()
+        self.touches = touches.tolist()
         self.closed = (closed & ~bad).tolist()
+        position = np.flatnonzero(opens[order] & (starts > 1)[vertex[order]])
+        self.fans: dict[int, list[int]] = {}
+        owner = vertex[order][position]
+        for v, p in zip(owner.tolist(), (position - offsets[owner]).tolist(), strict=True):
+            self.fans.setdefault(v, []).append(p)
 
 
 def _trails(edges: list[tuple[int, int]]) -> list[list[int]]:
@@ -173,7 +178,7 @@ def traverse(faces: np.ndarray, n_vertices: int, improved: bool = True) -> list[
     faces = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
     fans = _Fans(faces, n_vertices)
     offsets, fan_face, fan_a, fan_b = fans.offsets, fans.face, fans.a, fans.b
-    manifold, closed_fan = fans.manifold, fans.closed
+    manifold, closed_fan, fans_of, touches = fans.manifold, fans.closed, fans.fans, fans.touches
     degree = np.bincount(faces.reshape(-1), minlength=n_vertices).tolist()
     unvisited = list(degree)
     flat = faces.reshape(-1).tolist()
@@ -211,9 +216,26 @@ def traverse(faces: np.ndarray, n_vertices: int, improved: bool = True) -> list[
         return ring, taken
 
     def patch(centre: int) -> tuple[list, list[int]]:
-        """Ring rows (improved) or chains (plain) and the faces of the patch around ``centre``."""
+        """Ring rows (improved) or chains (plain) and the faces of the patch around ``centre``.
+
+        At a non-manifold edge both rule 7's trails and the fans split at that
+        edge are tried; the shorter wins.
+        """
         if not manifold[centre]:
             return general(centre)
+        if touches[centre]:
+            trails, fans_split = general(centre), around(centre)
+            if (
+                sum(map(len, trails[0])) < sum(map(len, fans_split[0]))
+                if not improved
+                else len(trails[0]) < len(fans_split[0])
+            ):
+                return trails
+            return fans_split
+        return around(centre)
+
+    def around(centre: int) -> tuple[list, list[int]]:
+        """``patch`` for a centre whose faces form one closed fan or open fans."""
         lo, hi = offsets[centre], offsets[centre + 1]
         ff = fan_face[lo:hi]
         flags = bytes(map(visited.__getitem__, ff))
@@ -226,24 +248,36 @@ def traverse(faces: np.ndarray, n_vertices: int, improved: bool = True) -> list[
                     return [fb[-1:] + fb], ff
                 top = fb.index(max(fb))
                 return fb[top:] + fb[:top], ff
-            ff, fa, fb, flags = ff[cut:] + ff[:cut], fa[cut:] + fa[:cut], fb[cut:] + fb[:cut], flags[cut:] + flags[:cut]
-        # arcs [i, j) of unvisited faces and the visited gap before each, in winding order
+            ff, fa, fb, flags = (
+                ff[cut:] + ff[:cut],
+                fa[cut:] + fa[:cut],
+                fb[cut:] + fb[:cut],
+                flags[cut:] + flags[:cut],
+            )
+        # arcs [i, j) of unvisited faces and the visited gap before each, in winding order;
+        # an arc that opens another fan of the centre cannot be joined to the one before
         arcs: list[tuple[int, int]] = []
         gaps: list[int] = []
-        d = len(flags)
-        j = 0
         taken: list[int] = []
-        while True:
-            i = flags.find(0, j)
-            if i < 0:
-                break
-            gaps.append(i - j)
-            j = flags.find(1, i)
-            if j < 0:
-                j = d
-            arcs.append((i, j))
-            taken += ff[i:j]
-        gap = d - j
+        d = len(flags)
+        bounds = fans_of.get(centre, [0])
+        bounds = bounds + [d]
+        for n in range(len(bounds) - 1):
+            j, stop = bounds[n], bounds[n + 1]
+            gap = j if n == 0 else 3  # > 2: a separator
+            while True:
+                i = flags.find(0, j, stop)
+                if i < 0:
+                    break
+                gaps.append(gap + i - j)
+                gap = 0
+                j = flags.find(1, i, stop)
+                if j < 0:
+                    j = stop
+                arcs.append((i, j))
+                taken += ff[i:j]
+                fan_end = stop  # the end of the fan the last arc lies in
+        gap = d - arcs[-1][1]
         if closed:  # cyclic: the trailing gap continues the first; open the ring at the widest gap
             gaps[0] += gap
             cut = max(range(len(arcs)), key=gaps.__getitem__)
@@ -267,7 +301,7 @@ def traverse(faces: np.ndarray, n_vertices: int, improved: bool = True) -> list[
         s = ring[segment]
         if len(ring) - segment >= 3 and s == max(ring[segment:]):
             after = arcs[-1][1] % d if closed else arcs[-1][1]
-            if after == d or not flags[after] or fb[after] != s:  # the closing face is not the one after the ring
+            if after == fan_end or not flags[after] or fb[after] != s:  # not the visited face after
                 ring.append(centre)
         return ring, taken
 

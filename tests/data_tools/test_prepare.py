@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import webdataset as wds
 
-from data_tools import inspect_shards, merge_stats, prepare, synth
+from data_tools import inspect_shards, merge_stats, prepare, prepare_worker, synth
 from data_tools.shards import ShardWriter
 from mwl.tokenizer import MeshTokenizer
 from mwl.tokenizer.levels import levels_to_cells
@@ -161,6 +161,9 @@ def test_interrupted_run_resumes_byte_identical(corpus, baseline, tmp_path, monk
     assert _call(prepare, corpus, out, "--max-file-mb", "2", *FAST) == 0
     assert _outputs(out) == _outputs(baseline)
     assert _call(prepare, corpus, out, "--max-file-mb", "2", *FAST, "--seed", "9") == 2
+    assert _call(prepare, corpus, out, "--max-file-mb", "2", *FAST, "--seed", "9", "--overwrite") == 0
+    reseeded = _outputs(out)
+    assert reseeded.keys() == _outputs(baseline).keys() and reseeded != _outputs(baseline)
 
 
 @pytest.mark.slow
@@ -228,3 +231,80 @@ def test_inspect_prints_summary(baseline, capsys):
     assert _call(inspect_shards, baseline, "--json") == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["samples"]["total"] > 0
+
+
+def test_repair_unions_overlapping_closed_parts():
+    import trimesh
+
+    from data_tools.mesh_repair import edge_report, repair
+
+    a = trimesh.creation.box()
+    b = trimesh.creation.box()
+    b.apply_translation([0.5, 0.5, 0.5])
+    vertices = np.concatenate([a.vertices, b.vertices])
+    faces = np.concatenate([a.faces, b.faces + len(a.vertices)])
+    repaired_vertices, repaired_faces, changed = repair(vertices, faces)
+    assert changed
+    union = trimesh.Trimesh(repaired_vertices, repaired_faces)
+    assert union.is_watertight and np.isclose(union.volume, 2 - 0.125)
+    assert edge_report(repaired_faces) == {"boundary_edges": 0, "non_manifold_edges": 0}
+    single, single_faces, changed = repair(np.asarray(a.vertices), np.asarray(a.faces))
+    assert not changed and np.array_equal(single_faces, a.faces)
+    assert edge_report(np.array([[0, 1, 2], [0, 1, 3], [0, 1, 4]]))["non_manifold_edges"] == 1
+
+
+def test_decimate_brings_large_meshes_into_range(tmp_path):
+    import trimesh
+
+    from mwl.io import save_mesh
+
+    folder = tmp_path / "big"
+    sphere = trimesh.creation.icosphere(subdivisions=5)  # 20480 faces
+    save_mesh(folder / "sphere.obj", sphere.vertices, sphere.faces)
+    common = ["--points", "16", "--val-fraction", "0", "--quiet", "--max-faces", "16000"]
+    assert _call(prepare, folder, tmp_path / "dropped", *common) == 1
+    dropped = json.loads((tmp_path / "dropped" / "stats.json").read_text())
+    assert dropped["sources"]["dropped_by_reason"] == {"too_many_faces": 1}
+    assert _call(prepare, folder, tmp_path / "kept", *common, "--decimate-above", "6000") == 0
+    kept = json.loads((tmp_path / "kept" / "stats.json").read_text())
+    assert kept["quality"]["decimated_sources"] == 1
+    assert 1000 <= kept["totals"]["faces"] <= 6000
+
+
+@pytest.mark.slow
+def test_a_crashing_worker_costs_only_its_file(corpus, tmp_path, monkeypatch):
+    import os
+    import shutil
+
+    folder = tmp_path / "in"
+    folder.mkdir()
+    mesh = next(iter(sorted((corpus / "meshes").glob("*.obj"))))
+    shutil.copy(mesh, folder / "good.obj")
+    (folder / "crash.obj").write_text("# different bytes\n" + mesh.read_text())
+    real = prepare_worker.process_source
+
+    def crashing(index, source):
+        if source.endswith("crash.obj"):
+            os._exit(1)  # like a segfault or an out-of-memory kill
+        return real(index, source)
+
+    monkeypatch.setattr(prepare_worker, "process_source", crashing)
+    assert _call(prepare, folder, tmp_path / "out", "--points", "16", "--timeout", "3", "--quiet") == 0
+    stats = json.loads((tmp_path / "out" / "stats.json").read_text())
+    assert stats["sources"]["dropped_by_reason"] == {"timeout": 1} and stats["samples"]["total"] == 1
+
+
+def test_list_sources_and_merge_refuses_missing_parts(tmp_path):
+    (tmp_path / "in" / "sub").mkdir(parents=True)
+    (tmp_path / "in" / ".cache").mkdir()
+    for name in ("b.obj", "sub/a.GLB", "sub/a.bin", "a.mtl", ".cache/x.obj", "c.fbx"):
+        (tmp_path / "in" / name).write_text("x")
+    found = [Path(p).relative_to(tmp_path / "in").as_posix() for p in prepare.list_sources(tmp_path / "in")]
+    assert found == ["b.obj", "c.fbx", "sub/a.GLB"]
+    listing = tmp_path / "in" / "list.txt"
+    listing.write_text("# comment\n\nsub/a.GLB\n/abs/path.obj\n")
+    assert prepare.list_sources(listing) == [str(tmp_path / "in" / "sub/a.GLB"), "/abs/path.obj"]
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "stats.part-00001-of-00002.json").write_text("{}")
+    assert _call(merge_stats, out) == 1  # part 0 missing

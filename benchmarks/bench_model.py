@@ -1,0 +1,371 @@
+"""Model benchmark: generation speed with and without the KV caches, training-step time and
+memory with and without subvolume pruning, and an estimate of paper-scale training memory.
+
+``python -m benchmarks.bench_model [--quick]`` writes ``benchmarks/results/model.md``.
+Conditions come from real meshes in ../shared/meshes (a ~4K-face mesh for generation and
+training, the largest mesh with <= 16K faces for the estimate), else from icospheres.
+Everything runs on one CPU thread (the runner is shared), fp32, random weights; EOS is
+suppressed during generation benchmarks so every run reaches its step count.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import resource
+import statistics
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.run_all import machine
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "benchmarks" / "results"
+TRAIN_MESH = "igl__truck.obj"  # 4,155 faces after 7-bit quantisation
+WINDOWS = ((1, 250), (250, 500), (500, 1000), (1000, 2000))
+
+
+def shared_meshes_dir() -> Path:
+    return Path(os.environ.get("MWL_SHARED_MESHES", REPO.parent / "shared" / "meshes"))
+
+
+def load_sample(kind: str) -> tuple[str, dict]:
+    """(description, prepared sample) of the 4K-face training mesh or the largest <= 16K-face mesh."""
+    import trimesh
+
+    from mwl.geometry import normalize
+    from mwl.io import load_mesh
+    from mwl.preprocess import prepare_sample
+    from mwl.tokenizer import MeshTokenizer
+
+    folder = shared_meshes_dir()
+    name, mesh = None, None
+    if folder.is_dir():
+        if kind == "4k" and (folder / TRAIN_MESH).exists():
+            name, mesh = TRAIN_MESH, load_mesh(folder / TRAIN_MESH)
+        elif kind == "16k":
+            best = 0
+            for path in sorted(folder.glob("*.obj")):
+                try:
+                    v, f = load_mesh(path)
+                except ValueError:
+                    continue
+                if best < len(f) <= 16000:
+                    best, name, mesh = len(f), path.name, (v, f)
+    if mesh is None:
+        sphere = trimesh.creation.icosphere(subdivisions=4 if kind == "4k" else 5)
+        name, mesh = f"icosphere ({len(sphere.faces)} faces)", (sphere.vertices, sphere.faces)
+    vertices, faces = mesh
+    vertices, _ = normalize(vertices, faces)
+    sample = prepare_sample(vertices, faces, MeshTokenizer(), 8192, np.random.default_rng(0))
+    return name, sample
+
+
+def as_batch(sample: dict, rows: int | None = None):
+    import torch
+
+    from mwl.batch import MeshBatch
+
+    tokens = torch.from_numpy(sample["tokens"].astype(np.int64))[None]
+    if rows is not None:
+        tokens = tokens[:, :rows]
+    voxels = torch.from_numpy(sample["voxels"].astype(np.int64))
+    coords = torch.cat([torch.zeros(len(voxels), 1, dtype=torch.long), voxels], dim=1)
+    points = torch.from_numpy(sample["points"].astype(np.float32))[None]
+    return MeshBatch(tokens, torch.tensor([tokens.shape[1]]), coords, points)
+
+
+def _rss_now() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+def _rss_peak() -> int:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+# ---------------------------------------------------------------- generation
+def generation(preset: str, sample: dict, steps: int, modes: dict[str, int]) -> dict[str, list[float]]:
+    """Per-step wall times of one run per mode (mode -> step budget)."""
+    import torch
+
+    from mwl.model import MeshWeaver, ModelConfig
+    from mwl.model.generate import sample as generate
+
+    torch.manual_seed(0)
+    model = MeshWeaver(ModelConfig.preset(preset)).eval()
+    eos = model.grid.eos
+    stamps: list[float] = []
+
+    def no_eos(module, args, logits):
+        logits[..., eos] -= 1e4
+        return logits
+
+    def stamp(module, args, logits):
+        stamps.append(time.perf_counter())
+
+    model.decoder.heads[0].register_forward_hook(no_eos)
+    model.decoder.heads[-1].register_forward_hook(stamp)
+    batch = as_batch(sample)
+    out = {}
+    for mode, budget in modes.items():
+        use_cache, use_cross = {"none": (False, False), "self": (True, False), "both": (True, True)}[mode]
+        stamps.clear()
+        generator = torch.Generator().manual_seed(0)
+        start = time.perf_counter()
+        result = generate(
+            model,
+            batch.voxel_coords,
+            batch.points,
+            max_steps=min(steps, budget),
+            temperature=1.0,
+            generator=generator,
+            use_cache=use_cache,
+            use_cross_cache=use_cross,
+        )
+        assert int(result.lengths[0]) == min(steps, budget)
+        out[mode] = [stamps[0] - start] + list(np.diff(stamps))
+    return out
+
+
+def window_rate(times: list[float], lo: int, hi: int) -> float | None:
+    part = times[lo:hi]
+    return 1.0 / statistics.median(part) if len(part) == hi - lo else None
+
+
+def extrapolated_total(times: list[float], steps: int) -> float:
+    """Total seconds for ``steps`` steps from a linear fit of per-step time against position."""
+    x = np.arange(len(times))
+    slope, intercept = np.polyfit(x[1:], np.asarray(times[1:]), 1)
+    return float(times[0] + sum(intercept + slope * i for i in range(1, steps)))
+
+
+# ---------------------------------------------------------------- training and memory (subprocesses)
+def _train_worker(args: tuple[str, int | None, dict, int]) -> dict:
+    import torch
+
+    torch.set_num_threads(1)
+    from mwl.model import MeshWeaver, ModelConfig
+
+    preset, prune, sample, repeats = args
+    torch.manual_seed(0)
+    model = MeshWeaver(ModelConfig.preset(preset, prune_subvolumes=prune)).train()
+    batch = as_batch(sample)
+    base = _rss_now()
+    times = []
+    for _ in range(repeats + 1):
+        start = time.perf_counter()
+        model(batch)["loss"].backward()
+        model.zero_grad(set_to_none=True)
+        times.append(time.perf_counter() - start)
+    return {"seconds": statistics.median(times[1:]), "peak_bytes": _rss_peak() - base}
+
+
+def _component_worker(args: tuple[str, dict]) -> dict:
+    """fp32 activation bytes per unit of one component, from its peak RSS increase."""
+    import torch
+
+    torch.set_num_threads(1)
+    from mwl.model.layers import Block
+    from mwl.sparse import SparseTensor
+
+    kind, sample = args
+    torch.manual_seed(0)
+    if kind == "decoder":
+        dim, layers, tokens = 256, 2, 4096
+        blocks = torch.nn.ModuleList(Block(dim, 8, 4 * dim) for _ in range(layers))
+        from mwl.model.layers import rope_tables
+
+        rope = rope_tables(torch.arange(tokens), dim // 8, 10000.0)
+        x = torch.randn(1, tokens, dim, requires_grad=True)
+        base = _rss_now()
+        h = x
+        for block in blocks:
+            h = block(h, rope, True)
+        h.sum().backward()
+        return {"bytes_per_unit": (_rss_peak() - base) / (tokens * layers * dim)}
+    from mwl.model.encoder import SparseBlock
+
+    dim, depth = 64, 2
+    voxels = torch.from_numpy(sample["voxels"].astype(np.int64))
+    coords = torch.cat([torch.zeros(len(voxels), 1, dtype=torch.long), voxels], dim=1)
+    blocks = torch.nn.ModuleList(SparseBlock(dim, 4, 8, i % 2 == 1, 4 * dim) for i in range(depth))
+    x = SparseTensor.from_coords(coords, torch.randn(len(coords), dim, requires_grad=True), 128, 1)
+    base = _rss_now()
+    h = x
+    for block in blocks:
+        h = block(h)
+    h.feats.sum().backward()
+    return {"bytes_per_unit": (_rss_peak() - base) / (len(coords) * depth * dim)}
+
+
+def in_subprocess(fn, args):
+    with mp.get_context("spawn").Pool(1) as pool:
+        return pool.apply(fn, (args,))
+
+
+def paper_estimate(sample16: dict, decoder_bpu: float, encoder_bpu: float) -> dict:
+    """bf16-mixed training memory of the paper preset for one 16K-face sample (an estimate)."""
+    import torch
+
+    from mwl.model import MeshWeaver, ModelConfig
+    from mwl.sparse import SparseTensor
+
+    config = ModelConfig.preset("paper")
+    with torch.device("meta"):
+        params = sum(p.numel() for p in MeshWeaver(config).parameters())
+    faces = len(sample16["faces"])
+    ratio = len(sample16["tokens"]) / (9 * faces)
+    rows = int(round(16000 * 9 * ratio)) + config.cond_tokens
+    voxels = torch.from_numpy(sample16["voxels"].astype(np.int64))
+    x = SparseTensor.from_coords(
+        torch.cat([torch.zeros(len(voxels), 1, dtype=torch.long), voxels], 1), torch.zeros(len(voxels), 0), 128, 1
+    )
+    per_stage = []
+    while x.resolution >= config.partition[0]:
+        per_stage.append(x.coords.shape[0])
+        coords, _ = x.coarsen(2)
+        x = SparseTensor(coords, torch.zeros(len(coords), 0), x.resolution // 2, 1)
+    bf16 = 0.5  # activations measured in fp32
+    decoder = decoder_bpu * bf16 * rows * sum(config.layers) * config.dim
+    encoder = encoder_bpu * bf16 * sum(per_stage) * config.encoder_depth * config.encoder_dim
+    logits = rows * (config.partition[0] ** 3 + 2) * (2 + 4 + 4)  # bf16 logits, fp32 copy and its grad
+    static = params * (4 + 4 + 8 + 2)  # fp32 weights, grads, AdamW moments; bf16 weight copies
+    checkpointed = rows * sum(config.layers) * config.dim * 2 + decoder / sum(config.layers)
+    return dict(
+        params=params,
+        rows=rows,
+        ratio=ratio,
+        faces=faces,
+        voxels=per_stage,
+        decoder=decoder,
+        encoder=encoder,
+        logits=logits,
+        static=static,
+        checkpointed=checkpointed,
+    )
+
+
+# ---------------------------------------------------------------- report
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer steps and repeats (smoke run)")
+    args = parser.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)
+    steps = 300 if args.quick else 2000
+    nocache_budget = {"tiny": 300 if args.quick else 2000, "small": 150 if args.quick else 500}
+    repeats = 1 if args.quick else 3
+    name4k, sample4k = load_sample("4k")
+    name16k, sample16k = load_sample("16k")
+    lines = [
+        "## Model (generation caches, subvolume pruning, memory)",
+        "",
+        f"Command: `python -m benchmarks.bench_model{' --quick' if args.quick else ''}`  ",
+        f"Machine: {machine()}; one torch thread, fp32, random weights  ",
+        f"Date: {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC  ",
+        f"Condition: `{name4k}` ({len(sample4k['faces'])} faces, {len(sample4k['tokens'])} token rows, "
+        f"{len(sample4k['voxels'])} voxels at 128^3, 8192 points); partition (16, 8), BOS form.",
+        "",
+        f"### Generation of {steps} steps (batch 1, scaffold on, EOS suppressed)",
+        "",
+        "steps/s = 1 / median step time in each window of positions; `total` = steps / wall time.",
+        "No-cache runs beyond their budget are extrapolated from a linear fit of step time vs. position",
+        "(marked *).",
+        "",
+        "| preset | caches | " + " | ".join(f"steps {lo}-{hi}" for lo, hi in WINDOWS) + " | total steps/s |",
+        "| --- | --- | " + " | ".join("---:" for _ in WINDOWS) + " | ---: |",
+    ]
+    ratios = []
+    for preset in ("tiny", "small"):
+        print(f"generation {preset}", flush=True)
+        runs = generation(preset, sample4k, steps, {"none": nocache_budget[preset], "self": steps, "both": steps})
+        totals = {}
+        for mode, label in (("none", "none"), ("self", "self-attention"), ("both", "self + cross-attention")):
+            times = runs[mode]
+            cells = []
+            for lo, hi in WINDOWS:
+                rate = window_rate(times, lo, min(hi, steps))
+                cells.append(f"{rate:.1f}" if rate is not None else "–")
+            if len(times) >= steps:
+                totals[mode] = steps / sum(times)
+                total = f"{totals[mode]:.1f}"
+            else:
+                totals[mode] = steps / extrapolated_total(times, steps)
+                total = f"{totals[mode]:.2f}*"
+            lines.append(f"| {preset} | {label} | " + " | ".join(cells) + f" | {total} |")
+        ratios.append(
+            f"| {preset} | {totals['self'] / totals['none']:.1f}x | {totals['both'] / totals['self']:.3f}x "
+            f"({100 * (totals['both'] / totals['self'] - 1):+.1f} %) | {totals['both'] / totals['none']:.1f}x |"
+        )
+    lines += [
+        "",
+        "| preset | self cache vs none | cross cache on top (paper: +14.5 %) | both vs none |",
+        "| --- | ---: | ---: | ---: |",
+        *ratios,
+        "",
+        "With the self-attention cache the per-step rate stays flat as the sequence grows (linear",
+        "total cost); without it every step re-runs the whole sequence (quadratic total cost).",
+        "",
+        f"### Training step on `{name4k}` (batch 1, forward + backward, median of {repeats})",
+        "",
+        "Peak memory = increase of the process's peak RSS during the steps (activations, gradients,",
+        "allocator slack), each configuration in a fresh process.",
+        "",
+        "| preset | prune_subvolumes | seconds / step | peak memory (MiB) |",
+        "| --- | --- | ---: | ---: |",
+    ]
+    for preset in ("tiny", "small"):
+        for prune in (None, 8):
+            print(f"training {preset} prune={prune}", flush=True)
+            r = in_subprocess(_train_worker, (preset, prune, sample4k, repeats))
+            lines.append(
+                f"| {preset} | {'off' if prune is None else prune} | {r['seconds']:.2f} | {r['peak_bytes'] / 2**20:.0f} |"
+            )
+    print("memory components", flush=True)
+    dec = in_subprocess(_component_worker, ("decoder", sample4k))["bytes_per_unit"]
+    enc = in_subprocess(_component_worker, ("encoder", sample4k))["bytes_per_unit"]
+    est = paper_estimate(sample16k, dec, enc)
+    gib = 2**30
+    total = est["decoder"] + est["encoder"] + est["logits"] + est["static"]
+    total_ckpt = est["checkpointed"] + est["encoder"] + est["logits"] + est["static"]
+    lines += [
+        "",
+        "### Estimate: `paper` preset, training memory per 16K-face sample in bf16 (an ESTIMATE)",
+        "",
+        f"Measured here (fp32, CPU): a decoder block keeps {dec:.1f} bytes per token x layer x channel",
+        f"(SwiGLU x4, 4096 tokens), a sparse window-attention block {enc:.1f} bytes per voxel x block x",
+        f"channel (on the voxels above). Scaled to the paper preset ({est['params'] / 1e6:.0f}M parameters) in",
+        "bf16 (activation bytes halved) for a 16K-face mesh with the compression ratio of "
+        f"`{name16k}` ({est['faces']} faces, ratio {est['ratio']:.3f}): {est['rows']} decoder positions",
+        f"(incl. 256 condition tokens) and {', '.join(map(str, est['voxels']))} voxels at 128/64/32/16.",
+        "Not measured on a GPU (none was lent to this task): kernel workspaces and fragmentation add more.",
+        "",
+        "| part | GiB |",
+        "| --- | ---: |",
+        f"| weights fp32 + grads + AdamW moments + bf16 copies (18 B/param) | {est['static'] / gib:.1f} |",
+        f"| decoder activations (24 blocks) | {est['decoder'] / gib:.1f} |",
+        f"| sparse-voxel encoder activations | {est['encoder'] / gib:.1f} |",
+        f"| level-0 logits (bf16 + fp32 copy + grad) | {est['logits'] / gib:.1f} |",
+        f"| **total per 16K-face sample** | **{total / gib:.1f}** |",
+        f"| total with `grad_checkpointing: true` (decoder keeps block inputs only) | {total_ckpt / gib:.1f} |",
+        "",
+        "Batch 4 per GPU (paper) multiplies the activation rows by 4; on 80 GB cards that needs",
+        "`grad_checkpointing` or a token-budget batch sampler for the longest meshes.",
+    ]
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / "model.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    print(json.dumps({"written": str(RESULTS / "model.md")}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,121 @@
+"""Tokenizer benchmark: MeshWeaver's vertex-level tokens against BPT and the naive scheme, side by side.
+
+``python -m benchmarks.bench_tokenizer [--quick] [--repeats N]`` measures every scheme of
+``mwl.tokenizer.SCHEMES`` on ../shared/meshes (``MWL_SHARED_MESHES``; the synth corpus
+when absent) with ``data_tools.bench_tokenizer.benchmark`` and writes
+``benchmarks/results/tokenizer.md`` (summary, targets of issue 2, largest mesh),
+``tokenizer_ratios.png`` (ratio per mesh per scheme) and ``tokenizer.json`` (the
+``mwl-data bench-tokenizer --json`` document). ``--quick``: every fourth mesh, one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+from benchmarks.run_all import machine
+from data_tools.bench_tokenizer import benchmark, mesh_paths, plot_ratios
+from mwl.tokenizer import SCHEMES
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "benchmarks" / "results"
+# (scheme, key, bound, "<=" | ">=", what the issue asks)
+TARGETS = (
+    ("meshweaver", "compression_ratio", 0.18, "<=", "ratio <= 0.18 (aim 0.175)"),
+    ("center_vocab", "compression_ratio", 0.155, "<=", "ratio <= 0.155 (aim 0.15)"),
+    ("meshweaver", "encode_faces_per_s", 200_000, ">=", "encode >= 200K faces/s, one core"),
+    ("meshweaver", "decode_faces_per_s", 500_000, ">=", "decode >= 500K faces/s, one core"),
+)
+
+
+def corpus(workdir: Path) -> tuple[list[Path], str]:
+    """The shared meshes, or a freshly generated synth corpus when they are absent."""
+    folder = Path(os.environ.get("MWL_SHARED_MESHES", REPO.parent / "shared" / "meshes"))
+    if folder.is_dir() and any(folder.glob("*.obj")):
+        return sorted(folder.glob("*.obj")), f"`{folder.name}/` ({folder})"
+    from data_tools.cli import main as data_cli
+
+    data_cli(["synth", str(workdir), "--count", "24", "--seed", "0", "--quiet"])
+    return mesh_paths(workdir), "synth corpus (`mwl-data synth --count 24 --seed 0`)"
+
+
+def report(results: dict[str, dict[str, Any]], command: str, source: str) -> str:
+    """The markdown page: heading, command, machine, date, then the tables."""
+    lines = [
+        "## Tokenizer: compression, exact round trips, speed",
+        "",
+        f"Command: `{command}`  ",
+        f"Machine: {machine()}  ",
+        f"Date: {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}  ",
+        f"Meshes: {source}; each normalised, then quantised to 7 bit by the scheme.",
+        "",
+        "Ratio = sum L / (9 sum N), N = faces after quantisation and cleaning; mean = per-mesh mean.",
+        "Round trip exact = decoded cells and faces equal `quantize_mesh`'s output array for array.",
+        "Speed = faces / CPU seconds of one process (median of the repeats per mesh), quantisation included.",
+        "",
+        "| scheme | meshes | faces | tokens | ratio | mean ratio | exact round trips | encode faces/s | decode faces/s | failed |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for name, r in results.items():
+        lines.append(
+            f"| {name} | {r['meshes']} | {r['faces']} | {r['tokens']} | {r['compression_ratio']:.4f} "
+            f"| {r['mean_ratio']:.4f} | {r['roundtrip_exact']}/{r['roundtrip_total']} "
+            f"| {r['encode_faces_per_s']:,.0f} | {r['decode_faces_per_s']:,.0f} | {len(r['failed'])} |"
+        )
+    lines += ["", "Targets of issue 2:", "", "| target | measured | met |", "| --- | ---: | :---: |"]
+    for scheme, key, bound, op, what in TARGETS:
+        value = results[scheme][key] if scheme in results else None
+        met = value is not None and (value <= bound if op == "<=" else value >= bound)
+        shown = "-" if value is None else (f"{value:.4f}" if value < 10 else f"{value:,.0f}")
+        lines.append(f"| {scheme}: {what} | {shown} | {'yes' if met else 'no'} |")
+    exact = all(r["roundtrip_exact"] == r["roundtrip_total"] for r in results.values())
+    lines.append(
+        f"| every scheme: 100 % exact round trips | {'all' if exact else 'not all'} | {'yes' if exact else 'no'} |"
+    )
+    lines += [
+        "",
+        "Largest mesh (seconds, CPU):",
+        "",
+        "| scheme | file | faces | encode s | decode s |",
+        "| --- | --- | ---: | ---: | ---: |",
+    ]
+    for name, r in results.items():
+        if r["per_mesh"]:
+            big = max(r["per_mesh"], key=lambda row: row["faces"])
+            lines.append(
+                f"| {name} | {Path(big['file']).name} | {big['faces']} | {big['encode_s']:.4f} | {big['decode_s']:.4f} |"
+            )
+    failures = {f"{file}: {reason}" for r in results.values() for file, reason in r["failed"].items()}
+    if failures:
+        lines += ["", "Skipped:", ""] + [f"- {line}" for line in sorted(failures)]
+    lines += ["", "![compression ratio per mesh and scheme](tokenizer_ratios.png)", ""]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="every fourth mesh, one timed run")
+    parser.add_argument("--repeats", type=int, default=3, help="timed runs per mesh and scheme (median)")
+    args = parser.parse_args(argv)
+    command = "python -m benchmarks.bench_tokenizer" + (" --quick" if args.quick else "")
+    with tempfile.TemporaryDirectory() as workdir:
+        paths, source = corpus(Path(workdir))
+        if args.quick:
+            paths = paths[::4]
+        results = benchmark(paths, SCHEMES, repeats=1 if args.quick else args.repeats)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / "tokenizer.md").write_text(report(results, command, source))
+    (RESULTS / "tokenizer.json").write_text(json.dumps(results, indent=1))
+    plot_ratios(results, RESULTS / "tokenizer_ratios.png")
+    print((RESULTS / "tokenizer.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,234 @@
+"""`just demo`: synth meshes -> shards -> train `tiny` -> predict held-back meshes -> summary table.
+
+Every stage is the command a user would run (the same modules, called in-process):
+
+1. ``mwl-data synth``   procedural CAD-like meshes (150-600 faces) in ``WORK/meshes``;
+2. ``mwl-data prepare`` all but the last ``--holdout`` meshes into ``WORK/shards`` (partition 4x8,
+   as ``configs/tiny.yaml`` expects);
+3. ``mwl fit -c configs/tiny.yaml --ckpt_path last`` (checkpoints in ``WORK/runs/tiny/checkpoints``);
+4. ``mwl predict -c configs/tiny.yaml --ckpt_path last`` on the held-back meshes, into
+   ``WORK/predictions`` (one ``.obj`` + ``.json`` each, metrics against the input).
+
+Re-running is cheap: finished stages are skipped (synth corpus present, prepare's
+own resume, fit resumes from ``last.ckpt`` and stops at once, predict skips
+finished outputs). ``--fresh`` deletes the work folder first. Writes
+``WORK/summary.json`` and prints the table. Usage: ``python -m data_tools.demo``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import math
+import shutil
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = REPO / "configs" / "tiny.yaml"
+PARTITION = "4,8"  # must match model.overrides.partition in configs/tiny.yaml
+
+
+def run_stage(module_name: str, argv: list[str]) -> None:
+    """Run one ``mwl-data`` sub-command module with command-line arguments; raise when it fails."""
+    module = importlib.import_module(module_name)
+    parser = argparse.ArgumentParser(prog=f"mwl-data {module_name.rsplit('.', 1)[-1]}")
+    module.add_arguments(parser)
+    code = module.main(parser.parse_args(argv))
+    if code:
+        raise RuntimeError(f"{module_name} {' '.join(argv)} failed with exit code {code}")
+
+
+def synth(work: Path, count: int, seed: int) -> list[Path]:
+    meshes = work / "meshes"
+    index = meshes / "synth.json"
+    if not (index.is_file() and len(json.loads(index.read_text())["meshes"]) == count):
+        run_stage(
+            "data_tools.synth",
+            [
+                str(meshes),
+                "--count",
+                str(count),
+                "--seed",
+                str(seed),
+                "--min-faces",
+                "150",
+                "--max-faces",
+                "600",
+            ],
+        )
+    return sorted(meshes.glob("synth-*.obj"))
+
+
+def prepare(work: Path, train_meshes: list[Path]) -> Path:
+    listing = work / "train.txt"
+    listing.write_text("".join(f"{p.resolve()}\n" for p in train_meshes))
+    shards = work / "shards"
+    run_stage(
+        "data_tools.prepare",
+        [
+            str(listing),
+            str(shards),
+            "--tokenizer-partition",
+            PARTITION,
+            "--min-faces",
+            "100",
+            "--max-faces",
+            "800",
+            "--augment",
+            "2",
+            "--points",
+            "2048",
+            "--val-fraction",
+            "0.1",
+            "--samples-per-shard",
+            "16",
+            "--quiet",
+        ],
+    )
+    return shards
+
+
+def fit(work: Path, max_steps: int | None) -> dict:
+    from mwl.cli import cli
+
+    args = ["fit", "-c", str(TINY), "--ckpt_path", "last", *_paths(work)]
+    if max_steps is not None:
+        args.append(f"--trainer.max_steps={max_steps}")
+    trainer = cli(args).trainer
+    metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith(("train/", "val/"))}
+    return {"steps": trainer.global_step, "metrics": metrics}
+
+
+def predict(work: Path, held_back: list[Path]) -> list[dict]:
+    from mwl.cli import cli
+
+    listing = work / "heldout.txt"
+    listing.write_text("".join(f"{p.resolve()}\n" for p in held_back))
+    cli(["predict", "-c", str(TINY), "--ckpt_path", "last", f"--data.predict={listing}", *_paths(work)])
+    records = []
+    for path in held_back:
+        record_path = work / "predictions" / f"{path.stem}.json"
+        records.append(json.loads(record_path.read_text()) if record_path.is_file() else {"name": path.stem})
+    return records
+
+
+def _paths(work: Path) -> list[str]:
+    """Point the tiny config at this work folder (its defaults are work/demo/...)."""
+    return [
+        f"--data.train={work / 'shards'}",
+        f"--trainer.logger.init_args.save_dir={work / 'runs'}",
+        f"--checkpoint.dirpath={work / 'runs' / 'tiny' / 'checkpoints'}",
+        f"--writer.output_dir={work / 'predictions'}",
+    ]
+
+
+def _faces_of(path: Path) -> int:
+    from mwl.io import load_mesh
+
+    return len(load_mesh(path)[1])
+
+
+def summary_table(records: list[dict], held_back: list[Path]):
+    from rich.table import Table
+
+    table = Table(
+        title="mwl demo: held-back meshes -> tiny MeshWeaver (CD/HD on [-0.95, 0.95], 100K samples)"
+    )
+    for column in (
+        "input",
+        "input faces",
+        "output faces",
+        "steps",
+        "EOS",
+        "seconds",
+        "CD",
+        "HD",
+        "NC",
+        "|NC|",
+    ):
+        table.add_column(column, justify="left" if column == "input" else "right")
+
+    def number(value, digits: int = 4) -> str:
+        return (
+            "—"
+            if value is None or (isinstance(value, float) and math.isnan(value))
+            else f"{value:.{digits}f}"
+        )
+
+    for record, path in zip(records, held_back, strict=True):
+        metrics = record.get("metrics") or {}
+        table.add_row(
+            path.name,
+            str(_faces_of(path)),
+            str(record.get("faces", "—")),
+            str(record.get("steps", "—")),
+            "yes" if record.get("eos") else "no",
+            number(record.get("seconds"), 1),
+            number(metrics.get("cd")),
+            number(metrics.get("hd")),
+            number(metrics.get("nc"), 3),
+            number(metrics.get("abs_nc"), 3),
+        )
+    return table
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m data_tools.demo", description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--work", type=Path, default=Path("work/demo"), help="work folder (default work/demo)"
+    )
+    parser.add_argument("--count", type=int, default=24, help="synthetic meshes (default 24)")
+    parser.add_argument("--holdout", type=int, default=4, help="meshes kept out of training for prediction")
+    parser.add_argument("--seed", type=int, default=0, help="synth corpus seed")
+    parser.add_argument("--max-steps", type=int, default=None, help="training steps (default: the config's)")
+    parser.add_argument("--fresh", action="store_true", help="delete the work folder first")
+    args = parser.parse_args(argv)
+    from rich.console import Console
+
+    console = Console()
+    work = args.work
+    if args.fresh and work.exists():
+        shutil.rmtree(work)
+    work.mkdir(parents=True, exist_ok=True)
+    seconds: dict[str, float] = {}
+    start = time.perf_counter()
+
+    def stage(name: str, function, *stage_args):
+        console.rule(f"[bold]{name}")
+        begin = time.perf_counter()
+        result = function(*stage_args)
+        seconds[name] = round(time.perf_counter() - begin, 1)
+        return result
+
+    meshes = stage("synth", synth, work, args.count, args.seed)
+    if len(meshes) <= args.holdout:
+        raise SystemExit(f"need more than --holdout={args.holdout} meshes, synth wrote {len(meshes)}")
+    train_meshes, held_back = meshes[: -args.holdout], meshes[-args.holdout :]
+    stage("prepare", prepare, work, train_meshes)
+    training = stage("fit", fit, work, args.max_steps)
+    records = stage("predict", predict, work, held_back)
+    seconds["total"] = round(time.perf_counter() - start, 1)
+
+    console.print(summary_table(records, held_back))
+    loss = training["metrics"].get("train/loss")
+    console.print(
+        f"trained {training['steps']} steps"
+        + (f", last train loss {loss:.3f}" if loss is not None else " (resumed: already done)")
+        + f"; stage seconds {seconds}"
+    )
+    console.print(f"meshes:      {work / 'meshes'}\nshards:      {work / 'shards'}")
+    console.print(
+        f"checkpoints: {work / 'runs' / 'tiny' / 'checkpoints'} (last.ckpt)\nlogs:        {work / 'runs' / 'tiny'}"
+    )
+    console.print(f"predictions: {work / 'predictions'} (<name>.obj + <name>.json)")
+    summary = {"seconds": seconds, "training": training, "predictions": records}
+    (work / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=True))
+    console.print(f"summary:     {work / 'summary.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

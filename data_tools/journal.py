@@ -1,0 +1,62 @@
+"""The per-source journal of ``mwl-data prepare``: what makes an interrupted run resumable.
+
+One JSON line per processed source, in source order, written before the
+source's records reach a shard. With the finished shards on disk it tells a
+re-run where to start (``resume_point``) and holds everything ``stats.json`` is
+computed from, so a resumed run ends with the same statistics as an
+uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from data_tools.shards import SPLITS
+
+
+class Journal:
+    """Append-only JSON lines, one per processed source, in source order; the basis of resume and stats."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def read(self, sources: list[str]) -> list[dict]:
+        """Entries that match ``sources`` in order; stops at the first torn or mismatching line."""
+        entries = []
+        if not self.path.exists():
+            return entries
+        for line in self.path.read_text().splitlines():
+            try:
+                entry = json.loads(line)
+            except json.JSONDecodeError:
+                break
+            if entry.get("index") != len(entries) or entry.get("source") != sources[len(entries)]:
+                break
+            entries.append(entry)
+        return entries
+
+    def rewrite(self, entries: list[dict]) -> None:
+        temp = self.path.with_suffix(".tmp")
+        temp.write_text("".join(json.dumps(e, sort_keys=True) + "\n" for e in entries))
+        os.replace(temp, self.path)
+        self._handle = open(self.path, "a")  # noqa: SIM115 - closed in close()
+
+    def append(self, entry: dict) -> None:
+        self._handle.write(json.dumps(entry, sort_keys=True) + "\n")
+        self._handle.flush()
+
+    def close(self) -> None:
+        self._handle.close()
+
+
+def resume_point(entries: list[dict], skip: dict[str, int]) -> int:
+    """First source whose records are not all in finished shards (sources before it are kept as done)."""
+    written = dict.fromkeys(SPLITS, 0)
+    for position, entry in enumerate(entries):
+        if entry["status"] == "ok":
+            written[entry["split"]] += len(entry["samples"])
+            if written[entry["split"]] > skip[entry["split"]]:
+                return position
+    return len(entries)

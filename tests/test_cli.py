@@ -1,0 +1,105 @@
+"""The `mwl` LightningCLI: every shipped config loads; fit, validate, test and predict run end to end."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+from test_data import small_meshes, write_mesh_shards
+from test_predict import write_inputs
+
+from mwl.cli import cli
+from mwl.model import MeshWeaver, ModelConfig
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIGS = sorted((REPO / "configs").glob("*.yaml"))
+OVERRIDES = json.dumps({"partition": [4, 8], "cond_tokens": 4})
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Training tests run on one intra-op thread: stable timings on a shared 2-core machine."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def printed_config(capsys, *args: str) -> dict:
+    with pytest.raises(SystemExit) as done:
+        cli(["fit", *args, "--print_config"])
+    assert done.value.code in (None, 0)
+    return yaml.safe_load(capsys.readouterr().out)
+
+
+def test_shipped_configs_exist() -> None:
+    assert {"tiny.yaml", "paper.yaml"} <= {p.name for p in CONFIGS}
+
+
+@pytest.mark.parametrize("config", CONFIGS, ids=lambda p: p.name)
+def test_every_shipped_config_loads(config: Path, capsys) -> None:
+    printed = printed_config(capsys, "-c", str(config))
+    assert printed["checkpoint"]["save_last"] is True
+    assert printed["data"]["train"] and printed["writer"]["temperature"] == 0.5
+    model_config = ModelConfig.preset(printed["model"]["preset"], **(printed["model"]["overrides"] or {}))
+    with torch.device("meta"):  # sizes without allocating the paper model
+        n_params = sum(p.numel() for p in MeshWeaver(model_config).parameters())
+    assert n_params > 0
+    if config.name == "paper.yaml":
+        trainer = printed["trainer"]
+        assert 550e6 < n_params < 650e6
+        assert (trainer["devices"], trainer["max_steps"], trainer["precision"]) == (8, 200_000, "bf16-mixed")
+        assert printed["data"]["max_batch_size"] == 4
+        assert (printed["model"]["lr"], printed["model"]["min_lr"]) == (1e-4, 1e-5)
+
+
+def test_command_line_overrides_the_config(capsys) -> None:
+    printed = printed_config(
+        capsys, "-c", str(REPO / "configs" / "tiny.yaml"), "--writer.temperature", "0.2", "--model.lr", "0.01"
+    )
+    assert printed["writer"]["temperature"] == 0.2 and printed["model"]["lr"] == 0.01
+
+
+@pytest.mark.slow
+def test_fit_validate_test_predict_through_the_cli(tmp_path: Path) -> None:
+    meshes = small_meshes(6)
+    shards = write_mesh_shards(tmp_path / "shards", {"train": [meshes[:2], meshes[2:4]], "val": [meshes[4:]]})
+    inputs = tmp_path / "inputs"
+    write_inputs(inputs)
+    common = [
+        "-c",
+        str(REPO / "configs" / "tiny.yaml"),
+        f"--data.train={shards}",
+        "--data.num_workers=0",
+        "--data.num_points=128",
+        "--data.max_tokens=400",
+        f"--model.overrides={OVERRIDES}",
+        f"--trainer.logger.init_args.save_dir={tmp_path / 'runs'}",
+        f"--checkpoint.dirpath={tmp_path / 'ckpt'}",
+        f"--writer.output_dir={tmp_path / 'out'}",
+        "--writer.max_steps=40",
+        "--writer.metrics_preset=bpt",
+        "--trainer.enable_progress_bar=false",
+    ]
+    fit = cli(["fit", *common, "--trainer.max_steps=3", "--trainer.check_val_every_n_epoch=1"])
+    assert fit.trainer.global_step == 3
+    assert "val/loss" in fit.trainer.callback_metrics
+    last = tmp_path / "ckpt" / "last.ckpt"
+    checkpoint = torch.load(last, weights_only=True)
+    assert checkpoint["model_config"]["partition"] == [4, 8] and checkpoint["tokenizer"]["resolution"] == 32
+    assert (tmp_path / "runs" / "tiny" / "version_0" / "metrics.csv").is_file()
+
+    validate = cli(["validate", *common, f"--ckpt_path={last}"])
+    assert "val/loss_l1" in validate.trainer.callback_metrics
+    test = cli(["test", *common, f"--ckpt_path={last}"])
+    assert "test/acc_l0" in test.trainer.callback_metrics
+
+    cli(["predict", *common, f"--ckpt_path={last}", f"--data.predict={inputs}", "--writer.temperature=0"])
+    written = sorted(p.stem for p in (tmp_path / "out").glob("*.json"))
+    assert written == ["part0", "part1", "scan"]
+    record = json.loads((tmp_path / "out" / "part0.json").read_text())
+    assert record["sampling"]["temperature"] == 0 and record["sampling"]["max_steps"] == 40
+    assert record["steps"] <= 40 and set(record) >= {"faces", "vertices", "seconds", "metrics", "output"}

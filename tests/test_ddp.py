@@ -1,0 +1,97 @@
+"""Two-process DDP on CPU (gloo) through the real `mwl` entry point: fit and predict.
+
+Lightning's DDP launcher re-executes the command for rank 1, so the CLI runs in a
+subprocess (``python -m mwl.cli``), exactly as a user runs it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import lightning as L
+import pytest
+import torch
+from test_data import small_meshes, write_mesh_shards
+from test_predict import write_inputs
+
+REPO = Path(__file__).resolve().parents[1]
+OVERRIDES = json.dumps({"partition": [4, 8], "cond_tokens": 4})
+
+
+class ReportEnd(L.Callback):
+    """Each rank writes how many training batches it ran and where it ended (proves both ranks finish)."""
+
+    def __init__(self, folder: str) -> None:
+        self.folder = Path(folder)
+        self.batches = 0
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        self.batches += 1
+
+    def on_fit_end(self, trainer, pl_module) -> None:
+        report = {"rank": trainer.global_rank, "step": trainer.global_step, "batches": self.batches}
+        (self.folder / f"rank{trainer.global_rank}.json").write_text(json.dumps(report))
+
+
+def mwl(*args: str, timeout: int = 420) -> subprocess.CompletedProcess:
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=os.pathsep.join([str(REPO / "tests"), str(REPO)]))
+    return subprocess.run(
+        [sys.executable, "-m", "mwl.cli", *args], cwd=REPO, env=env, capture_output=True, text=True, timeout=timeout
+    )
+
+
+@pytest.mark.slow
+def test_ddp_fit_and_predict_on_two_cpu_processes(tmp_path: Path) -> None:
+    meshes = small_meshes(8)
+    # uneven shards: 5 + 2 samples, one per batch -> 7 batches, 4 per rank after padding
+    shards = write_mesh_shards(tmp_path / "shards", {"train": [meshes[:5], meshes[5:7]], "val": [meshes[7:]]})
+    common = [
+        "-c",
+        str(REPO / "configs" / "tiny.yaml"),
+        "--trainer.accelerator=cpu",
+        "--trainer.devices=2",
+        "--trainer.strategy=ddp",
+        "--trainer.enable_progress_bar=false",
+        f"--data.train={shards}",
+        "--data.num_workers=0",
+        "--data.num_points=64",
+        "--data.max_batch_size=1",
+        f"--model.overrides={OVERRIDES}",
+        f"--trainer.logger.init_args.save_dir={tmp_path / 'runs'}",
+        f"--checkpoint.dirpath={tmp_path / 'ckpt'}",
+        f"--writer.output_dir={tmp_path / 'out'}",
+    ]
+    fit = mwl(
+        "fit",
+        *common,
+        "--trainer.max_steps=5",
+        "--trainer.check_val_every_n_epoch=1",
+        "--trainer.callbacks+=test_ddp.ReportEnd",
+        f"--trainer.callbacks.folder={tmp_path}",
+    )
+    assert fit.returncode == 0, fit.stderr[-3000:]
+    reports = [json.loads((tmp_path / f"rank{r}.json").read_text()) for r in range(2)]
+    assert [r["step"] for r in reports] == [5, 5] and reports[0]["batches"] == reports[1]["batches"] == 5
+    assert [p.name for p in (tmp_path / "runs" / "tiny").iterdir()] == ["version_0"]  # logged once
+    assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == ["epoch=1-step=5.ckpt", "last.ckpt"]
+    assert torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=True)["global_step"] == 5
+
+    inputs = tmp_path / "inputs"
+    write_inputs(inputs)
+    predict = mwl(
+        "predict",
+        *common,
+        f"--ckpt_path={tmp_path / 'ckpt' / 'last.ckpt'}",
+        f"--data.predict={inputs}",
+        "--writer.max_steps=20",
+        "--writer.metrics=false",
+    )
+    assert predict.returncode == 0, predict.stderr[-3000:]
+    counts = [int(n) for n in re.findall(r"rank \d: wrote (\d+) meshes", predict.stderr)]
+    assert len(counts) == 2 and sum(counts) == 3  # two meshes + one point cloud, each on one rank only
+    assert sorted(p.stem for p in (tmp_path / "out").glob("*.json")) == ["part0", "part1", "scan"]

@@ -1,0 +1,120 @@
+"""Prediction: inputs found and conditioned, outputs in the input's frame, bad inputs and finished outputs skipped."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import pytest
+from test_data import small_meshes
+
+from mwl.data import MeshDataModule
+from mwl.io import load_mesh, save_mesh
+from mwl.lit import MeshWeaverModule
+from mwl.predict import MeshPredictionWriter, find_inputs, input_names
+
+PARTITION = [4, 8]
+
+
+def write_inputs(folder: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Two meshes in their own frames (shifted, scaled), a point cloud and two bad files."""
+    folder.mkdir(parents=True, exist_ok=True)
+    meshes = {}
+    for i, (vertices, faces) in enumerate(small_meshes(2)):
+        vertices = vertices * (3.0 + i) + np.array([10.0, -4.0, 2.0 * i])
+        save_mesh(folder / f"part{i}.obj", vertices, faces)
+        meshes[f"part{i}"] = (vertices, faces)
+    cloud_v, cloud_f = small_meshes(3)[2]
+    rng = np.random.default_rng(0)
+    np.save(folder / "scan.npy", cloud_v[cloud_f].mean(axis=1) + rng.normal(0, 1e-3, (len(cloud_f), 3)))
+    (folder / "empty.obj").write_text("")
+    (folder / "broken.ply").write_text("ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n")
+    return meshes
+
+
+class EchoModule(MeshWeaverModule):
+    """Generates the input mesh's own tokens: the writer must then reproduce the input exactly."""
+
+    def __init__(self, references: dict[str, np.ndarray], **kwargs) -> None:
+        super().__init__("tiny", overrides={"partition": PARTITION, "cond_tokens": 4})
+        self.references = references
+        self.calls: list[dict] = []
+
+    def predict_step(self, batch, batch_idx):
+        def generate(voxel_coords, points, **kwargs):
+            self.calls.append(kwargs)
+            return [self.references.get(item.name, np.zeros((0, 2), np.int64)) for item in batch.items]
+
+        self.model.generate = generate
+        return super().predict_step(batch, batch_idx)
+
+
+def predict(module, inputs: Path, out: Path, **writer_args) -> MeshPredictionWriter:
+    writer = MeshPredictionWriter(str(out), metrics_preset="bpt", **writer_args)
+    trainer = L.Trainer(accelerator="cpu", callbacks=[writer], logger=False, enable_progress_bar=False)
+    data = MeshDataModule(predict=str(inputs), max_batch_size=2, num_points=256, num_workers=0)
+    trainer.predict(module, datamodule=data, return_predictions=False)
+    return writer
+
+
+def test_find_inputs_and_names(tmp_path: Path) -> None:
+    write_inputs(tmp_path / "in")
+    (tmp_path / "in" / "sub").mkdir()
+    save_mesh(tmp_path / "in" / "sub" / "part0.ply", *small_meshes(1)[0])
+    listing = tmp_path / "list.txt"
+    listing.write_text("in/part0.obj\n# a comment\n\nin/scan.npy\n")
+    assert [p.name for p in find_inputs(str(listing))] == ["part0.obj", "scan.npy"]
+    found = find_inputs(str(tmp_path / "in"))
+    assert sorted(p.name for p in found) == [
+        "broken.ply",
+        "empty.obj",
+        "part0.obj",
+        "part0.ply",
+        "part1.obj",
+        "scan.npy",
+    ]
+    names = input_names(found)
+    assert len(set(names)) == len(names) and "part0_ply" in names and "part0_obj" in names
+
+
+@pytest.mark.slow
+def test_writer_outputs_in_input_frame_and_skips_bad_and_finished(tmp_path: Path) -> None:
+    meshes = write_inputs(tmp_path / "in")
+    module = EchoModule({})
+    tokenizer = module.tokenizer
+    module.references = {}
+    for name, (vertices, faces) in meshes.items():
+        normalized = (vertices - (vertices.min(0) + vertices.max(0)) / 2) / (
+            vertices.max(0) - vertices.min(0)
+        ).max()
+        module.references[name] = tokenizer.encode(normalized, faces).astype(np.int64)
+    out = tmp_path / "out"
+    writer = predict(module, tmp_path / "in", out, temperature=0.0, top_k=3, seed=7, max_steps=99)
+
+    assert sorted(p.name for p in out.glob("*.obj")) == ["part0.obj", "part1.obj", "scan.obj"]
+    assert len(writer.failed) == 2 and any("empty.obj" in e for e in writer.failed)
+    assert all(
+        call["temperature"] == 0.0 and call["top_k"] == 3 and call["max_steps"] == 99 for call in module.calls
+    )
+    for name, (vertices, faces) in meshes.items():
+        record = json.loads((out / f"{name}.json").read_text())
+        assert record["faces"] == len(faces) > 0 and record["eos"] and record["frame"] == "input"
+        assert record["sampling"]["temperature"] == 0.0 and record["sampling"]["seed"] == 7
+        out_vertices, out_faces = load_mesh(out / f"{name}.obj")
+        # written back in the input's frame: within one grid cell of the input's vertices
+        cell = (vertices.max(0) - vertices.min(0)).max() / tokenizer.resolution
+        distance = np.linalg.norm(out_vertices[:, None] - vertices[None], axis=2).min(axis=1)
+        assert distance.max() <= cell
+        metrics = record["metrics"]
+        # bpt preset (1,024 samples): a mesh against itself scores CD ~ 0.07
+        assert metrics["ok"] and metrics["cd"] < 0.15 and metrics["protocol"].startswith("mwl-eval-v1/bpt")
+    scan = json.loads((out / "scan.json").read_text())
+    assert scan["kind"] == "points" and scan["faces"] == 0 and scan["metrics"]["ok"] is False
+
+    # a second run skips finished outputs but retries the bad ones
+    (out / "part1.json").unlink()
+    module.calls.clear()
+    again = predict(module, tmp_path / "in", out, temperature=0.0)
+    assert [r["name"] for r in again.written] == ["part1"] and len(again.failed) == 2
