@@ -225,7 +225,10 @@ def paper_estimate(sample16: dict, decoder_bpu: float, encoder_bpu: float) -> di
     rows = int(round(16000 * 9 * ratio)) + config.cond_tokens
     voxels = torch.from_numpy(sample16["voxels"].astype(np.int64))
     x = SparseTensor.from_coords(
-        torch.cat([torch.zeros(len(voxels), 1, dtype=torch.long), voxels], 1), torch.zeros(len(voxels), 0), 128, 1
+        torch.cat([torch.zeros(len(voxels), 1, dtype=torch.long), voxels], 1),
+        torch.zeros(len(voxels), 0),
+        128,
+        1,
     )
     per_stage = []
     while x.resolution >= config.partition[0]:
@@ -261,8 +264,8 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)
     steps = 300 if args.quick else 2000
-    nocache_budget = {"tiny": 300 if args.quick else 2000, "small": 150 if args.quick else 500}
-    repeats = 1 if args.quick else 3
+    nocache_budget = {"tiny": 300 if args.quick else 1000, "small": 150 if args.quick else 300}
+    repeats = {"tiny": 1 if args.quick else 3, "small": 1}
     name4k, sample4k = load_sample("4k")
     name16k, sample16k = load_sample("16k")
     lines = [
@@ -286,7 +289,9 @@ def main(argv: list[str] | None = None) -> int:
     ratios = []
     for preset in ("tiny", "small"):
         print(f"generation {preset}", flush=True)
-        runs = generation(preset, sample4k, steps, {"none": nocache_budget[preset], "self": steps, "both": steps})
+        runs = generation(
+            preset, sample4k, steps, {"none": nocache_budget[preset], "self": steps, "both": steps}
+        )
         totals = {}
         for mode, label in (("none", "none"), ("self", "self-attention"), ("both", "self + cross-attention")):
             times = runs[mode]
@@ -314,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
         "With the self-attention cache the per-step rate stays flat as the sequence grows (linear",
         "total cost); without it every step re-runs the whole sequence (quadratic total cost).",
         "",
-        f"### Training step on `{name4k}` (batch 1, forward + backward, median of {repeats})",
+        f"### Training step on `{name4k}` (batch 1, forward + backward; median of {repeats['tiny']} (tiny) / {repeats['small']} (small) after a warm-up step)",
         "",
         "Peak memory = increase of the process's peak RSS during the steps (activations, gradients,",
         "allocator slack), each configuration in a fresh process.",
@@ -325,7 +330,7 @@ def main(argv: list[str] | None = None) -> int:
     for preset in ("tiny", "small"):
         for prune in (None, 8):
             print(f"training {preset} prune={prune}", flush=True)
-            r = in_subprocess(_train_worker, (preset, prune, sample4k, repeats))
+            r = in_subprocess(_train_worker, (preset, prune, sample4k, repeats[preset]))
             lines.append(
                 f"| {preset} | {'off' if prune is None else prune} | {r['seconds']:.2f} | {r['peak_bytes'] / 2**20:.0f} |"
             )

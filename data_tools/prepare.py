@@ -304,7 +304,7 @@ def _open_run(
         remove_shards(out, *parts)
         journal.path.unlink(missing_ok=True)
     write_json(signature_path, signature)
-    remove_temporaries(out)
+    remove_temporaries(out, *parts)
 
     skip = {s: finished_shards(out, s, args.samples_per_shard, *parts) for s in SPLITS}
     entries = journal.read(sources)

@@ -140,7 +140,9 @@ def remove_shards(out: Path, part: int, parts: int) -> None:
             local += 1
 
 
-def remove_temporaries(out: Path) -> None:
-    """Delete unfinished shards a killed run left behind."""
-    for temp in Path(out).glob(".*.tar.tmp"):
-        temp.unlink(missing_ok=True)
+def remove_temporaries(out: Path, part: int, parts: int) -> None:
+    """Delete unfinished shards a killed run of this part left behind (other parts may be running)."""
+    for temp in Path(out).glob(".*-*.tar.tmp"):
+        number = temp.name.removesuffix(".tar.tmp").rsplit("-", 1)[-1]
+        if number.isdigit() and int(number) % parts == part:
+            temp.unlink(missing_ok=True)

@@ -136,7 +136,10 @@ def load_points(path: str | os.PathLike, max_bytes: int | None = None) -> np.nda
 
 
 def save_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray) -> None:
-    """Write a mesh in the format its suffix names, atomically (temp file in the same folder + rename)."""
+    """Write a mesh in the format its suffix names, atomically (temp file in the same folder + rename).
+
+    glTF is written as one file with embedded buffers, so the rename stays atomic.
+    """
     import trimesh
 
     path = Path(path)
@@ -145,8 +148,12 @@ def save_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray) 
     mesh = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), faces, process=False)
     descriptor, temp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        file_type = path.suffix.lower().lstrip(".")
         with os.fdopen(descriptor, "wb") as handle:
-            mesh.export(handle, file_type=path.suffix.lower().lstrip("."))
+            if file_type == "gltf":  # one self-contained file: buffers embedded as data URIs
+                handle.write(mesh.export(file_type="gltf", embed_buffers=True)["model.gltf"])
+            else:
+                mesh.export(handle, file_type=file_type)
         os.replace(temp, path)
     except BaseException:
         Path(temp).unlink(missing_ok=True)

@@ -13,7 +13,7 @@ def _box() -> trimesh.Trimesh:
     return trimesh.creation.box(extents=(1.0, 2.0, 3.0))
 
 
-@pytest.mark.parametrize("suffix", [".obj", ".ply", ".stl", ".off", ".glb"])
+@pytest.mark.parametrize("suffix", [".obj", ".ply", ".stl", ".off", ".glb", ".gltf"])
 def test_round_trip_formats(tmp_path, suffix):
     box = _box()
     path = tmp_path / f"box{suffix}"
@@ -90,3 +90,10 @@ def test_load_points_formats(tmp_path, rng):
     np.save(tmp_path / "obj.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
     with pytest.raises(ValueError, match="obj.npy"):
         load_points(tmp_path / "obj.npy")
+
+
+def test_gltf_with_external_buffers(tmp_path):
+    for name, data in trimesh.Scene(_box()).export(file_type="gltf").items():
+        (tmp_path / name).write_bytes(data)
+    vertices, faces = load_mesh(tmp_path / "model.gltf")
+    assert len(faces) == 12 and np.allclose(np.ptp(vertices, axis=0), [1, 2, 3])

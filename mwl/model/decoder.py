@@ -53,13 +53,13 @@ class VertexEmbedding(nn.Module):
         vertex = self.grid.is_vertex(tok0)  # (N,)
         if self.voxel:
             parts = []
-            for l, xyz in enumerate(self.grid.cells(rows)):
-                idx = feats[l].lookup(torch.cat([batch[:, None], xyz], dim=1))  # (N,)
-                found = feats[l].feats[idx.clamp(min=0)]  # (N, C)
-                parts.append(torch.where((idx >= 0)[:, None], found, self.empty[l].to(found.dtype)))
+            for lv, xyz in enumerate(self.grid.cells(rows)):
+                idx = feats[lv].lookup(torch.cat([batch[:, None], xyz], dim=1))  # (N,)
+                found = feats[lv].feats[idx.clamp(min=0)]  # (N, C)
+                parts.append(torch.where((idx >= 0)[:, None], found, self.empty[lv].to(found.dtype)))
         else:
             safe = torch.where(vertex[:, None], rows, 0).clamp(min=0)
-            parts = [table(safe[:, l]) for l, table in enumerate(self.tables)]
+            parts = [table(safe[:, lv]) for lv, table in enumerate(self.tables)]
         x = self.proj(torch.cat(parts, dim=-1))  # (N, dim)
         if self.centre is not None:
             x = x + self.grid.is_centre(tok0)[:, None] * self.centre
@@ -102,13 +102,13 @@ class Decoder(nn.Module):
         self.choice = nn.ModuleList(nn.Embedding(v + 1, d) for v in grid.vocab_sizes[:-1])
         self.level_in = nn.ModuleList(nn.Linear(2 * d, d, bias=False) for _ in grid.vocab_sizes[1:])
         self.heads = nn.ModuleList(
-            LevelHead(d, config.encoder_dim, config.heads, v, config.cross_attention) for v in grid.vocab_sizes
+            LevelHead(d, config.encoder_dim, config.heads, v, config.cross_attention)
+            for v in grid.vocab_sizes
         )
 
-    def new_caches(self, batch: int, capacity: int, like: Tensor) -> list[list[KVCache]]:
+    def new_caches(self, capacity: int) -> list[list[KVCache]]:
         """Empty self-attention caches for every block of every level."""
-        hd = self.levels[0][0].attn.qkv.in_features // self.heads_n
-        return [[KVCache(batch, self.heads_n, capacity, hd, like) for _ in level] for level in self.levels]
+        return [[KVCache(capacity) for _ in level] for level in self.levels]
 
     def run_level(self, level: int, x: Tensor, start: int = 0, caches: list[KVCache] | None = None) -> Tensor:
         """Level ``level``'s causal stack on positions ``start .. start + n``: ``[B, n, D] -> [B, n, D]``."""

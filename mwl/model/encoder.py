@@ -69,7 +69,7 @@ class SparseVoxelEncoder(nn.Module):
         super().__init__()
         c = config.encoder_dim
         self.resolution = config.resolution
-        self.level_res = [math.prod(config.partition[: l + 1]) for l in range(config.n_levels)]
+        self.level_res = [math.prod(config.partition[: lv + 1]) for lv in range(config.n_levels)]
         self.freqs = config.fourier_freqs
         self.pointnet = VoxelPointNet(config.pointnet_dim, c)
         stages = []
@@ -106,7 +106,7 @@ class SparseVoxelEncoder(nn.Module):
             if r in self.level_res:
                 out.append((self.level_res.index(r), x))
         out.sort(key=lambda item: item[0])
-        return [x.replace(self.norms[l](x.feats)) for l, x in out]
+        return [x.replace(self.norms[lv](x.feats)) for lv, x in out]
 
 
 class PointCloudEncoder(nn.Module):
@@ -121,7 +121,9 @@ class PointCloudEncoder(nn.Module):
         self.norm_q = nn.RMSNorm(d)
         self.norm_kv = nn.RMSNorm(d)
         self.cross = CrossAttention(d, d, config.heads, null_slot=False)
-        self.blocks = nn.ModuleList(Block(d, config.heads, config.mlp_hidden(d)) for _ in range(config.cond_layers))
+        self.blocks = nn.ModuleList(
+            Block(d, config.heads, config.mlp_hidden(d)) for _ in range(config.cond_layers)
+        )
         self.norm = nn.RMSNorm(d)
 
     def forward(self, points: Tensor) -> Tensor:

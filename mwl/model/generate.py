@@ -78,8 +78,8 @@ def sample(
     voxels, prefix = model.encode(voxel_coords, points)
     g = prefix.shape[1]
     arange_b = torch.arange(b, device=device)
-    kv = [model.project_kv(l, voxels) if use_cross_cache else None for l in range(n)]
-    caches = dec.new_caches(b, g + max_steps, prefix) if use_cache else None
+    kv = [model.project_kv(lv, voxels) if use_cross_cache else None for lv in range(n)]
+    caches = dec.new_caches(g + max_steps) if use_cache else None
     history: list[Tensor | None] = [None] * n
 
     def run(level: int, x: Tensor, start: int) -> Tensor:
@@ -90,10 +90,10 @@ def sample(
 
     # Prefill the condition tokens through every level (their choices are "none").
     x = prefix
-    for l in range(n):
-        h = run(l, x, 0)
-        if l < n - 1:
-            x = dec.next_input(l, h, torch.full(h.shape[:2], PAD, dtype=torch.long, device=device))
+    for lv in range(n):
+        h = run(lv, x, 0)
+        if lv < n - 1:
+            x = dec.next_input(lv, h, torch.full(h.shape[:2], PAD, dtype=torch.long, device=device))
 
     tokens = torch.full((b, max_steps, n), PAD, dtype=torch.long, device=device)
     lengths = torch.zeros(b, dtype=torch.long, device=device)
@@ -106,29 +106,29 @@ def sample(
         row = torch.full((b, n), PAD, dtype=torch.long, device=device)
         special = torch.zeros(b, dtype=torch.bool, device=device)
         parent = torch.zeros(b, 3, dtype=torch.long, device=device)  # root for level 0
-        for l in range(n):
-            if l > 0:
-                x = dec.next_input(l - 1, h, row[:, l - 1 : l])
-            h = run(l, x, g + step)  # (B, 1, D)
-            group = voxels.group_of(l, arange_b, parent if l > 0 else None)
-            if l > 0:
-                group = torch.where(special, voxels.feats[l - 1].coords.shape[0], group)
-            logits = model.head_logits(l, h[:, 0], group, voxels, kv[l])  # (B, V_l)
+        for lv in range(n):
+            if lv > 0:
+                x = dec.next_input(lv - 1, h, row[:, lv - 1 : lv])
+            h = run(lv, x, g + step)  # (B, 1, D)
+            group = voxels.group_of(lv, arange_b, parent if lv > 0 else None)
+            if lv > 0:
+                group = torch.where(special, voxels.feats[lv - 1].coords.shape[0], group)
+            logits = model.head_logits(lv, h[:, 0], group, voxels, kv[lv])  # (B, V_l)
             if logits_out is not None:
-                logits_out[l].append(logits)
-            allowed = _allowed(grid, voxels, l, parent, state, scaffold)  # (B, V_l)
-            if l == 0:
+                logits_out[lv].append(logits)
+            allowed = _allowed(grid, voxels, lv, parent, state, scaffold)  # (B, V_l)
+            if lv == 0:
                 allowed[~allowed.any(-1), grid.eos] = True
             else:
                 allowed |= special[:, None]
             choice = _pick(logits.masked_fill(~allowed, NEG_INF), temperature, top_k, top_p, generator)
-            if l == 0:
+            if lv == 0:
                 special = ~grid.is_vertex(choice)
                 parent = grid.digits(choice % grid.cells0, grid.partition[0])
             else:
                 choice = torch.where(special, PAD, choice)
-                parent = parent * grid.partition[l] + grid.digits(choice.clamp(min=0), grid.partition[l])
-            row[:, l] = choice
+                parent = parent * grid.partition[lv] + grid.digits(choice.clamp(min=0), grid.partition[lv])
+            row[:, lv] = choice
         live = ~done
         tokens[live, step] = row[live]
         lengths = torch.where(live, step + 1, lengths)
@@ -143,7 +143,9 @@ def sample(
     return Sampled(tokens, lengths, logits)
 
 
-def _allowed(grid, voxels: VoxelLevels, level: int, parent: Tensor, state: _Grammar, scaffold: bool) -> Tensor:
+def _allowed(
+    grid, voxels: VoxelLevels, level: int, parent: Tensor, state: _Grammar, scaffold: bool
+) -> Tensor:
     """Bool mask ``[B, V_level]`` of the choices the scaffold and the grammar allow."""
     b = parent.shape[0]
     batch = torch.arange(b, device=parent.device)
@@ -183,9 +185,13 @@ def _advance(grid, state: _Grammar, row: Tensor, fine: Tensor) -> _Grammar:
         ring = torch.where(centre, 0, torch.where(vertex, state.ring + 1, state.ring))
     else:
         centre = vertex & (state.ring == -1)
-        ring = torch.where(tok0 == grid.bos, -1, torch.where(centre, 0, torch.where(vertex, state.ring + 1, state.ring)))
+        ring = torch.where(
+            tok0 == grid.bos, -1, torch.where(centre, 0, torch.where(vertex, state.ring + 1, state.ring))
+        )
     pick = centre[:, None]
-    return _Grammar(ring, torch.where(pick, fine, state.centre), torch.where(vertex[:, None], fine, state.prev))
+    return _Grammar(
+        ring, torch.where(pick, fine, state.centre), torch.where(vertex[:, None], fine, state.prev)
+    )
 
 
 def _pick(logits: Tensor, temperature: float, top_k: int | None, top_p: float | None, generator) -> Tensor:

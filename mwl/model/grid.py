@@ -24,7 +24,7 @@ class Grid:
     def __init__(self, partition: tuple[int, ...], center_vocab: bool) -> None:
         self.partition = tuple(partition)
         self.n_levels = len(partition)
-        self.resolutions = tuple(math.prod(partition[: l + 1]) for l in range(self.n_levels))
+        self.resolutions = tuple(math.prod(partition[: lv + 1]) for lv in range(self.n_levels))
         self.resolution = self.resolutions[-1]
         self.cells0 = partition[0] ** 3
         self.center_vocab = center_vocab
@@ -64,9 +64,9 @@ class Grid:
         cell0 = rows[..., 0] % self.cells0  # centre ids (second range) fold onto their cell
         xyz = self.digits(cell0.clamp(min=0), self.partition[0])
         out = [xyz]
-        for l in range(1, upto):
-            d = self.partition[l]
-            xyz = xyz * d + self.digits(rows[..., l].clamp(0, d**3 - 1), d)
+        for lv in range(1, upto):
+            d = self.partition[lv]
+            xyz = xyz * d + self.digits(rows[..., lv].clamp(0, d**3 - 1), d)
             out.append(xyz)
         return out
 
@@ -98,12 +98,12 @@ class VoxelLevels:
     @classmethod
     def build(cls, feats: list[SparseTensor], partition: tuple[int, ...]) -> VoxelLevels:
         tables, masks = [], []
-        for l, f in enumerate(feats):
-            if l == 0:
+        for lv, f in enumerate(feats):
+            if lv == 0:
                 groups, n_groups = f.coords[:, 0], f.batch_size
             else:
-                parent = feats[l - 1].lookup(parent_coords(f.coords, partition[l]))  # (M_l,)
-                groups, n_groups = parent, feats[l - 1].coords.shape[0] + 1
+                parent = feats[lv - 1].lookup(parent_coords(f.coords, partition[lv]))  # (M_l,)
+                groups, n_groups = parent, feats[lv - 1].coords.shape[0] + 1
             table = group_table(groups, n_groups)  # (G, n)
             null = torch.full((n_groups, 1), -1, dtype=torch.long, device=table.device)
             table = torch.cat([null, table], dim=1)  # (G, 1 + n)
@@ -112,9 +112,9 @@ class VoxelLevels:
             tables.append(torch.where(table >= 0, table, f.coords.shape[0]))
             masks.append(mask)
         capacity = [torch.ones(feats[-1].coords.shape[0], dtype=torch.long, device=feats[-1].coords.device)]
-        for l in range(len(feats) - 1, 0, -1):
-            parent = feats[l - 1].lookup(parent_coords(feats[l].coords, partition[l]))
-            coarse = torch.zeros(feats[l - 1].coords.shape[0], dtype=torch.long, device=parent.device)
+        for lv in range(len(feats) - 1, 0, -1):
+            parent = feats[lv - 1].lookup(parent_coords(feats[lv].coords, partition[lv]))
+            coarse = torch.zeros(feats[lv - 1].coords.shape[0], dtype=torch.long, device=parent.device)
             capacity.insert(0, coarse.index_add_(0, parent, capacity[0]))
         return cls(feats, tables, masks, capacity)
 

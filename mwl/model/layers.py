@@ -44,15 +44,20 @@ class SwiGLU(nn.Module):
 
 
 class KVCache:
-    """Keys and values of one self-attention layer, preallocated ``[B, H, capacity, hd]``."""
+    """Keys and values of one self-attention layer, ``[B, H, capacity, hd]``, allocated on the
+    first append with that call's dtype (so it follows autocast)."""
 
-    def __init__(self, batch: int, heads: int, capacity: int, head_dim: int, like: Tensor) -> None:
-        self.k = like.new_zeros(batch, heads, capacity, head_dim)
-        self.v = like.new_zeros(batch, heads, capacity, head_dim)
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self.k: Tensor | None = None
+        self.v: Tensor | None = None
         self.length = 0
 
     def append(self, k: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
         """Store ``[B, H, n, hd]`` new keys/values; return all keys/values so far."""
+        if self.k is None:
+            shape = (*k.shape[:2], self.capacity, k.shape[3])
+            self.k, self.v = k.new_zeros(shape), v.new_zeros(shape)
         n = k.shape[2]
         self.k[:, :, self.length : self.length + n] = k
         self.v[:, :, self.length : self.length + n] = v
@@ -79,7 +84,9 @@ class SelfAttention(nn.Module):
         cache: KVCache | None = None,
     ) -> Tensor:
         b, n, c = x.shape
-        q, k, v = self.qkv(x).view(b, n, 3, self.heads, c // self.heads).permute(2, 0, 3, 1, 4)  # (B, H, n, hd)
+        q, k, v = (
+            self.qkv(x).view(b, n, 3, self.heads, c // self.heads).permute(2, 0, 3, 1, 4)
+        )  # (B, H, n, hd)
         if rope is not None:
             q, k = apply_rope(q, *rope), apply_rope(k, *rope)
         past = 0

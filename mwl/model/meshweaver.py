@@ -57,7 +57,9 @@ class MeshWeaver(nn.Module):
         filled = queries >= 0
         table, mask = voxels.tables[level][unique], voxels.masks[level][unique]  # (U, S)
         if kv_cache is None:
-            kv = head.cross.project(head.cross.with_null(voxels.feats[level].feats)[table])  # (U, S, 2, H, hd)
+            kv = head.cross.project(
+                head.cross.with_null(voxels.feats[level].feats)[table]
+            )  # (U, S, 2, H, hd)
         else:
             kv = kv_cache[table]
         out = head(h[queries.clamp(min=0)], kv, mask)  # (U, Q, V)
@@ -80,14 +82,14 @@ class MeshWeaver(nn.Module):
         prune = self.config.prune_subvolumes if self.training else None
         out: dict[str, Tensor] = {}
         total = 0.0
-        for l, (logits, target, _) in enumerate(self.level_logits(batch, prune)):
+        for lv, (logits, target, _) in enumerate(self.level_logits(batch, prune)):
             if target.numel():
                 loss = F.cross_entropy(logits.float(), target)
                 acc = (logits.argmax(-1) == target).float().mean()
             else:
                 loss = logits.sum() * 0.0
                 acc = loss.detach()
-            out[f"loss_l{l}"], out[f"acc_l{l}"] = loss, acc.detach()
+            out[f"loss_l{lv}"], out[f"acc_l{lv}"] = loss, acc.detach()
             total = total + loss
         out["loss"] = total
         return out
@@ -106,27 +108,27 @@ class MeshWeaver(nn.Module):
         batch_idx = torch.arange(b, device=tokens.device)
         prev_rows = tokens[:, :-1].reshape(-1, n)  # rows 0..T-2 are the inputs of rows 1..T-1
         prev_batch = batch_idx.repeat_interleave(t - 1)
-        emb = self.embedding(prev_rows, prev_batch, voxels.feats).view(b, t - 1, -1)
+        emb = self.embedding(prev_rows, prev_batch, voxels.feats).view(b, t - 1, self.config.dim)
         x = torch.cat([prefix, self.embedding.start(b), emb], dim=1)  # (B, G + T, D)
         valid = torch.arange(t, device=tokens.device)[None] < lengths[:, None]  # (B, T)
         none = torch.full((b, g), -1, dtype=tokens.dtype, device=tokens.device)
         results = []
         h = None
-        for l in range(n):
-            if l > 0:
-                x = self.decoder.next_input(l - 1, h, torch.cat([none, tokens[:, :, l - 1]], dim=1))
-            h = self.decoder.run_level(l, x)  # (B, G + T, D)
-            target = tokens[:, :, l]
+        for lv in range(n):
+            if lv > 0:
+                x = self.decoder.next_input(lv - 1, h, torch.cat([none, tokens[:, :, lv - 1]], dim=1))
+            h = self.decoder.run_level(lv, x)  # (B, G + T, D)
+            target = tokens[:, :, lv]
             rows = (valid & (target >= 0)).nonzero()  # (N, 2)
             parent = None
-            if l > 0:
-                parent = self.grid.cells(tokens[rows[:, 0], rows[:, 1]], upto=l)[l - 1]  # (N, 3)
-            group = voxels.group_of(l, rows[:, 0], parent)
-            if l > 0 and prune is not None:
+            if lv > 0:
+                parent = self.grid.cells(tokens[rows[:, 0], rows[:, 1]], upto=lv)[lv - 1]  # (N, 3)
+            group = voxels.group_of(lv, rows[:, 0], parent)
+            if lv > 0 and prune is not None:
                 keep = sample_groups(group, rows[:, 0], prune)
                 rows, group = rows[keep], group[keep]
             hidden = h[rows[:, 0], g + rows[:, 1]]  # (N, D)
-            logits = self.head_logits(l, hidden, group, voxels)
+            logits = self.head_logits(lv, hidden, group, voxels)
             results.append((logits, target[rows[:, 0], rows[:, 1]], rows))
         return results
 
@@ -180,7 +182,9 @@ def sample_groups(group: Tensor, batch: Tensor, k: int) -> Tensor:
     return (rank < k)[inverse]
 
 
-def occupancy_pyramid(voxel_coords: Tensor, partition: tuple[int, ...], batch: int, like: Tensor) -> list[SparseTensor]:
+def occupancy_pyramid(
+    voxel_coords: Tensor, partition: tuple[int, ...], batch: int, like: Tensor
+) -> list[SparseTensor]:
     """Occupied cells at every level's resolution, with zero-width features (scaffold only)."""
     r = int(np.prod(partition))
     fine = SparseTensor.from_coords(voxel_coords, like.new_zeros(voxel_coords.shape[0], 0), r, batch)

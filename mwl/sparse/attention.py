@@ -48,6 +48,6 @@ class SparseWindowAttention(nn.Module):
         mask = valid[:, None, None, :]  # (G, 1, 1, n)
         out = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2], attn_mask=mask)  # (G, H, n, hd)
         out = out.transpose(1, 2).reshape(n_groups, -1, c)  # (G, n, C)
-        rows = x.feats.new_empty(m, c)
+        rows = out.new_empty(m, c)
         rows[table[valid]] = out[valid]
         return self.proj(rows)

@@ -8,7 +8,9 @@ BOS form (default): ``BOS, centre, ring..., BOS, centre, ring..., EOS`` with
 ``BOS = D0^3`` and ``EOS = D0^3 + 1`` at level 0 and ``PAD = -1`` in the other
 levels of those rows. ``center_vocab`` (paper §4.3): no BOS rows; a centre's
 level-0 index is shifted by ``D0^3`` into a second range, ``EOS = 2 D0^3``.
-Inside a ring the centre's own cell separates two chains around it.
+Inside a ring the centre's own cell separates two chains around it, and the
+last segment of a ring that starts at its highest vertex is closed implicitly
+(traversal rules 5 and 8).
 """
 
 from __future__ import annotations
@@ -115,7 +117,7 @@ def faces_from_rows(
         keep = np.zeros(len(faces), dtype=bool)
         keep[np.unique(ordered, axis=0, return_index=True)[1]] = True
     faces = faces[keep]
-    used = np.unique(faces)  # a vertex of dropped faces only
+    used = np.unique(faces)  # vertices that only dropped faces used go
     if len(used) < len(ids):
         ids = ids[used]
         faces = np.searchsorted(used, faces)

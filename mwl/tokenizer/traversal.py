@@ -15,7 +15,8 @@ stand for the face ``(c, a, b)`` in the mesh's winding; a pair that contains
 3. The patch takes *every* unvisited face around the centre. Walking around
    the centre in winding order splits them into arcs (open chains: the fan
    ends at a boundary or an already visited face) or one full cycle (a closed
-   fan).
+   fan). A vertex where several open fans meet (a "bowtie") is walked fan by
+   fan; arcs of different fans are never joined (rule 5).
 4. A chain starts at its open end, so one chain costs one ring vertex more
    than it has faces; a cycle repeats its first vertex at the end (plain rule).
 5. ``improved``: consecutive arcs are joined when the gap between them is one
@@ -26,10 +27,10 @@ stand for the face ``(c, a, b)`` in the mesh's winding; a pair that contains
    so they stand for no face): one row, against two for a new patch. Around
    a closed fan with gaps the ring starts after the widest gap.
 6. Plain rule: every arc or cycle is a patch of its own, with the same centre.
-7. Non-manifold centres (an edge with more than two faces, faces of opposite
-   winding, several fans touching at the centre) are split greedily into
-   directed trails; every face is still emitted, so the encoding stays
-   lossless, only less compact.
+7. Centres on a non-manifold edge (three or more faces, or two of opposite
+   winding), or with a closed fan beside other fans, have their link (the
+   directed opposite edges) split greedily into trails, cycles last; every
+   face is still emitted, so the encoding stays lossless, only less compact.
 8. ``improved``, implicit closing: the decoder closes the last segment
    ``s_1..s_k`` of a ring (after the last centre inside it, ``k >= 3``) with
    the face ``(c, s_k, s_1)`` when ``s_1`` is the segment's highest vertex in
@@ -39,9 +40,10 @@ stand for the face ``(c, a, b)`` in the mesh's winding; a pair that contains
    trailing centre, unless the closing face is an already emitted face (the
    decoder then drops it as a duplicate).
 
-The loop is pure Python over lists: per corner (a face's vertex) its face,
-its opposite edge ``a -> b`` and the next and previous corner around the same
-vertex; per vertex its unvisited face count. Everything around it is numpy.
+The loop is pure Python over lists: per vertex its corners (a face's vertex)
+in fan order with their face and opposite edge ``a -> b`` (found with numpy:
+half-edge twins by one sort, fan order by list ranking), its unvisited face
+count; per face a visited flag.
 """
 
 from __future__ import annotations
@@ -103,10 +105,9 @@ class _Fans:
         # starts at c. Previous face: across c's outgoing edge; c is the twin's second corner.
         succ = twin[corner - corner % 3 + (corner + 2) % 3]
         prv = np.where(twin >= 0, twin - twin % 3 + (twin + 1) % 3, twin)
-        touches = np.zeros(n_vertices, dtype=bool)
-        touches[vertex[(succ == NON_MANIFOLD) | (prv == NON_MANIFOLD)]] = True
         bad = np.zeros(n_vertices, dtype=bool)
-        succ[succ < 0] = -1  # a non-manifold edge ends the fans around it, like a boundary
+        bad[vertex[(succ == NON_MANIFOLD) | (prv == NON_MANIFOLD)]] = True  # rule 7
+        succ[succ < 0] = -1
         opens = prv < 0
         starts = np.bincount(vertex[opens], minlength=n_vertices)
         closed = (starts == 0) & (degree > 0)
@@ -134,7 +135,6 @@ class _Fans:
         self.a = a[order].tolist()
         self.b = b[order].tolist()
         self.manifold = (~bad).tolist()
-        self.touches = touches.tolist()
         self.closed = (closed & ~bad).tolist()
         position = np.flatnonzero(opens[order] & (starts > 1)[vertex[order]])
         self.fans: dict[int, list[int]] = {}
@@ -178,7 +178,7 @@ def traverse(faces: np.ndarray, n_vertices: int, improved: bool = True) -> list[
     faces = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
     fans = _Fans(faces, n_vertices)
     offsets, fan_face, fan_a, fan_b = fans.offsets, fans.face, fans.a, fans.b
-    manifold, closed_fan, fans_of, touches = fans.manifold, fans.closed, fans.fans, fans.touches
+    manifold, closed_fan, fans_of = fans.manifold, fans.closed, fans.fans
     degree = np.bincount(faces.reshape(-1), minlength=n_vertices).tolist()
     unvisited = list(degree)
     flat = faces.reshape(-1).tolist()
@@ -216,26 +216,9 @@ def traverse(faces: np.ndarray, n_vertices: int, improved: bool = True) -> list[
         return ring, taken
 
     def patch(centre: int) -> tuple[list, list[int]]:
-        """Ring rows (improved) or chains (plain) and the faces of the patch around ``centre``.
-
-        At a non-manifold edge both rule 7's trails and the fans split at that
-        edge are tried; the shorter wins.
-        """
+        """Ring rows (improved) or chains (plain) and the faces of the patch around ``centre``."""
         if not manifold[centre]:
             return general(centre)
-        if touches[centre]:
-            trails, fans_split = general(centre), around(centre)
-            if (
-                sum(map(len, trails[0])) < sum(map(len, fans_split[0]))
-                if not improved
-                else len(trails[0]) < len(fans_split[0])
-            ):
-                return trails
-            return fans_split
-        return around(centre)
-
-    def around(centre: int) -> tuple[list, list[int]]:
-        """``patch`` for a centre whose faces form one closed fan or open fans."""
         lo, hi = offsets[centre], offsets[centre + 1]
         ff = fan_face[lo:hi]
         flags = bytes(map(visited.__getitem__, ff))

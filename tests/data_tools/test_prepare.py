@@ -171,11 +171,15 @@ def test_two_workers_and_two_parts_match_one_run(corpus, baseline, tmp_path):
     assert _call(prepare, corpus, tmp_path / "w2", "--max-file-mb", "2", *FAST, "--workers", "2") == 0
     assert _outputs(tmp_path / "w2") == _outputs(baseline)
     parts = tmp_path / "parts"
+    parts.mkdir()
+    other = parts / ".train-000001.tar.tmp"  # part 1 busy writing its first shard
+    other.write_bytes(b"in progress")
     for part in ("0", "1"):
         code = _call(
             prepare, corpus, parts, "--max-file-mb", "2", *FAST, "--shard-index", part, "--num-shards", "2"
         )
         assert code == 0
+        assert other.exists() == (part == "0")  # part 0 leaves part 1's temporaries alone
     assert _call(merge_stats, parts) == 0
     merged = json.loads((parts / "stats.json").read_text())
     single = json.loads((baseline / "stats.json").read_text())

@@ -29,7 +29,9 @@ def make_batch(config: ModelConfig, n_points: int = 256, seed: int = 0) -> MeshB
     for b, mesh in enumerate(_meshes()):
         tokens.append(torch.from_numpy(tokenizer.encode(mesh.vertices, mesh.faces).astype(np.int64)))
         dense, _ = trimesh.sample.sample_surface(mesh, 8000, seed=int(rng.integers(1 << 30)))
-        cells = np.concatenate([quantize(dense, config.resolution), quantize(mesh.vertices, config.resolution)])
+        cells = np.concatenate(
+            [quantize(dense, config.resolution), quantize(mesh.vertices, config.resolution)]
+        )
         cells = np.unique(cells, axis=0)
         coords.append(np.concatenate([np.full((len(cells), 1), b), cells], axis=1))
         xyz, face = trimesh.sample.sample_surface(mesh, n_points, seed=int(rng.integers(1 << 30)))

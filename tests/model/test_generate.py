@@ -91,7 +91,8 @@ def test_generate_returns_decodable_arrays_and_respects_controls(batch_of):
     assert all((a == b).all() for a, b in zip(*greedy, strict=True))
     g = [torch.Generator().manual_seed(3) for _ in range(2)]
     runs = [
-        model.generate(batch.voxel_coords, batch.points, max_steps=15, top_k=5, top_p=0.9, generator=x) for x in g
+        model.generate(batch.voxel_coords, batch.points, max_steps=15, top_k=5, top_p=0.9, generator=x)
+        for x in g
     ]
     assert all((a == b).all() for a, b in zip(*runs, strict=True))
     tokenizer = model.config.tokenizer()
@@ -117,3 +118,15 @@ def test_generation_stops_each_sample_at_the_first_allowed_eos(batch_of, center_
     shortest = 4 if center_vocab else 5
     assert out.lengths.tolist() == [shortest, shortest]
     assert (out.tokens[:, -1, 0] == eos).all()
+
+
+def test_bf16_autocast_forward_and_cached_generation(batch_of):
+    model = tiny()
+    batch = batch_of(model.config)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        model.train()
+        out = model(batch)
+        out["loss"].backward()
+        model.eval()
+        tokens = model.generate(batch.voxel_coords, batch.points, max_steps=10, top_p=0.9)
+    assert torch.isfinite(out["loss"]) and len(tokens) == 2

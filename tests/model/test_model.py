@@ -66,11 +66,15 @@ def test_level_head_sees_only_the_chosen_parent(batch_of):
         inside = (f1.coords[:, 0] == parent[0]) & (f1.coords[:, 1:] // 8 == parent[1:]).all(1)
         assert 0 < int(inside.sum()) < f1.coords.shape[0]
         noise = torch.randn_like(f1.feats) * 10
-        outside = dataclasses.replace(voxels, feats=[voxels.feats[0], f1.replace(f1.feats + noise * ~inside[:, None])])
+        outside = dataclasses.replace(
+            voxels, feats=[voxels.feats[0], f1.replace(f1.feats + noise * ~inside[:, None])]
+        )
         torch.testing.assert_close(model.head_logits(1, h, groups, outside), ref)
         cache = model.project_kv(1, outside)
         torch.testing.assert_close(model.head_logits(1, h, groups, outside, cache), ref, atol=1e-5, rtol=1e-5)
-        moved = dataclasses.replace(voxels, feats=[voxels.feats[0], f1.replace(f1.feats + noise * inside[:, None])])
+        moved = dataclasses.replace(
+            voxels, feats=[voxels.feats[0], f1.replace(f1.feats + noise * inside[:, None])]
+        )
         assert not torch.allclose(model.head_logits(1, h, groups, moved), ref, atol=1e-3)
 
 
@@ -92,7 +96,11 @@ def test_pruning_keeps_k_parents_per_sample(batch_of):
 
 @pytest.mark.parametrize(
     "switch",
-    [{"vertex_repr": "vocab"}, {"cross_attention": False}, {"vertex_repr": "vocab", "cross_attention": False}],
+    [
+        {"vertex_repr": "vocab"},
+        {"cross_attention": False},
+        {"vertex_repr": "vocab", "cross_attention": False},
+    ],
 )
 def test_ablations_forward_backward_generate(batch_of, switch):
     model = tiny(**switch)

@@ -35,7 +35,9 @@ def test_from_coords_sorts_and_lookup_matches_dense_index():
     index = torch.full((2, 8, 8, 8), -1, dtype=torch.long)
     b, i, j, k = x.coords.unbind(1)
     index[b, i, j, k] = torch.arange(x.coords.shape[0])
-    grid = torch.stack(torch.meshgrid(*[torch.arange(n) for n in (2, 8, 8, 8)], indexing="ij"), -1).view(-1, 4)
+    grid = torch.stack(torch.meshgrid(*[torch.arange(n) for n in (2, 8, 8, 8)], indexing="ij"), -1).view(
+        -1, 4
+    )
     assert torch.equal(x.lookup(grid), index.view(-1))
     outside = torch.tensor([[0, -1, 0, 0], [0, 8, 0, 0], [2, 0, 0, 0], [-1, 0, 0, 0]])
     assert torch.equal(x.lookup(outside), torch.full((4,), -1))
