@@ -29,6 +29,8 @@ REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
 TRAIN_MESH = "igl__truck.obj"  # 4,155 faces after 7-bit quantisation
 WINDOWS = ((1, 250), (250, 500), (500, 1000), (1000, 2000))
+DECODER_PROBE = (256, 4096)  # channels, tokens
+ENCODER_PROBE = 64  # channels
 
 
 def shared_meshes_dir() -> Path:
@@ -167,42 +169,48 @@ def _train_worker(args: tuple[str, int | None, dict, int]) -> dict:
     return {"seconds": statistics.median(times[1:]), "peak_bytes": _rss_peak() - base}
 
 
-def _component_worker(args: tuple[str, dict]) -> dict:
-    """fp32 activation bytes per unit of one component, from its peak RSS increase."""
+def _component_worker(args: tuple[str, int, dict]) -> int:
+    """Peak RSS increase (bytes) of forward + backward through ``depth`` blocks of one component
+    (fp32): decoder blocks on 4096 tokens x 256 channels, or sparse window-attention blocks on
+    the sample's voxels x 64 channels."""
     import torch
 
     torch.set_num_threads(1)
-    from mwl.model.layers import Block
+    from mwl.model.encoder import SparseBlock
+    from mwl.model.layers import Block, rope_tables
     from mwl.sparse import SparseTensor
 
-    kind, sample = args
+    kind, depth, sample = args
     torch.manual_seed(0)
     if kind == "decoder":
-        dim, layers, tokens = 256, 2, 4096
-        blocks = torch.nn.ModuleList(Block(dim, 8, 4 * dim) for _ in range(layers))
-        from mwl.model.layers import rope_tables
-
+        dim, tokens = DECODER_PROBE
+        blocks = torch.nn.ModuleList(Block(dim, 8, 4 * dim) for _ in range(depth))
         rope = rope_tables(torch.arange(tokens), dim // 8, 10000.0)
-        x = torch.randn(1, tokens, dim, requires_grad=True)
+        h = torch.randn(1, tokens, dim, requires_grad=True)
         base = _rss_now()
-        h = x
         for block in blocks:
             h = block(h, rope, True)
         h.sum().backward()
-        return {"bytes_per_unit": (_rss_peak() - base) / (tokens * layers * dim)}
-    from mwl.model.encoder import SparseBlock
-
-    dim, depth = 64, 2
+        return _rss_peak() - base
     voxels = torch.from_numpy(sample["voxels"].astype(np.int64))
     coords = torch.cat([torch.zeros(len(voxels), 1, dtype=torch.long), voxels], dim=1)
-    blocks = torch.nn.ModuleList(SparseBlock(dim, 4, 8, i % 2 == 1, 4 * dim) for i in range(depth))
-    x = SparseTensor.from_coords(coords, torch.randn(len(coords), dim, requires_grad=True), 128, 1)
+    blocks = torch.nn.ModuleList(
+        SparseBlock(ENCODER_PROBE, 4, 8, i % 2 == 1, 4 * ENCODER_PROBE) for i in range(depth)
+    )
+    h = SparseTensor.from_coords(coords, torch.randn(len(coords), ENCODER_PROBE, requires_grad=True), 128, 1)
     base = _rss_now()
-    h = x
     for block in blocks:
         h = block(h)
     h.feats.sum().backward()
-    return {"bytes_per_unit": (_rss_peak() - base) / (len(coords) * depth * dim)}
+    return _rss_peak() - base
+
+
+def per_block_bytes(kind: str, sample: dict) -> float:
+    """Activation bytes one extra block keeps per unit (token or voxel) x channel: the slope of
+    the peak between 2 and 6 blocks, so the transient peak of the backward pass cancels."""
+    low, high = (in_subprocess(_component_worker, (kind, depth, sample)) for depth in (2, 6))
+    units, channels = DECODER_PROBE[::-1] if kind == "decoder" else (len(sample["voxels"]), ENCODER_PROBE)
+    return (high - low) / (4 * units * channels)
 
 
 def in_subprocess(fn, args):
@@ -335,8 +343,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"| {preset} | {'off' if prune is None else prune} | {r['seconds']:.2f} | {r['peak_bytes'] / 2**20:.0f} |"
             )
     print("memory components", flush=True)
-    dec = in_subprocess(_component_worker, ("decoder", sample4k))["bytes_per_unit"]
-    enc = in_subprocess(_component_worker, ("encoder", sample4k))["bytes_per_unit"]
+    dec = per_block_bytes("decoder", sample4k)
+    enc = per_block_bytes("encoder", sample4k)
     est = paper_estimate(sample16k, dec, enc)
     gib = 2**30
     total = est["decoder"] + est["encoder"] + est["logits"] + est["static"]
@@ -345,9 +353,9 @@ def main(argv: list[str] | None = None) -> int:
         "",
         "### Estimate: `paper` preset, training memory per 16K-face sample in bf16 (an ESTIMATE)",
         "",
-        f"Measured here (fp32, CPU): a decoder block keeps {dec:.1f} bytes per token x layer x channel",
-        f"(SwiGLU x4, 4096 tokens), a sparse window-attention block {enc:.1f} bytes per voxel x block x",
-        f"channel (on the voxels above). Scaled to the paper preset ({est['params'] / 1e6:.0f}M parameters) in",
+        f"Measured here (fp32, CPU, slope of the peak between 2 and 6 blocks): a decoder block keeps {dec:.1f}",
+        f"bytes per token x channel (SwiGLU x4, 4096 tokens), a sparse window-attention block {enc:.1f} bytes",
+        f"per voxel x channel (on the voxels above). Scaled to the paper preset ({est['params'] / 1e6:.0f}M parameters) in",
         "bf16 (activation bytes halved) for a 16K-face mesh with the compression ratio of "
         f"`{name16k}` ({est['faces']} faces, ratio {est['ratio']:.3f}): {est['rows']} decoder positions",
         f"(incl. 256 condition tokens) and {', '.join(map(str, est['voxels']))} voxels at 128/64/32/16.",

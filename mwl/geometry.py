@@ -44,7 +44,7 @@ def validate_mesh(
     faces = np.asarray(faces)
     if vertices.ndim != 2 or vertices.shape[1] != 3:
         raise ValueError(f"{name}: vertices must have shape (V, 3), got {vertices.shape}")
-    if faces.size == 0:
+    if faces.size == 0 and faces.ndim < 2:
         faces = faces.reshape(0, 3)
     if faces.ndim != 2 or faces.shape[1] != 3:
         raise ValueError(f"{name}: faces must have shape (F, 3), got {faces.shape}")
@@ -107,8 +107,8 @@ def clean(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarr
     vertices, faces = validate_mesh(vertices, faces)
     if len(faces) == 0:
         return vertices[:0], faces
-    unique_vertices, inverse = np.unique(vertices, axis=0, return_inverse=True)
-    faces = inverse.reshape(-1)[faces]
+    unique_vertices, inverse = _unique_rows(vertices)
+    faces = inverse[faces]
     collapsed = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2])
     faces = faces[~collapsed]
     if len(faces):
@@ -116,6 +116,24 @@ def clean(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarr
         faces = faces[np.sort(first)]
     used, remap = np.unique(faces, return_inverse=True)
     return unique_vertices[used], remap.reshape(-1, 3).astype(np.int64)
+
+
+def _unique_rows(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(vertices, axis=0, return_inverse=True)``, via 1-D keys for integer grids.
+
+    Row-wise unique is the hot spot of quantised cleaning; linearised int64 keys
+    sort in the same (x, y, z) lexicographic order several times faster.
+    """
+    if np.issubdtype(vertices.dtype, np.integer) and len(vertices):
+        low = vertices.min(axis=0)
+        span = vertices.max(axis=0).astype(np.int64) - low + 1
+        if float(np.prod(span.astype(np.float64))) < 2.0**62:
+            shifted = vertices.astype(np.int64) - low
+            keys = (shifted[:, 0] * span[1] + shifted[:, 1]) * span[2] + shifted[:, 2]
+            _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+            return vertices[first], inverse.reshape(-1)
+    unique_vertices, inverse = np.unique(vertices, axis=0, return_inverse=True)
+    return unique_vertices, inverse.reshape(-1)
 
 
 def canonical_order(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -149,13 +167,13 @@ def quantize_mesh(
     ``[F, 3]`` in the canonical order: the exact mesh every tokenizer encodes.
     """
     vertices, faces = validate_mesh(vertices, faces)
-    if len(faces) == 0:
-        return np.zeros((0, 3), dtype=np.int64), faces
     if np.issubdtype(vertices.dtype, np.integer):
         cells = vertices.astype(np.int64)
-        if cells.min() < 0 or cells.max() >= resolution:
+        if cells.size and (cells.min() < 0 or cells.max() >= resolution):
             raise ValueError(f"integer vertices must lie in [0, {resolution}), got [{cells.min()}, {cells.max()}]")
-    else:
+    if len(faces) == 0:
+        return np.zeros((0, 3), dtype=np.int64), faces
+    if not np.issubdtype(vertices.dtype, np.integer):
         if not normalized:
             vertices, _ = normalize(vertices, faces)
         cells = quantize(vertices, resolution)
