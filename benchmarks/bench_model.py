@@ -92,9 +92,34 @@ def _rss_peak() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
+def saved_activation_bytes(module, fn):
+    """Run ``fn()`` (returns a scalar loss) and backward; bytes of the distinct tensor storages
+    autograd saved for the backward pass, parameters excluded (exact, device independent)."""
+    import torch
+
+    params = {p.untyped_storage().data_ptr() for p in module.parameters()}
+    seen: dict[int, int] = {}
+
+    def pack(t):
+        storage = t.untyped_storage()
+        if storage.data_ptr() not in params:
+            seen[storage.data_ptr()] = storage.nbytes()
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        loss = fn()
+    loss.backward()
+    return sum(seen.values())
+
+
 # ---------------------------------------------------------------- generation
-def generation(preset: str, sample: dict, steps: int, modes: dict[str, int]) -> dict[str, list[float]]:
-    """Per-step wall times of one run per mode (mode -> step budget)."""
+def generation(
+    preset: str, sample: dict, steps: int, modes: dict[str, int], repeats: int
+) -> dict[str, list[float]]:
+    """Per-step wall times (element-wise median over runs) per mode (mode -> step budget).
+
+    Modes are interleaved run by run so that load from other processes hits them alike;
+    the no-cache mode (slow) runs once."""
     import torch
 
     from mwl.model import MeshWeaver, ModelConfig
@@ -115,8 +140,8 @@ def generation(preset: str, sample: dict, steps: int, modes: dict[str, int]) -> 
     model.decoder.heads[0].register_forward_hook(no_eos)
     model.decoder.heads[-1].register_forward_hook(stamp)
     batch = as_batch(sample)
-    out = {}
-    for mode, budget in modes.items():
+    runs: dict[str, list[list[float]]] = {mode: [] for mode in modes}
+    for mode, budget in [(m, b) for r in range(repeats) for m, b in modes.items() if r == 0 or m != "none"]:
         use_cache, use_cross = {"none": (False, False), "self": (True, False), "both": (True, True)}[mode]
         stamps.clear()
         generator = torch.Generator().manual_seed(0)
@@ -132,8 +157,8 @@ def generation(preset: str, sample: dict, steps: int, modes: dict[str, int]) -> 
             use_cross_cache=use_cross,
         )
         assert int(result.lengths[0]) == min(steps, budget)
-        out[mode] = [stamps[0] - start] + list(np.diff(stamps))
-    return out
+        runs[mode].append([stamps[0] - start] + list(np.diff(stamps)))
+    return {mode: list(np.median(np.array(times), axis=0)) for mode, times in runs.items()}
 
 
 def window_rate(times: list[float], lo: int, hi: int) -> float | None:
@@ -160,57 +185,39 @@ def _train_worker(args: tuple[str, int | None, dict, int]) -> dict:
     model = MeshWeaver(ModelConfig.preset(preset, prune_subvolumes=prune)).train()
     batch = as_batch(sample)
     base = _rss_now()
+    saved = saved_activation_bytes(model, lambda: model(batch)["loss"])
+    model.zero_grad(set_to_none=True)
     times = []
-    for _ in range(repeats + 1):
+    for _ in range(repeats):
         start = time.perf_counter()
         model(batch)["loss"].backward()
         model.zero_grad(set_to_none=True)
         times.append(time.perf_counter() - start)
-    return {"seconds": statistics.median(times[1:]), "peak_bytes": _rss_peak() - base}
+    return {"seconds": statistics.median(times), "peak_bytes": _rss_peak() - base, "saved_bytes": saved}
 
 
-def _component_worker(args: tuple[str, int, dict]) -> int:
-    """Peak RSS increase (bytes) of forward + backward through ``depth`` blocks of one component
-    (fp32): decoder blocks on 4096 tokens x 256 channels, or sparse window-attention blocks on
-    the sample's voxels x 64 channels."""
+def per_block_bytes(kind: str, sample: dict) -> float:
+    """Activation bytes one block saves for backward per unit (token or voxel) x channel, fp32:
+    decoder blocks on 4096 tokens x 256 channels, sparse window-attention blocks on the
+    sample's voxels x 64 channels."""
     import torch
 
-    torch.set_num_threads(1)
     from mwl.model.encoder import SparseBlock
     from mwl.model.layers import Block, rope_tables
     from mwl.sparse import SparseTensor
 
-    kind, depth, sample = args
     torch.manual_seed(0)
     if kind == "decoder":
         dim, tokens = DECODER_PROBE
-        blocks = torch.nn.ModuleList(Block(dim, 8, 4 * dim) for _ in range(depth))
+        block = Block(dim, 8, 4 * dim)
         rope = rope_tables(torch.arange(tokens), dim // 8, 10000.0)
-        h = torch.randn(1, tokens, dim, requires_grad=True)
-        base = _rss_now()
-        for block in blocks:
-            h = block(h, rope, True)
-        h.sum().backward()
-        return _rss_peak() - base
+        x = torch.randn(1, tokens, dim, requires_grad=True)
+        return saved_activation_bytes(block, lambda: block(x, rope, True).sum()) / (tokens * dim)
     voxels = torch.from_numpy(sample["voxels"].astype(np.int64))
     coords = torch.cat([torch.zeros(len(voxels), 1, dtype=torch.long), voxels], dim=1)
-    blocks = torch.nn.ModuleList(
-        SparseBlock(ENCODER_PROBE, 4, 8, i % 2 == 1, 4 * ENCODER_PROBE) for i in range(depth)
-    )
-    h = SparseTensor.from_coords(coords, torch.randn(len(coords), ENCODER_PROBE, requires_grad=True), 128, 1)
-    base = _rss_now()
-    for block in blocks:
-        h = block(h)
-    h.feats.sum().backward()
-    return _rss_peak() - base
-
-
-def per_block_bytes(kind: str, sample: dict) -> float:
-    """Activation bytes one extra block keeps per unit (token or voxel) x channel: the slope of
-    the peak between 2 and 6 blocks, so the transient peak of the backward pass cancels."""
-    low, high = (in_subprocess(_component_worker, (kind, depth, sample)) for depth in (2, 6))
-    units, channels = DECODER_PROBE[::-1] if kind == "decoder" else (len(sample["voxels"]), ENCODER_PROBE)
-    return (high - low) / (4 * units * channels)
+    block = SparseBlock(ENCODER_PROBE, 4, 8, False, 4 * ENCODER_PROBE)
+    x = SparseTensor.from_coords(coords, torch.randn(len(coords), ENCODER_PROBE, requires_grad=True), 128, 1)
+    return saved_activation_bytes(block, lambda: block(x).feats.sum()) / (len(coords) * ENCODER_PROBE)
 
 
 def in_subprocess(fn, args):
@@ -274,6 +281,7 @@ def main(argv: list[str] | None = None) -> int:
     steps = 300 if args.quick else 2000
     nocache_budget = {"tiny": 300 if args.quick else 1000, "small": 150 if args.quick else 300}
     repeats = {"tiny": 1 if args.quick else 3, "small": 1}
+    gen_repeats = {"tiny": 1 if args.quick else 3, "small": 1 if args.quick else 2}
     name4k, sample4k = load_sample("4k")
     name16k, sample16k = load_sample("16k")
     lines = [
@@ -287,7 +295,8 @@ def main(argv: list[str] | None = None) -> int:
         "",
         f"### Generation of {steps} steps (batch 1, scaffold on, EOS suppressed)",
         "",
-        "steps/s = 1 / median step time in each window of positions; `total` = steps / wall time.",
+        "steps/s = 1 / median step time in each window of positions; `total` = steps / wall time;",
+        "cached modes: element-wise median of 3 (tiny) / 2 (small) interleaved runs, no cache: one run.",
         "No-cache runs beyond their budget are extrapolated from a linear fit of step time vs. position",
         "(marked *).",
         "",
@@ -297,9 +306,8 @@ def main(argv: list[str] | None = None) -> int:
     ratios = []
     for preset in ("tiny", "small"):
         print(f"generation {preset}", flush=True)
-        runs = generation(
-            preset, sample4k, steps, {"none": nocache_budget[preset], "self": steps, "both": steps}
-        )
+        budgets = {"none": nocache_budget[preset], "self": steps, "both": steps}
+        runs = generation(preset, sample4k, steps, budgets, gen_repeats[preset])
         totals = {}
         for mode, label in (("none", "none"), ("self", "self-attention"), ("both", "self + cross-attention")):
             times = runs[mode]
@@ -327,20 +335,22 @@ def main(argv: list[str] | None = None) -> int:
         "With the self-attention cache the per-step rate stays flat as the sequence grows (linear",
         "total cost); without it every step re-runs the whole sequence (quadratic total cost).",
         "",
-        f"### Training step on `{name4k}` (batch 1, forward + backward; median of {repeats['tiny']} (tiny) / {repeats['small']} (small) after a warm-up step)",
+        f"### Training step on `{name4k}` (batch 1, forward + backward; median of {repeats['tiny']} (tiny) / {repeats['small']} (small) after the accounting step)",
         "",
-        "Peak memory = increase of the process's peak RSS during the steps (activations, gradients,",
+        "Saved activations = bytes of the tensors autograd keeps for backward (exact). Peak RSS =",
+        "increase of the process's peak resident memory during the steps (activations, gradients,",
         "allocator slack), each configuration in a fresh process.",
         "",
-        "| preset | prune_subvolumes | seconds / step | peak memory (MiB) |",
-        "| --- | --- | ---: | ---: |",
+        "| preset | prune_subvolumes | seconds / step | saved activations (MiB) | peak RSS (MiB) |",
+        "| --- | --- | ---: | ---: | ---: |",
     ]
     for preset in ("tiny", "small"):
         for prune in (None, 8):
             print(f"training {preset} prune={prune}", flush=True)
             r = in_subprocess(_train_worker, (preset, prune, sample4k, repeats[preset]))
             lines.append(
-                f"| {preset} | {'off' if prune is None else prune} | {r['seconds']:.2f} | {r['peak_bytes'] / 2**20:.0f} |"
+                f"| {preset} | {'off' if prune is None else prune} | {r['seconds']:.2f} | "
+                f"{r['saved_bytes'] / 2**20:.0f} | {r['peak_bytes'] / 2**20:.0f} |"
             )
     print("memory components", flush=True)
     dec = per_block_bytes("decoder", sample4k)
@@ -353,9 +363,9 @@ def main(argv: list[str] | None = None) -> int:
         "",
         "### Estimate: `paper` preset, training memory per 16K-face sample in bf16 (an ESTIMATE)",
         "",
-        f"Measured here (fp32, CPU, slope of the peak between 2 and 6 blocks): a decoder block keeps {dec:.1f}",
+        f"Measured here (fp32, tensors autograd saves for backward): a decoder block keeps {dec:.1f}",
         f"bytes per token x channel (SwiGLU x4, 4096 tokens), a sparse window-attention block {enc:.1f} bytes",
-        f"per voxel x channel (on the voxels above). Scaled to the paper preset ({est['params'] / 1e6:.0f}M parameters) in",
+        f"per voxel x channel (on the voxels above, windows padded). Scaled to the paper preset ({est['params'] / 1e6:.0f}M parameters) in",
         "bf16 (activation bytes halved) for a 16K-face mesh with the compression ratio of "
         f"`{name16k}` ({est['faces']} faces, ratio {est['ratio']:.3f}): {est['rows']} decoder positions",
         f"(incl. 256 condition tokens) and {', '.join(map(str, est['voxels']))} voxels at 128/64/32/16.",

@@ -17,6 +17,16 @@ trainer:
   val_check_interval: 5000
   check_val_every_n_epoch: null
   limit_val_batches: 64
+  callbacks:
+    # sampled meshes scored with CD/HD/NC at every validation (val_gen/*), 8 inputs over all ranks
+    - class_path: mwl.callbacks.GenerationEval
+      init_args:
+        num_samples: 8
+        preset: 10k
+        max_steps: 4096
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+      init_args:
+        logging_interval: step
   logger:
     class_path: lightning.pytorch.loggers.TensorBoardLogger
     init_args:

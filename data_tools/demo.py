@@ -20,7 +20,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import logging
 import math
+import os
 import shutil
 import sys
 import time
@@ -185,7 +187,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="synth corpus seed")
     parser.add_argument("--max-steps", type=int, default=None, help="training steps (default: the config's)")
     parser.add_argument("--fresh", action="store_true", help="delete the work folder first")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=max(1, (os.cpu_count() or 1) - 1),
+        help="torch threads for training and generation (default: cores - 1, one core is left to the data "
+        "loader worker; oversubscribed cores slow small CPU models down many times)",
+    )
     args = parser.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(args.threads)
     from rich.console import Console
 
     console = Console()
@@ -208,6 +220,8 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"need more than --holdout={args.holdout} meshes, synth wrote {len(meshes)}")
     train_meshes, held_back = meshes[: -args.holdout], meshes[-args.holdout :]
     stage("prepare", prepare, work, train_meshes)
+    for name in ("lightning.pytorch", "lightning.fabric"):  # prepare set up root logging: do not print twice
+        logging.getLogger(name).propagate = False
     training = stage("fit", fit, work, args.max_steps)
     records = stage("predict", predict, work, held_back)
     seconds["total"] = round(time.perf_counter() - start, 1)

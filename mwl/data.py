@@ -467,6 +467,8 @@ class MeshDataModule(L.LightningDataModule):
         self.seed = seed
         self.num_workers = num_workers
         self.expected_tokenizer: dict | None = None  # set by hand when used without a Trainer
+        # prediction deals inputs to ranks, so a rank may get none (training ranks never do)
+        self.allow_zero_length_dataloader_with_multiple_devices = True
         self._indexes: dict[str, ShardIndex] = {}
         self._resume: dict | None = None
         self._train_batches: ShardBatches | None = None

@@ -189,7 +189,12 @@ def collate_predictions(items: list[PredictItem]) -> PredictBatch:
 
 
 class PredictionInputs(IterableDataset):
-    """This rank's inputs, conditioned in worker processes; bad inputs come out with ``error`` set."""
+    """This rank's inputs as ``PredictBatch``es, conditioned in worker processes.
+
+    Batches are formed before they are dealt to workers (worker ``w`` builds batches
+    ``w, w + num_workers, …``), so ``len()`` is exact and Lightning, which stops after
+    ``len()`` batches, never drops an input. Bad inputs come out in ``PredictBatch.failed``.
+    """
 
     def __init__(
         self,
@@ -198,13 +203,19 @@ class PredictionInputs(IterableDataset):
         indices: Sequence[int],
         resolution: int,
         num_points: int,
+        batch_size: int,
         seed: int = 0,
     ) -> None:
         self.paths, self.names, self.indices = list(paths), list(names), list(indices)
-        self.resolution, self.num_points, self.seed = resolution, num_points, seed
+        self.resolution, self.num_points, self.batch_size, self.seed = (
+            resolution,
+            num_points,
+            batch_size,
+            seed,
+        )
 
     def __len__(self) -> int:
-        return len(self.paths)
+        return -(-len(self.paths) // self.batch_size)
 
     def condition(self, position: int) -> PredictItem:
         path, index = self.paths[position], self.indices[position]
@@ -227,13 +238,14 @@ class PredictionInputs(IterableDataset):
         )
         return item
 
-    def __iter__(self) -> Iterator[PredictItem]:
-        positions = range(len(self.paths))
+    def __iter__(self) -> Iterator[PredictBatch]:
+        batches = range(len(self))
         worker = get_worker_info()
         if worker is not None:
-            positions = positions[worker.id :: worker.num_workers]
-        for position in positions:
-            yield self.condition(position)
+            batches = batches[worker.id :: worker.num_workers]
+        for batch in batches:
+            positions = range(batch * self.batch_size, min((batch + 1) * self.batch_size, len(self.paths)))
+            yield collate_predictions([self.condition(position) for position in positions])
 
 
 def prediction_loader(
@@ -265,9 +277,10 @@ def prediction_loader(
         mine,
         resolution,
         num_points or 8192,
+        batch_size,
         writers[0].sampling.seed if writers else 0,
     )
-    return DataLoader(dataset, batch_size=batch_size, collate_fn=collate_predictions, num_workers=num_workers)
+    return DataLoader(dataset, batch_size=None, num_workers=num_workers)
 
 
 # --------------------------------------------------------------------------- the writer

@@ -69,7 +69,7 @@ class VertexEmbedding(nn.Module):
 
 
 class LevelHead(nn.Module):
-    """``hidden -> [cross-attention to F[l] ->] logits over vocab_sizes[l]``."""
+    """``hidden -> [+ cross-attention to F[l]] -> logits over vocab_sizes[l]``."""
 
     def __init__(self, dim: int, feat_dim: int, heads: int, vocab: int, cross_attention: bool) -> None:
         super().__init__()
@@ -78,10 +78,15 @@ class LevelHead(nn.Module):
         self.norm = nn.RMSNorm(dim)
         self.out = nn.Linear(dim, vocab, bias=False)
 
-    def forward(self, h: Tensor, kv: Tensor | None = None, mask: Tensor | None = None) -> Tensor:
-        """``h`` ``[G, Q, dim]`` (+ ``kv`` ``[G, S, 2, H, hd]``, ``mask`` ``[G, S]``) -> ``[G, Q, V]``."""
-        if self.cross is not None:
-            h = h + self.cross(self.norm_q(h), kv, mask)
+    def attend(self, h: Tensor, kv: Tensor, mask: Tensor) -> Tensor:
+        """Cross-attention context of grouped queries ``[G, Q, dim]`` (``kv`` ``[G, S, 2, H, hd]``,
+        ``mask`` ``[G, S]``) -> ``[G, Q, dim]``."""
+        return self.cross(self.norm_q(h), kv, mask)
+
+    def forward(self, h: Tensor, context: Tensor | None = None) -> Tensor:
+        """Logits ``[..., V]`` of hidden rows ``[..., dim]`` plus their cross-attention context."""
+        if context is not None:
+            h = h + context
         return self.out(self.norm(h))
 
 

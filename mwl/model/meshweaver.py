@@ -51,7 +51,7 @@ class MeshWeaver(nn.Module):
         """
         head = self.decoder.heads[level]
         if head.cross is None:
-            return head(h[None])[0]
+            return head(h)
         unique, inverse = torch.unique(group, return_inverse=True)
         queries = group_table(inverse, unique.shape[0])  # (U, Q)
         filled = queries >= 0
@@ -62,10 +62,10 @@ class MeshWeaver(nn.Module):
             )  # (U, S, 2, H, hd)
         else:
             kv = kv_cache[table]
-        out = head(h[queries.clamp(min=0)], kv, mask)  # (U, Q, V)
-        logits = out.new_empty(h.shape[0], out.shape[-1])
-        logits[queries[filled]] = out[filled]
-        return logits
+        grouped = head.attend(h[queries.clamp(min=0)], kv, mask)  # (U, Q, D)
+        context = grouped.new_empty(h.shape)  # (N, D)
+        context[queries[filled]] = grouped[filled]
+        return head(h, context)
 
     def project_kv(self, level: int, voxels: VoxelLevels) -> Tensor | None:
         """The cross-attention KV cache of level ``level``: F[l] projected once, null slot last."""
