@@ -29,6 +29,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from mwl.geometry import Normalization, normalization_of, validate_mesh
+from mwl.voxels import sample_surface as voxel_sample_surface
 
 PROTOCOL_VERSION = "mwl-eval-v1"
 HALF_EXTENT = 0.95  # normalised meshes span [-0.95, 0.95] along their longest side
@@ -101,32 +102,17 @@ def sample_surface(
 ) -> tuple[np.ndarray, np.ndarray]:
     """``n`` area-uniform points on the triangles and their faces' signed unit normals.
 
-    Returns ``(points [n, 3], normals [n, 3])`` float64. Exactly three uniform
-    draws per sample (face, two barycentrics), so a seed fixes the result. The
-    samples come sorted by a coarse grid cell: the order carries no meaning, but
-    spatially coherent queries make the k-d tree look-ups ~40 % faster.
+    Returns ``(points [n, 3], normals [n, 3])`` float64, drawn by the same sampler
+    as preprocessing (``mwl.voxels.sample_surface``), so a seed fixes the result.
+    The samples come sorted by a coarse grid cell: the order carries no meaning,
+    but spatially coherent queries make the k-d tree look-ups ~40 % faster.
     Raises ``ValueError`` when the mesh has no faces or zero total area.
     """
-    vertices = np.asarray(vertices, dtype=np.float64)
-    tri = vertices[np.asarray(faces, dtype=np.int64)]  # (F, 3, 3)
-    if len(tri) == 0:
+    if len(faces) == 0:
         raise ValueError("mesh has no faces")
-    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # (F, 3)
-    double_area = np.linalg.norm(cross, axis=1)  # (F,)
-    cdf = np.cumsum(double_area)
-    total = cdf[-1]
-    if not np.isfinite(total) or total <= 1e-12:
-        raise ValueError("mesh has zero surface area")
-    # Zero-area faces own an empty interval of the CDF and are never chosen.
-    face = np.minimum(np.searchsorted(cdf, rng.random(n) * total, side="right"), len(tri) - 1)  # (n,)
-    uv = rng.random((n, 2))  # (n, 2)
-    flip = uv.sum(axis=1) > 1
-    uv[flip] = 1 - uv[flip]  # reflect into the triangle: uniform over its area
-    t = tri[face]  # (n, 3, 3)
-    points = t[:, 0] + uv[:, :1] * (t[:, 1] - t[:, 0]) + uv[:, 1:] * (t[:, 2] - t[:, 0])
-    normals = cross[face] / double_area[face, None]
-    order = _grid_order(points)
-    return points[order], normals[order]
+    samples = voxel_sample_surface(vertices, faces, n, rng)  # (n, 6)
+    samples = samples[_grid_order(samples[:, :3])]
+    return samples[:, :3], samples[:, 3:]
 
 
 def _grid_order(points: np.ndarray, cells: int = 64) -> np.ndarray:

@@ -147,7 +147,7 @@ def test_cached_reference_gives_identical_results():
     ("vertices", "faces", "reason"),
     [
         (np.zeros((3, 3)), np.zeros((0, 3), dtype=np.int64), "no faces"),
-        (np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0.0]]), np.array([[0, 1, 2]]), "zero surface area"),
+        (np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0.0]]), np.array([[0, 1, 2]]), "zero area"),
         (np.array([[0, 0, 0], [1, 0, 0], [np.nan, 1, 0]]), np.array([[0, 1, 2]]), "NaN"),
         (np.eye(3), np.array([[0, 1, 5]]), "face indices"),
     ],
