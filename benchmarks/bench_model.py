@@ -296,7 +296,8 @@ def main(argv: list[str] | None = None) -> int:
         f"### Generation of {steps} steps (batch 1, scaffold on, EOS suppressed)",
         "",
         "steps/s = 1 / median step time in each window of positions; `total` = steps / wall time;",
-        "cached modes: element-wise median of 3 (tiny) / 2 (small) interleaved runs, no cache: one run.",
+        f"cached modes: element-wise median of {gen_repeats['tiny']} (tiny) / {gen_repeats['small']} (small) "
+        "interleaved runs, no cache: one run.",
         "No-cache runs beyond their budget are extrapolated from a linear fit of step time vs. position",
         "(marked *).",
         "",

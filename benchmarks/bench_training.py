@@ -129,7 +129,7 @@ def ddp_throughput(shards: Path, devices: int, steps: int) -> dict:
     """Global tokens/s of `mwl fit -c configs/tiny.yaml` on ``devices`` CPU processes (2 cores shared)."""
     with tempfile.TemporaryDirectory() as folder:
         out = Path(folder) / "throughput.json"
-        threads = max(1, (os.cpu_count() or 1) // devices)
+        threads = 1
         env = dict(os.environ, OMP_NUM_THREADS=str(threads))
         command = [
             sys.executable,
@@ -217,10 +217,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer steps and repeats, no demo run")
     args = parser.parse_args(argv)
-    repeats, steps = (1, 4) if args.quick else (3, 12)
+    repeats, steps = (1, 4) if args.quick else (3, 8)
     source, meshes = corpus(8 if args.quick else 16)
     batches = make_batches(meshes, max_tokens=3000)
-    torch.set_num_threads(os.cpu_count() or 1)
+    torch.set_num_threads(1)  # the runner is shared: one thread gives stable, comparable numbers
     rates = {
         prune: [train_tokens_per_second(batches, prune, 2, steps) for _ in range(repeats)]
         for prune in (None, 8, 2)
@@ -229,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
     from data_tools.demo import prepare, synth
 
     shards = prepare(WORK, synth(WORK, 24, 0))
-    ddp_steps = 6 if args.quick else 20
+    ddp_steps = 6 if args.quick else 16
     single = ddp_throughput(shards, 1, ddp_steps)
     double = ddp_throughput(shards, 2, ddp_steps)
     demo = None if args.quick else demo_seconds()
@@ -264,8 +264,8 @@ def main(argv: list[str] | None = None) -> int:
         f"| 2 (ddp) | {double['threads']} | {double['tokens_per_s']:,.0f} | "
         f"{double['tokens_per_s'] / single['tokens_per_s']:.2f} |",
         "",
-        "Both runs share the same cores, so the ratio measures DDP overhead (gradient all-reduce, "
-        "per-process start-up), not a speed-up; on separate GPUs throughput scales with the device count.",
+        "One intra-op thread per process, so 2 processes use 2 cores where 1 uses one: the ratio is the "
+        "DDP scaling on this machine (ideal 2.00) including gloo all-reduce and loader overhead.",
         "",
         "### `just demo` wall time",
         "",

@@ -71,10 +71,9 @@ class MeshWeaverModule(L.LightningModule):
         out = self.model(batch)
         train = stage == "train"
         for name, value in out.items():
-            key = f"{stage}/{name}"
             self.log(
-                key,
-                value.detach() if name != "loss" else value,
+                f"{stage}/{name}",
+                value,
                 batch_size=batch.batch_size,
                 on_step=train,
                 on_epoch=not train,
@@ -87,7 +86,6 @@ class MeshWeaverModule(L.LightningModule):
                 float(batch.num_tokens()),
                 batch_size=batch.batch_size,
                 on_step=True,
-                reduce_fx="sum",
             )
         return out["loss"]
 
@@ -142,7 +140,7 @@ class MeshWeaverModule(L.LightningModule):
             [{"params": decay, "weight_decay": hp.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
             lr=hp.lr,
             betas=tuple(hp.betas),
-            fused=torch.cuda.is_available() and self.device.type == "cuda" or None,
+            fused=self.device.type == "cuda",
         )
         total = hp.decay_steps if hp.decay_steps is not None else self._total_steps() - hp.warmup_steps
         scheduler = torch.optim.lr_scheduler.LambdaLR(

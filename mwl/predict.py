@@ -23,6 +23,8 @@ import json
 import logging
 import os
 import tempfile
+import warnings
+from collections import Counter
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -41,6 +43,8 @@ from mwl.preprocess import condition_from_mesh, condition_from_points
 log = logging.getLogger(__name__)
 
 INPUT_SUFFIXES = tuple(sorted(set(MESH_SUFFIXES) | set(POINT_SUFFIXES)))
+# Batches carry their inputs' names and indices themselves; Lightning's batch-index tracking is not needed.
+warnings.filterwarnings("ignore", message=r"Couldn't infer the batch indices fetched from your dataloader")
 
 
 # --------------------------------------------------------------------------- sampling settings
@@ -105,18 +109,21 @@ def _is_point_text(path: Path) -> bool:
     with open(path, errors="replace") as handle:
         first = handle.readline().replace(",", " ").split()
     try:
-        return len(first) in (3, 6) and all(float(x) is not None for x in first)
+        [float(x) for x in first]
     except ValueError:
         return False
+    return len(first) in (3, 6)
 
 
 def input_names(paths: Sequence[Path]) -> list[str]:
-    """Output names: the file stem, with the suffix appended where two inputs share a stem."""
-    stems = [p.stem for p in paths]
-    names = [f"{p.stem}_{p.suffix.lstrip('.').lower()}" if stems.count(p.stem) > 1 else p.stem for p in paths]
-    for i, name in enumerate(names):  # same stem and suffix in different folders: number them
-        if names.count(name) > 1:
-            names[i] = f"{name}_{names[:i].count(name)}"
+    """Output names: the file stem; `stem_suffix` where stems collide, numbered `stem_suffix_N` if that still collides."""
+    stems = Counter(p.stem for p in paths)
+    base = [f"{p.stem}_{p.suffix.lstrip('.').lower()}" if stems[p.stem] > 1 else p.stem for p in paths]
+    repeats, seen = Counter(base), Counter()
+    names = []
+    for name in base:  # same stem and suffix in different folders: number them
+        names.append(f"{name}_{seen[name]}" if repeats[name] > 1 else name)
+        seen[name] += 1
     return names
 
 

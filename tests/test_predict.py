@@ -77,6 +77,12 @@ def test_find_inputs_and_names(tmp_path: Path) -> None:
     ]
     names = input_names(found)
     assert len(set(names)) == len(names) and "part0_ply" in names and "part0_obj" in names
+    assert input_names([Path("a/x.obj"), Path("b/x.obj"), Path("c/x.obj"), Path("y.ply")]) == [
+        "x_obj_0",
+        "x_obj_1",
+        "x_obj_2",
+        "y",
+    ]
 
 
 @pytest.mark.slow
