@@ -243,11 +243,12 @@ def main(argv: list[str] | None = None) -> int:
         "",
         f"Command: `{command}`  ",
         f"Machine: {machine()}  ",
-        f"Date: {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
+        f"Date: {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}  ",
+        f"Load average at the end (other jobs on the machine): {os.getloadavg()[0]:.1f}",
         "",
         f"### `tiny` training tokens/s ({source}; partition 4x8, batches of <= 3,000 padded rows, "
         f"{len(batches)} batches; median of {repeats} runs of {steps} steps after 2 warm-up steps; "
-        f"{torch.get_num_threads()} threads)",
+        f"{torch.get_num_threads()} intra-op thread(s))",
         "",
         "| subvolume pruning | tokens/s | vs. off |",
         "| --- | ---: | ---: |",

@@ -61,7 +61,9 @@ def test_tiny_memorises_two_meshes_and_regenerates_them(tmp_path: Path) -> None:
     data.setup("fit")
     batch = next(iter(data.batches("train")))
     assert batch.batch_size == 2
-    module = MeshWeaverModule("tiny", overrides=OVERRIDES, lr=3e-3, min_lr=3e-3, warmup_steps=5, weight_decay=0.0)
+    module = MeshWeaverModule(
+        "tiny", overrides=OVERRIDES, lr=3e-3, min_lr=3e-3, warmup_steps=5, weight_decay=0.0
+    )
     stop = StopWhenMemorised(batch)
     trainer = L.Trainer(
         accelerator="cpu",
@@ -88,4 +90,8 @@ def test_tiny_memorises_two_meshes_and_regenerates_them(tmp_path: Path) -> None:
     for i, tokens in enumerate(generated):
         reference = face_set(*tokenizer.decode(batch.tokens[i, : batch.lengths[i]].numpy()))
         produced = face_set(*tokenizer.decode(np.asarray(tokens)))
-        assert len(reference & produced) >= 0.95 * len(reference), (i, len(reference & produced), len(reference))
+        assert len(reference & produced) >= 0.95 * len(reference), (
+            i,
+            len(reference & produced),
+            len(reference),
+        )
