@@ -7,7 +7,8 @@ import torch
 
 from mwl.batch import MeshBatch
 from mwl.model import MeshWeaver, ModelConfig
-from mwl.model.generate import sample
+from mwl.geometry import normalize
+from mwl.model.generate import _advance, _allowed, _Grammar, sample
 
 
 def tiny(**overrides) -> MeshWeaver:
@@ -130,3 +131,36 @@ def test_bf16_autocast_forward_and_cached_generation(batch_of):
         model.eval()
         tokens = model.generate(batch.voxel_coords, batch.points, max_steps=10, top_p=0.9)
     assert torch.isfinite(out["loss"]) and len(tokens) == 2
+
+
+def _grammar_rejections(grid, rows: torch.Tensor) -> list[tuple[int, int]]:
+    """(row, level) pairs of a token sequence ``[L, n_levels]`` that the generation masks forbid."""
+    state = _Grammar(torch.tensor([-2]), torch.zeros(1, 3, dtype=torch.long), torch.zeros(1, 3, dtype=torch.long))
+    state.after_separator = torch.zeros(1, dtype=torch.bool)
+    rejected = []
+    for i, row in enumerate(rows[:, None, :]):  # (1, n_levels)
+        parent = torch.zeros(1, 3, dtype=torch.long)
+        special = ~grid.is_vertex(row[:, 0])
+        for lv in range(grid.n_levels):
+            if lv > 0 and bool(special[0]):
+                break
+            if not bool(_allowed(grid, None, lv, parent, state, scaffold=False)[0, row[0, lv]]):
+                rejected.append((i, lv))
+            d = grid.partition[lv]
+            parent = parent * d + grid.digits(row[:, lv] % grid.cells0 if lv == 0 else row[:, lv], d)
+        state = _advance(grid, state, row, parent)
+    return rejected
+
+
+@pytest.mark.parametrize("center_vocab", [False, True])
+def test_grammar_masks_accept_every_tokenized_mesh(center_vocab, shared_meshes):
+    """Generation must be able to emit what training teaches: every encoded row is allowed."""
+    from mwl.io import load_mesh
+
+    config = ModelConfig.preset("tiny", center_vocab=center_vocab)
+    tokenizer = config.tokenizer()
+    model = MeshWeaver(config)
+    for path in shared_meshes[::12]:
+        vertices, faces = load_mesh(path)
+        tokens = torch.from_numpy(tokenizer.encode(normalize(vertices, faces)[0], faces).astype("int64"))
+        assert _grammar_rejections(model.grid, tokens) == [], path.name
