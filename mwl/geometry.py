@@ -61,8 +61,7 @@ def validate_mesh(
     faces = faces.astype(np.int64)
     if faces.size and (faces.min() < 0 or faces.max() >= len(vertices)):
         raise ValueError(
-            f"{name}: face indices must lie in [0, {len(vertices)}), "
-            f"got range [{faces.min()}, {faces.max()}]"
+            f"{name}: face indices must lie in [0, {len(vertices)}), got range [{faces.min()}, {faces.max()}]"
         )
     return vertices, faces
 
@@ -170,7 +169,9 @@ def quantize_mesh(
     if np.issubdtype(vertices.dtype, np.integer):
         cells = vertices.astype(np.int64)
         if cells.size and (cells.min() < 0 or cells.max() >= resolution):
-            raise ValueError(f"integer vertices must lie in [0, {resolution}), got [{cells.min()}, {cells.max()}]")
+            raise ValueError(
+                f"integer vertices must lie in [0, {resolution}), got [{cells.min()}, {cells.max()}]"
+            )
     if len(faces) == 0:
         return np.zeros((0, 3), dtype=np.int64), faces
     if not np.issubdtype(vertices.dtype, np.integer):

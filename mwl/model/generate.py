@@ -8,8 +8,11 @@ within the chosen parent) and the token grammar, so every output decodes:
 
 * BOS form: ``BOS, centre, ring, ring, [ring ...], (BOS ... | EOS)``; the first row is BOS.
 * center_vocab: ``centre', ring, ring, [ring ...], (centre' ... | EOS)``.
-* A ring vertex differs from the patch centre and from the previous vertex; a patch
-  has >= 2 ring vertices before the next patch or EOS. A cell whose every (occupied)
+* A ring vertex differs from the previous vertex. The centre may appear inside a ring
+  only after a segment of >= 2 vertices: it separates two chains around it, or trails
+  an open chain (the tokenizer's traversal rules 5 and 8); a new segment or the next
+  patch / EOS follows it. A patch ends (next patch or EOS) after a segment of >= 2
+  vertices or right after such a centre row. A cell whose every (occupied)
   completion is forbidden is masked at the coarser levels already, so a finer level
   never runs out of choices. EOS is the fallback when nothing else is allowed.
 """
@@ -40,9 +43,12 @@ class Sampled:
 @dataclass
 class _Grammar:
     """Per-sample patch state: ``ring`` = -2 before the first patch, -1 after a BOS (centre
-    expected), else ring vertices emitted since the centre; centre / previous fine cells."""
+    expected), else vertices of the current ring segment (since the centre or since the
+    centre row that separated it); ``separated``: the last row was such a centre row;
+    centre / previous fine cells."""
 
     ring: Tensor
+    separated: Tensor
     centre: Tensor
     prev: Tensor
 
@@ -100,11 +106,13 @@ def sample(
     done = torch.zeros(b, dtype=torch.bool, device=device)
     logits_out = [[] for _ in range(n)] if return_logits else None
     fine_zero = torch.zeros(b, 3, dtype=torch.long, device=device)
-    state = _Grammar(torch.full((b,), -2, dtype=torch.long, device=device), fine_zero, fine_zero)
+    state = _Grammar(
+        torch.full((b,), -2, dtype=torch.long, device=device), torch.zeros_like(done), fine_zero, fine_zero
+    )
     x = model.embedding.start(b)  # (B, 1, D)
     for step in range(max_steps):
         row = torch.full((b, n), PAD, dtype=torch.long, device=device)
-        special = torch.zeros(b, dtype=torch.bool, device=device)
+        special = centre_row = torch.zeros(b, dtype=torch.bool, device=device)
         parent = torch.zeros(b, 3, dtype=torch.long, device=device)  # root for level 0
         for lv in range(n):
             if lv > 0:
@@ -116,7 +124,7 @@ def sample(
             logits = model.head_logits(lv, h[:, 0], group, voxels, kv[lv])  # (B, V_l)
             if logits_out is not None:
                 logits_out[lv].append(logits)
-            allowed = _allowed(grid, voxels, lv, parent, state, scaffold)  # (B, V_l)
+            allowed = _allowed(grid, voxels, lv, parent, state, scaffold, centre_row)  # (B, V_l)
             if lv == 0:
                 allowed[~allowed.any(-1), grid.eos] = True
             else:
@@ -124,6 +132,7 @@ def sample(
             choice = _pick(logits.masked_fill(~allowed, NEG_INF), temperature, top_k, top_p, generator)
             if lv == 0:
                 special = ~grid.is_vertex(choice)
+                centre_row = grid.is_centre(choice)
                 parent = grid.digits(choice % grid.cells0, grid.partition[0])
             else:
                 choice = torch.where(special, PAD, choice)
@@ -144,9 +153,18 @@ def sample(
 
 
 def _allowed(
-    grid, voxels: VoxelLevels, level: int, parent: Tensor, state: _Grammar, scaffold: bool
+    grid,
+    voxels: VoxelLevels,
+    level: int,
+    parent: Tensor,
+    state: _Grammar,
+    scaffold: bool,
+    centre_row: Tensor,
 ) -> Tensor:
-    """Bool mask ``[B, V_level]`` of the choices the scaffold and the grammar allow."""
+    """Bool mask ``[B, V_level]`` of the choices the scaffold and the grammar allow.
+
+    ``centre_row`` ``[B]``: the row's level-0 choice opened a patch (center_vocab), so
+    no ring rule applies to its finer levels."""
     b = parent.shape[0]
     batch = torch.arange(b, device=parent.device)
     cells = grid.children(parent, level)  # (B, D^3, 3) at level resolution
@@ -157,22 +175,24 @@ def _allowed(
         for d in grid.partition[level + 1 :]:
             finer *= d**3
         capacity = torch.full(cells.shape[:2], finer, dtype=torch.long, device=parent.device)
-    # Forbidden vertices: the centre and the previous vertex while a ring is being emitted.
+    # Forbidden vertices: the centre until the segment has 2 vertices, and the previous
+    # vertex (distinct cells then, so each forbidden completion is counted once).
     scale = grid.resolution // grid.resolutions[level]
     ring = state.ring[:, None]
-    hits = (state.centre[:, None] // scale == cells).all(-1) & (ring >= 0)
+    hits = (state.centre[:, None] // scale == cells).all(-1) & (ring >= 0) & (ring < 2)
     hits = hits.long() + ((state.prev[:, None] // scale == cells).all(-1) & (ring >= 1)).long()
-    vertex_ok = capacity - hits > 0  # (B, D^3)
+    vertex_ok = capacity - hits * (~centre_row[:, None]) > 0  # (B, D^3)
     if level > 0:
         return vertex_ok
     vertex_state = ring >= (0 if grid.center_vocab else -1)
-    patch_start = (ring == -2) | (ring >= 2)
+    patch_end = (ring >= 2) | state.separated[:, None]
+    patch_start = (ring == -2) | patch_end
     parts = [vertex_ok & vertex_state]
     if grid.center_vocab:
         parts.append((capacity > 0) & patch_start)
     else:
         parts.append(patch_start)  # BOS
-    parts.append(ring >= 2)  # EOS
+    parts.append(patch_end)  # EOS
     return torch.cat(parts, dim=1)
 
 
@@ -182,15 +202,20 @@ def _advance(grid, state: _Grammar, row: Tensor, fine: Tensor) -> _Grammar:
     vertex = grid.is_vertex(tok0)
     if grid.center_vocab:
         centre = grid.is_centre(tok0)
-        ring = torch.where(centre, 0, torch.where(vertex, state.ring + 1, state.ring))
     else:
         centre = vertex & (state.ring == -1)
-        ring = torch.where(
-            tok0 == grid.bos, -1, torch.where(centre, 0, torch.where(vertex, state.ring + 1, state.ring))
-        )
+    in_ring = vertex & ~centre & (state.ring >= 0)
+    separator = in_ring & (fine == state.centre).all(-1)
+    ring = torch.where(in_ring, state.ring + 1, state.ring)
+    ring = torch.where(centre | separator, 0, ring)
+    if not grid.center_vocab:
+        ring = torch.where(tok0 == grid.bos, -1, ring)
     pick = centre[:, None]
     return _Grammar(
-        ring, torch.where(pick, fine, state.centre), torch.where(vertex[:, None], fine, state.prev)
+        ring,
+        separator,
+        torch.where(pick, fine, state.centre),
+        torch.where(vertex[:, None], fine, state.prev),
     )
 
 

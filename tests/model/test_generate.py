@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from mwl.batch import MeshBatch
-from mwl.model import MeshWeaver, ModelConfig
 from mwl.geometry import normalize
+from mwl.model import MeshWeaver, ModelConfig
 from mwl.model.generate import _advance, _allowed, _Grammar, sample
 
 
@@ -41,24 +41,28 @@ def test_cached_generation_logits_equal_the_full_forward(batch_of, config):
 
 
 def _check_grammar(grid, rows):
-    """Patches of >= 2 ring vertices; no ring vertex equal to its centre or its predecessor."""
-    cells = torch.stack(grid.cells(rows)[-1:], 0)[0]  # (L, 3)
+    """Ring segments of >= 2 vertices, closed by the next patch, EOS or a centre row; no
+    ring vertex equal to its predecessor, and the centre only after such a segment."""
+    cells = grid.cells(rows)[-1]  # (L, 3)
     vertex = grid.is_vertex(rows[:, 0])
     starts = grid.is_centre(rows[:, 0]) if grid.center_vocab else torch.roll(rows[:, 0] == grid.bos, 1)
     if not grid.center_vocab:
         assert rows[0, 0] == grid.bos
-    patch_ring, centre, prev = None, None, None
+    segment, separated, centre, prev = None, False, None, None
     for i in range(rows.shape[0]):
-        if not vertex[i]:
-            assert patch_ring is None or patch_ring >= 2, "patch closed with < 2 ring vertices"
+        if not vertex[i] or (starts[i] and grid.center_vocab):
+            assert segment is None or segment >= 2 or separated, "patch closed with < 2 ring vertices"
             if rows[i, 0] == grid.eos:
                 return
-            continue
+            if not vertex[i]:
+                continue
         if starts[i] and (grid.center_vocab or i > 0):
-            patch_ring, centre, prev = 0, cells[i], cells[i]
+            segment, separated, centre, prev = 0, False, cells[i], cells[i]
             continue
-        assert not torch.equal(cells[i], centre) and not torch.equal(cells[i], prev)
-        patch_ring, prev = patch_ring + 1, cells[i]
+        assert not torch.equal(cells[i], prev), "ring vertex repeats its predecessor"
+        separated = torch.equal(cells[i], centre)
+        assert not separated or segment >= 2, "centre inside a ring before a 2-vertex segment"
+        segment, prev = 0 if separated else segment + 1, cells[i]
 
 
 @pytest.mark.parametrize("config", [{}, {"center_vocab": True}, {"partition": (8, 4, 4)}])
@@ -135,8 +139,8 @@ def test_bf16_autocast_forward_and_cached_generation(batch_of):
 
 def _grammar_rejections(grid, rows: torch.Tensor) -> list[tuple[int, int]]:
     """(row, level) pairs of a token sequence ``[L, n_levels]`` that the generation masks forbid."""
-    state = _Grammar(torch.tensor([-2]), torch.zeros(1, 3, dtype=torch.long), torch.zeros(1, 3, dtype=torch.long))
-    state.after_separator = torch.zeros(1, dtype=torch.bool)
+    zero = torch.zeros(1, 3, dtype=torch.long)
+    state = _Grammar(torch.tensor([-2]), torch.tensor([False]), zero, zero)
     rejected = []
     for i, row in enumerate(rows[:, None, :]):  # (1, n_levels)
         parent = torch.zeros(1, 3, dtype=torch.long)
@@ -144,7 +148,8 @@ def _grammar_rejections(grid, rows: torch.Tensor) -> list[tuple[int, int]]:
         for lv in range(grid.n_levels):
             if lv > 0 and bool(special[0]):
                 break
-            if not bool(_allowed(grid, None, lv, parent, state, scaffold=False)[0, row[0, lv]]):
+            allowed = _allowed(grid, None, lv, parent, state, False, grid.is_centre(row[:, 0]))
+            if not bool(allowed[0, row[0, lv]]):
                 rejected.append((i, lv))
             d = grid.partition[lv]
             parent = parent * d + grid.digits(row[:, lv] % grid.cells0 if lv == 0 else row[:, lv], d)
