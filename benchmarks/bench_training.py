@@ -130,7 +130,8 @@ def ddp_throughput(shards: Path, devices: int, steps: int) -> dict:
     with tempfile.TemporaryDirectory() as folder:
         out = Path(folder) / "throughput.json"
         threads = 1
-        env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+        # run in the temporary folder, so the config LightningCLI saves stays out of the repository
+        env = dict(os.environ, OMP_NUM_THREADS=str(threads), PYTHONPATH=str(REPO))
         command = [
             sys.executable,
             "-m",
@@ -152,7 +153,7 @@ def ddp_throughput(shards: Path, devices: int, steps: int) -> dict:
             "--trainer.callbacks+=benchmarks.bench_training.Throughput",
             f"--trainer.callbacks.out={out}",
         ]
-        subprocess.run(command, cwd=REPO, env=env, check=True, capture_output=True, timeout=1800)
+        subprocess.run(command, cwd=folder, env=env, check=True, capture_output=True, timeout=1800)
         result = json.loads(out.read_text())
     return {**result, "threads": threads, "tokens_per_s": result["tokens"] / result["seconds"]}
 
