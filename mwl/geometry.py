@@ -111,10 +111,29 @@ def clean(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarr
     collapsed = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2])
     faces = faces[~collapsed]
     if len(faces):
-        _, first = np.unique(np.sort(faces, axis=1), axis=0, return_index=True)
-        faces = faces[np.sort(first)]
+        faces = faces[np.sort(_first_of_each(np.sort(faces, axis=1), len(unique_vertices)))]
     used, remap = np.unique(faces, return_inverse=True)
     return unique_vertices[used], remap.reshape(-1, 3).astype(np.int64)
+
+
+def _face_keys(faces: np.ndarray, n_vertices: int) -> np.ndarray | None:
+    """Linearised int64 key per face row, ordered like the rows (lexicographically); None on overflow.
+
+    Sorting one int64 key is several times faster than ``np.unique(axis=0)``
+    or a three-key ``np.lexsort`` on large meshes.
+    """
+    n = np.int64(max(n_vertices, 1))
+    if float(n) ** 3 >= 2.0**62:
+        return None
+    return (faces[:, 0] * n + faces[:, 1]) * n + faces[:, 2]
+
+
+def _first_of_each(rows: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Index of the first occurrence of every distinct row of int ``rows`` (entries in ``[0, n_vertices)``)."""
+    keys = _face_keys(rows, n_vertices)
+    if keys is None:
+        return np.unique(rows, axis=0, return_index=True)[1]
+    return np.unique(keys, return_index=True)[1]
 
 
 def _unique_rows(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -150,7 +169,11 @@ def canonical_order(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray
     start = faces.argmin(axis=1)
     rotation = (start[:, None] + np.arange(3)[None, :]) % 3
     faces = np.take_along_axis(faces, rotation, axis=1)
-    faces = faces[np.lexsort((faces[:, 2], faces[:, 1], faces[:, 0]))]
+    keys = _face_keys(faces, len(order))
+    if keys is None:
+        faces = faces[np.lexsort((faces[:, 2], faces[:, 1], faces[:, 0]))]
+    else:
+        faces = faces[np.argsort(keys, kind="stable")]  # stable, like lexsort
     return vertices[order], faces
 
 

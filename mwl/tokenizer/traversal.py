@@ -78,6 +78,19 @@ def _twins(tail: np.ndarray, head: np.ndarray, n_vertices: int) -> np.ndarray:
     return result
 
 
+def _fan_order(vertex: np.ndarray, end: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """``np.lexsort((-dist, end, vertex))``: corners by vertex, fan (its end corner), then fan order.
+
+    One stable argsort of a linearised int64 key gives the same permutation
+    several times faster; the three-key lexsort stays for keys that would overflow.
+    """
+    n_corners = np.int64(len(vertex))
+    top = np.int64(dist.max(initial=0))
+    if float(vertex.max(initial=0) + 1) * float(n_corners) * float(top + 1) >= 2.0**62:
+        return np.lexsort((-dist, end, vertex))
+    return np.argsort((vertex * n_corners + end) * (top + 1) + (top - dist), kind="stable")
+
+
 class _Fans:
     """Corners (a face's vertex) grouped by vertex, fan by fan, in winding order around it.
 
@@ -127,7 +140,7 @@ class _Fans:
             end[live] = end[step]
             ptr[live] = ptr[step]
         bad[vertex[ptr >= 0]] = True  # a cycle beside other fans never reaches an end
-        order = np.lexsort((-dist, end, vertex))
+        order = _fan_order(vertex, end, dist)
         offsets = np.zeros(n_vertices + 1, dtype=np.int64)
         np.cumsum(degree, out=offsets[1:])
         self.offsets = offsets.tolist()
@@ -243,27 +256,38 @@ def traverse(faces: np.ndarray, n_vertices: int, improved: bool = True) -> list[
         gaps: list[int] = []
         taken: list[int] = []
         d = len(flags)
-        bounds = fans_of.get(centre, [0])
-        bounds = bounds + [d]
-        for n in range(len(bounds) - 1):
-            j, stop = bounds[n], bounds[n + 1]
-            gap = j if n == 0 else 3  # > 2: a separator
-            while True:
-                i = flags.find(0, j, stop)
-                if i < 0:
-                    break
-                gaps.append(gap + i - j)
-                gap = 0
-                j = flags.find(1, i, stop)
+        if centre in fans_of:
+            bounds = fans_of[centre] + [d]
+            for n in range(len(bounds) - 1):
+                j, stop = bounds[n], bounds[n + 1]
+                gap = j if n == 0 else 3  # > 2: a separator
+                while True:
+                    i = flags.find(0, j, stop)
+                    if i < 0:
+                        break
+                    gaps.append(gap + i - j)
+                    gap = 0
+                    j = flags.find(1, i, stop)
+                    if j < 0:
+                        j = stop
+                    arcs.append((i, j))
+                    taken += ff[i:j]
+                    fan_end = stop  # the end of the fan the last arc lies in
+        else:  # one fan, the common case: the same walk without the fan bounds
+            j = 0
+            i = flags.find(0)
+            while i >= 0:
+                gaps.append(i - j)
+                j = flags.find(1, i)
                 if j < 0:
-                    j = stop
+                    j = d
                 arcs.append((i, j))
                 taken += ff[i:j]
-                fan_end = stop  # the end of the fan the last arc lies in
-        gap = d - arcs[-1][1]
+                i = flags.find(0, j)
+            fan_end = d
         if closed:  # cyclic: the trailing gap continues the first; open the ring at the widest gap
-            gaps[0] += gap
-            cut = max(range(len(arcs)), key=gaps.__getitem__)
+            gaps[0] += d - arcs[-1][1]
+            cut = gaps.index(max(gaps))
             arcs = arcs[cut:] + arcs[:cut]
             gaps = gaps[cut:] + gaps[:cut]
         if not improved:
@@ -319,7 +343,8 @@ def traverse(faces: np.ndarray, n_vertices: int, improved: bool = True) -> list[
                 out += chain
         for f in taken:
             visited[f] = 1
-            unvisited[flat[3 * f]] -= 1
-            unvisited[flat[3 * f + 1]] -= 1
-            unvisited[flat[3 * f + 2]] -= 1
+            k = 3 * f
+            unvisited[flat[k]] -= 1
+            unvisited[flat[k + 1]] -= 1
+            unvisited[flat[k + 2]] -= 1
     return out
