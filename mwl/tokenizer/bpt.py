@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from mwl.geometry import DEFAULT_RESOLUTION, quantize_mesh
-from mwl.tokenizer.meshweaver import faces_from_rows
+from mwl.tokenizer.meshweaver import as_int_tokens, faces_from_rows
 from mwl.tokenizer.traversal import PATCH, traverse
 
 
@@ -76,13 +76,9 @@ class BptTokenizer:
 
     def decode(self, tokens: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Never raises on a 1-D integer array; what cannot form a face is skipped."""
-        try:
-            t = np.asarray(tokens)
-        except Exception:
+        t = as_int_tokens(tokens, None)
+        if t is None:
             t = np.zeros(0, dtype=np.int64)
-        if t.ndim != 1 or t.dtype == bool or not np.issubdtype(t.dtype, np.integer):
-            t = np.zeros(0, dtype=np.int64)
-        t = t.astype(np.int64)
         eos = np.flatnonzero(t == self.eos)
         if len(eos):
             t = t[: eos[0]]

@@ -27,15 +27,15 @@ from mwl.tokenizer.traversal import PATCH, traverse
 CONFIG_VERSION = 1
 
 
-def _as_int_grid(tokens: Any, n_columns: int) -> np.ndarray | None:
-    """``tokens`` as int64 ``[L, n_columns]``, or None when it is no such integer array."""
+def as_int_tokens(tokens: Any, n_columns: int | None) -> np.ndarray | None:
+    """``tokens`` as int64 ``[L, n_columns]`` (``[L]`` when ``n_columns`` is None), or None
+    when it is no such integer array; shared by every scheme's never-raising ``decode``."""
     try:
         array = np.asarray(tokens)
     except Exception:  # ragged lists and other objects that are no array at all
         return None
-    if array.ndim != 2 or array.shape[1] != n_columns:
-        return None
-    if array.dtype == bool or not np.issubdtype(array.dtype, np.integer):
+    shape_ok = array.ndim == 1 if n_columns is None else array.ndim == 2 and array.shape[1] == n_columns
+    if not shape_ok or array.dtype == bool or not np.issubdtype(array.dtype, np.integer):
         return None
     if array.dtype == np.uint64:
         array = np.minimum(array, np.iinfo(np.int64).max)
@@ -229,7 +229,7 @@ class MeshTokenizer:
         centre and degenerate or repeated faces are dropped. Anything that is not
         a 2-D integer array with ``n_levels`` columns decodes to an empty mesh.
         """
-        grid = _as_int_grid(tokens, self.n_levels)
+        grid = as_int_tokens(tokens, self.n_levels)
         empty = np.zeros((0, 3), dtype=np.int64)
         if grid is None or len(grid) == 0:
             return empty, empty

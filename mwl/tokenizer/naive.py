@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from mwl.geometry import DEFAULT_RESOLUTION, quantize_mesh
-from mwl.tokenizer.meshweaver import faces_from_rows
+from mwl.tokenizer.meshweaver import as_int_tokens, faces_from_rows
 
 
 class NaiveTokenizer:
@@ -35,14 +35,11 @@ class NaiveTokenizer:
 
     def decode(self, tokens: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Never raises on a 1-D integer array; out-of-range coordinates drop their face."""
-        try:
-            coords = np.asarray(tokens)
-        except Exception:
-            coords = np.zeros(0, dtype=np.int64)
-        if coords.ndim != 1 or coords.dtype == bool or not np.issubdtype(coords.dtype, np.integer):
+        coords = as_int_tokens(tokens, None)
+        if coords is None:
             coords = np.zeros(0, dtype=np.int64)
         n = len(coords) // 9
-        vertex = coords[: 9 * n].astype(np.int64).reshape(n, 3, 3)  # (F, corner, xyz)
+        vertex = coords[: 9 * n].reshape(n, 3, 3)  # (F, corner, xyz)
         ok = ((vertex >= 0) & (vertex < self.resolution)).all(axis=(1, 2))
         # each face as a patch of its own: centre = first corner, ring = the other two
         cells = np.stack([vertex[ok, 1], vertex[ok, 2]], axis=1).reshape(-1, 3)
