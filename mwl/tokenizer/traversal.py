@@ -48,6 +48,8 @@ count; per face a visited flag.
 
 from __future__ import annotations
 
+from bisect import bisect_left
+
 import numpy as np
 
 PATCH = -1
@@ -62,7 +64,7 @@ def _twins(tail: np.ndarray, head: np.ndarray, n_vertices: int) -> np.ndarray:
     faces on an edge, or two of opposite winding, make it non-manifold.
     """
     key = np.minimum(tail, head) * np.int64(n_vertices) + np.maximum(tail, head)
-    order = np.argsort(key, kind="stable")
+    order = np.argsort(key)  # the order within one edge's half-edges does not matter
     sorted_key = key[order]
     new = np.ones(len(key), dtype=bool)
     new[1:] = sorted_key[1:] != sorted_key[:-1]
@@ -96,12 +98,16 @@ class _Fans:
 
     Corner ``k = 3 f + j`` is vertex ``faces[f, j]``; for the corner of ``c`` in
     face ``(c, a, b)`` the opposite edge is ``a -> b`` and the next face around
-    ``c`` is the one across the manifold edge ``c - b``. Per vertex ``v``, the
-    positions ``offsets[v]:offsets[v + 1]`` hold its corners' face, ``a`` and
-    ``b``: one closed fan (``closed[v]``), or one or more open fans, each from
-    its first face after a boundary to its last (``fans[v]``: where each starts,
-    for vertices with more than one). ``manifold[v]`` is False when the corners
-    form no such structure (a closed fan beside others; rule 7). Built with
+    ``c`` is the one across the manifold edge ``c - b``, so within a fan each
+    corner's ``b`` is the next corner's ``a``. Per vertex ``v``, the fan
+    positions ``offsets[v]:offsets[v + 1]`` hold its corners' ``a`` and ``b``:
+    one closed fan (``closed[v]``), or one or more open fans, each from its
+    first face after a boundary to its last (more than one where
+    ``several[v]``: ``fan_starts``, sorted, has the fan position where each of
+    ``v``'s fans starts). ``manifold[v]`` is False when the corners
+    form no such structure (a closed fan beside others; rule 7). ``pos_a`` and
+    ``pos_b``: the fan position of the same face's corner at ``a`` and ``b``;
+    ``first_corner``: the fan position of each face's corner 0. Built with
     vectorised list ranking (pointer doubling), so Python never walks a fan.
     """
 
@@ -116,7 +122,8 @@ class _Fans:
         twin = _twins(vertex, a, n_vertices)
         # next face around c: across c's incoming edge b -> c (half-edge 3 f + j + 2); the twin
         # starts at c. Previous face: across c's outgoing edge; c is the twin's second corner.
-        succ = twin[corner - corner % 3 + (corner + 2) % 3]
+        in_face = corner - corner % 3
+        succ = twin[in_face + (corner + 2) % 3]
         prv = np.where(twin >= 0, twin - twin % 3 + (twin + 1) % 3, twin)
         bad = np.zeros(n_vertices, dtype=bool)
         bad[vertex[(succ == NON_MANIFOLD) | (prv == NON_MANIFOLD)]] = True  # rule 7
@@ -140,20 +147,24 @@ class _Fans:
             end[live] = end[step]
             ptr[live] = ptr[step]
         bad[vertex[ptr >= 0]] = True  # a cycle beside other fans never reaches an end
-        order = _fan_order(vertex, end, dist)
+        order = _fan_order(vertex, end, dist)  # fan position -> corner
+        position = np.empty(n_corners, dtype=np.int64)
+        position[order] = corner  # corner -> fan position
         offsets = np.zeros(n_vertices + 1, dtype=np.int64)
         np.cumsum(degree, out=offsets[1:])
         self.offsets = offsets.tolist()
-        self.face = (order // 3).tolist()
+        self.degree = degree.tolist()
         self.a = a[order].tolist()
         self.b = b[order].tolist()
+        in_face_position = position.reshape(-1, 3)
+        self.pos_a = np.roll(in_face_position, -1, axis=1).reshape(-1)[order].tolist()
+        self.pos_b = np.roll(in_face_position, -2, axis=1).reshape(-1)[order].tolist()
+        self.first_corner = in_face_position[:, 0].tolist()
         self.manifold = (~bad).tolist()
         self.closed = (closed & ~bad).tolist()
-        position = np.flatnonzero(opens[order] & (starts > 1)[vertex[order]])
-        self.fans: dict[int, list[int]] = {}
-        owner = vertex[order][position]
-        for v, p in zip(owner.tolist(), (position - offsets[owner]).tolist(), strict=True):
-            self.fans.setdefault(v, []).append(p)
+        several = starts > 1
+        self.several = several.tolist()
+        self.fan_starts = np.flatnonzero(opens[order] & several[vertex[order]]).tolist()
 
 
 def _trails(edges: list[tuple[int, int]]) -> list[list[int]]:
@@ -165,14 +176,30 @@ def _trails(edges: list[tuple[int, int]]) -> list[list[int]]:
     out: dict[int, list[int]] = {}
     surplus: dict[int, int] = {}
     for a, b in edges:
-        out.setdefault(a, []).append(b)
-        out.setdefault(b, [])
-        surplus[a] = surplus.get(a, 0) + 1
-        surplus[b] = surplus.get(b, 0) - 1
-    starts = [v for v, s in surplus.items() for _ in range(max(s, 0))]
+        if a in out:
+            out[a].append(b)
+            surplus[a] += 1
+        else:
+            out[a] = [b]
+            surplus[a] = 1
+        if b in out:
+            surplus[b] -= 1
+        else:
+            out[b] = []
+            surplus[b] = -1
     trails = []
-    for start in starts + [v for v in out for _ in out[v]]:
-        if out[start]:
+    for start, extra in surplus.items():
+        for _ in range(extra):
+            if not out[start]:
+                break
+            trail = [start]
+            x = start
+            while out[x]:
+                x = out[x].pop()
+                trail.append(x)
+            trails.append(trail)
+    for start, rest in out.items():
+        while rest:
             trail = [start]
             x = start
             while out[x]:
@@ -190,25 +217,33 @@ def traverse(faces: np.ndarray, n_vertices: int, improved: bool = True) -> list[
     """
     faces = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
     fans = _Fans(faces, n_vertices)
-    offsets, fan_face, fan_a, fan_b = fans.offsets, fans.face, fans.a, fans.b
-    manifold, closed_fan, fans_of = fans.manifold, fans.closed, fans.fans
-    degree = np.bincount(faces.reshape(-1), minlength=n_vertices).tolist()
-    unvisited = list(degree)
+    offsets, degree, fan_a, fan_b = fans.offsets, fans.degree, fans.a, fans.b
+    pos_a, pos_b, first_corner = fans.pos_a, fans.pos_b, fans.first_corner
+    manifold, closed_fan, several, fan_starts = fans.manifold, fans.closed, fans.several, fans.fan_starts
     flat = faces.reshape(-1).tolist()
-    visited = bytearray(len(faces))
+    seen = bytearray(len(flat))  # per fan position: its face is visited
+    ones = b"\x01" * (max(degree, default=0) + 1)
+    count_seen = seen.count
 
-    def general(centre: int) -> tuple[list, list[int]]:
-        """Ring rows (improved) or chains (plain) and faces of a non-manifold centre (rules 7, 8)."""
-        edges, taken, emitted = [], [], set()
-        for p in range(offsets[centre], offsets[centre + 1]):
-            if visited[fan_face[p]]:
-                emitted.add((fan_a[p], fan_b[p]))
-            else:
-                edges.append((fan_a[p], fan_b[p]))
-                taken.append(fan_face[p])
+    def visit(spans: list[tuple[int, int]]) -> None:
+        """Mark the faces at fan positions ``q0:q1`` of every span visited, at all three corners."""
+        for q0, q1 in spans:
+            seen[q0:q1] = ones[: q1 - q0]
+            for q in pos_a[q0:q1]:
+                seen[q] = 1
+            for q in pos_b[q0:q1]:
+                seen[q] = 1
+
+    def general(centre: int, lo: int, hi: int) -> tuple[list, list[tuple[int, int]]]:
+        """Ring (improved) or chains (plain) and fan spans of a non-manifold centre (rules 7, 8)."""
+        edges, spans = [], []
+        for q in range(lo, hi):
+            if not seen[q]:
+                edges.append((fan_a[q], fan_b[q]))
+                spans.append((q, q + 1))
         chains = _trails(edges)
         if not improved:
-            return chains, taken
+            return chains, spans
         closed = [c for c in chains if c[0] == c[-1]]
         if closed:
             chains.remove(closed[0])
@@ -224,74 +259,37 @@ def traverse(faces: np.ndarray, n_vertices: int, improved: bool = True) -> list[
         else:
             ring += last
             s, e = last[0], last[-1]
-            if len(last) >= 3 and s == max(last) and (e, s) not in emitted and (s, e) not in emitted:
-                ring.append(centre)
-        return ring, taken
+            if len(last) >= 3 and s == max(last):
+                emitted = {(fan_a[q], fan_b[q]) for q in range(lo, hi) if seen[q]}
+                if (e, s) not in emitted and (s, e) not in emitted:
+                    ring.append(centre)
+        return ring, spans
 
-    def patch(centre: int) -> tuple[list, list[int]]:
-        """Ring rows (improved) or chains (plain) and the faces of the patch around ``centre``."""
-        if not manifold[centre]:
-            return general(centre)
-        lo, hi = offsets[centre], offsets[centre + 1]
-        ff = fan_face[lo:hi]
-        flags = bytes(map(visited.__getitem__, ff))
+    def several_fans(centre: int, lo: int, hi: int) -> tuple[list, list[tuple[int, int]]]:
+        """Ring (improved) or chains (plain) and fan spans of a centre where open fans meet (rule 3)."""
+        flags = seen[lo:hi]
         fa, fb = fan_a[lo:hi], fan_b[lo:hi]
-        closed = closed_fan[centre]
-        if closed:
-            cut = flags.find(1) + 1  # start after a visited face
-            if not cut:  # every face around the centre is unvisited: a closed fan
-                if not improved:
-                    return [fb[-1:] + fb], ff
-                top = fb.index(max(fb))
-                return fb[top:] + fb[:top], ff
-            ff, fa, fb, flags = (
-                ff[cut:] + ff[:cut],
-                fa[cut:] + fa[:cut],
-                fb[cut:] + fb[:cut],
-                flags[cut:] + flags[:cut],
-            )
-        # arcs [i, j) of unvisited faces and the visited gap before each, in winding order;
-        # an arc that opens another fan of the centre cannot be joined to the one before
         arcs: list[tuple[int, int]] = []
         gaps: list[int] = []
-        taken: list[int] = []
-        d = len(flags)
-        if centre in fans_of:
-            bounds = fans_of[centre] + [d]
-            for n in range(len(bounds) - 1):
-                j, stop = bounds[n], bounds[n + 1]
-                gap = j if n == 0 else 3  # > 2: a separator
-                while True:
-                    i = flags.find(0, j, stop)
-                    if i < 0:
-                        break
-                    gaps.append(gap + i - j)
-                    gap = 0
-                    j = flags.find(1, i, stop)
-                    if j < 0:
-                        j = stop
-                    arcs.append((i, j))
-                    taken += ff[i:j]
-                    fan_end = stop  # the end of the fan the last arc lies in
-        else:  # one fan, the common case: the same walk without the fan bounds
-            j = 0
-            i = flags.find(0)
-            while i >= 0:
-                gaps.append(i - j)
-                j = flags.find(1, i)
+        bounds = [p - lo for p in fan_starts[bisect_left(fan_starts, lo) : bisect_left(fan_starts, hi)]]
+        bounds.append(hi - lo)
+        for n in range(len(bounds) - 1):
+            j, stop = bounds[n], bounds[n + 1]
+            gap = j if n == 0 else 3  # > 2: a separator, arcs of different fans are never joined
+            while True:
+                i = flags.find(0, j, stop)
+                if i < 0:
+                    break
+                gaps.append(gap + i - j)
+                gap = 0
+                j = flags.find(1, i, stop)
                 if j < 0:
-                    j = d
+                    j = stop
                 arcs.append((i, j))
-                taken += ff[i:j]
-                i = flags.find(0, j)
-            fan_end = d
-        if closed:  # cyclic: the trailing gap continues the first; open the ring at the widest gap
-            gaps[0] += d - arcs[-1][1]
-            cut = gaps.index(max(gaps))
-            arcs = arcs[cut:] + arcs[:cut]
-            gaps = gaps[cut:] + gaps[:cut]
+                fan_end = stop  # the end of the fan the last arc lies in
+        spans = [(lo + i, lo + j) for i, j in arcs]
         if not improved:
-            return [[fa[i]] + fb[i:j] for i, j in arcs], taken
+            return [[fa[i]] + fb[i:j] for i, j in arcs], spans
         i, j = arcs[0]
         ring = [fa[i]] + fb[i:j]
         segment = 0  # where the last segment starts in ring
@@ -307,44 +305,161 @@ def traverse(faces: np.ndarray, n_vertices: int, improved: bool = True) -> list[
             ring += fb[i:j]
         s = ring[segment]
         if len(ring) - segment >= 3 and s == max(ring[segment:]):
-            after = arcs[-1][1] % d if closed else arcs[-1][1]
+            after = arcs[-1][1]
             if after == fan_end or not flags[after] or fb[after] != s:  # not the visited face after
                 ring.append(centre)
-        return ring, taken
+        return ring, spans
+
+    def patch(centre: int) -> tuple[list, list[tuple[int, int]]]:
+        """Ring (improved) or chains (plain) and the fan spans of the faces of the patch around ``centre``.
+
+        Within one fan ``a`` of a position is ``b`` of the one before, so a ring
+        piece ``[a_i, b_i, ..., b_(j-1)]`` is the slice ``b[i - 1:j]``.
+        """
+        lo, hi = offsets[centre], offsets[centre + 1]
+        if not manifold[centre]:
+            return general(centre, lo, hi)
+        if several[centre]:
+            return several_fans(centre, lo, hi)
+        flags = seen[lo:hi]
+        d = hi - lo
+        arcs: list[tuple[int, int]] = []  # runs [i, j) of unvisited faces, in winding order
+        gaps: list[int] = []  # the visited faces before each arc
+        if closed_fan[centre]:
+            cut = flags.find(1) + 1
+            if not cut:  # every face around the centre is unvisited: a closed fan
+                fb = fan_b[lo:hi]
+                if not improved:
+                    return [fb[-1:] + fb], [(lo, hi)]
+                top = fb.index(max(fb))
+                return fb[top:] + fb[:top], [(lo, hi)]
+            # walk the doubled fan from just after the first visited face, once around
+            flags *= 2
+            fb = fan_b[lo:hi] * 2
+            stop = cut + d
+            j = cut
+            i = flags.find(0, cut, stop)
+            while i >= 0:
+                gaps.append(i - j)
+                j = flags.find(1, i, stop)  # position stop - 1 is that first visited face again
+                arcs.append((i, j))
+                i = flags.find(0, j, stop)
+            gaps[0] += stop - j  # the trailing gap continues the first; open the ring at the widest
+            widest = gaps.index(max(gaps))
+            if widest:
+                arcs = arcs[widest:] + arcs[:widest]
+                gaps = gaps[widest:] + gaps[:widest]
+            spans = []
+            for i, j in arcs:
+                if j <= d:
+                    spans.append((lo + i, lo + j))
+                elif i >= d:
+                    spans.append((lo + i - d, lo + j - d))
+                else:
+                    spans += ((lo + i, hi), (lo, lo + j - d))
+            if not improved:
+                return [fb[i - 1 : j] for i, j in arcs], spans
+            i, j = arcs[0]
+            ring = fb[i - 1 : j]
+            segment = 0  # where the last segment starts in ring
+            for n in range(1, len(arcs)):
+                i, j = arcs[n]
+                g = gaps[n]
+                if g == 2:
+                    ring += fb[i - 2 : j] if i >= 2 else fb[i - 2 + d : j + d]
+                elif g > 2:
+                    ring.append(centre)
+                    segment = len(ring)
+                    ring += fb[i - 1 : j]
+                else:
+                    ring += fb[i - 1 : j]
+            s = ring[segment]
+            if len(ring) - segment >= 3 and s == max(ring[segment:]) and fb[j] != s:
+                ring.append(centre)  # fb[j]: the visited face after the last arc does not close it
+            return ring, spans
+        # one open fan: arcs in winding order, the first may start at the fan's open end
+        fa0 = fan_a[lo]
+        fb = fan_b[lo:hi]
+        j = 0
+        i = flags.find(0)
+        while i >= 0:
+            gaps.append(i - j)
+            j = flags.find(1, i)
+            if j < 0:
+                j = d
+            arcs.append((i, j))
+            i = flags.find(0, j)
+        spans = [(lo + i, lo + j) for i, j in arcs]
+        if not improved:
+            return [[fa0] + fb[:j] if i == 0 else fb[i - 1 : j] for i, j in arcs], spans
+        i, j = arcs[0]
+        ring = [fa0] + fb[:j] if i == 0 else fb[i - 1 : j]
+        segment = 0
+        for n in range(1, len(arcs)):
+            i, j = arcs[n]
+            g = gaps[n]
+            if g == 2:
+                ring += fb[i - 2 : j]
+            elif g > 2:
+                ring.append(centre)
+                segment = len(ring)
+                ring += fb[i - 1 : j]
+            else:
+                ring += fb[i - 1 : j]
+        s = ring[segment]
+        if len(ring) - segment >= 3 and s == max(ring[segment:]) and (j == d or fb[j] != s):
+            ring.append(centre)
+        return ring, spans
 
     out: list[int] = []
     for first in range(len(faces)):
-        if visited[first]:
+        if seen[first_corner[first]]:
             continue
-        corners = flat[3 * first : 3 * first + 3]
-        if improved:
-            best = None
-            for centre in sorted(corners, key=unvisited.__getitem__, reverse=True):
-                n = unvisited[centre]
-                if best is not None:
-                    # the cheapest patch possible here: a closed fan (2 extra rows), else one chain (3)
-                    least = 2 if n == degree[centre] and closed_fan[centre] else 3
-                    if (least / (n + 1), -n) > best[0]:
-                        continue
-                ring, taken = patch(centre)
-                score = ((len(ring) + 2 - n) / (n + 1), -n)
-                if best is None or score < best[0]:
-                    best = (score, centre, ring, taken)
-            _, centre, ring, taken = best
-            out.append(PATCH)
-            out.append(centre)
-            out += ring
-        else:
-            centre = max(corners, key=unvisited.__getitem__)
-            chains, taken = patch(centre)
+        k = 3 * first
+        c0, c1, c2 = flat[k], flat[k + 1], flat[k + 2]
+        n0 = degree[c0] - count_seen(1, offsets[c0], offsets[c0 + 1])
+        n1 = degree[c1] - count_seen(1, offsets[c1], offsets[c1 + 1])
+        n2 = degree[c2] - count_seen(1, offsets[c2], offsets[c2 + 1])
+        if not improved:  # the corner with the most unvisited faces, ties to the first
+            centre = c0 if n0 >= n1 and n0 >= n2 else c1 if n1 >= n2 else c2
+            chains, spans = patch(centre)
             for chain in chains:
                 out.append(PATCH)
                 out.append(centre)
                 out += chain
-        for f in taken:
-            visited[f] = 1
-            k = 3 * f
-            unvisited[flat[k]] -= 1
-            unvisited[flat[k + 1]] -= 1
-            unvisited[flat[k + 2]] -= 1
+            visit(spans)
+            continue
+        # candidates by unvisited faces, most first, ties in corner order
+        if n0 >= n1:
+            order = (
+                ((c0, n0), (c1, n1), (c2, n2))
+                if n1 >= n2
+                else ((c0, n0), (c2, n2), (c1, n1))
+                if n0 >= n2
+                else ((c2, n2), (c0, n0), (c1, n1))
+            )
+        else:
+            order = (
+                ((c1, n1), (c0, n0), (c2, n2))
+                if n0 >= n2
+                else ((c1, n1), (c2, n2), (c0, n0))
+                if n1 >= n2
+                else ((c2, n2), (c1, n1), (c0, n0))
+            )
+        centre, n = order[0]
+        ring, spans = patch(centre)
+        best_cost, best_n = (len(ring) + 2 - n) / (n + 1), n
+        for candidate, n in order[1:]:
+            # the cheapest patch possible here: a closed fan (2 extra rows), else one chain (3)
+            least = (2 if n == degree[candidate] and closed_fan[candidate] else 3) / (n + 1)
+            if least > best_cost or (least == best_cost and n < best_n):
+                continue
+            other, other_spans = patch(candidate)
+            cost = (len(other) + 2 - n) / (n + 1)
+            if cost < best_cost or (cost == best_cost and n > best_n):
+                centre, ring, spans, best_cost, best_n = candidate, other, other_spans, cost, n
+        out.append(PATCH)
+        out.append(centre)
+        out += ring
+        visit(spans)
     return out
