@@ -5,7 +5,9 @@
 when absent) with ``data_tools.bench_tokenizer.benchmark`` and writes
 ``benchmarks/results/tokenizer.md`` (summary, targets of issue 2, largest mesh),
 ``tokenizer_ratios.png`` (ratio per mesh per scheme) and ``tokenizer.json`` (the
-``mwl-data bench-tokenizer --json`` document). ``--quick``: every fourth mesh, one run.
+``mwl-data bench-tokenizer --json`` document). Where the C patch loop is built,
+meshweaver is timed once more with the Python loop. ``--quick``: every fourth
+mesh, one run.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from typing import Any
 
 from benchmarks.run_all import machine
 from data_tools.bench_tokenizer import benchmark, mesh_paths, plot_ratios
-from mwl.tokenizer import SCHEMES
+from mwl.tokenizer import SCHEMES, traversal
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
@@ -45,8 +47,11 @@ def corpus(workdir: Path) -> tuple[list[Path], str]:
     return mesh_paths(workdir), "synth corpus (`mwl-data synth --count 24 --seed 0`)"
 
 
-def report(results: dict[str, dict[str, Any]], command: str, source: str) -> str:
-    """The markdown page: heading, command, machine, date, then the tables."""
+def report(
+    results: dict[str, dict[str, Any]], command: str, source: str, fallback: dict[str, Any] | None = None
+) -> str:
+    """The markdown page: heading, command, machine, date, then the tables; ``fallback``: meshweaver
+    timed with the Python patch loop."""
     lines = [
         "## Tokenizer: compression, exact round trips, speed",
         "",
@@ -58,6 +63,8 @@ def report(results: dict[str, dict[str, Any]], command: str, source: str) -> str
         "Ratio = sum L / (9 sum N), N = faces after quantisation and cleaning; mean = per-mesh mean.",
         "Round trip exact = decoded cells and faces equal `quantize_mesh`'s output array for array.",
         "Speed = faces / CPU seconds of one process (median of the repeats per mesh), quantisation included.",
+        f"Patch loop: {next(iter(results.values()))['traversal_backend']} "
+        "(`mwl.tokenizer.traversal.BACKEND`; bpt uses it too).",
         "",
         "| scheme | meshes | faces | tokens | ratio | mean ratio | exact round trips | encode faces/s | decode faces/s | failed |",
         "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
@@ -78,6 +85,13 @@ def report(results: dict[str, dict[str, Any]], command: str, source: str) -> str
     lines.append(
         f"| every scheme: 100 % exact round trips | {'all' if exact else 'not all'} | {'yes' if exact else 'no'} |"
     )
+    if fallback is not None:
+        lines += [
+            "",
+            "The Python patch loop (the reference, and the fallback where no C compiler was available):",
+            f"meshweaver encode {fallback['encode_faces_per_s']:,.0f} faces/s, same tokens "
+            f"({fallback['tokens']} in all, {fallback['roundtrip_exact']}/{fallback['roundtrip_total']} exact).",
+        ]
     lines += [
         "",
         "Largest mesh (seconds, CPU):",
@@ -109,8 +123,15 @@ def main(argv: list[str] | None = None) -> int:
         if args.quick:
             paths = paths[::4]
         results = benchmark(paths, SCHEMES, repeats=1 if args.quick else args.repeats)
+        fallback = None
+        if traversal.BACKEND == "native":
+            with traversal.use_backend("python"):
+                fallback = benchmark(paths, ["meshweaver"], repeats=1 if args.quick else args.repeats)
+            fallback = fallback["meshweaver"]
+            if fallback["tokens"] != results["meshweaver"]["tokens"]:
+                raise RuntimeError("the Python and C patch loops gave different token counts")
     RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "tokenizer.md").write_text(report(results, command, source))
+    (RESULTS / "tokenizer.md").write_text(report(results, command, source, fallback))
     (RESULTS / "tokenizer.json").write_text(json.dumps(results, indent=1))
     plot_ratios(results, RESULTS / "tokenizer_ratios.png")
     print((RESULTS / "tokenizer.md").read_text())

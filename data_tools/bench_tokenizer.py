@@ -1,15 +1,16 @@
 """Compare tokenization schemes on a mesh collection: length, compression ratio, exact round trips, speed.
 
 ``mwl-data bench-tokenizer DIR [--scheme meshweaver|center_vocab|bpt|naive|all]
-[--json FILE] [--plot PNG] [--repeats N] [--limit N]``. DIR is a folder (searched
+[--json FILE] [--plot PNG] [--repeats N] [--limit N] [--traversal native|python]``. DIR is a folder (searched
 recursively for obj/ply/stl/off/glb/gltf), one mesh file, or a text file listing
 one path per line. Every mesh is normalised to the unit cube, then each scheme
 encodes it (quantising at its own resolution, 7 bit by default) and decodes the
 tokens; a round trip is exact when the decoded cells and faces equal
 ``mwl.geometry.quantize_mesh``'s output array for array (faces in canonical
 order). Times are CPU seconds of this process (one core), the median over
-``--repeats`` runs per mesh. A file that fails to load or encode is reported
-under ``failed`` and skipped, never fatal.
+``--repeats`` runs per mesh; ``--traversal python`` times the Python patch loop
+instead of the C one. A file that fails to load or encode is reported under
+``failed`` and skipped, never fatal.
 """
 
 from __future__ import annotations
@@ -39,6 +40,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per mesh and scheme (median)")
     parser.add_argument(
         "--limit", type=int, default=None, help="use only the first N meshes (sorted by path)"
+    )
+    parser.add_argument(
+        "--traversal",
+        choices=("native", "python"),
+        default=None,
+        help="patch loop: the C one (default where built) or the Python reference",
     )
 
 
@@ -76,7 +83,7 @@ def benchmark(
 
     Returns ``{scheme: {compression_ratio, mean_ratio, meshes, faces, tokens,
     roundtrip_exact, roundtrip_total, encode_faces_per_s, decode_faces_per_s,
-    failed, per_mesh, config}}``; see the README section on the tokenizer.
+    failed, per_mesh, config, traversal_backend}}``; see the README section on the tokenizer.
     """
     from rich.progress import Progress
 
@@ -128,6 +135,8 @@ def benchmark(
 
 
 def _summary(rows: list[dict[str, Any]], failed: dict[str, str], config: dict[str, Any]) -> dict[str, Any]:
+    from mwl.tokenizer import traversal
+
     faces = sum(r["faces"] for r in rows)
     tokens = sum(r["tokens"] for r in rows)
     encode_s = sum(r["encode_s"] for r in rows)
@@ -145,6 +154,7 @@ def _summary(rows: list[dict[str, Any]], failed: dict[str, str], config: dict[st
         "failed": failed,
         "per_mesh": rows,
         "config": config,
+        "traversal_backend": traversal.BACKEND,
     }
 
 
@@ -157,7 +167,8 @@ def print_table(results: dict[str, dict[str, Any]]) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    table = Table(title="tokenizer benchmark (ratio = tokens / 9 faces)")
+    backend = next(iter(results.values()))["traversal_backend"] if results else "-"
+    table = Table(title=f"tokenizer benchmark (ratio = tokens / 9 faces; {backend} patch loop)")
     for column in (
         "scheme",
         "meshes",
@@ -214,7 +225,7 @@ def plot_ratios(results: dict[str, dict[str, Any]], path: Path) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from mwl.tokenizer import SCHEMES
+    from mwl.tokenizer import SCHEMES, traversal
 
     try:
         paths = mesh_paths(args.input)
@@ -227,7 +238,12 @@ def main(args: argparse.Namespace) -> int:
         print(f"error: no mesh files in {args.input}")
         return 2
     schemes = list(SCHEMES) if args.scheme == "all" else [args.scheme]
-    results = benchmark(paths, schemes, repeats=args.repeats)
+    try:
+        with traversal.use_backend(args.traversal or traversal.BACKEND):
+            results = benchmark(paths, schemes, repeats=args.repeats)
+    except ValueError as error:  # the native loop asked for but not built
+        print(f"error: {error}")
+        return 2
     print_table(results)
     skipped: dict[tuple[str, str], list[str]] = {}
     for name, r in results.items():

@@ -40,17 +40,54 @@ stand for the face ``(c, a, b)`` in the mesh's winding; a pair that contains
    trailing centre, unless the closing face is an already emitted face (the
    decoder then drops it as a duplicate).
 
-The loop is pure Python over lists: per vertex its corners (a face's vertex)
-in fan order with their face and opposite edge ``a -> b`` (found with numpy:
-half-edge twins by one sort, fan order by list ranking), its unvisited face
-count; per face a visited flag.
+The fan structure is built with numpy: per vertex its corners (a face's
+vertex) in fan order with their opposite edge ``a -> b`` (half-edge twins by
+one sort, fan order by list ranking). The greedy loop over it runs in C
+(``_traverse.c``, built at install, several times faster) or, where no
+compiler was available, in the Python of this module: the reference, with
+the same output (the tests check both on every mesh they generate). Its state
+is one visited flag per fan position, set at all three corners of a face.
 """
 
 from __future__ import annotations
 
+import os
 from bisect import bisect_left
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import numpy as np
+
+try:
+    from mwl.tokenizer import _traverse as _native
+except ImportError:  # not built (no C compiler at install): the Python loop gives the same output
+    _native = None
+
+BACKENDS = ("native", "python")
+# the default backend of ``traverse``; MWL_TRAVERSAL_BACKEND=python forces the reference loop
+BACKEND = os.environ.get("MWL_TRAVERSAL_BACKEND") or ("python" if _native is None else "native")
+
+
+def _check_backend(backend: str) -> None:
+    if backend not in BACKENDS:
+        raise ValueError(f"traversal backend {backend!r} is not 'native' or 'python'")
+    if backend == "native" and _native is None:
+        raise ValueError(
+            "the native traversal backend is not built (mwl/tokenizer/_traverse.c); use 'python'"
+        )
+
+
+@contextmanager
+def use_backend(backend: str) -> Iterator[None]:
+    """Make ``backend`` the default of :func:`traverse` (and so of every tokenizer) inside the block."""
+    global BACKEND
+    _check_backend(backend)
+    previous, BACKEND = BACKEND, backend
+    try:
+        yield
+    finally:
+        BACKEND = previous
+
 
 PATCH = -1
 NON_MANIFOLD = -2  # the twin of a half-edge on a non-manifold edge
@@ -152,19 +189,18 @@ class _Fans:
         position[order] = corner  # corner -> fan position
         offsets = np.zeros(n_vertices + 1, dtype=np.int64)
         np.cumsum(degree, out=offsets[1:])
-        self.offsets = offsets.tolist()
-        self.degree = degree.tolist()
-        self.a = a[order].tolist()
-        self.b = b[order].tolist()
         in_face_position = position.reshape(-1, 3)
-        self.pos_a = np.roll(in_face_position, -1, axis=1).reshape(-1)[order].tolist()
-        self.pos_b = np.roll(in_face_position, -2, axis=1).reshape(-1)[order].tolist()
-        self.first_corner = in_face_position[:, 0].tolist()
-        self.manifold = (~bad).tolist()
-        self.closed = (closed & ~bad).tolist()
         several = starts > 1
-        self.several = several.tolist()
-        self.fan_starts = np.flatnonzero(opens[order] & several[vertex[order]]).tolist()
+        self.offsets = offsets
+        self.a = a[order]
+        self.b = b[order]
+        self.pos_a = np.roll(in_face_position, -1, axis=1).reshape(-1)[order]
+        self.pos_b = np.roll(in_face_position, -2, axis=1).reshape(-1)[order]
+        self.first_corner = np.ascontiguousarray(in_face_position[:, 0])
+        self.fan_starts = np.flatnonzero(opens[order] & several[vertex[order]])
+        self.manifold = ~bad
+        self.closed = closed & ~bad
+        self.several = several
 
 
 def _trails(edges: list[tuple[int, int]]) -> list[list[int]]:
@@ -209,17 +245,47 @@ def _trails(edges: list[tuple[int, int]]) -> list[list[int]]:
     return trails
 
 
-def traverse(faces: np.ndarray, n_vertices: int, improved: bool = True) -> list[int]:
+def traverse(
+    faces: np.ndarray, n_vertices: int, improved: bool = True, backend: str | None = None
+) -> list[int]:
     """Patch sequence of a cleaned, canonically ordered mesh as vertex ids with ``PATCH`` markers.
 
     ``faces``: int64 ``[F, 3]``, every vertex id in ``[0, n_vertices)``, no
     degenerate or duplicate faces. Returns ``[PATCH, centre, ring..., PATCH, ...]``.
+    ``backend``: ``"native"`` (the C loop of ``_traverse.c``), ``"python"``
+    (this module's loop, the reference) or None for :data:`BACKEND` (native
+    where it is built); both give the same sequence.
     """
     faces = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
+    if backend is None:
+        backend = BACKEND
+    _check_backend(backend)
     fans = _Fans(faces, n_vertices)
-    offsets, degree, fan_a, fan_b = fans.offsets, fans.degree, fans.a, fans.b
-    pos_a, pos_b, first_corner = fans.pos_a, fans.pos_b, fans.first_corner
-    manifold, closed_fan, several, fan_starts = fans.manifold, fans.closed, fans.several, fans.fan_starts
+    if backend == "native":
+        return _native.traverse(
+            faces.reshape(-1),
+            fans.offsets,
+            fans.a,
+            fans.b,
+            fans.pos_a,
+            fans.pos_b,
+            fans.first_corner,
+            fans.fan_starts,
+            fans.manifold,
+            fans.closed,
+            fans.several,
+            improved,
+        )
+    return _traverse_python(faces, fans, improved)
+
+
+def _traverse_python(faces: np.ndarray, fans: _Fans, improved: bool) -> list[int]:
+    """The patch loop in Python over lists: the reference for ``_traverse.c``."""
+    offsets, fan_a, fan_b = fans.offsets.tolist(), fans.a.tolist(), fans.b.tolist()
+    pos_a, pos_b, first_corner = fans.pos_a.tolist(), fans.pos_b.tolist(), fans.first_corner.tolist()
+    manifold, closed_fan, several = fans.manifold.tolist(), fans.closed.tolist(), fans.several.tolist()
+    fan_starts = fans.fan_starts.tolist()
+    degree = np.diff(fans.offsets).tolist()
     flat = faces.reshape(-1).tolist()
     seen = bytearray(len(flat))  # per fan position: its face is visited
     ones = b"\x01" * (max(degree, default=0) + 1)

@@ -1,0 +1,544 @@
+/* The patch loop of mwl.tokenizer.traversal in C: the same rules, the same output.
+ *
+ * mwl/tokenizer/traversal.py is the reference (its module docstring states the
+ * rules) and the fallback where this extension is not built; the tests check
+ * that both give the same sequence on every mesh they generate. Inputs are the
+ * fan structure that traversal._Fans builds with numpy, passed as contiguous
+ * buffers; the result is the same list of vertex ids with PATCH (-1) markers.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+typedef int64_t i64;
+
+#define PATCH (-1)
+
+/* One patch candidate: its ring (improved) or its chains one after another (plain). */
+typedef struct {
+    i64 *ring;
+    Py_ssize_t ring_n;
+    i64 *chain; /* plain: where each chain starts in ring */
+    Py_ssize_t chain_n;
+    i64 *span; /* fan positions [q0, q1) of the patch's faces, as pairs */
+    Py_ssize_t span_n;
+} Patch;
+
+typedef struct {
+    const i64 *offsets, *a, *b, *pos_a, *pos_b, *first_corner, *flat, *fan_starts;
+    const uint8_t *manifold, *closed, *several;
+    Py_ssize_t n_fan_starts;
+    int improved;
+    uint8_t *seen; /* per fan position: its face is visited */
+    i64 *arc_i, *arc_j, *gap, *bound;
+    /* trails of a non-manifold centre (rule 7) */
+    i64 *edge_a, *edge_b, *key_vertex, *key_out, *key_surplus, *key_start, *key_left, *succ, *trail, *trail_start;
+    i64 *table; /* open addressing: vertex -> key + 1, 0 when empty */
+    i64 table_mask;
+} State;
+
+static inline void push(Patch *p, i64 v) { p->ring[p->ring_n++] = v; }
+
+static inline void push_span(Patch *p, i64 q0, i64 q1) {
+    p->span[2 * p->span_n] = q0;
+    p->span[2 * p->span_n + 1] = q1;
+    p->span_n++;
+}
+
+static inline void start_chain(Patch *p) { p->chain[p->chain_n++] = p->ring_n; }
+
+static inline i64 max_of(const i64 *x, Py_ssize_t n) {
+    i64 m = x[0];
+    for (Py_ssize_t k = 1; k < n; k++)
+        if (x[k] > m) m = x[k];
+    return m;
+}
+
+/* Rule 8: close the last segment implicitly, or mark it open with a trailing centre. */
+static inline int needs_trailing_centre(const Patch *p, Py_ssize_t segment) {
+    Py_ssize_t n = p->ring_n - segment;
+    return n >= 3 && p->ring[segment] == max_of(p->ring + segment, n);
+}
+
+static i64 key_of(State *s, i64 vertex, i64 *n_keys) {
+    i64 h = (i64)(((uint64_t)vertex * 0x9E3779B97F4A7C15ull) >> 17) & s->table_mask;
+    while (s->table[h]) {
+        if (s->key_vertex[s->table[h] - 1] == vertex) return s->table[h] - 1;
+        h = (h + 1) & s->table_mask;
+    }
+    i64 k = (*n_keys)++;
+    s->table[h] = k + 1;
+    s->key_vertex[k] = vertex;
+    s->key_out[k] = 0;
+    s->key_surplus[k] = 0;
+    return k;
+}
+
+static void walk(State *s, i64 start, i64 *trail_n, i64 *n_trails) {
+    s->trail_start[(*n_trails)++] = *trail_n;
+    s->trail[(*trail_n)++] = s->key_vertex[start];
+    i64 x = start;
+    while (s->key_left[x]) {
+        s->key_left[x]--;
+        x = s->succ[s->key_start[x] + s->key_left[x]];
+        s->trail[(*trail_n)++] = s->key_vertex[x];
+    }
+}
+
+/* A non-manifold centre: its link's unvisited edges split into trails (rules 7, 8). */
+static void general(State *s, i64 centre, i64 lo, i64 hi, Patch *p) {
+    i64 n_edges = 0, n_keys = 0;
+    for (i64 q = lo; q < hi; q++)
+        if (!s->seen[q]) {
+            s->edge_a[n_edges] = key_of(s, s->a[q], &n_keys);
+            s->edge_b[n_edges] = key_of(s, s->b[q], &n_keys);
+            s->key_out[s->edge_a[n_edges]]++;
+            s->key_surplus[s->edge_a[n_edges]]++;
+            s->key_surplus[s->edge_b[n_edges]]--;
+            n_edges++;
+            push_span(p, q, q + 1);
+        }
+    i64 total = 0;
+    for (i64 k = 0; k < n_keys; k++) {
+        s->key_start[k] = total;
+        total += s->key_out[k];
+        s->key_left[k] = 0;
+    }
+    for (i64 e = 0; e < n_edges; e++) {
+        i64 k = s->edge_a[e];
+        s->succ[s->key_start[k] + s->key_left[k]++] = s->edge_b[e];
+    }
+    i64 trail_n = 0, n_trails = 0;
+    for (i64 k = 0; k < n_keys; k++)
+        for (i64 r = 0; r < s->key_surplus[k] && s->key_left[k]; r++) walk(s, k, &trail_n, &n_trails);
+    for (i64 k = 0; k < n_keys; k++)
+        while (s->key_left[k]) walk(s, k, &trail_n, &n_trails);
+    for (i64 k = 0; k < n_keys; k++) { /* empty the table for the next call */
+        i64 h = (i64)(((uint64_t)s->key_vertex[k] * 0x9E3779B97F4A7C15ull) >> 17) & s->table_mask;
+        while (s->table[h]) {
+            s->table[h] = 0;
+            h = (h + 1) & s->table_mask;
+        }
+    }
+    s->trail_start[n_trails] = trail_n;
+    if (!s->improved) {
+        for (i64 t = 0; t < n_trails; t++) {
+            start_chain(p);
+            for (i64 k = s->trail_start[t]; k < s->trail_start[t + 1]; k++) push(p, s->trail[k]);
+        }
+        return;
+    }
+    i64 closed = -1; /* the first closed trail goes last */
+    for (i64 t = 0; t < n_trails && closed < 0; t++)
+        if (s->trail[s->trail_start[t]] == s->trail[s->trail_start[t + 1] - 1]) closed = t;
+    i64 last = closed >= 0 ? closed : n_trails - 1;
+    for (i64 t = 0; t < n_trails; t++) {
+        if (t == last) continue;
+        for (i64 k = s->trail_start[t]; k < s->trail_start[t + 1]; k++) push(p, s->trail[k]);
+        push(p, centre);
+    }
+    const i64 *chain = s->trail + s->trail_start[last];
+    i64 n = s->trail_start[last + 1] - s->trail_start[last];
+    if (chain[0] == chain[n - 1]) {
+        i64 top = 0;
+        for (i64 k = 1; k < n; k++)
+            if (chain[k] > chain[top]) top = k;
+        for (i64 k = top; k < n - 1; k++) push(p, chain[k]);
+        for (i64 k = 0; k < top; k++) push(p, chain[k]);
+        return;
+    }
+    for (i64 k = 0; k < n; k++) push(p, chain[k]);
+    i64 first = chain[0], end = chain[n - 1];
+    if (n >= 3 && first == max_of(chain, n)) {
+        for (i64 q = lo; q < hi; q++) /* an emitted face closes it already */
+            if (s->seen[q] && ((s->a[q] == end && s->b[q] == first) || (s->a[q] == first && s->b[q] == end)))
+                return;
+        push(p, centre);
+    }
+}
+
+/* A centre where several open fans meet (a bowtie, rule 3). */
+static void several_fans(State *s, i64 centre, i64 lo, i64 hi, Patch *p) {
+    const uint8_t *flags = s->seen + lo;
+    const i64 *fa = s->a + lo, *fb = s->b + lo;
+    Py_ssize_t k0 = 0, k1 = s->n_fan_starts, n_bounds = 0;
+    { /* bisect the sorted fan starts for [lo, hi) */
+        Py_ssize_t l = 0, r = s->n_fan_starts;
+        while (l < r) {
+            Py_ssize_t m = (l + r) / 2;
+            if (s->fan_starts[m] < lo) l = m + 1; else r = m;
+        }
+        k0 = l;
+        r = s->n_fan_starts;
+        while (l < r) {
+            Py_ssize_t m = (l + r) / 2;
+            if (s->fan_starts[m] < hi) l = m + 1; else r = m;
+        }
+        k1 = l;
+    }
+    for (Py_ssize_t k = k0; k < k1; k++) s->bound[n_bounds++] = s->fan_starts[k] - lo;
+    s->bound[n_bounds++] = hi - lo;
+    i64 n_arcs = 0, fan_end = 0;
+    for (Py_ssize_t n = 0; n + 1 < n_bounds; n++) {
+        i64 j = s->bound[n], stop = s->bound[n + 1];
+        i64 gap = n == 0 ? j : 3; /* > 2: a separator, arcs of different fans are never joined */
+        for (;;) {
+            i64 i = j;
+            while (i < stop && flags[i]) i++;
+            if (i == stop) break;
+            s->gap[n_arcs] = gap + i - j;
+            gap = 0;
+            j = i;
+            while (j < stop && !flags[j]) j++;
+            s->arc_i[n_arcs] = i;
+            s->arc_j[n_arcs] = j;
+            n_arcs++;
+            fan_end = stop;
+        }
+    }
+    for (i64 n = 0; n < n_arcs; n++) push_span(p, lo + s->arc_i[n], lo + s->arc_j[n]);
+    if (!s->improved) {
+        for (i64 n = 0; n < n_arcs; n++) {
+            start_chain(p);
+            push(p, fa[s->arc_i[n]]);
+            for (i64 q = s->arc_i[n]; q < s->arc_j[n]; q++) push(p, fb[q]);
+        }
+        return;
+    }
+    Py_ssize_t segment = 0;
+    for (i64 n = 0; n < n_arcs; n++) {
+        i64 i = s->arc_i[n];
+        if (n > 0 && s->gap[n] == 2) {
+            push(p, fa[i - 1]);
+        } else if (n > 0 && s->gap[n] > 2) {
+            push(p, centre);
+            segment = p->ring_n;
+        }
+        push(p, fa[i]);
+        for (i64 q = i; q < s->arc_j[n]; q++) push(p, fb[q]);
+    }
+    i64 after = s->arc_j[n_arcs - 1];
+    if (needs_trailing_centre(p, segment) && (after == fan_end || !flags[after] || fb[after] != p->ring[segment]))
+        push(p, centre);
+}
+
+/* A manifold centre with one closed fan (cyclic) or one open fan. */
+static void one_fan(State *s, i64 centre, i64 lo, i64 hi, Patch *p) {
+    const uint8_t *flags = s->seen + lo;
+    const i64 *fb = s->b + lo;
+    i64 d = hi - lo, n_arcs = 0, segment = 0;
+    if (s->closed[centre]) {
+        i64 cut = 0;
+        while (cut < d && !flags[cut]) cut++;
+        if (cut == d) { /* every face around the centre is unvisited: a closed fan */
+            push_span(p, lo, hi);
+            if (!s->improved) {
+                start_chain(p);
+                push(p, fb[d - 1]);
+                for (i64 q = 0; q < d; q++) push(p, fb[q]);
+                return;
+            }
+            i64 top = 0;
+            for (i64 q = 1; q < d; q++)
+                if (fb[q] > fb[top]) top = q;
+            for (i64 q = top; q < d; q++) push(p, fb[q]);
+            for (i64 q = 0; q < top; q++) push(p, fb[q]);
+            return;
+        }
+        /* walk the doubled fan from just after the first visited face, once around;
+           position p of the doubled fan is (p mod d), and b of position -1 is b of d - 1 */
+#define F2(x) flags[(x) % d]
+#define B2(x) fb[((x) + d) % d]
+        cut++;
+        i64 stop = cut + d, j = cut, i = cut;
+        while (i < stop && F2(i)) i++;
+        while (i < stop) {
+            s->gap[n_arcs] = i - j;
+            j = i;
+            while (!F2(j)) j++; /* position stop - 1 is that first visited face again */
+            s->arc_i[n_arcs] = i;
+            s->arc_j[n_arcs] = j;
+            n_arcs++;
+            i = j;
+            while (i < stop && F2(i)) i++;
+        }
+        s->gap[0] += stop - j; /* the trailing gap continues the first; open the ring at the widest */
+        i64 widest = 0;
+        for (i64 n = 1; n < n_arcs; n++)
+            if (s->gap[n] > s->gap[widest]) widest = n;
+        for (i64 n = 0; n < n_arcs; n++) {
+            i = s->arc_i[n];
+            j = s->arc_j[n];
+            if (j <= d) push_span(p, lo + i, lo + j);
+            else if (i >= d) push_span(p, lo + i - d, lo + j - d);
+            else {
+                push_span(p, lo + i, hi);
+                push_span(p, lo, lo + j - d);
+            }
+        }
+        for (i64 m = 0; m < n_arcs; m++) {
+            i64 n = (widest + m) % n_arcs;
+            i = s->arc_i[n];
+            j = s->arc_j[n];
+            i64 from = i - 1;
+            if (!s->improved) start_chain(p);
+            else if (m > 0 && s->gap[n] == 2) from = i - 2;
+            else if (m > 0 && s->gap[n] > 2) {
+                push(p, centre);
+                segment = p->ring_n;
+            }
+            for (i64 q = from; q < j; q++) push(p, B2(q));
+        }
+        if (s->improved && needs_trailing_centre(p, segment) && B2(j) != p->ring[segment]) push(p, centre);
+#undef F2
+#undef B2
+        return;
+    }
+    /* one open fan: arcs in winding order, the first may start at the fan's open end */
+    i64 j = 0, i = 0;
+    while (i < d && flags[i]) i++;
+    while (i < d) {
+        s->gap[n_arcs] = i - j;
+        j = i;
+        while (j < d && !flags[j]) j++;
+        s->arc_i[n_arcs] = i;
+        s->arc_j[n_arcs] = j;
+        n_arcs++;
+        i = j;
+        while (i < d && flags[i]) i++;
+    }
+    for (i64 n = 0; n < n_arcs; n++) {
+        i = s->arc_i[n];
+        j = s->arc_j[n];
+        push_span(p, lo + i, lo + j);
+        if (!s->improved) start_chain(p);
+        else if (n > 0 && s->gap[n] == 2) push(p, fb[i - 2]);
+        else if (n > 0 && s->gap[n] > 2) {
+            push(p, centre);
+            segment = p->ring_n;
+        }
+        push(p, i == 0 ? s->a[lo] : fb[i - 1]);
+        for (i64 q = i; q < j; q++) push(p, fb[q]);
+    }
+    if (s->improved && needs_trailing_centre(p, segment) && (j == d || fb[j] != p->ring[segment])) push(p, centre);
+}
+
+static void patch(State *s, i64 centre, Patch *p) {
+    p->ring_n = p->chain_n = p->span_n = 0;
+    i64 lo = s->offsets[centre], hi = s->offsets[centre + 1];
+    if (!s->manifold[centre]) general(s, centre, lo, hi, p);
+    else if (s->several[centre]) several_fans(s, centre, lo, hi, p);
+    else one_fan(s, centre, lo, hi, p);
+}
+
+static inline i64 unvisited(const State *s, i64 c) {
+    i64 n = 0;
+    for (i64 q = s->offsets[c]; q < s->offsets[c + 1]; q++) n += !s->seen[q];
+    return n;
+}
+
+static void visit(State *s, const Patch *p) {
+    for (Py_ssize_t k = 0; k < p->span_n; k++)
+        for (i64 q = p->span[2 * k]; q < p->span[2 * k + 1]; q++) {
+            s->seen[q] = 1;
+            s->seen[s->pos_a[q]] = 1;
+            s->seen[s->pos_b[q]] = 1;
+        }
+}
+
+typedef struct {
+    i64 *v;
+    Py_ssize_t n, cap;
+} Out;
+
+static int out_reserve(Out *o, Py_ssize_t extra) {
+    if (o->n + extra <= o->cap) return 0;
+    Py_ssize_t cap = o->cap ? o->cap : 1024;
+    while (cap < o->n + extra) cap *= 2;
+    i64 *v = realloc(o->v, (size_t)cap * sizeof(i64));
+    if (!v) return -1;
+    o->v = v;
+    o->cap = cap;
+    return 0;
+}
+
+static int emit(Out *o, i64 centre, const Patch *p) {
+    Py_ssize_t n_chains = p->chain_n ? p->chain_n : 1;
+    if (out_reserve(o, p->ring_n + 2 * n_chains)) return -1;
+    for (Py_ssize_t c = 0; c < n_chains; c++) {
+        Py_ssize_t from = p->chain_n ? p->chain[c] : 0;
+        Py_ssize_t to = p->chain_n && c + 1 < p->chain_n ? p->chain[c + 1] : p->ring_n;
+        o->v[o->n++] = PATCH;
+        o->v[o->n++] = centre;
+        memcpy(o->v + o->n, p->ring + from, (size_t)(to - from) * sizeof(i64));
+        o->n += to - from;
+    }
+    return 0;
+}
+
+static int run(State *s, i64 n_faces, i64 max_degree, Out *out) {
+    size_t D = (size_t)max_degree + 2;
+    int ok = -1;
+    i64 *block = calloc(38 * D, sizeof(i64));
+    size_t table_size = 16;
+    while (table_size < 8 * D) table_size *= 2;
+    s->table = calloc(table_size, sizeof(i64));
+    if (!block || !s->table) goto done;
+    s->table_mask = (i64)table_size - 1;
+    i64 *cursor = block;
+#define TAKE(n) (cursor += (n), cursor - (n))
+    s->arc_i = TAKE(D);
+    s->arc_j = TAKE(D);
+    s->gap = TAKE(D);
+    s->bound = TAKE(D);
+    s->edge_a = TAKE(D);
+    s->edge_b = TAKE(D);
+    s->key_vertex = TAKE(2 * D);
+    s->key_out = TAKE(2 * D);
+    s->key_surplus = TAKE(2 * D);
+    s->key_start = TAKE(2 * D);
+    s->key_left = TAKE(2 * D);
+    s->succ = TAKE(D);
+    s->trail = TAKE(2 * D);
+    s->trail_start = TAKE(D);
+    Patch patches[2];
+    for (int k = 0; k < 2; k++) {
+        patches[k].ring = TAKE(4 * D);
+        patches[k].chain = TAKE(D);
+        patches[k].span = TAKE(4 * D);
+    }
+#undef TAKE
+    for (i64 first = 0; first < n_faces; first++) {
+        if (s->seen[s->first_corner[first]]) continue;
+        i64 c[3] = {s->flat[3 * first], s->flat[3 * first + 1], s->flat[3 * first + 2]};
+        i64 n[3] = {unvisited(s, c[0]), unvisited(s, c[1]), unvisited(s, c[2])};
+        if (!s->improved) { /* the corner with the most unvisited faces, ties to the first */
+            i64 centre = n[0] >= n[1] && n[0] >= n[2] ? c[0] : n[1] >= n[2] ? c[1] : c[2];
+            patch(s, centre, &patches[0]);
+            if (emit(out, centre, &patches[0])) goto done;
+            visit(s, &patches[0]);
+            continue;
+        }
+        int order[3]; /* by unvisited faces, most first, ties in corner order */
+        if (n[0] >= n[1]) {
+            if (n[1] >= n[2]) { order[0] = 0; order[1] = 1; order[2] = 2; }
+            else if (n[0] >= n[2]) { order[0] = 0; order[1] = 2; order[2] = 1; }
+            else { order[0] = 2; order[1] = 0; order[2] = 1; }
+        } else {
+            if (n[0] >= n[2]) { order[0] = 1; order[1] = 0; order[2] = 2; }
+            else if (n[1] >= n[2]) { order[0] = 1; order[1] = 2; order[2] = 0; }
+            else { order[0] = 2; order[1] = 1; order[2] = 0; }
+        }
+        int best = 0;
+        i64 centre = c[order[0]], best_n = n[order[0]];
+        patch(s, centre, &patches[best]);
+        double best_cost = (double)(patches[best].ring_n + 2 - best_n) / (double)(best_n + 1);
+        for (int k = 1; k < 3; k++) {
+            i64 candidate = c[order[k]], m = n[order[k]];
+            i64 degree = s->offsets[candidate + 1] - s->offsets[candidate];
+            /* the cheapest patch possible here: a closed fan (2 extra rows), else one chain (3) */
+            double least = (double)(m == degree && s->closed[candidate] ? 2 : 3) / (double)(m + 1);
+            if (least > best_cost || (least == best_cost && m < best_n)) continue;
+            patch(s, candidate, &patches[1 - best]);
+            double cost = (double)(patches[1 - best].ring_n + 2 - m) / (double)(m + 1);
+            if (cost < best_cost || (cost == best_cost && m > best_n)) {
+                best = 1 - best;
+                centre = candidate;
+                best_cost = cost;
+                best_n = m;
+            }
+        }
+        if (emit(out, centre, &patches[best])) goto done;
+        visit(s, &patches[best]);
+    }
+    ok = 0;
+done:
+    free(block);
+    free(s->table);
+    return ok;
+}
+
+static const char *names[11] = {"flat", "offsets", "a", "b", "pos_a", "pos_b",
+                                "first_corner", "fan_starts", "manifold", "closed", "several"};
+
+static PyObject *traverse(PyObject *self, PyObject *args) {
+    Py_buffer buf[11];
+    int improved;
+    memset(buf, 0, sizeof(buf));
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*y*y*y*y*p", &buf[0], &buf[1], &buf[2], &buf[3], &buf[4], &buf[5],
+                          &buf[6], &buf[7], &buf[8], &buf[9], &buf[10], &improved))
+        return NULL;
+    PyObject *result = NULL;
+    Out out = {NULL, 0, 0};
+    State s;
+    memset(&s, 0, sizeof(s));
+    Py_ssize_t n_corners = buf[0].len / 8, n_vertices = buf[1].len / 8 - 1;
+    for (int k = 0; k < 11; k++) {
+        Py_ssize_t want = k < 8 ? 8 : 1;
+        Py_ssize_t count = k == 1 ? n_vertices + 1 : k == 6 ? n_corners / 3 : k == 7 ? buf[7].len / 8
+                         : k >= 8 ? n_vertices : n_corners;
+        if (buf[k].len != count * want || n_vertices < 0 || n_corners % 3) {
+            PyErr_Format(PyExc_ValueError, "traverse: buffer %s has %zd bytes, not %zd", names[k], buf[k].len,
+                         count * want);
+            goto done;
+        }
+    }
+    s.flat = buf[0].buf;
+    s.offsets = buf[1].buf;
+    s.a = buf[2].buf;
+    s.b = buf[3].buf;
+    s.pos_a = buf[4].buf;
+    s.pos_b = buf[5].buf;
+    s.first_corner = buf[6].buf;
+    s.fan_starts = buf[7].buf;
+    s.n_fan_starts = buf[7].len / 8;
+    s.manifold = buf[8].buf;
+    s.closed = buf[9].buf;
+    s.several = buf[10].buf;
+    s.improved = improved;
+    i64 max_degree = 0;
+    for (Py_ssize_t v = 0; v < n_vertices; v++)
+        if (s.offsets[v + 1] - s.offsets[v] > max_degree) max_degree = s.offsets[v + 1] - s.offsets[v];
+    s.seen = calloc((size_t)n_corners + 1, 1);
+    if (!s.seen) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    int failed;
+    Py_BEGIN_ALLOW_THREADS
+    failed = run(&s, n_corners / 3, max_degree, &out);
+    Py_END_ALLOW_THREADS
+    if (failed) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    result = PyList_New(out.n);
+    if (!result) goto done;
+    for (Py_ssize_t k = 0; k < out.n; k++) {
+        PyObject *v = PyLong_FromLongLong(out.v[k]);
+        if (!v) {
+            Py_CLEAR(result);
+            goto done;
+        }
+        PyList_SET_ITEM(result, k, v);
+    }
+done:
+    free(s.seen);
+    free(out.v);
+    for (int k = 0; k < 11; k++) PyBuffer_Release(&buf[k]);
+    return result;
+}
+
+static PyMethodDef methods[] = {
+    {"traverse", traverse, METH_VARARGS,
+     "traverse(flat, offsets, a, b, pos_a, pos_b, first_corner, fan_starts, manifold, closed, several, improved)"
+     " -> list: the patch sequence of mwl.tokenizer.traversal, from its _Fans buffers."},
+    {NULL, NULL, 0, NULL}};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_traverse",
+                                    "C patch loop of mwl.tokenizer.traversal (same rules, same output).", -1,
+                                    methods};
+
+PyMODINIT_FUNC PyInit__traverse(void) { return PyModule_Create(&module); }
