@@ -162,19 +162,37 @@ def canonical_order(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray
     """
     vertices = np.asarray(vertices)
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    order = np.lexsort((vertices[:, 0], vertices[:, 1], vertices[:, 2]))
+    order = _zyx_order(vertices)
     rank = np.empty(len(order), dtype=np.int64)
     rank[order] = np.arange(len(order))
-    faces = rank[faces]
-    start = faces.argmin(axis=1)
-    rotation = (start[:, None] + np.arange(3)[None, :]) % 3
-    faces = np.take_along_axis(faces, rotation, axis=1)
-    keys = _face_keys(faces, len(order))
+    return vertices[order], canonical_faces(rank[faces], len(order))
+
+
+def canonical_faces(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """The face half of :func:`canonical_order`, for vertices already in canonical order:
+    each face rotated to start at its lowest index (winding kept), rows sorted."""
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    rotated = faces.reshape(-1)[np.arange(0, faces.size, 3)[:, None] + _ROTATIONS[faces.argmin(axis=1)]]
+    keys = _face_keys(rotated, n_vertices)
     if keys is None:
-        faces = faces[np.lexsort((faces[:, 2], faces[:, 1], faces[:, 0]))]
-    else:
-        faces = faces[np.argsort(keys, kind="stable")]  # stable, like lexsort
-    return vertices[order], faces
+        return rotated[np.lexsort((rotated[:, 2], rotated[:, 1], rotated[:, 0]))]
+    return rotated[np.argsort(keys, kind="stable")]  # stable, like lexsort
+
+
+_ROTATIONS = np.array([[0, 1, 2], [1, 2, 0], [2, 0, 1]])
+
+
+def _zyx_order(vertices: np.ndarray) -> np.ndarray:
+    """``np.lexsort((x, y, z))``; one stable argsort of a linearised key for integer grids."""
+    if np.issubdtype(vertices.dtype, np.integer) and len(vertices):
+        low = vertices.min(axis=0).astype(np.int64)
+        span = vertices.max(axis=0).astype(np.int64) - low + 1
+        if float(np.prod(span.astype(np.float64))) < 2.0**62:
+            shifted = vertices.astype(np.int64) - low
+            return np.argsort(
+                (shifted[:, 2] * span[1] + shifted[:, 1]) * span[0] + shifted[:, 0], kind="stable"
+            )
+    return np.lexsort((vertices[:, 0], vertices[:, 1], vertices[:, 2]))
 
 
 def quantize_mesh(

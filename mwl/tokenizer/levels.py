@@ -47,8 +47,9 @@ def levels_to_cells(levels: np.ndarray, partition: Sequence[int]) -> np.ndarray:
     """
     parts = check_partition(partition)
     levels = np.asarray(levels, dtype=np.int64).reshape(-1, len(parts))
-    sizes = np.array(parts, dtype=np.int64)
-    dx, rest = np.divmod(levels, sizes * sizes)
-    dy, dz = np.divmod(rest, sizes)
-    digits = np.stack([dx, dy, dz], axis=1)  # (N, 3, n_levels)
-    return (digits * _strides(parts)).sum(axis=2)
+    x = y = z = np.int64(0)
+    for level, size in enumerate(parts):  # Horner's rule over the levels, one coordinate at a time
+        dx, rest = np.divmod(levels[:, level], size * size)
+        dy, dz = np.divmod(rest, size)
+        x, y, z = x * size + dx, y * size + dy, z * size + dz
+    return np.stack([x, y, z], axis=1)

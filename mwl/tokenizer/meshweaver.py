@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from mwl.geometry import canonical_order, quantize_mesh
+from mwl.geometry import _first_of_each, canonical_faces, quantize_mesh
 from mwl.tokenizer.levels import cells_to_levels, check_partition, levels_to_cells
 from mwl.tokenizer.traversal import PATCH, traverse
 
@@ -43,18 +43,19 @@ def as_int_tokens(tokens: Any, n_columns: int | None) -> np.ndarray | None:
 
 
 def _closing_faces(
-    cell_id: np.ndarray, key: np.ndarray, ring: np.ndarray, patch: np.ndarray, centre: np.ndarray
+    key: np.ndarray, ring: np.ndarray, patch: np.ndarray, centre: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Implicit closing faces (traversal rule 8) and the row each one follows.
 
-    ``ring``: bool ``[L]`` ring rows that are not the centre; ``centre``: int64
-    ``[L]`` centre cell id per row. A patch's last segment (a run of ``ring``
-    rows that ends where the patch ends) of three rows or more whose first row
-    has the highest ``key`` closes with ``(centre, last, first)``.
+    ``key``: int64 ``[L]`` canonical (z, y, x) key of each row's cell; ``ring``:
+    bool ``[L]`` ring rows that are not the centre; ``centre``: int64 ``[L]``
+    centre key per row. A patch's last segment (a run of ``ring`` rows that
+    ends where the patch ends) of three rows or more whose first row has the
+    highest key closes with ``(centre, last, first)``.
     """
     link = ring[1:] & ring[:-1] & (patch[1:] == patch[:-1])  # rows i and i + 1 in one run
     same_next = np.append(link, False)
-    same_prev = np.insert(link, 0, False)
+    same_prev = np.concatenate([[False], link])
     start = ring & ~same_prev
     end = ring & ~same_next
     patch_end = np.ones(len(ring), dtype=bool)
@@ -64,7 +65,7 @@ def _closing_faces(
     run_max = np.maximum.reduceat(key[rows], np.flatnonzero(start[rows])) if len(rows) else key[:0]
     close = patch_end[last] & (last - first >= 2) & (key[first] == run_max)
     first, last = first[close], last[close]
-    return np.stack([centre[last], cell_id[last], cell_id[first]], axis=1), last
+    return np.stack([centre[last], key[last], key[first]], axis=1), last
 
 
 def faces_from_rows(
@@ -90,41 +91,24 @@ def faces_from_rows(
         return empty, empty
     row_centre = centre_row[patch]
     valid = valid & (row_centre >= 0)
-    cell_id = (cells[:, 0] * resolution + cells[:, 1]) * resolution + cells[:, 2]
-    centre = np.where(valid, cell_id[np.maximum(row_centre, 0)], -1)
+    key = (cells[:, 2] * resolution + cells[:, 1]) * resolution + cells[:, 0]  # canonical (z, y, x) order
+    centre = np.where(valid, key[np.maximum(row_centre, 0)], -1)
     pair = np.flatnonzero(valid[1:] & valid[:-1] & (patch[1:] == patch[:-1])) + 1  # second row of each pair
-    tri = np.stack([centre[pair], cell_id[pair - 1], cell_id[pair]], axis=1)  # (F, 3)
+    tri = np.stack([centre[pair], key[pair - 1], key[pair]], axis=1)  # (F, 3) cell keys
     if close:
-        key = (cells[:, 2] * resolution + cells[:, 1]) * resolution + cells[:, 0]  # canonical (z, y, x) order
-        extra, after = _closing_faces(cell_id, key, valid & (cell_id != centre), patch, centre)
+        extra, after = _closing_faces(key, valid & (key != centre), patch, centre)
         tri = np.insert(tri, np.searchsorted(pair, after, side="right"), extra, axis=0)  # each after its row
     tri = tri[(tri[:, 0] != tri[:, 1]) & (tri[:, 1] != tri[:, 2]) & (tri[:, 0] != tri[:, 2])]
     if len(tri) == 0:
         return empty, empty
+    # vertices sorted by key are in canonical order; every vertex of a dropped repeat is in its first copy
     ids, faces = np.unique(tri, return_inverse=True)
     faces = faces.reshape(-1, 3)
-    ordered = np.sort(faces, axis=1)
-    n = np.int64(len(ids))
-    if n**3 < np.iinfo(np.int64).max:
-        key = (ordered[:, 0] * n + ordered[:, 1]) * n + ordered[:, 2]
-        order = np.argsort(key, kind="stable")
-        sorted_key = key[order]
-        first = np.ones(len(key), dtype=bool)
-        first[1:] = sorted_key[1:] != sorted_key[:-1]
-        keep = np.zeros(len(key), dtype=bool)
-        keep[order[first]] = True  # the first copy of every vertex set, in sequence order
-    else:
-        keep = np.zeros(len(faces), dtype=bool)
-        keep[np.unique(ordered, axis=0, return_index=True)[1]] = True
-    faces = faces[keep]
-    used = np.unique(faces)  # vertices that only dropped faces used go
-    if len(used) < len(ids):
-        ids = ids[used]
-        faces = np.searchsorted(used, faces)
-    z = ids % resolution
+    faces = faces[np.sort(_first_of_each(np.sort(faces, axis=1), len(ids)))]
+    x = ids % resolution
     y = (ids // resolution) % resolution
-    x = ids // (resolution * resolution)
-    return canonical_order(np.stack([x, y, z], axis=1), faces)
+    z = ids // (resolution * resolution)
+    return np.stack([x, y, z], axis=1), canonical_faces(faces, len(ids))
 
 
 class MeshTokenizer:
