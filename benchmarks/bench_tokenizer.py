@@ -29,8 +29,10 @@ REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
 # (scheme, key, bound, "<=" | ">=", what the issue asks)
 TARGETS = (
-    ("meshweaver", "compression_ratio", 0.18, "<=", "ratio <= 0.18 (aim 0.175)"),
-    ("center_vocab", "compression_ratio", 0.155, "<=", "ratio <= 0.155 (aim 0.15)"),
+    ("meshweaver", "compression_ratio", 0.18, "<=", "ratio <= 0.18"),
+    ("meshweaver", "compression_ratio", 0.175, "<=", "aim: ratio <= 0.175"),
+    ("center_vocab", "compression_ratio", 0.155, "<=", "ratio <= 0.155"),
+    ("center_vocab", "compression_ratio", 0.15, "<=", "aim: ratio <= 0.15"),
     ("meshweaver", "encode_faces_per_s", 200_000, ">=", "encode >= 200K faces/s, one core"),
     ("meshweaver", "decode_faces_per_s", 500_000, ">=", "decode >= 500K faces/s, one core"),
 )

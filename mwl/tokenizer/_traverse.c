@@ -37,6 +37,8 @@ typedef struct {
     i64 *edge_a, *edge_b, *key_vertex, *key_out, *key_surplus, *key_start, *key_left, *succ, *trail, *trail_start;
     i64 *table; /* open addressing: vertex -> key + 1, 0 when empty */
     i64 table_mask;
+    /* fragmentation (rule 2): the ring vertices of a candidate patch */
+    i64 *hit, *stamp, stamp_now;
 } State;
 
 static inline void push(Patch *p, i64 v) { p->ring[p->ring_n++] = v; }
@@ -333,6 +335,45 @@ static void patch(State *s, i64 centre, Patch *p) {
     else one_fan(s, centre, lo, hi, p);
 }
 
+/* Runs of unvisited faces (seen == 0) in one vertex's fan positions; none for a
+   closed fan with no face visited yet (it is still one cheap closed patch). */
+static i64 runs(const uint8_t *flags, i64 d, int cyclic) {
+    i64 n = 0;
+    int visited_any = 0;
+    for (i64 k = 0; k < d; k++) {
+        int before_visited = k ? flags[k - 1] != 0 : cyclic ? flags[d - 1] != 0 : 1;
+        n += !flags[k] && before_visited;
+        visited_any |= flags[k] != 0;
+    }
+    return cyclic && !visited_any ? 0 : n;
+}
+
+/* How many runs of unvisited faces a patch adds around its ring vertices (rule 2). */
+static i64 fragmentation(State *s, const Patch *p) {
+    i64 n_hit = 0, change = 0;
+    s->stamp_now++;
+    for (Py_ssize_t k = 0; k < p->span_n; k++)
+        for (i64 q = p->span[2 * k]; q < p->span[2 * k + 1]; q++) {
+            i64 ends[2] = {s->a[q], s->b[q]};
+            for (int e = 0; e < 2; e++)
+                if (s->stamp[ends[e]] != s->stamp_now) {
+                    s->stamp[ends[e]] = s->stamp_now;
+                    s->hit[n_hit++] = ends[e];
+                }
+        }
+    for (int pass = 0; pass < 2; pass++) { /* before the patch, then with its faces marked (2) */
+        for (i64 k = 0; k < n_hit; k++) {
+            i64 v = s->hit[k], lo = s->offsets[v];
+            i64 r = runs(s->seen + lo, s->offsets[v + 1] - lo, s->closed[v]);
+            change += pass ? r : -r;
+        }
+        for (Py_ssize_t k = 0; k < p->span_n; k++)
+            for (i64 q = p->span[2 * k]; q < p->span[2 * k + 1]; q++)
+                s->seen[s->pos_a[q]] = s->seen[s->pos_b[q]] = pass ? 0 : 2;
+    }
+    return change;
+}
+
 static inline i64 unvisited(const State *s, i64 c) {
     i64 n = 0;
     for (i64 q = s->offsets[c]; q < s->offsets[c + 1]; q++) n += !s->seen[q];
@@ -378,14 +419,15 @@ static int emit(Out *o, i64 centre, const Patch *p) {
     return 0;
 }
 
-static int run(State *s, i64 n_faces, i64 max_degree, Out *out) {
+static int run(State *s, i64 n_faces, i64 n_vertices, i64 max_degree, Out *out) {
     size_t D = (size_t)max_degree + 2;
     int ok = -1;
-    i64 *block = calloc(38 * D, sizeof(i64));
+    i64 *block = calloc(40 * D, sizeof(i64));
+    s->stamp = calloc((size_t)n_vertices + 1, sizeof(i64));
     size_t table_size = 16;
     while (table_size < 8 * D) table_size *= 2;
     s->table = calloc(table_size, sizeof(i64));
-    if (!block || !s->table) goto done;
+    if (!block || !s->table || !s->stamp) goto done;
     s->table_mask = (i64)table_size - 1;
     i64 *cursor = block;
 #define TAKE(n) (cursor += (n), cursor - (n))
@@ -403,6 +445,7 @@ static int run(State *s, i64 n_faces, i64 max_degree, Out *out) {
     s->succ = TAKE(D);
     s->trail = TAKE(2 * D);
     s->trail_start = TAKE(D);
+    s->hit = TAKE(2 * D);
     Patch patches[2];
     for (int k = 0; k < 2; k++) {
         patches[k].ring = TAKE(4 * D);
@@ -421,33 +464,18 @@ static int run(State *s, i64 n_faces, i64 max_degree, Out *out) {
             visit(s, &patches[0]);
             continue;
         }
-        int order[3]; /* by unvisited faces, most first, ties in corner order */
-        if (n[0] >= n[1]) {
-            if (n[1] >= n[2]) { order[0] = 0; order[1] = 1; order[2] = 2; }
-            else if (n[0] >= n[2]) { order[0] = 0; order[1] = 2; order[2] = 1; }
-            else { order[0] = 2; order[1] = 0; order[2] = 1; }
-        } else {
-            if (n[0] >= n[2]) { order[0] = 1; order[1] = 0; order[2] = 2; }
-            else if (n[1] >= n[2]) { order[0] = 1; order[1] = 2; order[2] = 0; }
-            else { order[0] = 2; order[1] = 1; order[2] = 0; }
-        }
         int best = 0;
-        i64 centre = c[order[0]], best_n = n[order[0]];
-        patch(s, centre, &patches[best]);
-        double best_cost = (double)(patches[best].ring_n + 2 - best_n) / (double)(best_n + 1);
-        for (int k = 1; k < 3; k++) {
-            i64 candidate = c[order[k]], m = n[order[k]];
-            i64 degree = s->offsets[candidate + 1] - s->offsets[candidate];
-            /* the cheapest patch possible here: a closed fan (2 extra rows), else one chain (3) */
-            double least = (double)(m == degree && s->closed[candidate] ? 2 : 3) / (double)(m + 1);
-            if (least > best_cost || (least == best_cost && m < best_n)) continue;
-            patch(s, candidate, &patches[1 - best]);
-            double cost = (double)(patches[1 - best].ring_n + 2 - m) / (double)(m + 1);
-            if (cost < best_cost || (cost == best_cost && m > best_n)) {
-                best = 1 - best;
-                centre = candidate;
+        i64 centre = -1, best_n = 0;
+        double best_cost = 0.0;
+        for (int k = 0; k < 3; k++) {
+            Patch *candidate = &patches[centre < 0 ? 0 : 1 - best];
+            patch(s, c[k], candidate);
+            double cost = (double)(candidate->ring_n + 2 - n[k] + fragmentation(s, candidate)) / (double)(n[k] + 1);
+            if (centre < 0 || cost < best_cost || (cost == best_cost && n[k] > best_n)) {
+                best = (int)(candidate - patches);
+                centre = c[k];
                 best_cost = cost;
-                best_n = m;
+                best_n = n[k];
             }
         }
         if (emit(out, centre, &patches[best])) goto done;
@@ -457,6 +485,7 @@ static int run(State *s, i64 n_faces, i64 max_degree, Out *out) {
 done:
     free(block);
     free(s->table);
+    free(s->stamp);
     return ok;
 }
 
@@ -508,7 +537,7 @@ static PyObject *traverse(PyObject *self, PyObject *args) {
     }
     int failed;
     Py_BEGIN_ALLOW_THREADS
-    failed = run(&s, n_corners / 3, max_degree, &out);
+    failed = run(&s, n_corners / 3, n_vertices, max_degree, &out);
     Py_END_ALLOW_THREADS
     if (failed) {
         PyErr_NoMemory();

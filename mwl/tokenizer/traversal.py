@@ -9,9 +9,15 @@ stand for the face ``(c, a, b)`` in the mesh's winding; a pair that contains
 1. Faces are visited in canonical order (``mwl.geometry.canonical_order``);
    the first unvisited face opens the next patch.
 2. Its centre is one of that face's corners. Plain (BPT) rule: the corner with
-   the most unvisited incident faces, ties to the lowest vertex id. ``improved``
-   rule: the corner whose patch costs the fewest rows per face,
-   ``(rows - faces) / (faces + 1)``, ties to more faces, then the lowest id.
+   the most unvisited incident faces, ties to the first corner (the face's
+   lowest vertex id, then in winding order). ``improved`` rule: the corner
+   whose patch costs the fewest rows per face,
+   ``(rows - faces + fragmentation) / (faces + 1)`` with ``rows`` = ring + 2,
+   ties to more faces, then the first corner. ``fragmentation``: how many runs
+   of unvisited faces the patch adds around its ring vertices (a closed fan
+   none of whose faces is visited counts as no run): every new run costs a
+   row when those faces are taken later, so the rule avoids cutting up the
+   fans next to it (0.1771 -> 0.1737 on the shared meshes).
 3. The patch takes *every* unvisited face around the centre. Walking around
    the centre in winding order splits them into arcs (open chains: the fan
    ends at a boundary or an already visited face) or one full cycle (a closed
@@ -300,6 +306,32 @@ def _traverse_python(faces: np.ndarray, fans: _Fans, improved: bool) -> list[int
             for q in pos_b[q0:q1]:
                 seen[q] = 1
 
+    def runs(flags: bytes | bytearray, cyclic: bool) -> int:
+        """Runs of unvisited faces in one vertex's fan positions; none for a closed fan
+        with no face visited yet (it is still one cheap closed patch)."""
+        if cyclic:
+            if not flags.count(1):
+                return 0
+            return flags.count(b"\x01\x00") + (flags[-1] == 1 and flags[0] == 0)
+        return flags.count(b"\x01\x00") + (flags[0] == 0)
+
+    def fragmentation(spans: list[tuple[int, int]]) -> int:
+        """How many runs of unvisited faces a patch adds around its ring vertices (rule 2)."""
+        taken: dict[int, list[int]] = {}  # ring vertex -> its fan positions the patch takes
+        for q0, q1 in spans:
+            for q in range(q0, q1):
+                taken.setdefault(fan_a[q], []).append(pos_a[q])
+                taken.setdefault(fan_b[q], []).append(pos_b[q])
+        change = 0
+        for v, positions in taken.items():
+            lo = offsets[v]
+            before = seen[lo : offsets[v + 1]]
+            after = bytearray(before)
+            for p in positions:
+                after[p - lo] = 1
+            change += runs(after, closed_fan[v]) - runs(before, closed_fan[v])
+        return change
+
     def general(centre: int, lo: int, hi: int) -> tuple[list, list[tuple[int, int]]]:
         """Ring (improved) or chains (plain) and fan spans of a non-manifold centre (rules 7, 8)."""
         edges, spans = [], []
@@ -495,34 +527,11 @@ def _traverse_python(faces: np.ndarray, fans: _Fans, improved: bool) -> list[int
                 out += chain
             visit(spans)
             continue
-        # candidates by unvisited faces, most first, ties in corner order
-        if n0 >= n1:
-            order = (
-                ((c0, n0), (c1, n1), (c2, n2))
-                if n1 >= n2
-                else ((c0, n0), (c2, n2), (c1, n1))
-                if n0 >= n2
-                else ((c2, n2), (c0, n0), (c1, n1))
-            )
-        else:
-            order = (
-                ((c1, n1), (c0, n0), (c2, n2))
-                if n0 >= n2
-                else ((c1, n1), (c2, n2), (c0, n0))
-                if n1 >= n2
-                else ((c2, n2), (c1, n1), (c0, n0))
-            )
-        centre, n = order[0]
-        ring, spans = patch(centre)
-        best_cost, best_n = (len(ring) + 2 - n) / (n + 1), n
-        for candidate, n in order[1:]:
-            # the cheapest patch possible here: a closed fan (2 extra rows), else one chain (3)
-            least = (2 if n == degree[candidate] and closed_fan[candidate] else 3) / (n + 1)
-            if least > best_cost or (least == best_cost and n < best_n):
-                continue
+        centre, ring, spans, best_cost, best_n = -1, [], [], 0.0, 0
+        for candidate, n in ((c0, n0), (c1, n1), (c2, n2)):
             other, other_spans = patch(candidate)
-            cost = (len(other) + 2 - n) / (n + 1)
-            if cost < best_cost or (cost == best_cost and n > best_n):
+            cost = (len(other) + 2 - n + fragmentation(other_spans)) / (n + 1)
+            if centre < 0 or cost < best_cost or (cost == best_cost and n > best_n):
                 centre, ring, spans, best_cost, best_n = candidate, other, other_spans, cost, n
         out.append(PATCH)
         out.append(centre)
