@@ -229,25 +229,22 @@ def _trails(edges: list[tuple[int, int]]) -> list[list[int]]:
         else:
             out[b] = []
             surplus[b] = -1
-    trails = []
+    trails: list[list[int]] = []
+
+    def walk(start: int) -> None:
+        trail = [start]
+        while out[trail[-1]]:
+            trail.append(out[trail[-1]].pop())
+        trails.append(trail)
+
     for start, extra in surplus.items():
         for _ in range(extra):
             if not out[start]:
                 break
-            trail = [start]
-            x = start
-            while out[x]:
-                x = out[x].pop()
-                trail.append(x)
-            trails.append(trail)
+            walk(start)
     for start, rest in out.items():
         while rest:
-            trail = [start]
-            x = start
-            while out[x]:
-                x = out[x].pop()
-                trail.append(x)
-            trails.append(trail)
+            walk(start)
     return trails
 
 
