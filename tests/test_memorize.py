@@ -19,9 +19,10 @@ OVERRIDES = {"partition": [4, 8], "cond_tokens": 4, "prune_subvolumes": None}
 
 
 class StopWhenMemorised(L.Callback):
-    """Stop once the eval-mode token accuracy of every level over the whole set reaches ``target``."""
+    """Stop once the eval-mode token accuracy of every level over the whole set reaches ``target``
+    (every token: one wrong token early in a sequence derails greedy generation after it)."""
 
-    def __init__(self, batch, target: float = 0.995, every: int = 10) -> None:
+    def __init__(self, batch, target: float = 1.0, every: int = 10) -> None:
         self.batch, self.target, self.every = batch, target, every
         self.accuracy: dict[str, float] = {}
 

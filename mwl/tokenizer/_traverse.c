@@ -37,8 +37,6 @@ typedef struct {
     i64 *edge_a, *edge_b, *key_vertex, *key_out, *key_surplus, *key_start, *key_left, *succ, *trail, *trail_start;
     i64 *table; /* open addressing: vertex -> key + 1, 0 when empty */
     i64 table_mask;
-    /* fragmentation (rule 2): the ring vertices of a candidate patch */
-    i64 *hit, *stamp, stamp_now;
 } State;
 
 static inline void push(Patch *p, i64 v) { p->ring[p->ring_n++] = v; }
@@ -335,42 +333,30 @@ static void patch(State *s, i64 centre, Patch *p) {
     else one_fan(s, centre, lo, hi, p);
 }
 
-/* Runs of unvisited faces (seen == 0) in one vertex's fan positions; none for a
-   closed fan with no face visited yet (it is still one cheap closed patch). */
-static i64 runs(const uint8_t *flags, i64 d, int cyclic) {
-    i64 n = 0;
-    int visited_any = 0;
-    for (i64 k = 0; k < d; k++) {
-        int before_visited = k ? flags[k - 1] != 0 : cyclic ? flags[d - 1] != 0 : 1;
-        n += !flags[k] && before_visited;
-        visited_any |= flags[k] != 0;
-    }
-    return cyclic && !visited_any ? 0 : n;
-}
-
-/* How many runs of unvisited faces a patch adds around its ring vertices (rule 2). */
+/* How many runs of unvisited faces a patch adds around its ring vertices (rule 2).
+   A vertex's runs are its fan positions k that are unvisited after a visited one
+   (k - 1; before the first position of an open fan counts as visited, a closed
+   fan wraps around), so marking position m changes only the terms at m and at
+   m + 1: the sum of those changes, with the patch's positions marked 2 meanwhile. */
 static i64 fragmentation(State *s, const Patch *p) {
-    i64 n_hit = 0, change = 0;
-    s->stamp_now++;
-    for (Py_ssize_t k = 0; k < p->span_n; k++)
-        for (i64 q = p->span[2 * k]; q < p->span[2 * k + 1]; q++) {
-            i64 ends[2] = {s->a[q], s->b[q]};
-            for (int e = 0; e < 2; e++)
-                if (s->stamp[ends[e]] != s->stamp_now) {
-                    s->stamp[ends[e]] = s->stamp_now;
-                    s->hit[n_hit++] = ends[e];
-                }
-        }
-    for (int pass = 0; pass < 2; pass++) { /* before the patch, then with its faces marked (2) */
-        for (i64 k = 0; k < n_hit; k++) {
-            i64 v = s->hit[k], lo = s->offsets[v];
-            i64 r = runs(s->seen + lo, s->offsets[v + 1] - lo, s->closed[v]);
-            change += pass ? r : -r;
-        }
+    i64 change = 0;
+    for (int pass = 0; pass < 3; pass++)
         for (Py_ssize_t k = 0; k < p->span_n; k++)
-            for (i64 q = p->span[2 * k]; q < p->span[2 * k + 1]; q++)
-                s->seen[s->pos_a[q]] = s->seen[s->pos_b[q]] = pass ? 0 : 2;
-    }
+            for (i64 q = p->span[2 * k]; q < p->span[2 * k + 1]; q++) {
+                i64 ends[2][2] = {{s->a[q], s->pos_a[q]}, {s->b[q], s->pos_b[q]}};
+                for (int e = 0; e < 2; e++) {
+                    i64 m = ends[e][1];
+                    if (pass != 1) { /* mark, then unmark */
+                        s->seen[m] = pass ? 0 : 2;
+                        continue;
+                    }
+                    i64 v = ends[e][0], lo = s->offsets[v], hi = s->offsets[v + 1];
+                    int cyclic = s->closed[v];
+                    i64 before = m > lo ? m - 1 : cyclic ? hi - 1 : -1, after = m + 1 < hi ? m + 1 : cyclic ? lo : -1;
+                    change -= before < 0 || s->seen[before] == 1; /* m started a run */
+                    change += after >= 0 && s->seen[after] == 0;  /* m + 1 starts one now */
+                }
+            }
     return change;
 }
 
@@ -380,13 +366,30 @@ static inline i64 unvisited(const State *s, i64 c) {
     return n;
 }
 
-static void visit(State *s, const Patch *p) {
+/* Mark the patch's faces visited (1) or unvisited again (0), at all three corners. */
+static void mark(State *s, const Patch *p, uint8_t value) {
     for (Py_ssize_t k = 0; k < p->span_n; k++)
         for (i64 q = p->span[2 * k]; q < p->span[2 * k + 1]; q++) {
-            s->seen[q] = 1;
-            s->seen[s->pos_a[q]] = 1;
-            s->seen[s->pos_b[q]] = 1;
+            s->seen[q] = value;
+            s->seen[s->pos_a[q]] = value;
+            s->seen[s->pos_b[q]] = value;
         }
+}
+
+/* Extra rows (may be negative) and faces of the cheapest patch that `face` could open. */
+static void cheapest(State *s, i64 face, Patch *scratch, i64 *extra, i64 *faces) {
+    double best = 0.0;
+    for (int k = 0; k < 3; k++) {
+        i64 centre = s->flat[3 * face + k], n = unvisited(s, centre);
+        patch(s, centre, scratch);
+        i64 e = scratch->ring_n + 2 - n + fragmentation(s, scratch);
+        double cost = (double)e / (double)(n + 1);
+        if (k == 0 || cost < best) {
+            best = cost;
+            *extra = e;
+            *faces = n;
+        }
+    }
 }
 
 typedef struct {
@@ -419,15 +422,14 @@ static int emit(Out *o, i64 centre, const Patch *p) {
     return 0;
 }
 
-static int run(State *s, i64 n_faces, i64 n_vertices, i64 max_degree, Out *out) {
+static int run(State *s, i64 n_faces, i64 max_degree, Out *out) {
     size_t D = (size_t)max_degree + 2;
     int ok = -1;
-    i64 *block = calloc(40 * D, sizeof(i64));
-    s->stamp = calloc((size_t)n_vertices + 1, sizeof(i64));
+    i64 *block = calloc(47 * D, sizeof(i64));
     size_t table_size = 16;
     while (table_size < 8 * D) table_size *= 2;
     s->table = calloc(table_size, sizeof(i64));
-    if (!block || !s->table || !s->stamp) goto done;
+    if (!block || !s->table) goto done;
     s->table_mask = (i64)table_size - 1;
     i64 *cursor = block;
 #define TAKE(n) (cursor += (n), cursor - (n))
@@ -445,9 +447,8 @@ static int run(State *s, i64 n_faces, i64 n_vertices, i64 max_degree, Out *out) 
     s->succ = TAKE(D);
     s->trail = TAKE(2 * D);
     s->trail_start = TAKE(D);
-    s->hit = TAKE(2 * D);
-    Patch patches[2];
-    for (int k = 0; k < 2; k++) {
+    Patch patches[3]; /* the best candidate so far, the one being scored, the look-ahead */
+    for (int k = 0; k < 3; k++) {
         patches[k].ring = TAKE(4 * D);
         patches[k].chain = TAKE(D);
         patches[k].span = TAKE(4 * D);
@@ -461,7 +462,7 @@ static int run(State *s, i64 n_faces, i64 n_vertices, i64 max_degree, Out *out) 
             i64 centre = n[0] >= n[1] && n[0] >= n[2] ? c[0] : n[1] >= n[2] ? c[1] : c[2];
             patch(s, centre, &patches[0]);
             if (emit(out, centre, &patches[0])) goto done;
-            visit(s, &patches[0]);
+            mark(s, &patches[0], 1);
             continue;
         }
         int best = 0;
@@ -470,7 +471,18 @@ static int run(State *s, i64 n_faces, i64 n_vertices, i64 max_degree, Out *out) 
         for (int k = 0; k < 3; k++) {
             Patch *candidate = &patches[centre < 0 ? 0 : 1 - best];
             patch(s, c[k], candidate);
-            double cost = (double)(candidate->ring_n + 2 - n[k] + fragmentation(s, candidate)) / (double)(n[k] + 1);
+            i64 extra = candidate->ring_n + 2 - n[k] + fragmentation(s, candidate), pooled = n[k] + 1;
+            mark(s, candidate, 1); /* as if this patch were taken: the next patch's cost too (rule 2) */
+            i64 after = first + 1;
+            while (after < n_faces && s->seen[s->first_corner[after]]) after++;
+            if (after < n_faces) {
+                i64 next_extra, next_faces;
+                cheapest(s, after, &patches[2], &next_extra, &next_faces);
+                extra += next_extra;
+                pooled += next_faces + 1;
+            }
+            mark(s, candidate, 0);
+            double cost = (double)extra / (double)pooled;
             if (centre < 0 || cost < best_cost || (cost == best_cost && n[k] > best_n)) {
                 best = (int)(candidate - patches);
                 centre = c[k];
@@ -479,13 +491,12 @@ static int run(State *s, i64 n_faces, i64 n_vertices, i64 max_degree, Out *out) 
             }
         }
         if (emit(out, centre, &patches[best])) goto done;
-        visit(s, &patches[best]);
+        mark(s, &patches[best], 1);
     }
     ok = 0;
 done:
     free(block);
     free(s->table);
-    free(s->stamp);
     return ok;
 }
 
@@ -537,7 +548,7 @@ static PyObject *traverse(PyObject *self, PyObject *args) {
     }
     int failed;
     Py_BEGIN_ALLOW_THREADS
-    failed = run(&s, n_corners / 3, n_vertices, max_degree, &out);
+    failed = run(&s, n_corners / 3, max_degree, &out);
     Py_END_ALLOW_THREADS
     if (failed) {
         PyErr_NoMemory();

@@ -11,13 +11,16 @@ stand for the face ``(c, a, b)`` in the mesh's winding; a pair that contains
 2. Its centre is one of that face's corners. Plain (BPT) rule: the corner with
    the most unvisited incident faces, ties to the first corner (the face's
    lowest vertex id, then in winding order). ``improved`` rule: the corner
-   whose patch costs the fewest rows per face,
-   ``(rows - faces + fragmentation) / (faces + 1)`` with ``rows`` = ring + 2,
-   ties to more faces, then the first corner. ``fragmentation``: how many runs
-   of unvisited faces the patch adds around its ring vertices (a closed fan
-   none of whose faces is visited counts as no run): every new run costs a
-   row when those faces are taken later, so the rule avoids cutting up the
-   fans next to it (0.1771 -> 0.1737 on the shared meshes).
+   whose patch, together with the cheapest patch the next unvisited face
+   could then open, costs the fewest extra rows per face,
+   ``(extra_1 + extra_2) / (faces_1 + 1 + faces_2 + 1)``, ties to more faces
+   (of its own patch), then the first corner. A patch's extra rows are
+   ``ring + 2 - faces + fragmentation``, where ``fragmentation`` is how many
+   runs of unvisited faces the patch adds around its ring vertices (a closed
+   fan none of whose faces is visited counts as no run; the number may be
+   negative): every new run costs a row when those faces are taken later.
+   On the shared meshes: 0.1771 (own patch, no fragmentation) -> 0.1737
+   (fragmentation) -> 0.1730 (and the next patch).
 3. The patch takes *every* unvisited face around the centre. Walking around
    the centre in winding order splits them into arcs (open chains: the fan
    ends at a boundary or an already visited face) or one full cycle (a closed
@@ -303,30 +306,28 @@ def _traverse_python(faces: np.ndarray, fans: _Fans, improved: bool) -> list[int
             for q in pos_b[q0:q1]:
                 seen[q] = 1
 
-    def runs(flags: bytes | bytearray, cyclic: bool) -> int:
-        """Runs of unvisited faces in one vertex's fan positions; none for a closed fan
-        with no face visited yet (it is still one cheap closed patch)."""
-        if cyclic:
-            if not flags.count(1):
-                return 0
-            return flags.count(b"\x01\x00") + (flags[-1] == 1 and flags[0] == 0)
-        return flags.count(b"\x01\x00") + (flags[0] == 0)
-
     def fragmentation(spans: list[tuple[int, int]]) -> int:
-        """How many runs of unvisited faces a patch adds around its ring vertices (rule 2)."""
-        taken: dict[int, list[int]] = {}  # ring vertex -> its fan positions the patch takes
-        for q0, q1 in spans:
-            for q in range(q0, q1):
-                taken.setdefault(fan_a[q], []).append(pos_a[q])
-                taken.setdefault(fan_b[q], []).append(pos_b[q])
+        """How many runs of unvisited faces a patch adds around its ring vertices (rule 2).
+
+        A vertex's runs are its fan positions ``k`` that are unvisited after a
+        visited one (``k - 1``; before the first position of an open fan counts
+        as visited, a closed fan wraps around), so marking position ``m``
+        changes only the terms at ``m`` and ``m + 1``: the sum of those changes,
+        with the patch's positions marked 2 meanwhile.
+        """
+        ends = [(fan_a[q], pos_a[q]) for q0, q1 in spans for q in range(q0, q1)]
+        ends += [(fan_b[q], pos_b[q]) for q0, q1 in spans for q in range(q0, q1)]
+        for _, m in ends:
+            seen[m] = 2
         change = 0
-        for v, positions in taken.items():
-            lo = offsets[v]
-            before = seen[lo : offsets[v + 1]]
-            after = bytearray(before)
-            for p in positions:
-                after[p - lo] = 1
-            change += runs(after, closed_fan[v]) - runs(before, closed_fan[v])
+        for v, m in ends:
+            lo, hi = offsets[v], offsets[v + 1]
+            before = m - 1 if m > lo else hi - 1 if closed_fan[v] else -1
+            after = m + 1 if m + 1 < hi else lo if closed_fan[v] else -1
+            change -= before < 0 or seen[before] == 1  # m started a run
+            change += after >= 0 and seen[after] == 0  # m + 1 starts one now
+        for _, m in ends:
+            seen[m] = 0
         return change
 
     def general(centre: int, lo: int, hi: int) -> tuple[list, list[tuple[int, int]]]:
@@ -506,8 +507,20 @@ def _traverse_python(faces: np.ndarray, fans: _Fans, improved: bool) -> list[int
             ring.append(centre)
         return ring, spans
 
+    def cheapest(face: int) -> tuple[int, int]:
+        """Extra rows and faces of the cheapest patch that ``face`` could open (rule 2, one step)."""
+        best: tuple[float, int, int] | None = None
+        for centre in flat[3 * face : 3 * face + 3]:
+            n = degree[centre] - count_seen(1, offsets[centre], offsets[centre + 1])
+            ring, spans = patch(centre)
+            extra = len(ring) + 2 - n + fragmentation(spans)  # may be negative
+            if best is None or extra / (n + 1) < best[0]:
+                best = (extra / (n + 1), extra, n)
+        return best[1], best[2]
+
+    n_faces = len(faces)
     out: list[int] = []
-    for first in range(len(faces)):
+    for first in range(n_faces):
         if seen[first_corner[first]]:
             continue
         k = 3 * first
@@ -527,7 +540,21 @@ def _traverse_python(faces: np.ndarray, fans: _Fans, improved: bool) -> list[int
         centre, ring, spans, best_cost, best_n = -1, [], [], 0.0, 0
         for candidate, n in ((c0, n0), (c1, n1), (c2, n2)):
             other, other_spans = patch(candidate)
-            cost = (len(other) + 2 - n + fragmentation(other_spans)) / (n + 1)
+            extra = len(other) + 2 - n + fragmentation(other_spans)
+            marked = [p for q0, q1 in other_spans for q in range(q0, q1) for p in (q, pos_a[q], pos_b[q])]
+            for p in marked:  # as if this patch were taken: the next patch's cost too (rule 2)
+                seen[p] = 1
+            after = first + 1
+            while after < n_faces and seen[first_corner[after]]:
+                after += 1
+            pooled = n + 1
+            if after < n_faces:
+                next_extra, next_n = cheapest(after)
+                extra += next_extra
+                pooled += next_n + 1
+            for p in marked:
+                seen[p] = 0
+            cost = extra / pooled
             if centre < 0 or cost < best_cost or (cost == best_cost and n > best_n):
                 centre, ring, spans, best_cost, best_n = candidate, other, other_spans, cost, n
         out.append(PATCH)

@@ -100,7 +100,7 @@ def test_shared_meshes_round_trip_exactly_and_compress_as_targeted(shared_meshes
             tokens[scheme] += assert_round_trip(get_scheme(scheme), vertices, faces, expected)
             faces_seen[scheme] += len(expected[1])
     ratio = {scheme: tokens[scheme] / (9 * faces_seen[scheme]) for scheme in SCHEMES}
-    assert ratio["meshweaver"] <= 0.175  # measured 0.1737
-    assert ratio["center_vocab"] <= 0.151  # measured 0.1501
+    assert ratio["meshweaver"] <= 0.174  # measured 0.1730
+    assert ratio["center_vocab"] <= 0.150  # measured 0.1494
     assert 0.2 <= ratio["bpt"] <= 0.26
     assert ratio["naive"] == 1.0

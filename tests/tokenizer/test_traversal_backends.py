@@ -27,7 +27,7 @@ def assert_backends_agree(faces: np.ndarray, n_vertices: int) -> None:
 
 def test_native_backend_is_built_and_the_default():
     """A plain `pip install` builds the C loop; without a C compiler this test fails, and encode
-    falls back to the Python loop (same output, about a seventh of the speed)."""
+    falls back to the Python loop (same output, about a twentieth of the speed)."""
     assert traversal._native is not None, "mwl/tokenizer/_traverse.c was not compiled: install a C compiler"
     assert traversal.BACKEND == "native"
 
