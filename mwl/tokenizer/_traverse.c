@@ -159,6 +159,25 @@ static void general(State *s, i64 centre, i64 lo, i64 hi, Patch *p) {
     }
 }
 
+/* Append the runs [i, j) of unvisited positions in [j, stop) to the arcs and the visited faces
+   before each to the gaps (the first counts `gap` more); returns the new number of arcs. */
+static i64 find_arcs(State *s, const uint8_t *flags, i64 j, i64 stop, i64 gap, i64 n_arcs) {
+    i64 i = j;
+    while (i < stop && flags[i]) i++;
+    while (i < stop) {
+        s->gap[n_arcs] = gap + i - j;
+        gap = 0;
+        j = i;
+        while (j < stop && !flags[j]) j++;
+        s->arc_i[n_arcs] = i;
+        s->arc_j[n_arcs] = j;
+        n_arcs++;
+        i = j;
+        while (i < stop && flags[i]) i++;
+    }
+    return n_arcs;
+}
+
 /* A centre where several open fans meet (a bowtie, rule 3). */
 static void several_fans(State *s, i64 centre, i64 lo, i64 hi, Patch *p) {
     const uint8_t *flags = s->seen + lo;
@@ -182,21 +201,10 @@ static void several_fans(State *s, i64 centre, i64 lo, i64 hi, Patch *p) {
     s->bound[n_bounds++] = hi - lo;
     i64 n_arcs = 0, fan_end = 0;
     for (Py_ssize_t n = 0; n + 1 < n_bounds; n++) {
-        i64 j = s->bound[n], stop = s->bound[n + 1];
-        i64 gap = n == 0 ? j : 3; /* > 2: a separator, arcs of different fans are never joined */
-        for (;;) {
-            i64 i = j;
-            while (i < stop && flags[i]) i++;
-            if (i == stop) break;
-            s->gap[n_arcs] = gap + i - j;
-            gap = 0;
-            j = i;
-            while (j < stop && !flags[j]) j++;
-            s->arc_i[n_arcs] = i;
-            s->arc_j[n_arcs] = j;
-            n_arcs++;
-            fan_end = stop;
-        }
+        i64 found = n_arcs, from = s->bound[n], stop = s->bound[n + 1];
+        /* a gap of more than 2: a separator, arcs of different fans are never joined */
+        n_arcs = find_arcs(s, flags, from, stop, n == 0 ? from : 3, n_arcs);
+        if (n_arcs > found) fan_end = stop; /* the end of the fan the last arc lies in */
     }
     for (i64 n = 0; n < n_arcs; n++) push_span(p, lo + s->arc_i[n], lo + s->arc_j[n]);
     if (!s->improved) {
@@ -297,18 +305,8 @@ static void one_fan(State *s, i64 centre, i64 lo, i64 hi, Patch *p) {
         return;
     }
     /* one open fan: arcs in winding order, the first may start at the fan's open end */
-    i64 j = 0, i = 0;
-    while (i < d && flags[i]) i++;
-    while (i < d) {
-        s->gap[n_arcs] = i - j;
-        j = i;
-        while (j < d && !flags[j]) j++;
-        s->arc_i[n_arcs] = i;
-        s->arc_j[n_arcs] = j;
-        n_arcs++;
-        i = j;
-        while (i < d && flags[i]) i++;
-    }
+    i64 i, j = 0;
+    n_arcs = find_arcs(s, flags, 0, d, 0, 0);
     for (i64 n = 0; n < n_arcs; n++) {
         i = s->arc_i[n];
         j = s->arc_j[n];

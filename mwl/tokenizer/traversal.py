@@ -355,11 +355,43 @@ def _traverse_python(faces: np.ndarray, fans: _Fans, improved: bool) -> list[int
         else:
             ring += last
             s, e = last[0], last[-1]
-            if len(last) >= 3 and s == max(last):
+            if open_end(last, 0):
                 emitted = {(fan_a[q], fan_b[q]) for q in range(lo, hi) if seen[q]}
                 if (e, s) not in emitted and (s, e) not in emitted:
                     ring.append(centre)
         return ring, spans
+
+    def find_arcs(flags: bytearray, j: int, stop: int, gap: int, arcs: list, gaps: list) -> None:
+        """Append the runs ``[i, j)`` of unvisited positions in ``[j, stop)`` to ``arcs`` and the
+        visited faces before each to ``gaps`` (the first counts ``gap`` more)."""
+        i = flags.find(0, j, stop)
+        while i >= 0:
+            gaps.append(gap + i - j)
+            gap = 0
+            j = flags.find(1, i, stop)
+            if j < 0:
+                j = stop
+            arcs.append((i, j))
+            i = flags.find(0, j, stop)
+
+    def join(ring: list[int], centre: int, arcs: list, gaps: list[int], fb: list[int], d: int) -> int:
+        """Append the ring pieces of ``arcs[1:]`` (one fan, ``fb[i - 1]`` is ``a`` of ``i``) to
+        ``ring``: through a gap of two, after the centre past a wider one (rule 5); returns
+        where the last segment starts."""
+        segment = 0
+        for (i, j), g in zip(arcs[1:], gaps[1:], strict=True):
+            if g == 2:
+                ring += fb[i - 2 : j] if i >= 2 else fb[i - 2 + d : j + d]
+                continue
+            if g > 2:
+                ring.append(centre)
+                segment = len(ring)
+            ring += fb[i - 1 : j]
+        return segment
+
+    def open_end(ring: list[int], segment: int) -> bool:
+        """The last segment would be closed implicitly (rule 8): three rows or more, highest first."""
+        return len(ring) - segment >= 3 and ring[segment] == max(ring[segment:])
 
     def several_fans(centre: int, lo: int, hi: int) -> tuple[list, list[tuple[int, int]]]:
         """Ring (improved) or chains (plain) and fan spans of a centre where open fans meet (rule 3)."""
@@ -370,19 +402,11 @@ def _traverse_python(faces: np.ndarray, fans: _Fans, improved: bool) -> list[int
         bounds = [p - lo for p in fan_starts[bisect_left(fan_starts, lo) : bisect_left(fan_starts, hi)]]
         bounds.append(hi - lo)
         for n in range(len(bounds) - 1):
-            j, stop = bounds[n], bounds[n + 1]
-            gap = j if n == 0 else 3  # > 2: a separator, arcs of different fans are never joined
-            while True:
-                i = flags.find(0, j, stop)
-                if i < 0:
-                    break
-                gaps.append(gap + i - j)
-                gap = 0
-                j = flags.find(1, i, stop)
-                if j < 0:
-                    j = stop
-                arcs.append((i, j))
-                fan_end = stop  # the end of the fan the last arc lies in
+            found = len(arcs)
+            # a gap of more than 2: a separator, arcs of different fans are never joined
+            find_arcs(flags, bounds[n], bounds[n + 1], bounds[n] if n == 0 else 3, arcs, gaps)
+            if len(arcs) > found:
+                fan_end = bounds[n + 1]  # the end of the fan the last arc lies in
         spans = [(lo + i, lo + j) for i, j in arcs]
         if not improved:
             return [[fa[i]] + fb[i:j] for i, j in arcs], spans
@@ -399,10 +423,11 @@ def _traverse_python(faces: np.ndarray, fans: _Fans, improved: bool) -> list[int
                 segment = len(ring)
             ring.append(fa[i])
             ring += fb[i:j]
-        s = ring[segment]
-        if len(ring) - segment >= 3 and s == max(ring[segment:]):
+        if open_end(ring, segment):
             after = arcs[-1][1]
-            if after == fan_end or not flags[after] or fb[after] != s:  # not the visited face after
+            if (
+                after == fan_end or not flags[after] or fb[after] != ring[segment]
+            ):  # not the visited face after
                 ring.append(centre)
         return ring, spans
 
@@ -432,15 +457,9 @@ def _traverse_python(faces: np.ndarray, fans: _Fans, improved: bool) -> list[int
             # walk the doubled fan from just after the first visited face, once around
             flags *= 2
             fb = fan_b[lo:hi] * 2
-            stop = cut + d
-            j = cut
-            i = flags.find(0, cut, stop)
-            while i >= 0:
-                gaps.append(i - j)
-                j = flags.find(1, i, stop)  # position stop - 1 is that first visited face again
-                arcs.append((i, j))
-                i = flags.find(0, j, stop)
-            gaps[0] += stop - j  # the trailing gap continues the first; open the ring at the widest
+            stop = cut + d  # position stop - 1 is that first visited face again
+            find_arcs(flags, cut, stop, 0, arcs, gaps)
+            gaps[0] += stop - arcs[-1][1]  # the trailing gap continues the first; open the ring at the widest
             widest = gaps.index(max(gaps))
             if widest:
                 arcs = arcs[widest:] + arcs[:widest]
@@ -457,53 +476,22 @@ def _traverse_python(faces: np.ndarray, fans: _Fans, improved: bool) -> list[int
                 return [fb[i - 1 : j] for i, j in arcs], spans
             i, j = arcs[0]
             ring = fb[i - 1 : j]
-            segment = 0  # where the last segment starts in ring
-            for n in range(1, len(arcs)):
-                i, j = arcs[n]
-                g = gaps[n]
-                if g == 2:
-                    ring += fb[i - 2 : j] if i >= 2 else fb[i - 2 + d : j + d]
-                elif g > 2:
-                    ring.append(centre)
-                    segment = len(ring)
-                    ring += fb[i - 1 : j]
-                else:
-                    ring += fb[i - 1 : j]
-            s = ring[segment]
-            if len(ring) - segment >= 3 and s == max(ring[segment:]) and fb[j] != s:
-                ring.append(centre)  # fb[j]: the visited face after the last arc does not close it
+            segment = join(ring, centre, arcs, gaps, fb, d)
+            if open_end(ring, segment) and fb[arcs[-1][1]] != ring[segment]:
+                ring.append(centre)  # the visited face after the last arc does not close it
             return ring, spans
         # one open fan: arcs in winding order, the first may start at the fan's open end
         fa0 = fan_a[lo]
         fb = fan_b[lo:hi]
-        j = 0
-        i = flags.find(0)
-        while i >= 0:
-            gaps.append(i - j)
-            j = flags.find(1, i)
-            if j < 0:
-                j = d
-            arcs.append((i, j))
-            i = flags.find(0, j)
+        find_arcs(flags, 0, d, 0, arcs, gaps)
         spans = [(lo + i, lo + j) for i, j in arcs]
         if not improved:
             return [[fa0] + fb[:j] if i == 0 else fb[i - 1 : j] for i, j in arcs], spans
         i, j = arcs[0]
         ring = [fa0] + fb[:j] if i == 0 else fb[i - 1 : j]
-        segment = 0
-        for n in range(1, len(arcs)):
-            i, j = arcs[n]
-            g = gaps[n]
-            if g == 2:
-                ring += fb[i - 2 : j]
-            elif g > 2:
-                ring.append(centre)
-                segment = len(ring)
-                ring += fb[i - 1 : j]
-            else:
-                ring += fb[i - 1 : j]
-        s = ring[segment]
-        if len(ring) - segment >= 3 and s == max(ring[segment:]) and (j == d or fb[j] != s):
+        segment = join(ring, centre, arcs, gaps, fb, d)  # a gap of two starts at i >= 3 here
+        j = arcs[-1][1]
+        if open_end(ring, segment) and (j == d or fb[j] != ring[segment]):
             ring.append(centre)
         return ring, spans
 
