@@ -34,6 +34,9 @@ class ModelConfig:
     """Window edge, in cells, of the sparse window attention."""
     pointnet_dim: int = 128
     """Hidden width of the per-voxel PointNet."""
+    voxel_neighbours: int = 8
+    """Points the per-voxel PointNet pools: the k nearest to each voxel centre (every voxel is
+    informed); 0 = only the points inside the voxel (empty voxels get zeros)."""
     cond_tokens: int = 256
     """Global point-cloud tokens prepended to the decoder sequence."""
     cond_layers: int = 5
@@ -46,10 +49,19 @@ class ModelConfig:
     """Vertex input embedding: concat of F[l] at the vertex's cells (paper) or static per-level tables."""
     cross_attention: bool = True
     """Each level head cross-attends to F[l] (within the chosen parent for l > 0); off = linear head."""
+    pointer_head: bool = True
+    """Each level head also scores the occupied candidate cells by query . key(F[l][cell])."""
+    locality: bool = True
+    """With the pointer head: a learned bias of each candidate from its distances to the patch
+    centre and the previous vertex (not in the paper)."""
+    scaffold_loss: bool = True
+    """Training: the loss ranks only the classes the scaffold allows (occupied cells, BOS/EOS)."""
     scaffold: bool = True
     """Default of ``generate(scaffold=None)``: mask empty voxels at every level (inference only)."""
-    prune_subvolumes: int | None = 8
-    """Training: level-l>0 loss only for rows in K random parent cells per sample; null = all rows."""
+    prune_subvolumes: float | None = None
+    """Training: level-l>0 loss only for rows in some random parent cells of each sample: a share
+    in (0, 1) of the sample's parent cells that hold rows (at least one), or a count >= 1;
+    null = every row (the measured default, see the learning benchmark)."""
     grad_checkpointing: bool = False
     """Recompute decoder blocks in the backward pass (less activation memory, ~30 % more time)."""
 
@@ -68,8 +80,13 @@ class ModelConfig:
             raise ValueError(f"dim {self.dim} must split into {self.heads} heads of even width")
         if self.encoder_dim % self.encoder_heads:
             raise ValueError(f"encoder_dim {self.encoder_dim} is not divisible by {self.encoder_heads}")
-        if self.prune_subvolumes is not None and self.prune_subvolumes < 1:
-            raise ValueError(f"prune_subvolumes must be >= 1 or null, got {self.prune_subvolumes}")
+        prune = self.prune_subvolumes
+        if prune is not None and not (0 < prune < 1 or (prune >= 1 and float(prune).is_integer())):
+            raise ValueError(
+                f"prune_subvolumes must be a share in (0, 1), a whole count >= 1 or null, got {self.prune_subvolumes}"
+            )
+        if self.voxel_neighbours < 0:
+            raise ValueError(f"voxel_neighbours must be >= 0, got {self.voxel_neighbours}")
         if self.cond_tokens < 1:
             raise ValueError("cond_tokens must be >= 1")
 

@@ -69,14 +69,40 @@ class VertexEmbedding(nn.Module):
 
 
 class LevelHead(nn.Module):
-    """``hidden -> [+ cross-attention to F[l]] -> logits over vocab_sizes[l]``."""
+    """``hidden -> [+ cross-attention to F[l]] -> logits over vocab_sizes[l]``.
 
-    def __init__(self, dim: int, feat_dim: int, heads: int, vocab: int, cross_attention: bool) -> None:
+    With ``pointer`` the head also scores each candidate cell by the dot product of a
+    query from the hidden row and a key from that cell's voxel feature (added to the
+    linear logit of the cell's class): the voxel features that describe the surface
+    then also name the cells to pick, instead of a table learned per class.
+    """
+
+    def __init__(
+        self,
+        dim: int,
+        feat_dim: int,
+        heads: int,
+        vocab: int,
+        cross_attention: bool,
+        pointer: bool = False,
+        locality: bool = False,
+    ) -> None:
         super().__init__()
         self.cross = CrossAttention(dim, feat_dim, heads) if cross_attention else None
         self.norm_q = nn.RMSNorm(dim) if cross_attention else None
         self.norm = nn.RMSNorm(dim)
         self.out = nn.Linear(dim, vocab, bias=False)
+        self.pointer = nn.Linear(dim, dim, bias=False) if pointer else None
+        self.keys = nn.Linear(feat_dim, dim, bias=False) if pointer else None
+        self.locality = LocalityBias() if pointer and locality else None
+
+    def pointer_query(self, h: Tensor, context: Tensor | None) -> Tensor:
+        """Pointer queries ``[N, dim]`` of hidden rows plus their cross-attention context."""
+        return self.pointer(self.norm(h if context is None else h + context))
+
+    def pointer_keys(self, feats: Tensor) -> Tensor:
+        """Pointer keys ``[M, dim]`` of voxel feature rows ``[M, C]``."""
+        return self.keys(feats)
 
     def attend(self, h: Tensor, kv: Tensor, mask: Tensor) -> Tensor:
         """Cross-attention context of grouped queries ``[G, Q, dim]`` (``kv`` ``[G, S, 2, H, hd]``,
@@ -88,6 +114,22 @@ class LevelHead(nn.Module):
         if context is not None:
             h = h + context
         return self.out(self.norm(h))
+
+
+class LocalityBias(nn.Module):
+    """A learned logit bias of a candidate cell from its distances to the patch centre and to the
+    previous vertex (in cells of the level): the next vertex of a fan lies near both."""
+
+    def __init__(self, hidden: int = 16) -> None:
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Linear(4, hidden), nn.GELU(), nn.Linear(hidden, 1))
+        self.gain = nn.Parameter(torch.zeros(1))  # starts neutral: an untrained model samples as before
+
+    def forward(self, distance: Tensor, present: Tensor) -> Tensor:
+        """``distance`` ``[N, S, 2]``, ``present`` ``[N, 2]`` -> bias ``[N, S]``."""
+        flags = present[:, None].expand_as(distance).to(distance.dtype)
+        x = torch.cat([torch.log1p(distance) * flags, flags], dim=-1)  # (N, S, 4)
+        return self.mlp(x)[..., 0] * self.gain
 
 
 class Decoder(nn.Module):
@@ -107,7 +149,9 @@ class Decoder(nn.Module):
         self.choice = nn.ModuleList(nn.Embedding(v + 1, d) for v in grid.vocab_sizes[:-1])
         self.level_in = nn.ModuleList(nn.Linear(2 * d, d, bias=False) for _ in grid.vocab_sizes[1:])
         self.heads = nn.ModuleList(
-            LevelHead(d, config.encoder_dim, config.heads, v, config.cross_attention)
+            LevelHead(
+                d, config.encoder_dim, config.heads, v, config.cross_attention, config.pointer_head, config.locality
+            )
             for v in grid.vocab_sizes
         )
 

@@ -35,19 +35,25 @@ class SparseBlock(nn.Module):
 
 
 class VoxelPointNet(nn.Module):
-    """Max-pooled MLP over the points that fall in each occupied voxel.
+    """Max-pooled MLP over surface points around each occupied voxel.
 
-    Point input: offset from the cell centre (in cell units, x2) and the normal; voxels
-    with no sample get zeros (their coordinate features still tell them apart).
+    Point input: offset from the cell centre (in cell units, x2) and the normal. With
+    ``neighbours = k > 0`` every voxel pools its ``k`` nearest points, so every occupied
+    voxel is described by the surface near it however sparse the sampling (with 4K points
+    at 32^3 only about 60 % of the voxels hold a point, at 8K points and 128^3 about 20 %);
+    with ``k = 0`` it pools only the points inside it and empty voxels get zeros.
     """
 
-    def __init__(self, hidden: int, out_dim: int) -> None:
+    def __init__(self, hidden: int, out_dim: int, neighbours: int = 0) -> None:
         super().__init__()
+        self.neighbours = neighbours
         self.mlp = nn.Sequential(nn.Linear(6, hidden), nn.GELU(), nn.Linear(hidden, hidden))
         self.out = nn.Linear(hidden, out_dim)
 
     def forward(self, voxels: SparseTensor, points: Tensor) -> Tensor:
         """``points`` ``[B, P, 6]`` -> per-voxel features ``[M, out_dim]``."""
+        if self.neighbours > 0:
+            return self._nearest(voxels, points)
         b, p, _ = points.shape
         r = voxels.resolution
         grid = (points[..., :3] + 0.5) * r  # (B, P, 3) in cell units
@@ -61,6 +67,31 @@ class VoxelPointNet(nn.Module):
         pooled = pooled.scatter_reduce(0, row[keep, None].expand_as(h), h, "amax", include_self=False)
         return self.out(pooled)
 
+    def _nearest(self, voxels: SparseTensor, points: Tensor) -> Tensor:
+        r = voxels.resolution
+        centres = (voxels.coords[:, 1:].to(points.dtype) + 0.5) / r - 0.5  # (M, 3)
+        index = nearest_points(voxels.coords[:, 0], centres, points[..., :3], self.neighbours)  # (M, k)
+        flat = points.reshape(-1, points.shape[-1])  # (B*P, 6)
+        near = flat[index]  # (M, k, 6)
+        local = torch.cat([(near[..., :3] - centres[:, None]) * (2 * r), near[..., 3:]], dim=-1)
+        return self.out(self.mlp(local).amax(dim=1))  # (M, out_dim)
+
+
+@torch.no_grad()
+def nearest_points(batch: Tensor, centres: Tensor, xyz: Tensor, k: int, chunk: int = 4096) -> Tensor:
+    """Rows ``[M, k]`` of ``xyz.flatten(0, 1)`` (``[B, P, 3]``) nearest to each centre ``[M, 3]`` of
+    batch item ``batch`` ``[M]`` (brute force in chunks of ``chunk`` centres; fine on CPU and GPU)."""
+    b, p, _ = xyz.shape
+    k = min(k, p)
+    out = torch.empty(centres.shape[0], k, dtype=torch.long, device=centres.device)
+    for item in range(b):
+        rows = (batch == item).nonzero()[:, 0]
+        for start in range(0, rows.shape[0], chunk):
+            sel = rows[start : start + chunk]
+            distance = torch.cdist(centres[sel], xyz[item])  # (c, P)
+            out[sel] = distance.topk(k, dim=1, largest=False).indices + item * p
+    return out
+
 
 class SparseVoxelEncoder(nn.Module):
     """Voxels ``[M, 4]`` at resolution R + points -> ``[F_0, ..., F_{L-1}]`` sparse features."""
@@ -71,7 +102,7 @@ class SparseVoxelEncoder(nn.Module):
         self.resolution = config.resolution
         self.level_res = [math.prod(config.partition[: lv + 1]) for lv in range(config.n_levels)]
         self.freqs = config.fourier_freqs
-        self.pointnet = VoxelPointNet(config.pointnet_dim, c)
+        self.pointnet = VoxelPointNet(config.pointnet_dim, c, config.voxel_neighbours)
         stages = []
         r = config.resolution
         while r >= self.level_res[0]:

@@ -109,8 +109,10 @@ def sample(
     state = _Grammar(
         torch.full((b,), -2, dtype=torch.long, device=device), torch.zeros_like(done), fine_zero, fine_zero
     )
+    seen = torch.zeros(b, 2, dtype=torch.bool, device=device)  # a centre / a vertex was emitted
     x = model.embedding.start(b)  # (B, 1, D)
     for step in range(max_steps):
+        anchors = (torch.stack([state.centre, state.prev], dim=1), seen)  # what the locality bias reads
         row = torch.full((b, n), PAD, dtype=torch.long, device=device)
         special = centre_row = torch.zeros(b, dtype=torch.bool, device=device)
         parent = torch.zeros(b, 3, dtype=torch.long, device=device)  # root for level 0
@@ -121,7 +123,7 @@ def sample(
             group = voxels.group_of(lv, arange_b, parent if lv > 0 else None)
             if lv > 0:
                 group = torch.where(special, voxels.feats[lv - 1].coords.shape[0], group)
-            logits = model.head_logits(lv, h[:, 0], group, voxels, kv[lv])  # (B, V_l)
+            logits = model.head_logits(lv, h[:, 0], group, voxels, kv[lv], anchors=anchors)  # (B, V_l)
             if logits_out is not None:
                 logits_out[lv].append(logits)
             allowed = _allowed(grid, voxels, lv, parent, state, scaffold, centre_row)  # (B, V_l)
@@ -142,6 +144,9 @@ def sample(
         tokens[live, step] = row[live]
         lengths = torch.where(live, step + 1, lengths)
         done |= row[:, 0] == grid.eos
+        vertex = grid.is_vertex(row[:, 0])
+        opened = grid.is_centre(row[:, 0]) if grid.center_vocab else vertex & (state.ring == -1)
+        seen = seen | torch.stack([opened, vertex], dim=1)
         state = _advance(grid, state, row, parent)
         if bool(done.all()):
             break

@@ -88,17 +88,24 @@ class VoxelLevels:
     occupied level-(l-1) cell, plus a final empty group for unoccupied parents). Column 0
     is the null slot (index ``M_l``); padding also points at ``M_l`` with ``masks`` False.
     ``capacity[l]`` ``[M_l]`` counts the finest occupied voxels inside each level-l cell.
+    ``classes[l]`` ``[M_l]`` is each feature row's level-l class id: its cell's index inside
+    its parent cell (at level 0 the coarse cell's index).
     """
 
     feats: list[SparseTensor]
     tables: list[Tensor]
     masks: list[Tensor]
     capacity: list[Tensor]
+    classes: list[Tensor]
 
     @classmethod
     def build(cls, feats: list[SparseTensor], partition: tuple[int, ...]) -> VoxelLevels:
-        tables, masks = [], []
+        tables, masks, classes = [], [], []
         for lv, f in enumerate(feats):
+            d = partition[lv]
+            local = f.coords[:, 1:] % d  # (M_l, 3) digits inside the parent cell
+            index = (local[:, 0] * d + local[:, 1]) * d + local[:, 2]
+            classes.append(index)
             if lv == 0:
                 groups, n_groups = f.coords[:, 0], f.batch_size
             else:
@@ -116,7 +123,7 @@ class VoxelLevels:
             parent = feats[lv - 1].lookup(parent_coords(feats[lv].coords, partition[lv]))
             coarse = torch.zeros(feats[lv - 1].coords.shape[0], dtype=torch.long, device=parent.device)
             capacity.insert(0, coarse.index_add_(0, parent, capacity[0]))
-        return cls(feats, tables, masks, capacity)
+        return cls(feats, tables, masks, capacity, classes)
 
     def group_of(self, level: int, batch: Tensor, parent_xyz: Tensor | None) -> Tensor:
         """Head group of queries ``[N]``: the batch item (level 0) or the row of the parent cell

@@ -12,7 +12,7 @@ from mwl.batch import MeshBatch
 from mwl.model.config import ModelConfig
 from mwl.model.decoder import Decoder, VertexEmbedding
 from mwl.model.encoder import PointCloudEncoder, SparseVoxelEncoder
-from mwl.model.grid import Grid, VoxelLevels
+from mwl.model.grid import PAD, Grid, VoxelLevels
 from mwl.sparse import SparseTensor, group_table
 
 
@@ -23,8 +23,8 @@ class MeshWeaver(nn.Module):
         super().__init__()
         self.config = config
         self.grid = Grid(config.partition, config.center_vocab)
-        # Without VF and CA nothing reads voxel features; the scaffold only needs occupancy.
-        needs_feats = config.vertex_repr == "voxel" or config.cross_attention
+        # Without VF, CA and the pointer head nothing reads voxel features; the scaffold only needs occupancy.
+        needs_feats = config.vertex_repr == "voxel" or config.cross_attention or config.pointer_head
         self.voxel_encoder = SparseVoxelEncoder(config) if needs_feats else None
         self.point_encoder = PointCloudEncoder(config)
         self.embedding = VertexEmbedding(config, self.grid)
@@ -41,31 +41,108 @@ class MeshWeaver(nn.Module):
         return VoxelLevels.build(feats, self.config.partition), self.point_encoder(points)
 
     def head_logits(
-        self, level: int, h: Tensor, group: Tensor, voxels: VoxelLevels, kv_cache: Tensor | None = None
-    ) -> Tensor:
+        self,
+        level: int,
+        h: Tensor,
+        group: Tensor,
+        voxels: VoxelLevels,
+        kv_cache: Tensor | None = None,
+        candidates: bool = False,
+        anchors: tuple[Tensor, Tensor] | None = None,
+    ) -> Tensor | tuple[Tensor, Tensor]:
         """Level-``level`` logits ``[N, V_l]`` of hidden rows ``[N, D]`` whose cross-attention groups
         (batch item at level 0, parent cell above) are ``group`` ``[N]``.
 
         Rows of one group attend together to that group's feature rows only. ``kv_cache``
-        (``[M_l + 1, 2, H, hd]``, from :meth:`project_kv`) skips re-projecting F[l].
+        (``[M_l + 1, 2, H, hd]``, from :meth:`project_kv`) skips re-projecting F[l]. With the
+        pointer head every occupied cell of the group adds the score ``q . k(F[l][cell])`` to
+        its class. With the locality bias it also adds a learned function of the cell's
+        distances to the row's ``anchors``: fine cells ``[N, 2, 3]`` of the current patch centre
+        and of the previous vertex, with flags ``[N, 2]`` saying whether they exist yet (see
+        :meth:`anchors`). ``candidates=True`` also returns the bool mask ``[N, V_l]`` of the
+        classes the scaffold allows: occupied cells of the group, and BOS/EOS at level 0.
         """
         head = self.decoder.heads[level]
-        if head.cross is None:
+        vocab = self.grid.vocab_sizes[level]
+        if head.cross is None and head.pointer is None and not candidates:
             return head(h)
         unique, inverse = torch.unique(group, return_inverse=True)
         queries = group_table(inverse, unique.shape[0])  # (U, Q)
         filled = queries >= 0
         table, mask = voxels.tables[level][unique], voxels.masks[level][unique]  # (U, S)
-        if kv_cache is None:
-            kv = head.cross.project(
-                head.cross.with_null(voxels.feats[level].feats)[table]
-            )  # (U, S, 2, H, hd)
+        feats = voxels.feats[level].feats  # (M, C)
+        context = None
+        if head.cross is not None:
+            if kv_cache is None:
+                kv = head.cross.project(head.cross.with_null(feats)[table])  # (U, S, 2, H, hd)
+            else:
+                kv = kv_cache[table]
+            grouped = head.attend(h[queries.clamp(min=0)], kv, mask)  # (U, Q, D)
+            context = grouped.new_empty(h.shape)  # (N, D)
+            context[queries[filled]] = grouped[filled]
+        logits = head(h, context)  # (N, V)
+        if head.pointer is None and not candidates:
+            return logits
+        # Class column of every slot; the null slot and padding go to a dummy column V.
+        m = feats.shape[0]
+        slots, live = table[:, 1:], mask[:, 1:]  # (U, S - 1)
+        column = torch.where(live, voxels.classes[level][slots.clamp(max=m - 1)], vocab)  # (U, S - 1)
+        order = queries[filled]  # (N,) query rows in grouped order
+        column_q = column[:, None].expand(-1, queries.shape[1], -1)[filled]  # (N, S - 1)
+        if level == 0 and self.grid.center_vocab:  # a centre id points at the same cell
+            centre = torch.where(column_q < vocab, column_q + self.grid.center_offset, vocab)
+            column_q = torch.cat([column_q, centre], dim=1)
+        if head.pointer is not None:
+            keys = head.pointer_keys(feats)[slots.clamp(max=m - 1)]  # (U, S - 1, D)
+            query = head.pointer_query(h, context)[queries.clamp(min=0)]  # (U, Q, D)
+            scores = torch.einsum("uqd,usd->uqs", query, keys) * query.shape[-1] ** -0.5
+            scores = scores[filled]  # (N, S - 1)
+            if head.locality is not None:
+                if anchors is None:  # no patch state given: as before the first vertex
+                    anchors = (h.new_zeros(h.shape[0], 2, 3, dtype=torch.long), h.new_zeros(h.shape[0], 2, dtype=torch.bool))
+                cells = voxels.feats[level].coords[slots.clamp(max=m - 1), 1:]  # (U, S - 1, 3)
+                cells = cells[:, None].expand(-1, queries.shape[1], -1, -1)[filled]  # (N, S - 1, 3)
+                position, present = anchors[0][order], anchors[1][order]  # (N, 2, 3), (N, 2)
+                scale = self.grid.resolution // self.grid.resolutions[level]
+                offset = (position[:, None].to(h.dtype) + 0.5) / scale - (cells[:, :, None].to(h.dtype) + 0.5)
+                scores = scores + head.locality(offset.norm(dim=-1), present)  # (N, S - 1)
+            if column_q.shape[1] != scores.shape[1]:
+                scores = torch.cat([scores, scores], dim=1)
+            pointer = logits.new_zeros(logits.shape[0], vocab + 1)
+            pointer[order] = pointer[order].scatter(1, column_q, scores.to(logits.dtype))
+            logits = logits + pointer[:, :vocab]
+        if not candidates:
+            return logits
+        allowed = torch.zeros(logits.shape[0], vocab + 1, dtype=torch.bool, device=logits.device)
+        allowed[order] = allowed[order].scatter(1, column_q, True)
+        allowed = allowed[:, :vocab]
+        if level == 0:
+            allowed[:, self.grid.eos] = True
+            if self.grid.bos is not None:
+                allowed[:, self.grid.bos] = True
+        return logits, allowed
+
+    def anchors(self, tokens: Tensor) -> tuple[Tensor, Tensor]:
+        """What the input of each row ``t`` of ``tokens`` ``[B, T, n]`` knows of the current patch:
+        fine cells ``[B, T, 2, 3]`` of the last centre and the last vertex among rows ``< t``, and
+        whether each exists ``[B, T, 2]`` (the same state generation keeps, see ``generate``)."""
+        b, t, _ = tokens.shape
+        fine = self.grid.cells(tokens)[-1]  # (B, T, 3)
+        tok0 = tokens[..., 0]
+        vertex = self.grid.is_vertex(tok0)
+        if self.grid.center_vocab:
+            centre = self.grid.is_centre(tok0)
         else:
-            kv = kv_cache[table]
-        grouped = head.attend(h[queries.clamp(min=0)], kv, mask)  # (U, Q, D)
-        context = grouped.new_empty(h.shape)  # (N, D)
-        context[queries[filled]] = grouped[filled]
-        return head(h, context)
+            before = torch.cat([torch.full_like(tok0[:, :1], PAD), tok0[:, :-1]], dim=1)
+            centre = vertex & (before == self.grid.bos)
+        index = torch.arange(t, device=tokens.device).expand(b, t)
+        marks = []
+        for flag in (centre, vertex):
+            last = torch.cummax(torch.where(flag, index, -1), dim=1).values  # (B, T) last row <= t
+            marks.append(torch.cat([torch.full_like(last[:, :1], -1), last[:, :-1]], dim=1))  # rows < t
+        last = torch.stack(marks, dim=-1)  # (B, T, 2)
+        gathered = torch.gather(fine, 1, last.clamp(min=0).reshape(b, -1, 1).expand(-1, -1, 3))
+        return gathered.view(b, t, 2, 3), last >= 0
 
     def project_kv(self, level: int, voxels: VoxelLevels) -> Tensor | None:
         """The cross-attention KV cache of level ``level``: F[l] projected once, null slot last."""
@@ -74,28 +151,46 @@ class MeshWeaver(nn.Module):
 
     # ------------------------------------------------------------------ training
     def forward(self, batch: MeshBatch) -> dict[str, Tensor]:
-        """Teacher-forced losses: ``loss`` (sum over levels), ``loss_l{i}``, ``acc_l{i}``.
+        """Teacher-forced losses: ``loss`` (sum over levels), ``loss_l{i}``, ``acc_l{i}`` and, in
+        eval mode, ``sacc_l{i}``.
 
+        ``acc`` is the accuracy of the logits the loss sees (masked by the scaffold with
+        ``scaffold_loss``); ``sacc`` the accuracy once empty cells are masked, i.e. what
+        scaffold sampling sees, comparable between models trained with and without the mask.
         In training mode level-l>0 rows are pruned to ``prune_subvolumes`` random parent
         cells per sample; in eval mode every row counts.
         """
         prune = self.config.prune_subvolumes if self.training else None
+        masked = self.config.scaffold_loss
         out: dict[str, Tensor] = {}
         total = 0.0
-        for lv, (logits, target, _) in enumerate(self.level_logits(batch, prune)):
+        levels = self.level_logits(batch, prune, candidates=masked or not self.training)
+        for lv, (logits, target, _, allowed) in enumerate(levels):
+            scaffolded = None
+            if allowed is not None:
+                scaffolded = logits.masked_fill(~allowed.scatter(1, target[:, None], True), -1e4)
+            if masked:
+                logits = scaffolded
             if target.numel():
                 loss = F.cross_entropy(logits.float(), target)
                 acc = (logits.argmax(-1) == target).float().mean()
+                if not self.training:
+                    out[f"sacc_l{lv}"] = (scaffolded.argmax(-1) == target).float().mean()
             else:
                 loss = logits.sum() * 0.0
                 acc = loss.detach()
+                if not self.training:
+                    out[f"sacc_l{lv}"] = acc
             out[f"loss_l{lv}"], out[f"acc_l{lv}"] = loss, acc.detach()
             total = total + loss
         out["loss"] = total
         return out
 
-    def level_logits(self, batch: MeshBatch, prune: int | None) -> list[tuple[Tensor, Tensor, Tensor]]:
-        """Per level: (logits ``[N_l, V_l]``, targets ``[N_l]``, rows ``[N_l, 2]`` as (b, t)).
+    def level_logits(
+        self, batch: MeshBatch, prune: float | None, candidates: bool = False
+    ) -> list[tuple[Tensor, Tensor, Tensor, Tensor | None]]:
+        """Per level: (logits ``[N_l, V_l]``, targets ``[N_l]``, rows ``[N_l, 2]`` as (b, t), and
+        with ``candidates`` the scaffold's allowed classes ``[N_l, V_l]``, else None).
 
         The level-l head at row t sees rows < t and row t's levels < l (teacher forcing).
         Level 0 covers every row < length; level l > 0 the vertex rows, pruned to ``prune``
@@ -114,12 +209,12 @@ class MeshWeaver(nn.Module):
         none = torch.full((b, g), -1, dtype=tokens.dtype, device=tokens.device)
         results = []
         h = None
+        anchor_cells, anchor_present = self.anchors(tokens)  # (B, T, 2, 3), (B, T, 2)
         for lv in range(n):
             if lv > 0:
                 x = self.decoder.next_input(lv - 1, h, torch.cat([none, tokens[:, :, lv - 1]], dim=1))
             h = self.decoder.run_level(lv, x)  # (B, G + T, D)
-            target = tokens[:, :, lv]
-            rows = (valid & (target >= 0)).nonzero()  # (N, 2)
+            rows = (valid & (tokens[:, :, lv] >= 0)).nonzero()  # (N, 2)
             parent = None
             if lv > 0:
                 parent = self.grid.cells(tokens[rows[:, 0], rows[:, 1]], upto=lv)[lv - 1]  # (N, 3)
@@ -128,8 +223,13 @@ class MeshWeaver(nn.Module):
                 keep = sample_groups(group, rows[:, 0], prune)
                 rows, group = rows[keep], group[keep]
             hidden = h[rows[:, 0], g + rows[:, 1]]  # (N, D)
-            logits = self.head_logits(lv, hidden, group, voxels)
-            results.append((logits, target[rows[:, 0], rows[:, 1]], rows))
+            target = tokens[rows[:, 0], rows[:, 1], lv]  # (N,)
+            anchors = (anchor_cells[rows[:, 0], rows[:, 1]], anchor_present[rows[:, 0], rows[:, 1]])
+            if candidates:
+                logits, allowed = self.head_logits(lv, hidden, group, voxels, None, True, anchors)
+            else:
+                logits, allowed = self.head_logits(lv, hidden, group, voxels, anchors=anchors), None
+            results.append((logits, target, rows, allowed))
         return results
 
     # ------------------------------------------------------------------ inference
@@ -168,9 +268,10 @@ class MeshWeaver(nn.Module):
         return [tokens[i, : int(n)] for i, n in enumerate(out.lengths.cpu())]
 
 
-def sample_groups(group: Tensor, batch: Tensor, k: int) -> Tensor:
-    """Subvolume pruning: keep the rows ``[N]`` whose group is among ``k`` distinct groups drawn
-    uniformly per batch item. Returns a bool mask ``[N]``."""
+def sample_groups(group: Tensor, batch: Tensor, k: float) -> Tensor:
+    """Subvolume pruning: keep the rows ``[N]`` whose group is among the distinct groups drawn
+    uniformly per batch item: ``k`` of them for ``k >= 1``, else the share ``k`` of the item's
+    groups (rounded up, at least one). Returns a bool mask ``[N]``."""
     unique, inverse = torch.unique(group, return_inverse=True)
     owner = torch.zeros_like(unique).scatter_(0, inverse, batch)  # (U,) batch item of each group
     score = owner.double() + torch.rand(unique.shape[0], device=group.device, dtype=torch.float64)
@@ -179,7 +280,10 @@ def sample_groups(group: Tensor, batch: Tensor, k: int) -> Tensor:
     starts = torch.cumsum(counts, 0) - counts
     rank = torch.empty_like(order)
     rank[order] = torch.arange(order.shape[0], device=group.device) - starts[owner[order]]
-    return (rank < k)[inverse]
+    if k >= 1:
+        return (rank < int(k))[inverse]
+    budget = torch.ceil(counts.double() * k).clamp(min=1)  # (B,) groups kept per item
+    return (rank < budget[owner])[inverse]
 
 
 def occupancy_pyramid(

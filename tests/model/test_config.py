@@ -35,6 +35,8 @@ def test_partition_override_resplits_layers():
         ({"layers": (2,)}, "layers"),
         ({"vertex_repr": "mlp"}, "vertex_repr"),
         ({"prune_subvolumes": 0}, "prune_subvolumes"),
+        ({"prune_subvolumes": 2.5}, "prune_subvolumes"),
+        ({"voxel_neighbours": -1}, "voxel_neighbours"),
         ({"bogus": 1}, "unknown"),
     ],
 )

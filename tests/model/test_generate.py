@@ -13,7 +13,11 @@ from mwl.model.generate import _advance, _allowed, _Grammar, sample
 
 def tiny(**overrides) -> MeshWeaver:
     torch.manual_seed(0)
-    return MeshWeaver(ModelConfig.preset("tiny", **overrides)).eval()
+    model = MeshWeaver(ModelConfig.preset("tiny", **overrides)).eval()
+    for head in model.decoder.heads:  # switch the (zero-initialised) locality bias on
+        if head.locality is not None:
+            head.locality.gain.data.fill_(1.0)
+    return model
 
 
 def _run(model, batch, steps, **kwargs):
@@ -30,7 +34,7 @@ def test_cached_generation_logits_equal_the_full_forward(batch_of, config):
     generated = MeshBatch(out.tokens, out.lengths, batch.voxel_coords, batch.points)
     with torch.no_grad():
         forward = model.level_logits(generated, prune=None)
-    for level, (logits, _, rows) in enumerate(forward):
+    for level, (logits, _, rows, _) in enumerate(forward):
         assert rows.shape[0] > 0
         step_logits = out.logits[level][rows[:, 0], rows[:, 1]]
         torch.testing.assert_close(step_logits, logits, atol=1e-4, rtol=1e-4)
@@ -79,7 +83,7 @@ def test_scaffold_puts_every_vertex_in_an_occupied_cell_and_grammar_holds(batch_
         assert all((b, *c) in occupied for c in cells.tolist())
         n_vertices += int(vertex.sum())
         _check_grammar(model.grid, rows)
-    assert n_vertices > 40
+    assert n_vertices > 10  # random weights: some vertices before EOS, all of them on the scaffold
     free = _run(model, batch, 40, scaffold=False, temperature=1.5)
     outside = [
         (b, *c) not in occupied

@@ -1,8 +1,10 @@
-"""Training forward: losses, teacher-forcing causality, subvolume pruning, head locality."""
+"""Training forward: losses, teacher-forcing causality, subvolume pruning, head locality, the
+pointer head, the scaffold-masked loss and the nearest-point voxel features."""
 
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import pytest
 import torch
@@ -44,7 +46,7 @@ def test_a_later_row_never_changes_an_earlier_logit(batch_of):
     changed.tokens[:, cut:, 1:][vertex] = (changed.tokens[:, cut:, 1:][vertex] + 5) % 64
     changed.tokens[:, cut - 1, -1] = (changed.tokens[:, cut - 1, -1] + 1) % 64  # own last level: not an input
     after = _logits(model, changed)
-    for (lb, _, rows), (la, _, rows_a) in zip(before, after, strict=True):
+    for (lb, _, rows, _), (la, _, rows_a, _) in zip(before, after, strict=True):
         assert torch.equal(rows, rows_a)
         early = rows[:, 1] < cut
         torch.testing.assert_close(lb[early], la[early], atol=1e-5, rtol=1e-5)
@@ -99,7 +101,8 @@ def test_pruning_keeps_k_parents_per_sample(batch_of):
     [
         {"vertex_repr": "vocab"},
         {"cross_attention": False},
-        {"vertex_repr": "vocab", "cross_attention": False},
+        {"vertex_repr": "vocab", "cross_attention": False, "pointer_head": False},
+        {"pointer_head": False, "scaffold_loss": False, "voxel_neighbours": 0},
     ],
 )
 def test_ablations_forward_backward_generate(batch_of, switch):
@@ -113,3 +116,89 @@ def test_ablations_forward_backward_generate(batch_of, switch):
     model.eval()
     tokens = model.generate(batch.voxel_coords, batch.points, max_steps=12, scaffold=True)
     assert len(tokens) == 2 and all(t.shape[1] == 2 for t in tokens)
+
+
+def test_pruning_by_share_keeps_that_share_of_parents(batch_of):
+    model = tiny(partition=(8, 4, 4))
+    batch = batch_of(model.config)
+    full = model.level_logits(batch, prune=None)
+    for share in (0.25, 0.5):
+        pruned = model.level_logits(batch, prune=share)
+        rows, all_rows = pruned[1][2], full[1][2]
+        for b in range(2):
+            def parents(r):
+                return model.grid.cells(batch.tokens[b, r[r[:, 0] == b, 1]], upto=1)[0]
+
+            total = torch.unique(parents(all_rows), dim=0).shape[0]
+            kept = torch.unique(parents(rows), dim=0).shape[0]
+            assert kept == max(1, math.ceil(share * total))
+
+
+def test_scaffold_candidates_hold_every_target_and_only_occupied_cells(batch_of):
+    model = tiny(partition=(4, 8))
+    batch = batch_of(model.config)
+    model.eval()
+    with torch.no_grad():
+        levels = model.level_logits(batch, prune=None, candidates=True)
+        voxels, _ = model.encode(batch.voxel_coords, batch.points)
+    for level, (logits, target, rows, allowed) in enumerate(levels):
+        assert allowed.shape == logits.shape
+        assert allowed[torch.arange(len(target)), target].all()  # the scaffold never hides the truth
+        share = allowed.float().mean()
+        assert 0 < share < 0.9  # empty cells are ruled out
+    # level 0: exactly the occupied coarse cells of the item, plus BOS and EOS
+    coarse = voxels.feats[0].coords
+    logits, target, rows, allowed = levels[0]
+    for b in range(2):
+        cells = coarse[coarse[:, 0] == b, 1:]
+        ids = set(model.grid.index(cells, model.grid.partition[0]).tolist()) | {model.grid.bos, model.grid.eos}
+        row = allowed[(rows[:, 0] == b).nonzero()[0, 0]]
+        assert set(row.nonzero()[:, 0].tolist()) == ids
+
+
+@pytest.mark.parametrize("scaffold_loss", [True, False])
+def test_scaffold_loss_ignores_empty_cells(batch_of, scaffold_loss):
+    model = tiny(partition=(4, 8), scaffold_loss=scaffold_loss)
+    batch = batch_of(model.config)
+    model.train()
+    with torch.no_grad():
+        base = model(batch)["loss_l1"]
+        allowed = model.level_logits(batch, prune=None, candidates=True)[1][3]
+        never = ~allowed.any(0)  # level-1 classes no row may pick
+        assert never.any()
+        torch.manual_seed(1)
+        noise = torch.randn_like(model.decoder.heads[1].out.weight[never]) * 5
+        model.decoder.heads[1].out.weight[never] += noise  # change only those classes' logits
+        changed = model(batch)["loss_l1"]
+    if scaffold_loss:
+        torch.testing.assert_close(changed, base)
+    else:
+        assert not torch.isclose(changed, base, atol=1e-3)
+
+
+def test_pointer_head_scores_the_voxel_features(batch_of):
+    model = tiny(partition=(4, 8), pointer_head=True)
+    batch = batch_of(model.config)
+    model.eval()
+    with torch.no_grad():
+        ref = model.level_logits(batch, prune=None)[1][0]
+        model.decoder.heads[1].keys.weight.zero_()  # no keys: the pointer adds nothing
+        plain = model.level_logits(batch, prune=None)[1][0]
+    assert not torch.allclose(ref, plain, atol=1e-4)
+
+
+def test_every_voxel_pools_its_nearest_points():
+    from mwl.model.encoder import nearest_points
+
+    torch.manual_seed(0)
+    xyz = torch.rand(2, 50, 3) - 0.5
+    centres = torch.rand(30, 3) - 0.5
+    batch = torch.tensor([0] * 10 + [1] * 20)
+    index = nearest_points(batch, centres, xyz, k=4, chunk=7)
+    flat = xyz.reshape(-1, 3)
+    for m in range(30):
+        item = int(batch[m])
+        brute = torch.cdist(centres[m : m + 1], xyz[item])[0].argsort()[:4] + item * 50
+        assert set(index[m].tolist()) == set(brute.tolist())
+        assert (index[m] // 50 == item).all()
+    assert torch.isfinite(flat[index]).all()

@@ -1,0 +1,291 @@
+"""Learning benchmark: does a model trained on a CPU budget generate meshes it has never seen?
+
+``python -m benchmarks.bench_learning [--minutes M] [--heldout DIR] [--out OUT]`` (what
+``just bench-learning`` runs):
+
+1. builds a procedural corpus (``mwl-data synth``, ``--sources`` meshes of 150-600 faces, two
+   seeds in parallel) and prepares it at partition 4x8 (a 32^3 grid) into shards;
+2. trains ``configs/learning.yaml`` for about ``--minutes`` of wall time (``mwl fit``);
+3. generates a mesh for every held-out mesh (``mwl predict``; by default a disjoint synth set,
+   seed 99, never trained on) and scores them with ``mwl-data evaluate`` beside the quantise
+   floor and QEM decimation at the same 32^3 resolution;
+4. writes ``OUT/eval.json`` (exactly ``mwl-data evaluate --json``), ``OUT/summary.json``
+   (``eos_rate``, ``steps``, ``train_seconds``, per-level validation accuracy, face ratio,
+   watertight share, the baselines) and ``OUT/sheet.png`` (inputs beside outputs).
+
+Without ``--out`` the results go to ``work/learning/`` and the report to
+``benchmarks/results/learning.md`` (+ ``learning_sheet.png``). ``--overrides JSON`` replaces
+``model.overrides`` of the config (ablations); ``--threads`` sets torch's threads.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "benchmarks" / "results"
+CONFIG = REPO / "configs" / "learning.yaml"
+PARTITION = "4,8"  # must match model.overrides.partition in configs/learning.yaml
+RESOLUTION = 32
+HELDOUT_SEED = 99
+
+
+def tool(*args: str, threads: int | None = None) -> None:
+    """Run ``mwl-data ARGS`` or ``mwl ARGS`` (first arg ``mwl``) in a fresh process; raise on failure."""
+    env = dict(os.environ)
+    if threads is not None:
+        env.update(OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
+    module = ["-m", "mwl.cli", *args[1:]] if args[0] == "mwl" else ["-m", "data_tools.cli", *args]
+    subprocess.run([sys.executable, *module], check=True, cwd=REPO, env=env)
+
+
+def synth_corpus(folder: Path, count: int, seeds: tuple[int, ...]) -> list[Path]:
+    """``count`` synth meshes split over ``seeds``, each seed in its own process (in parallel)."""
+    jobs = []
+    for i, seed in enumerate(seeds):
+        out = folder / f"seed{seed}"
+        share = count // len(seeds) + (1 if i < count % len(seeds) else 0)
+        index = out / "synth.json"
+        if index.is_file() and len(json.loads(index.read_text())["meshes"]) == share:
+            continue
+        argv = ["synth", str(out), "--count", str(share), "--seed", str(seed)]
+        argv += ["--min-faces", "150", "--max-faces", "600", "--quiet"]
+        jobs.append(subprocess.Popen([sys.executable, "-m", "data_tools.cli", *argv], cwd=REPO))
+    if any(job.wait() for job in jobs):
+        raise RuntimeError("mwl-data synth failed")
+    return sorted(p for seed in seeds for p in (folder / f"seed{seed}").glob("synth-*.obj"))
+
+
+def prepare(work: Path, sources: list[Path]) -> Path:
+    listing = work / "train.txt"
+    listing.write_text("".join(f"{p.resolve()}\n" for p in sources))
+    shards = work / "shards"
+    argv = ["prepare", str(listing), str(shards), "--tokenizer-partition", PARTITION]
+    argv += ["--min-faces", "50", "--max-faces", "800", "--points", "4096", "--val-fraction", "0.04"]
+    argv += ["--samples-per-shard", "64", "--workers", "2", "--quiet"]
+    tool(*argv)
+    return shards
+
+
+def train(work: Path, shards: Path, minutes: float, threads: int, overrides: str | None) -> dict:
+    """``mwl fit`` for ``minutes`` of wall time from scratch; returns steps, seconds, last val metrics."""
+    runs = work / "runs"
+    shutil.rmtree(runs, ignore_errors=True)
+    limit = f"00:{int(minutes // 60):02d}:{int(minutes % 60):02d}:{int(round(minutes * 60)) % 60:02d}"
+    argv = ["mwl", "fit", "-c", str(CONFIG), f"--data.train={shards}", f"--trainer.max_time={limit}"]
+    argv += [f"--trainer.logger.init_args.save_dir={runs}", f"--checkpoint.dirpath={runs / 'checkpoints'}"]
+    if overrides:
+        argv.append(f"--model.overrides={overrides}")
+    start = time.perf_counter()
+    tool(*argv, threads=threads)
+    seconds = time.perf_counter() - start
+    metrics_csv = sorted(runs.glob("*/version_*/metrics.csv"))[-1]
+    rows = list(csv.DictReader(metrics_csv.open()))
+    val = [r for r in rows if r.get("val/loss")]
+    steps = max(int(r["step"]) for r in rows) + 1
+    last_val = {k: float(v) for k, v in val[-1].items() if k.startswith("val/") and v} if val else {}
+    curve = [
+        {"step": int(r["step"]), **{k: float(v) for k, v in r.items() if k.startswith("val/") and v}}
+        for r in val
+    ]
+    return {"train_seconds": seconds, "steps": steps, "val": last_val, "val_curve": curve, "runs": str(runs)}
+
+
+def predict(work: Path, shards: Path, heldout: list[Path], out: Path, threads: int) -> Path:
+    listing = work / "heldout.txt"
+    listing.write_text("".join(f"{p.resolve()}\n" for p in heldout))
+    predictions = out / "predictions"
+    shutil.rmtree(predictions, ignore_errors=True)
+    argv = ["mwl", "predict", "-c", str(CONFIG), "--ckpt_path", str(work / "runs" / "checkpoints" / "last.ckpt")]
+    argv += [f"--data.train={shards}", f"--data.predict={listing}", f"--writer.output_dir={predictions}"]
+    argv += ["--writer.metrics=false"]
+    tool(*argv, threads=threads)
+    return predictions
+
+
+def evaluate(pred: Path, ref: Path, json_path: Path) -> dict:
+    tool("evaluate", str(pred), str(ref), "--json", str(json_path))
+    return json.loads(json_path.read_text())
+
+
+def baselines(heldout_dir: Path, out: Path) -> dict:
+    """The quantise floor at 32^3 and QEM at half the faces, scored like the predictions."""
+    results = {}
+    for name, argv in (
+        ("quantize_32", ["--method", "quantize", "--resolution", str(RESOLUTION)]),
+        ("qem_50", ["--method", "qem", "--faces-ratio", "0.5"]),
+    ):
+        folder = out / "baselines" / name
+        tool("baseline", str(heldout_dir), str(folder), *argv)
+        report = evaluate(folder, heldout_dir, out / "baselines" / f"{name}.json")
+        results[name] = {"median": report["median"], "mean": report["mean"], "success_rate": report["success_rate"]}
+    return results
+
+
+def output_stats(predictions: Path, report: dict) -> dict:
+    """EOS rate, output/input face ratio and the watertight share from the predict records."""
+    import trimesh
+
+    records = [json.loads(p.read_text()) for p in sorted(predictions.glob("*.json"))]
+    ratios, watertight = [], 0
+    ref_faces = {row["name"]: row["ref_faces"] for row in report["per_mesh"]}
+    for record in records:
+        if record["faces"] and ref_faces.get(record["name"]):
+            ratios.append(record["faces"] / ref_faces[record["name"]])
+        if record["faces"]:
+            mesh = trimesh.load(record["output"], force="mesh", process=True)
+            watertight += bool(mesh.is_watertight)
+    n = max(len(records), 1)
+    ratios.sort()
+    return {
+        "count": len(records),
+        "eos_rate": sum(bool(r["eos"]) for r in records) / n,
+        "face_ratio_median": ratios[len(ratios) // 2] if ratios else float("nan"),
+        "watertight_share": watertight / n,
+        "steps_median": sorted(r["steps"] for r in records)[len(records) // 2] if records else 0,
+        "generation_seconds": sum(r["seconds"] / max(r["batch_size"], 1) for r in records),
+    }
+
+
+def render_sheet(predictions: Path, heldout: list[Path], path: Path, rows: int, title: str) -> None:
+    chosen = [p for p in heldout if (predictions / f"{p.stem}.obj").is_file()][:rows]
+    argv = ["render", *[str(predictions / f"{p.stem}.obj") for p in chosen], "--reference"]
+    argv += [*[str(p) for p in chosen], "--out", str(path), "--title", title, "--cell-size", "200"]
+    tool(*argv)
+
+
+def report_markdown(summary: dict, command: str) -> str:
+    from benchmarks.run_all import machine
+
+    def fmt(x, digits=3):
+        return "—" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.{digits}f}"
+
+    ev, base, out = summary["eval"], summary["baselines"], summary["outputs"]
+    val = summary["training"]["val"]
+    lines = [
+        "## Learning: generation on unseen shapes",
+        "",
+        f"`{command}` — {summary['date']}, {machine()}.",
+        "",
+        f"Corpus: {summary['corpus']}. Held out: {summary['heldout']}. Config `configs/learning.yaml`"
+        f" ({summary['parameters'] / 1e6:.2f}M parameters), {summary['training']['steps']} steps in"
+        f" {summary['training']['train_seconds'] / 60:.1f} min of wall time, {summary['threads']} torch thread(s).",
+        "",
+        "| method | median CD | median HD | median NC | median abs NC | success |",
+        "| --- | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for name, row in (("mwl (this run)", ev), ("quantise floor 32^3", base["quantize_32"]), ("QEM 50 %", base["qem_50"])):
+        m = row["median"]
+        lines.append(
+            f"| {name} | {fmt(m['cd'], 4)} | {fmt(m['hd'], 4)} | {fmt(m['nc'])} | {fmt(m['abs_nc'])} | "
+            f"{fmt(row['success_rate'], 2)} |"
+        )
+    floor = base["quantize_32"]["median"]["cd"]
+    lines += [
+        "",
+        f"Targets: median NC >= 0.80 (measured {fmt(ev['median']['nc'])}); median CD <= 3x the floor"
+        f" = {fmt(3 * floor, 4)} (measured {fmt(ev['median']['cd'], 4)}); EOS rate >= 90 %"
+        f" (measured {100 * out['eos_rate']:.0f} %).",
+        "",
+        f"Validation (teacher forcing, last epoch): loss {fmt(val.get('val/loss'))}, "
+        + ", ".join(
+            f"level {lv} accuracy {fmt(val.get(f'val/acc_l{lv}'))} (scaffold-masked {fmt(val.get(f'val/sacc_l{lv}'))})"
+            for lv in range(2)
+        )
+        + ".",
+        f"Outputs: EOS rate {fmt(out['eos_rate'], 2)}, median output/input faces {fmt(out['face_ratio_median'], 2)},"
+        f" watertight {fmt(out['watertight_share'], 2)}, median decoded rows {out['steps_median']},"
+        f" generation {out['generation_seconds']:.0f} s in all.",
+        "",
+        "![inputs (grey) beside outputs (blue)](learning_sheet.png)",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.bench_learning", description=__doc__.splitlines()[0])
+    parser.add_argument("--minutes", type=float, default=40.0, help="training wall time (default 40)")
+    parser.add_argument("--heldout", type=Path, default=None, help="held-out meshes (default: synth seed 99)")
+    parser.add_argument("--out", type=Path, default=None, help="results folder (default work/learning)")
+    parser.add_argument("--work", type=Path, default=REPO / "work" / "learning", help="corpus, shards, runs")
+    parser.add_argument("--sources", type=int, default=1200, help="training sources to synthesise (>= 1000)")
+    parser.add_argument("--heldout-count", type=int, default=32, help="synth held-out meshes (no --heldout)")
+    parser.add_argument("--threads", type=int, default=max(1, (os.cpu_count() or 1)), help="torch threads")
+    parser.add_argument("--overrides", default=None, help="JSON for model.overrides (replaces the config's)")
+    parser.add_argument("--sheet-rows", type=int, default=8, help="meshes on the render sheet")
+    parser.add_argument("--quick", action="store_true", help="3 minutes, 200 sources (smoke test)")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.minutes, args.sources, args.heldout_count = min(args.minutes, 3.0), 200, 8
+    work: Path = args.work.resolve()
+    out: Path = (args.out or work).resolve()
+    work.mkdir(parents=True, exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
+    begin = time.perf_counter()
+
+    sources = synth_corpus(work / "corpus", args.sources, (1, 2))
+    if args.heldout is None:
+        heldout_dir = work / "heldout"
+        heldout = synth_corpus(heldout_dir, args.heldout_count, (HELDOUT_SEED,))
+        heldout_dir = heldout_dir / f"seed{HELDOUT_SEED}"
+    else:
+        from mwl.io import MESH_SUFFIXES
+
+        heldout_dir = args.heldout.resolve()
+        heldout = sorted(p for p in heldout_dir.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
+    if not heldout:
+        raise SystemExit(f"no held-out meshes in {heldout_dir}")
+    shards = prepare(work, sources)
+    training = train(work, shards, args.minutes, args.threads, args.overrides)
+    predictions = predict(work, shards, heldout, out, args.threads)
+    report = evaluate(predictions, heldout_dir, out / "eval.json")
+    outputs = output_stats(predictions, report)
+    base = baselines(heldout_dir, out)
+    sheet = out / "sheet.png"
+    render_sheet(predictions, heldout, sheet, args.sheet_rows, f"bench_learning: {training['steps']} steps")
+
+    import torch
+
+    checkpoint = torch.load(work / "runs" / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    summary = {
+        "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "corpus": f"{len(sources)} synth meshes (seeds 1, 2; 150-600 faces), partition {PARTITION}",
+        "heldout": f"{len(heldout)} meshes from {heldout_dir}",
+        "threads": args.threads,
+        "overrides": args.overrides,
+        "parameters": sum(v.numel() for v in checkpoint["state_dict"].values()),
+        "eos_rate": outputs["eos_rate"],
+        "steps": training["steps"],
+        "train_seconds": training["train_seconds"],
+        "training": training,
+        "outputs": outputs,
+        "eval": {k: report[k] for k in ("protocol", "n", "n_ok", "success_rate", "mean", "median")},
+        "baselines": base,
+        "sheet": str(sheet),
+        "seconds": time.perf_counter() - begin,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if args.out is None:
+        command = "python -m benchmarks.bench_learning" + (" --quick" if args.quick else "")
+        if args.minutes != 40.0 and not args.quick:
+            command += f" --minutes {args.minutes:g}"
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(sheet, RESULTS / "learning_sheet.png")
+        (RESULTS / "learning.md").write_text(report_markdown(summary, command))
+    print(json.dumps({k: summary[k] for k in ("eos_rate", "steps", "train_seconds")} | {"eval": summary["eval"]["median"]}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
