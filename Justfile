@@ -22,6 +22,10 @@ test: setup
 bench: setup
     {{python}} -m benchmarks.run_all
 
+# The learning benchmark: train configs/learning.yaml ~40 min on the CPU, generate unseen meshes, score them.
+bench-learning *ARGS: setup
+    {{python}} -m benchmarks.bench_learning {{ARGS}}
+
 # Ruff lint and format check.
 lint: setup
     {{venv}}/bin/ruff check mwl data_tools tests benchmarks

@@ -77,9 +77,14 @@ def prepare(work: Path, sources: list[Path]) -> Path:
     return shards
 
 
-def train(work: Path, shards: Path, minutes: float, threads: int, overrides: str | None) -> dict:
-    """``mwl fit`` for ``minutes`` of wall time from scratch; returns steps, seconds, last val metrics."""
+def train(
+    work: Path, shards: Path, minutes: float, threads: int, overrides: str | None, run: bool = True
+) -> dict:
+    """``mwl fit`` for ``minutes`` of wall time from scratch (``run=False``: read the last run's logs);
+    returns steps, seconds, last val metrics."""
     runs = work / "runs"
+    if not run:
+        return _training_record(runs, float("nan"))
     shutil.rmtree(runs, ignore_errors=True)
     limit = f"00:{int(minutes // 60):02d}:{int(minutes % 60):02d}:{int(round(minutes * 60)) % 60:02d}"
     argv = ["mwl", "fit", "-c", str(CONFIG), f"--data.train={shards}", f"--trainer.max_time={limit}"]
@@ -88,7 +93,10 @@ def train(work: Path, shards: Path, minutes: float, threads: int, overrides: str
         argv.append(f"--model.overrides={overrides}")
     start = time.perf_counter()
     tool(*argv, threads=threads)
-    seconds = time.perf_counter() - start
+    return _training_record(runs, time.perf_counter() - start)
+
+
+def _training_record(runs: Path, seconds: float) -> dict:
     metrics_csv = sorted(runs.glob("*/version_*/metrics.csv"))[-1]
     rows = list(csv.DictReader(metrics_csv.open()))
     val = [r for r in rows if r.get("val/loss")]
@@ -106,7 +114,14 @@ def predict(work: Path, shards: Path, heldout: list[Path], out: Path, threads: i
     listing.write_text("".join(f"{p.resolve()}\n" for p in heldout))
     predictions = out / "predictions"
     shutil.rmtree(predictions, ignore_errors=True)
-    argv = ["mwl", "predict", "-c", str(CONFIG), "--ckpt_path", str(work / "runs" / "checkpoints" / "last.ckpt")]
+    argv = [
+        "mwl",
+        "predict",
+        "-c",
+        str(CONFIG),
+        "--ckpt_path",
+        str(work / "runs" / "checkpoints" / "last.ckpt"),
+    ]
     argv += [f"--data.train={shards}", f"--data.predict={listing}", f"--writer.output_dir={predictions}"]
     argv += ["--writer.metrics=false"]
     tool(*argv, threads=threads)
@@ -128,7 +143,11 @@ def baselines(heldout_dir: Path, out: Path) -> dict:
         folder = out / "baselines" / name
         tool("baseline", str(heldout_dir), str(folder), *argv)
         report = evaluate(folder, heldout_dir, out / "baselines" / f"{name}.json")
-        results[name] = {"median": report["median"], "mean": report["mean"], "success_rate": report["success_rate"]}
+        results[name] = {
+            "median": report["median"],
+            "mean": report["mean"],
+            "success_rate": report["success_rate"],
+        }
     return results
 
 
@@ -164,6 +183,30 @@ def render_sheet(predictions: Path, heldout: list[Path], path: Path, rows: int, 
     tool(*argv)
 
 
+def ship(checkpoint: Path, target: Path) -> Path:
+    """A slim copy of a Lightning checkpoint for the repository: weights in float16, the
+    hyper-parameters and the resolved configs; no optimizer state (a few MB). Loads with
+    ``weights_only=True`` and as ``mwl predict --ckpt_path``."""
+    import torch
+
+    full = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    keep = (
+        "epoch",
+        "global_step",
+        "pytorch-lightning_version",
+        "hyper_parameters",
+        "model_config",
+        "tokenizer",
+    )
+    slim = {key: full[key] for key in keep if key in full}
+    slim["state_dict"] = {k: v.half() if v.is_floating_point() else v for k, v in full["state_dict"].items()}
+    target.parent.mkdir(parents=True, exist_ok=True)
+    partial = target.with_suffix(".tmp")
+    torch.save(slim, partial)
+    partial.replace(target)
+    return target
+
+
 def report_markdown(summary: dict, command: str) -> str:
     from benchmarks.run_all import machine
 
@@ -184,7 +227,11 @@ def report_markdown(summary: dict, command: str) -> str:
         "| method | median CD | median HD | median NC | median abs NC | success |",
         "| --- | ---: | ---: | ---: | ---: | ---: |",
     ]
-    for name, row in (("mwl (this run)", ev), ("quantise floor 32^3", base["quantize_32"]), ("QEM 50 %", base["qem_50"])):
+    for name, row in (
+        ("mwl (this run)", ev),
+        ("quantise floor 32^3", base["quantize_32"]),
+        ("QEM 50 %", base["qem_50"]),
+    ):
         m = row["median"]
         lines.append(
             f"| {name} | {fmt(m['cd'], 4)} | {fmt(m['hd'], 4)} | {fmt(m['nc'])} | {fmt(m['abs_nc'])} | "
@@ -214,7 +261,9 @@ def report_markdown(summary: dict, command: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.bench_learning", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m benchmarks.bench_learning", description=__doc__.splitlines()[0]
+    )
     parser.add_argument("--minutes", type=float, default=40.0, help="training wall time (default 40)")
     parser.add_argument("--heldout", type=Path, default=None, help="held-out meshes (default: synth seed 99)")
     parser.add_argument("--out", type=Path, default=None, help="results folder (default work/learning)")
@@ -225,6 +274,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--overrides", default=None, help="JSON for model.overrides (replaces the config's)")
     parser.add_argument("--sheet-rows", type=int, default=8, help="meshes on the render sheet")
     parser.add_argument("--quick", action="store_true", help="3 minutes, 200 sources (smoke test)")
+    parser.add_argument("--no-train", action="store_true", help="reuse the last run's checkpoint in --work")
+    parser.add_argument(
+        "--ship", type=Path, default=None, help="also write a slim checkpoint here (the demo's)"
+    )
     args = parser.parse_args(argv)
     if args.quick:
         args.minutes, args.sources, args.heldout_count = min(args.minutes, 3.0), 200, 8
@@ -247,7 +300,7 @@ def main(argv: list[str] | None = None) -> int:
     if not heldout:
         raise SystemExit(f"no held-out meshes in {heldout_dir}")
     shards = prepare(work, sources)
-    training = train(work, shards, args.minutes, args.threads, args.overrides)
+    training = train(work, shards, args.minutes, args.threads, args.overrides, run=not args.no_train)
     predictions = predict(work, shards, heldout, out, args.threads)
     report = evaluate(predictions, heldout_dir, out / "eval.json")
     outputs = output_stats(predictions, report)
@@ -257,7 +310,9 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    checkpoint = torch.load(work / "runs" / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    checkpoint = torch.load(
+        work / "runs" / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True
+    )
     summary = {
         "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         "corpus": f"{len(sources)} synth meshes (seeds 1, 2; 150-600 faces), partition {PARTITION}",
@@ -276,6 +331,8 @@ def main(argv: list[str] | None = None) -> int:
         "seconds": time.perf_counter() - begin,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if args.ship is not None:
+        ship(work / "runs" / "checkpoints" / "last.ckpt", args.ship.resolve())
     if args.out is None:
         command = "python -m benchmarks.bench_learning" + (" --quick" if args.quick else "")
         if args.minutes != 40.0 and not args.quick:
@@ -283,7 +340,12 @@ def main(argv: list[str] | None = None) -> int:
         RESULTS.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(sheet, RESULTS / "learning_sheet.png")
         (RESULTS / "learning.md").write_text(report_markdown(summary, command))
-    print(json.dumps({k: summary[k] for k in ("eos_rate", "steps", "train_seconds")} | {"eval": summary["eval"]["median"]}))
+    print(
+        json.dumps(
+            {k: summary[k] for k in ("eos_rate", "steps", "train_seconds")}
+            | {"eval": summary["eval"]["median"]}
+        )
+    )
     return 0
 
 

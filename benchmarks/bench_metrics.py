@@ -1,4 +1,4 @@
-"""Metrics benchmark: cost of one evaluation and the reference figures of EVALUATION.md, reproduced.
+"""Metrics benchmark: cost of one evaluation and the protocol's reference figures, reproduced.
 
 ``python -m benchmarks.bench_metrics [--quick]`` writes ``benchmarks/results/metrics.md``:
 seconds per pair on one core (100K uncached, 10K with a cached reference), then
@@ -35,7 +35,8 @@ VARIANTS: dict[str, Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndar
     "quadric decimation to 50 % of the faces": lambda v, f: qem(v, f, 0.5),
     "quadric decimation to 25 %": lambda v, f: qem(v, f, 0.25),
 }
-# Means of EVALUATION.md (10 classic test meshes | 31 low-poly artist meshes): CD x10, HD, NC, |NC|.
+# The documented means the protocol (docs/evaluation.md) was calibrated with
+# (10 classic test meshes | 31 low-poly artist meshes): CD x10, HD, NC, |NC|.
 DOCUMENTED = {
     "same mesh, other seed (sampling floor)": ((0.072, 0.015, 0.989, 0.992), (0.087, 0.018, 0.951, 0.972)),
     "7-bit quantised reference (quantisation floor)": (

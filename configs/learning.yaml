@@ -26,11 +26,12 @@ model:
     layers: [4, 2]
     encoder_dim: 64
     cond_tokens: 16
+    fourier_freqs: 6
     prune_subvolumes: null
   lr: 2.0e-3
   min_lr: 2.0e-4
   warmup_steps: 50
-  decay_steps: 3000
+  decay_steps: 1500
   weight_decay: 0.01
 data:
   train: work/learning/shards

@@ -3,7 +3,7 @@
 # cosine decay 1e-4 -> 1e-5, bf16 mixed precision. Point `data.train` at your prepared shards:
 #   mwl-data prepare RAW data/shards --augment 4 --workers 32
 #   mwl fit -c configs/paper.yaml --data.train data/shards
-# Many nodes: add --trainer.num_nodes N and launch with torchrun or srun (README, "training").
+# Many nodes: add --trainer.num_nodes N and launch with torchrun or srun (docs/training.md).
 seed_everything: 0
 trainer:
   accelerator: gpu

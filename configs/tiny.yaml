@@ -1,8 +1,8 @@
-# Tiny MeshWeaver on CPU (2 cores, minutes): what `just demo` trains.
+# Tiny MeshWeaver on CPU (2 cores, minutes): what `python -m data_tools.demo --train` trains.
 # A 32^3 grid (partition 4x8) instead of the paper's 128^3 (16x8) keeps the sparse-voxel encoder cheap on
 # CPU; the shards must be prepared with the same partition (`mwl-data prepare ... --tokenizer-partition 4,8`).
-# Reads the shards the demo writes (work/demo/shards), so right after
-# `just demo` this works as is:   mwl fit -c configs/tiny.yaml
+# Reads the shards `python -m data_tools.demo --train` writes (work/demo/shards), so after it
+# this works as is:               mwl fit -c configs/tiny.yaml
 # Resume:                         mwl fit -c configs/tiny.yaml --ckpt_path last
 # Predict:                        mwl predict -c configs/tiny.yaml --ckpt_path last --data.predict MESHES_OR_DIR
 seed_everything: 0

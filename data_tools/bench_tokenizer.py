@@ -83,7 +83,7 @@ def benchmark(
 
     Returns ``{scheme: {compression_ratio, mean_ratio, meshes, faces, tokens,
     roundtrip_exact, roundtrip_total, encode_faces_per_s, decode_faces_per_s,
-    failed, per_mesh, config, traversal_backend}}``; see the README section on the tokenizer.
+    failed, per_mesh, config, traversal_backend}}``; see docs/tokenizer.md.
     """
     from rich.progress import Progress
 

@@ -1,13 +1,16 @@
-"""`just demo`: synth meshes -> shards -> train `tiny` -> predict held-back meshes -> summary table.
+"""`just demo`: synth meshes -> generate meshes for them with a trained model -> render sheet + table.
 
 Every stage is the command a user would run (the same modules, called in-process):
 
 1. ``mwl-data synth``   procedural CAD-like meshes (150-600 faces) in ``WORK/meshes``;
-2. ``mwl-data prepare`` all but the last ``--holdout`` meshes into ``WORK/shards`` (partition 4x8,
-   as ``configs/tiny.yaml`` expects);
-3. ``mwl fit -c configs/tiny.yaml --ckpt_path last`` (checkpoints in ``WORK/runs/tiny/checkpoints``);
-4. ``mwl predict -c configs/tiny.yaml --ckpt_path last`` on the held-back meshes, into
-   ``WORK/predictions`` (one ``.obj`` + ``.json`` each, metrics against the input).
+2. with ``--train`` only: ``mwl-data prepare`` all but the last ``--holdout`` meshes into
+   ``WORK/shards`` (partition 4x8) and ``mwl fit -c configs/tiny.yaml --ckpt_path last``
+   (checkpoints in ``WORK/runs/tiny/checkpoints``): training from scratch, minutes on a CPU;
+3. ``mwl predict`` on the last ``--holdout`` meshes, into ``WORK/predictions`` (one ``.obj`` +
+   ``.json`` each, metrics against the input). Without ``--train`` the model is the checkpoint
+   the learning benchmark trained and the repository ships (``checkpoints/learning.ckpt``,
+   ``configs/learning.yaml``; it never saw these meshes), else the one just trained;
+4. ``mwl-data render``: ``WORK/sheet.png``, each input (grey) beside its output (blue).
 
 Re-running is cheap: finished stages are skipped (synth corpus present, prepare's
 own resume, fit resumes from ``last.ckpt`` and stops at once, predict skips
@@ -30,7 +33,9 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = REPO / "configs" / "tiny.yaml"
-PARTITION = "4,8"  # must match model.overrides.partition in configs/tiny.yaml
+LEARNING = REPO / "configs" / "learning.yaml"
+SHIPPED = REPO / "checkpoints" / "learning.ckpt"  # written by `python -m benchmarks.bench_learning --ship`
+PARTITION = "4,8"  # must match model.overrides.partition in configs/tiny.yaml and configs/learning.yaml
 
 
 def run_stage(module_name: str, argv: list[str]) -> None:
@@ -104,12 +109,25 @@ def fit(work: Path, max_steps: int | None) -> dict:
     return {"steps": trainer.global_step, "metrics": metrics}
 
 
-def predict(work: Path, held_back: list[Path]) -> list[dict]:
+def predict(work: Path, held_back: list[Path], checkpoint: Path | None) -> list[dict]:
+    """``mwl predict`` on ``held_back`` with ``checkpoint`` (``configs/learning.yaml``), or with the
+    tiny model trained in ``work`` when ``checkpoint`` is None."""
     from mwl.cli import cli
 
     listing = work / "heldout.txt"
     listing.write_text("".join(f"{p.resolve()}\n" for p in held_back))
-    cli(["predict", "-c", str(TINY), "--ckpt_path", "last", f"--data.predict={listing}", *_paths(work)])
+    if checkpoint is None:
+        args = ["-c", str(TINY), "--ckpt_path", "last", *_paths(work)]
+    else:
+        args = [
+            "-c",
+            str(LEARNING),
+            "--ckpt_path",
+            str(checkpoint),
+            f"--writer.output_dir={work / 'predictions'}",
+        ]
+        args.append("--trainer.logger=false")
+    cli(["predict", *args, f"--data.predict={listing}"])
     records = []
     for path in held_back:
         record_path = work / "predictions" / f"{path.stem}.json"
@@ -127,18 +145,28 @@ def _paths(work: Path) -> list[str]:
     ]
 
 
+def render(work: Path, held_back: list[Path], title: str) -> Path | None:
+    """``mwl-data render`` of the outputs beside their inputs: ``WORK/sheet.png``."""
+    pairs = [(work / "predictions" / f"{p.stem}.obj", p) for p in held_back]
+    pairs = [(out, ref) for out, ref in pairs if out.is_file()]
+    if not pairs:
+        return None
+    sheet = work / "sheet.png"
+    argv = [str(out) for out, _ in pairs] + ["--reference", *[str(ref) for _, ref in pairs]]
+    run_stage("data_tools.render", [*argv, "--out", str(sheet), "--title", title, "--cell-size", "220"])
+    return sheet
+
+
 def _faces_of(path: Path) -> int:
     from mwl.io import load_mesh
 
     return len(load_mesh(path)[1])
 
 
-def summary_table(records: list[dict], held_back: list[Path]):
+def summary_table(records: list[dict], held_back: list[Path], model: str):
     from rich.table import Table
 
-    table = Table(
-        title="mwl demo: held-back meshes -> tiny MeshWeaver (CD/HD on [-0.95, 0.95], 100K samples)"
-    )
+    table = Table(title=f"mwl demo: held-back meshes -> {model} (CD/HD on [-0.95, 0.95], 100K samples)")
     for column in (
         "input",
         "input faces",
@@ -185,7 +213,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--count", type=int, default=24, help="synthetic meshes (default 24)")
     parser.add_argument("--holdout", type=int, default=4, help="meshes kept out of training for prediction")
     parser.add_argument("--seed", type=int, default=0, help="synth corpus seed")
-    parser.add_argument("--max-steps", type=int, default=None, help="training steps (default: the config's)")
+    parser.add_argument(
+        "--train",
+        action="store_true",
+        help="train configs/tiny.yaml from scratch on the other meshes instead of using the shipped checkpoint",
+    )
+    parser.add_argument(
+        "--checkpoint",
+        type=Path,
+        default=SHIPPED,
+        help=f"model for prediction without --train (default {SHIPPED})",
+    )
+    parser.add_argument(
+        "--max-steps", type=int, default=None, help="with --train: steps (default: the config's)"
+    )
     parser.add_argument("--fresh", action="store_true", help="delete the work folder first")
     parser.add_argument(
         "--threads",
@@ -219,26 +260,54 @@ def main(argv: list[str] | None = None) -> int:
     if len(meshes) <= args.holdout:
         raise SystemExit(f"need more than --holdout={args.holdout} meshes, synth wrote {len(meshes)}")
     train_meshes, held_back = meshes[: -args.holdout], meshes[-args.holdout :]
-    stage("prepare", prepare, work, train_meshes)
-    for name in ("lightning.pytorch", "lightning.fabric"):  # prepare set up root logging: do not print twice
-        logging.getLogger(name).propagate = False
-    training = stage("fit", fit, work, args.max_steps)
-    records = stage("predict", predict, work, held_back)
+    training, checkpoint = None, None
+    if args.train:
+        stage("prepare", prepare, work, train_meshes)
+        for name in (
+            "lightning.pytorch",
+            "lightning.fabric",
+        ):  # prepare set up root logging: do not print twice
+            logging.getLogger(name).propagate = False
+        training = stage("fit", fit, work, args.max_steps)
+    else:
+        checkpoint = args.checkpoint
+        if not checkpoint.is_file():
+            raise SystemExit(
+                f"no checkpoint at {checkpoint}: pass --checkpoint PATH, or --train to train one"
+            )
+    records = stage("predict", predict, work, held_back, checkpoint)
+    model = "tiny, trained here" if args.train else f"{checkpoint.name} (learning benchmark)"
+    sheet = stage(
+        "render", render, work, held_back, f"mwl demo: inputs (grey) beside outputs (blue), {model}"
+    )
     seconds["total"] = round(time.perf_counter() - start, 1)
 
-    console.print(summary_table(records, held_back))
-    loss = training["metrics"].get("train/loss")
-    console.print(
-        f"trained {training['steps']} steps"
-        + (f", last train loss {loss:.3f}" if loss is not None else " (resumed: already done)")
-        + f"; stage seconds {seconds}"
-    )
-    console.print(f"meshes:      {work / 'meshes'}\nshards:      {work / 'shards'}")
-    console.print(
-        f"checkpoints: {work / 'runs' / 'tiny' / 'checkpoints'} (last.ckpt)\nlogs:        {work / 'runs' / 'tiny'}"
-    )
+    console.print(summary_table(records, held_back, model))
+    if training is not None:
+        loss = training["metrics"].get("train/loss")
+        console.print(
+            f"trained {training['steps']} steps"
+            + (f", last train loss {loss:.3f}" if loss is not None else " (resumed: already done)")
+        )
+    console.print(f"stage seconds {seconds}")
+    console.print(f"meshes:      {work / 'meshes'}")
+    if args.train:
+        console.print(f"shards:      {work / 'shards'}")
+        console.print(
+            f"checkpoints: {work / 'runs' / 'tiny' / 'checkpoints'} (last.ckpt)\nlogs:        {work / 'runs' / 'tiny'}"
+        )
+    else:
+        console.print(f"checkpoint:  {checkpoint}")
     console.print(f"predictions: {work / 'predictions'} (<name>.obj + <name>.json)")
-    summary = {"seconds": seconds, "training": training, "predictions": records}
+    console.print(f"render:      {sheet}")
+    summary = {
+        "seconds": seconds,
+        "model": model,
+        "checkpoint": str(checkpoint) if checkpoint else None,
+        "training": training,
+        "predictions": records,
+        "sheet": str(sheet) if sheet else None,
+    }
     (work / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=True))
     console.print(f"summary:     {work / 'summary.json'}")
     return 0

@@ -2,7 +2,7 @@
 
 ``mwl-data inspect OUT`` reads ``OUT/stats.json`` and ``OUT/index.json``
 (``--sample`` also opens the first record of the first shard and checks its
-keys and dtypes against DESIGN §4). Use ``--json`` for a machine-readable summary.
+keys and dtypes against the shard format of docs/data.md). Use ``--json`` for a machine-readable summary.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Preprocess raw meshes (a folder or a list file) into webdataset shards for training.
 
-Pipeline per source file (DESIGN §1, §4): load (scenes flattened) -> clean ->
+Pipeline per source file (docs/data.md): load (scenes flattened) -> clean ->
 normalise -> optional manifold3d repair -> optional decimation -> K augmented
 copies (rotation + anisotropic scale, re-normalised) -> quantise + clean ->
 face filter -> tokenize -> voxelize -> sample points -> ``train``/``val`` shards.

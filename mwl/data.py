@@ -1,4 +1,4 @@
-"""`MeshDataModule`: token-budget batches of prepared samples from webdataset shards (DESIGN §4, §6).
+"""`MeshDataModule`: token-budget batches of prepared samples from webdataset shards (docs/data.md).
 
 Why random access instead of streaming: every rank must see the same number of
 batches per epoch (or DDP deadlocks in the gradient all-reduce), batches are

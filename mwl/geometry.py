@@ -1,4 +1,4 @@
-"""Geometry conventions shared by every part of mwl (DESIGN §2).
+"""Geometry conventions shared by every part of mwl (docs/data.md).
 
 One module owns normalisation, quantisation, cleaning and the canonical order so
 that tokenizer, preprocessing, prediction and evaluation agree bit for bit.
@@ -81,7 +81,7 @@ def normalization_of(vertices: np.ndarray, faces: np.ndarray | None = None) -> N
 
 
 def normalize(vertices: np.ndarray, faces: np.ndarray | None = None) -> tuple[np.ndarray, Normalization]:
-    """Map a mesh into [-0.5, 0.5]^3 (DESIGN §2); return the vertices and the transform."""
+    """Map a mesh into [-0.5, 0.5]^3 (docs/data.md); return the vertices and the transform."""
     transform = normalization_of(vertices, faces)
     return transform.apply(vertices), transform
 

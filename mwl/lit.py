@@ -4,7 +4,7 @@ The architecture is a named preset plus field overrides (``ModelConfig.preset``)
 so a YAML config stays short and ``--print_config`` shows exactly what was
 chosen; unknown fields fail at start-up. Subvolume pruning is the model's
 ``prune_subvolumes`` switch: the loss the model returns is already the pruned one
-(DESIGN §6), and every per-level loss and accuracy it reports is logged.
+(docs/model.md), and every per-level loss and accuracy it reports is logged.
 
 Sampling settings for ``predict`` are deliberately *not* hyper-parameters of
 this module: LightningCLI restores a checkpoint's hyper-parameters over the
@@ -56,8 +56,11 @@ class MeshWeaverModule(L.LightningModule):
         super().__init__()
         if not 0 <= min_lr <= lr:
             raise ValueError(f"need 0 <= min_lr <= lr, got min_lr={min_lr}, lr={lr}")
-        self.save_hyperparameters()
         self.config = ModelConfig.preset(preset, **(overrides or {}))
+        self.save_hyperparameters()
+        # Checkpoints keep the resolved architecture as the overrides, so they rebuild the same model
+        # whatever later versions change in PRESETS or in ModelConfig's defaults.
+        self.hparams["overrides"] = self.config.to_dict()
         self.model = MeshWeaver(self.config)
 
     @cached_property

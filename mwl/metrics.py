@@ -1,6 +1,6 @@
 """Surface metrics of a predicted mesh against a reference: CD, HD, NC and |NC|.
 
-Implements the fixed protocol of ``EVALUATION.md`` (``mwl-eval-v1``) exactly, so
+Implements the fixed protocol ``mwl-eval-v1`` (docs/evaluation.md) exactly, so
 numbers are comparable across runs, machines and peers:
 
 1. each mesh is normalised on its own (bounding box of the referenced vertices

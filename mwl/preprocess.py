@@ -6,7 +6,7 @@ the ones it later sees:
 
 - ``prepare_sample``: a normalised mesh -> tokens (the quantised, cleaned mesh),
   voxels (cells the *input* surface touches, plus every quantised vertex cell)
-  and surface points with normals (DESIGN §4).
+  and surface points with normals (docs/data.md, "What a shard holds").
 - ``condition_from_mesh`` / ``condition_from_points``: a raw mesh or point
   cloud -> ``Condition`` (voxels, points and the normalisation to map the
   generated mesh back to the input's frame).

@@ -27,7 +27,7 @@ TOKENIZER = {
 def write_random_shards(
     root: Path, counts: dict[str, list[int]], seed: int = 0, tokenizer: dict = TOKENIZER
 ) -> Path:
-    """Shards in the DESIGN §4 layout with random arrays (lengths 3..40), stats.json and index.json."""
+    """Shards in the docs/data.md layout with random arrays (lengths 3..40), stats.json and index.json."""
     rng = np.random.default_rng(seed)
     root.mkdir(parents=True, exist_ok=True)
     index: dict[str, dict[str, int]] = {}

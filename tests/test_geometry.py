@@ -1,4 +1,4 @@
-"""mwl.geometry: normalisation, quantisation, cleaning and canonical order (DESIGN §2)."""
+"""mwl.geometry: normalisation, quantisation, cleaning and canonical order (docs/data.md)."""
 
 from __future__ import annotations
 

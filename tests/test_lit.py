@@ -39,6 +39,19 @@ def test_preset_and_overrides_build_the_model() -> None:
         MeshWeaverModule("tiny", lr=1e-5, min_lr=1e-4)
 
 
+def test_checkpoint_hyper_parameters_hold_the_resolved_architecture(monkeypatch) -> None:
+    from mwl.model import config as model_config
+
+    module = MeshWeaverModule("tiny", overrides={"dim": 32, "heads": 2})
+    saved = dict(module.hparams)
+    assert saved["overrides"] == module.config.to_dict()  # every field, not just the ones given
+    # a later version changes the preset: the checkpoint still rebuilds the same model
+    monkeypatch.setitem(model_config.PRESETS, "tiny", {**model_config.PRESETS["tiny"], "cond_layers": 3})
+    rebuilt = MeshWeaverModule(**{k: v for k, v in saved.items() if not k.startswith("_")})
+    assert rebuilt.config == module.config
+    assert MeshWeaverModule("tiny", overrides={"dim": 32, "heads": 2}).config != module.config
+
+
 def test_optimizer_groups_and_schedule() -> None:
     module = MeshWeaverModule("tiny", overrides=TINY, lr=1e-3, min_lr=1e-4, warmup_steps=4, decay_steps=10)
     config = module.configure_optimizers()

@@ -1,4 +1,4 @@
-"""The hierarchical next-vertex decoder (paper §3.3, DESIGN §5).
+"""The hierarchical next-vertex decoder (paper §3.3, docs/model.md).
 
 One LLaMA-style causal stack per partition level. Level 0 reads vertex embeddings;
 level l + 1 reads ``proj(concat(hidden_l, embed(choice_l)))``. Each level's head
@@ -150,7 +150,13 @@ class Decoder(nn.Module):
         self.level_in = nn.ModuleList(nn.Linear(2 * d, d, bias=False) for _ in grid.vocab_sizes[1:])
         self.heads = nn.ModuleList(
             LevelHead(
-                d, config.encoder_dim, config.heads, v, config.cross_attention, config.pointer_head, config.locality
+                d,
+                config.encoder_dim,
+                config.heads,
+                v,
+                config.cross_attention,
+                config.pointer_head,
+                config.locality,
             )
             for v in grid.vocab_sizes
         )

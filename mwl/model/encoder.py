@@ -1,4 +1,4 @@
-"""The two condition encoders (paper §3.3, DESIGN §5).
+"""The two condition encoders (paper §3.3, docs/model.md).
 
 ``SparseVoxelEncoder``: a per-voxel PointNet over the points inside each occupied cell at
 resolution R, shifted-window sparse attention, then stride-2 down-sampling interleaved

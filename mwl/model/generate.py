@@ -1,4 +1,4 @@
-"""Batched autoregressive generation (paper §3.3–3.4, DESIGN §5).
+"""Batched autoregressive generation (paper §3.3–3.4, docs/model.md).
 
 Each step emits one row (a whole vertex, coarse to fine). Speed-ups: a self-attention
 KV cache in every layer of every level (``use_cache``) and a cross-attention KV cache

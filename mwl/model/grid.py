@@ -15,7 +15,7 @@ PAD = -1
 
 
 class Grid:
-    """Level vocabularies and cell coordinates of ``partition`` (DESIGN §3).
+    """Level vocabularies and cell coordinates of ``partition`` (docs/tokenizer.md).
 
     Level ``l`` has resolution ``r_l = D_0 ... D_l``; a level-``l`` index is
     ``(dx * D + dy) * D + dz`` of the digits inside the parent cell.

@@ -99,7 +99,10 @@ class MeshWeaver(nn.Module):
             scores = scores[filled]  # (N, S - 1)
             if head.locality is not None:
                 if anchors is None:  # no patch state given: as before the first vertex
-                    anchors = (h.new_zeros(h.shape[0], 2, 3, dtype=torch.long), h.new_zeros(h.shape[0], 2, dtype=torch.bool))
+                    anchors = (
+                        h.new_zeros(h.shape[0], 2, 3, dtype=torch.long),
+                        h.new_zeros(h.shape[0], 2, dtype=torch.bool),
+                    )
                 cells = voxels.feats[level].coords[slots.clamp(max=m - 1), 1:]  # (U, S - 1, 3)
                 cells = cells[:, None].expand(-1, queries.shape[1], -1, -1)[filled]  # (N, S - 1, 3)
                 position, present = anchors[0][order], anchors[1][order]  # (N, 2, 3), (N, 2)

@@ -1,4 +1,4 @@
-"""Sparse voxel tensors in plain PyTorch (DESIGN §5): linearised-key lookup, stride-2
+"""Sparse voxel tensors in plain PyTorch (docs/model.md): linearised-key lookup, stride-2
 down-sampling and shifted-window self-attention. CPU and GPU, autograd everywhere."""
 
 from mwl.sparse.attention import SparseWindowAttention, window_groups

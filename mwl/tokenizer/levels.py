@@ -1,4 +1,4 @@
-"""Multi-level voxel indices of grid cells (paper §3.2, DESIGN §3).
+"""Multi-level voxel indices of grid cells (paper §3.2, docs/tokenizer.md).
 
 A coordinate ``q`` in ``[0, R)`` with ``R = prod(partition)`` is written in the
 mixed radix ``partition``: its level-``l`` digit is

@@ -1,4 +1,4 @@
-"""MeshWeaver's vertex-level tokenizer: one row of multi-level voxel indices per vertex (DESIGN §3).
+"""MeshWeaver's vertex-level tokenizer: one row of multi-level voxel indices per vertex (docs/tokenizer.md).
 
 A mesh becomes ``tokens[L, n_levels]``: the patch sequence of
 :mod:`mwl.tokenizer.traversal` with each vertex written as its per-level voxel

@@ -1,4 +1,4 @@
-"""mwl-data prepare / merge-stats / inspect: shards per DESIGN §4, bad files skipped, resume is byte-identical."""
+"""mwl-data prepare / merge-stats / inspect: shards as docs/data.md says, bad files skipped, byte-identical resume."""
 
 from __future__ import annotations
 

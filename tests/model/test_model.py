@@ -118,6 +118,11 @@ def test_ablations_forward_backward_generate(batch_of, switch):
     assert len(tokens) == 2 and all(t.shape[1] == 2 for t in tokens)
 
 
+def _parents(model, batch, rows, b):
+    """Level-0 parent cells of batch item ``b``'s rows among ``rows`` ``[N, 2]``."""
+    return model.grid.cells(batch.tokens[b, rows[rows[:, 0] == b, 1]], upto=1)[0]
+
+
 def test_pruning_by_share_keeps_that_share_of_parents(batch_of):
     model = tiny(partition=(8, 4, 4))
     batch = batch_of(model.config)
@@ -126,11 +131,8 @@ def test_pruning_by_share_keeps_that_share_of_parents(batch_of):
         pruned = model.level_logits(batch, prune=share)
         rows, all_rows = pruned[1][2], full[1][2]
         for b in range(2):
-            def parents(r):
-                return model.grid.cells(batch.tokens[b, r[r[:, 0] == b, 1]], upto=1)[0]
-
-            total = torch.unique(parents(all_rows), dim=0).shape[0]
-            kept = torch.unique(parents(rows), dim=0).shape[0]
+            total = torch.unique(_parents(model, batch, all_rows, b), dim=0).shape[0]
+            kept = torch.unique(_parents(model, batch, rows, b), dim=0).shape[0]
             assert kept == max(1, math.ceil(share * total))
 
 
@@ -141,7 +143,7 @@ def test_scaffold_candidates_hold_every_target_and_only_occupied_cells(batch_of)
     with torch.no_grad():
         levels = model.level_logits(batch, prune=None, candidates=True)
         voxels, _ = model.encode(batch.voxel_coords, batch.points)
-    for level, (logits, target, rows, allowed) in enumerate(levels):
+    for logits, target, _, allowed in levels:
         assert allowed.shape == logits.shape
         assert allowed[torch.arange(len(target)), target].all()  # the scaffold never hides the truth
         share = allowed.float().mean()
@@ -151,7 +153,10 @@ def test_scaffold_candidates_hold_every_target_and_only_occupied_cells(batch_of)
     logits, target, rows, allowed = levels[0]
     for b in range(2):
         cells = coarse[coarse[:, 0] == b, 1:]
-        ids = set(model.grid.index(cells, model.grid.partition[0]).tolist()) | {model.grid.bos, model.grid.eos}
+        ids = set(model.grid.index(cells, model.grid.partition[0]).tolist()) | {
+            model.grid.bos,
+            model.grid.eos,
+        }
         row = allowed[(rows[:, 0] == b).nonzero()[0, 0]]
         assert set(row.nonzero()[:, 0].tolist()) == ids
 
