@@ -1,6 +1,6 @@
 """Compare tokenization schemes on a mesh collection: length, compression ratio, exact round trips, speed.
 
-``mwl-data bench-tokenizer DIR [--scheme meshweaver|center_vocab|bpt|naive|all]
+``mwl-data bench-tokenizer DIR [--scheme meshweaver|center_vocab|meshweaver_paper|bpt|naive|all]
 [--json FILE] [--plot PNG] [--repeats N] [--limit N] [--traversal native|python]``. DIR is a folder (searched
 recursively for obj/ply/stl/off/glb/gltf), one mesh file, or a text file listing
 one path per line. Every mesh is normalised to the unit cube, then each scheme
@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-SCHEME_CHOICES = ("meshweaver", "center_vocab", "bpt", "naive", "all")
+SCHEME_CHOICES = ("meshweaver", "center_vocab", "meshweaver_paper", "bpt", "naive", "all")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

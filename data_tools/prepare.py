@@ -25,7 +25,7 @@ from collections import Counter, deque
 from pathlib import Path
 
 from data_tools import stats as stats_lib
-from data_tools.augment import ROTATIONS
+from mwl.augment import ROTATIONS
 from data_tools.journal import Journal, resume_point
 from data_tools.prepare_worker import init_worker, mark_dropped, safe_process
 from data_tools.shards import (
@@ -140,7 +140,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--center-vocab", action="store_true", help="centre-vocabulary token form instead of BOS rows"
     )
+    group.add_argument(
+        "--traversal",
+        choices=("mwl", "paper"),
+        default="mwl",
+        help="tokenizer traversal: the improved rules (default) or the paper's plain rule",
+    )
     group.add_argument("--points", type=int, default=8192, help="surface points per sample (default 8192)")
+    group.add_argument(
+        "--store-mesh",
+        action="store_true",
+        help="also store each copy's normalised mesh (mesh_vertices.npy, mesh_faces.npy): needed for "
+        "online augmentation while training (--data.augment_rotation / --data.augment_scale)",
+    )
     group = parser.add_argument_group("output and execution")
     group.add_argument("--val-fraction", type=float, default=0.02, help="fraction of sources for validation")
     group.add_argument(
@@ -177,7 +189,7 @@ def _config(args: argparse.Namespace) -> dict:
     from mwl.tokenizer import MeshTokenizer
 
     partition = tuple(int(d) for d in str(args.tokenizer_partition).split(","))
-    tokenizer = MeshTokenizer(partition, center_vocab=args.center_vocab)
+    tokenizer = MeshTokenizer(partition, center_vocab=args.center_vocab, traversal=args.traversal)
     return {
         "tokenizer": tokenizer.config(),
         "version": __version__,
@@ -193,6 +205,7 @@ def _config(args: argparse.Namespace) -> dict:
         "decimate_above": args.decimate_above,
         "repair": args.repair,
         "points": args.points,
+        "store_mesh": args.store_mesh,
         "val_fraction": args.val_fraction,
         "max_file_bytes": int(args.max_file_mb * 2**20),
         "max_input_faces": args.max_input_faces,

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from data_tools.augment import Augmentation, draw
+from mwl.augment import Augmentation, draw
 from data_tools.shards import json_bytes, npy_bytes
 from mwl.geometry import Normalization
 
@@ -135,6 +135,9 @@ def _record(
         "points.npy": npy_bytes(sample["points"]),
         "meta.json": json_bytes(meta),
     }
+    if config["store_mesh"]:  # the normalised copy, for online augmentation in the DataModule
+        record["mesh_vertices.npy"] = npy_bytes(sample["mesh_vertices"].astype(np.float32))
+        record["mesh_faces.npy"] = npy_bytes(sample["mesh_faces"].astype(np.int32))
     return record, summary
 
 
@@ -186,6 +189,7 @@ def process_source(index: int, source: str) -> tuple[dict, list[tuple[str, dict]
             drops[classify(str(error))] += 1
             messages.append(f"copy {copy}: {error}")
             continue
+        sample["mesh_vertices"], sample["mesh_faces"] = copy_vertices, faces
         normalizations = {"source": source_normalization, "copy": copy_normalization}
         record, summary = _record(sample, entry, copy, augmentation, normalizations, config)
         records.append((entry["split"], record))

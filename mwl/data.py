@@ -27,6 +27,7 @@ import warnings
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import lightning as L
 import numpy as np
@@ -35,9 +36,12 @@ from braceexpand import braceexpand
 from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
+from mwl.augment import ROTATIONS
 from mwl.batch import PAD, MeshBatch
 
 FIELDS = ("tokens.npy", "voxels.npy", "points.npy")
+# The normalised copy's mesh, written by `mwl-data prepare --store-mesh`: what online augmentation reads.
+MESH_FIELDS = ("mesh_vertices.npy", "mesh_faces.npy")
 # Each worker loads its own slice of this rank's batch plan, so the length Lightning warns about is exact.
 warnings.filterwarnings("ignore", message=r"Your `IterableDataset` has `__len__` defined")
 _KEY_EXT = re.compile(r"^((?:.*/|)[^./]+)[.]([^/]*)$")  # webdataset's key/extension split
@@ -137,8 +141,9 @@ class ShardIndex:
 
     Compact numpy arrays so that worker processes get it cheaply.
     shard:   (N,) int32 index into ``paths``
-    offsets: (N, 3) int64 byte offsets of tokens/voxels/points payloads
-    sizes:   (N, 3) int64 payload sizes
+    offsets: (N, 5) int64 byte offsets of the tokens/voxels/points payloads and of the optional
+             mesh vertices/faces (``MESH_FIELDS``; -1 where the record has none)
+    sizes:   (N, 5) int64 payload sizes
     lengths: (N,) int64 token rows L per sample
     keys:    (N,) str ``__key__`` per sample
     """
@@ -162,7 +167,7 @@ class ShardIndex:
             with tarfile.open(path) as tar:
                 for member in tar:
                     match = _KEY_EXT.match(member.name)
-                    if member.isfile() and match and match.group(2) in FIELDS:
+                    if member.isfile() and match and match.group(2) in FIELDS + MESH_FIELDS:
                         members.setdefault(match.group(1), {})[match.group(2)] = member
             with open(path, "rb") as handle:
                 for key, fields in members.items():
@@ -172,15 +177,17 @@ class ShardIndex:
                     handle.seek(fields["tokens.npy"].offset_data)
                     shape = _npy_shape(handle, f"{path}:{key}.tokens.npy")
                     shard_ids.append(shard_id)
-                    offsets.append([fields[f].offset_data for f in FIELDS])
-                    sizes.append([fields[f].size for f in FIELDS])
+                    offsets.append(
+                        [fields[f].offset_data if f in fields else -1 for f in FIELDS + MESH_FIELDS]
+                    )
+                    sizes.append([fields[f].size if f in fields else -1 for f in FIELDS + MESH_FIELDS])
                     lengths.append(shape[0])
                     keys.append(key)
         index = cls(
             paths=[str(p) for p in shards],
             shard=np.asarray(shard_ids, dtype=np.int32),
-            offsets=np.asarray(offsets, dtype=np.int64).reshape(-1, 3),
-            sizes=np.asarray(sizes, dtype=np.int64).reshape(-1, 3),
+            offsets=np.asarray(offsets, dtype=np.int64).reshape(-1, len(FIELDS + MESH_FIELDS)),
+            sizes=np.asarray(sizes, dtype=np.int64).reshape(-1, len(FIELDS + MESH_FIELDS)),
             lengths=np.asarray(lengths, dtype=np.int64),
             keys=np.asarray(keys, dtype=str),
         )
@@ -322,6 +329,40 @@ def collate(samples: Sequence[dict[str, np.ndarray]]) -> MeshBatch:
     )
 
 
+@dataclass(frozen=True)
+class OnlineAugmentation:
+    """Per-step augmentation in the loader workers: a random rotation and per-axis scale of the
+    record's normalised mesh, then re-normalised, quantised, tokenized, voxelized and sampled
+    exactly as ``prepare`` does (``mwl.preprocess.prepare_sample``).
+
+    Deterministic for a given (seed, epoch, record), so every DDP rank and a resumed run see the
+    same samples. The batch plan packs by the stored token lengths; an augmented copy's length
+    differs by a few rows, so a batch may exceed ``max_tokens`` slightly.
+    """
+
+    tokenizer: dict
+    rotation: str = "up"
+    scale: tuple[float, float] = (1.0, 1.0)
+    up_axis: str = "y"
+
+    def sample(
+        self, vertices: np.ndarray, faces: np.ndarray, n_points: int, rng: np.random.Generator
+    ) -> dict[str, np.ndarray] | None:
+        """tokens, voxels, points of one augmented copy; None when the copy loses every face."""
+        from mwl.augment import draw
+        from mwl.geometry import normalize
+        from mwl.preprocess import SampleRejected, prepare_sample
+        from mwl.tokenizer import MeshTokenizer
+
+        augmentation = draw(rng, self.rotation, self.scale[0], self.scale[1], self.up_axis)
+        moved, _ = normalize(augmentation.apply(vertices), faces)
+        try:
+            sample = prepare_sample(moved, faces, MeshTokenizer.from_config(self.tokenizer), n_points, rng)
+        except SampleRejected:
+            return None
+        return {key: sample[key] for key in ("tokens", "voxels", "points")}
+
+
 class ShardBatches(IterableDataset):
     """Yields this rank's ``MeshBatch``es of one epoch; ``epoch`` and ``skip`` are set before each iteration.
 
@@ -340,6 +381,7 @@ class ShardBatches(IterableDataset):
         num_points: int | None,
         world_size: int = 1,
         rank: int = 0,
+        augmentation: OnlineAugmentation | None = None,
     ) -> None:
         if len(index) == 0:
             raise ValueError(f"no samples in {', '.join(index.paths) or 'an empty shard list'}")
@@ -357,6 +399,15 @@ class ShardBatches(IterableDataset):
         self.num_points = num_points
         self.world_size = world_size
         self.rank = rank
+        self.augmentation = augmentation
+        if augmentation is not None:
+            missing = np.flatnonzero(index.offsets[:, len(FIELDS)] < 0)
+            if len(missing):
+                first = f"{index.paths[index.shard[missing[0]]]}:{index.keys[missing[0]]}"
+                raise ValueError(
+                    f"online augmentation needs the records' meshes, but {len(missing)} samples have none "
+                    f"(e.g. {first}); prepare the shards with `mwl-data prepare --store-mesh`"
+                )
         self.per_rank = -(-len(self.plan(0)) // world_size)
         self.epoch = 0
         self.skip = 0
@@ -375,13 +426,19 @@ class ShardBatches(IterableDataset):
         """Decode one sample (``allow_pickle=False``), subsampling points when ``num_points`` is set."""
         index = self.index
         name = f"{index.paths[index.shard[row]]}:{index.keys[row]}"
+        fields = FIELDS + (MESH_FIELDS if self.augmentation is not None else ())
         arrays = {
             field.split(".")[0]: _load_npy(
                 self.files.read(int(index.shard[row]), int(index.offsets[row, i]), int(index.sizes[row, i])),
                 f"{name}.{field}",
             )
-            for i, field in enumerate(FIELDS)
+            for i, field in enumerate(fields)
         }
+        if self.augmentation is not None:
+            rng = np.random.default_rng([self.seed, epoch, row, 1])
+            points = self.num_points or len(arrays["points"])
+            mesh = (arrays.pop("mesh_vertices"), arrays.pop("mesh_faces"))
+            return self.augmentation.sample(*mesh, points, rng) or arrays
         if self.num_points is not None:
             points = arrays["points"]
             rng = np.random.default_rng([self.seed, epoch, row])
@@ -433,6 +490,12 @@ class MeshDataModule(L.LightningDataModule):
         shuffle: Shuffle training samples (seeded by ``seed`` and the epoch).
         seed: Seed of the data order; with the epoch it fixes every batch.
         num_workers: DataLoader worker processes per rank.
+        augment_rotation: Online augmentation of the training samples in the workers (``none``:
+            off): ``up`` rotates about ``up_axis`` by a random angle, ``so3`` uniformly; each
+            sample is then re-quantised, re-tokenized, re-voxelized and re-sampled, deterministic
+            per (seed, epoch, record). Needs shards prepared with ``--store-mesh``.
+        augment_scale: Per-axis random scale range of the online augmentation; ``(1, 1)``: none.
+        up_axis: The up axis of ``augment_rotation: up``.
     """
 
     def __init__(
@@ -449,8 +512,15 @@ class MeshDataModule(L.LightningDataModule):
         shuffle: bool = True,
         seed: int = 0,
         num_workers: int = 2,
+        augment_rotation: Literal["none", "up", "so3"] = "none",
+        augment_scale: tuple[float, float] = (1.0, 1.0),
+        up_axis: Literal["x", "y", "z"] = "y",
     ) -> None:
         super().__init__()
+        if augment_rotation not in ROTATIONS:
+            raise ValueError(f"augment_rotation must be one of {ROTATIONS}, got {augment_rotation!r}")
+        if not 0 < augment_scale[0] <= augment_scale[1]:
+            raise ValueError(f"augment_scale must be (low, high) with 0 < low <= high, got {augment_scale}")
         if max_tokens < 1 or max_batch_size < 1 or bucket_size < 1:
             raise ValueError("max_tokens, max_batch_size and bucket_size must be positive")
         self.save_hyperparameters()
@@ -466,6 +536,9 @@ class MeshDataModule(L.LightningDataModule):
         self.shuffle = shuffle
         self.seed = seed
         self.num_workers = num_workers
+        self.augment_rotation = augment_rotation
+        self.augment_scale = (float(augment_scale[0]), float(augment_scale[1]))
+        self.up_axis = up_axis
         self.expected_tokenizer: dict | None = None  # set by hand when used without a Trainer
         # prediction deals inputs to ranks, so a rank may get none (training ranks never do)
         self.allow_zero_length_dataloader_with_multiple_devices = True
@@ -533,6 +606,12 @@ class MeshDataModule(L.LightningDataModule):
         if index is None:
             return None
         world_size, rank = self._distributed()
+        augmentation = None
+        if split == "train" and (self.augment_rotation != "none" or self.augment_scale != (1.0, 1.0)):
+            tokenizer = self._tokenizer_config() or shard_tokenizer_config(Path(index.paths[0]).parent)
+            augmentation = OnlineAugmentation(
+                tokenizer, self.augment_rotation, self.augment_scale, self.up_axis
+            )
         return ShardBatches(
             index,
             max_tokens=self.max_tokens,
@@ -543,6 +622,7 @@ class MeshDataModule(L.LightningDataModule):
             num_points=self.num_points,
             world_size=world_size,
             rank=rank,
+            augmentation=augmentation,
         )
 
     def _loader(self, dataset: ShardBatches, position: Callable[[], tuple[int, int]]) -> DataLoader:

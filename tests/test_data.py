@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import re
+import tarfile
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +14,7 @@ import torch
 import webdataset as wds
 
 from mwl.batch import PAD, MeshBatch
+from mwl.tokenizer import MeshTokenizer
 from mwl.data import MeshDataModule, ShardBatches, ShardIndex, deal_batches, pack_batches, resolve_shards
 
 TOKENIZER = {
@@ -282,3 +284,66 @@ def test_resume_position_continues_the_interrupted_epoch(shards: Path) -> None:
     assert [b.lengths.tolist() for b in dataset] == [
         [int(dataset.index.lengths[r]) for r in rows] for rows in dataset.rank_batches(1)[2:]
     ]
+
+
+def _prepared_with_meshes(tmp_path: Path, store_mesh: bool) -> Path:
+    import trimesh
+
+    from data_tools.cli import main as mwl_data
+
+    sources = tmp_path / "sources"
+    sources.mkdir(exist_ok=True)
+    for i, (vertices, faces) in enumerate(small_meshes(6, seed=3)):
+        trimesh.Trimesh(vertices, faces, process=False).export(sources / f"m{i}.obj")
+    out = tmp_path / ("with_mesh" if store_mesh else "without_mesh")
+    argv = ["prepare", str(sources), str(out), "--tokenizer-partition", "4,8", "--points", "128"]
+    argv += ["--val-fraction", "0", "--min-faces", "4", "--quiet", "--workers", "0"]
+    assert mwl_data(argv + (["--store-mesh"] if store_mesh else [])) == 0
+    return out
+
+
+def _epoch(module: MeshDataModule, epoch: int) -> list[MeshBatch]:
+    batches = module.batches("train")
+    batches.epoch = epoch
+    return list(batches)
+
+
+def test_online_augmentation_is_deterministic_per_epoch_and_keeps_the_plan(tmp_path):
+    shards = _prepared_with_meshes(tmp_path, store_mesh=True)
+    stored = MeshDataModule(
+        train=str(shards), max_tokens=4096, max_batch_size=2, num_points=64, num_workers=0
+    )
+    online = MeshDataModule(
+        train=str(shards), max_tokens=4096, max_batch_size=2, num_points=64, num_workers=0,
+        augment_rotation="up", augment_scale=(0.7, 1.3),
+    )  # fmt: skip
+    plain, first, again = _epoch(stored, 0), _epoch(online, 0), _epoch(online, 0)
+    assert len(first) == len(plain) == len(_epoch(online, 1))  # the same plan: equal steps on every rank
+    for a, b in zip(first, again, strict=True):  # same (seed, epoch, record): the same samples
+        assert torch.equal(a.tokens, b.tokens) and torch.equal(a.points, b.points)
+        assert torch.equal(a.voxel_coords, b.voxel_coords)
+    records, stored_records = online.batches("train"), stored.batches("train")
+    for row in range(len(records.index)):
+        epoch0, epoch1 = records.load(row, 0), records.load(row, 1)
+        assert not np.array_equal(epoch0["points"], epoch1["points"])  # a new draw every epoch
+        assert not np.array_equal(epoch0["points"], stored_records.load(row, 0)["points"])
+    tokenizer = MeshTokenizer((4, 8))
+    for batch in first:  # each augmented sample is a valid encoded mesh on its own voxels
+        for i in range(batch.batch_size):
+            tokens = batch.tokens[i, : batch.lengths[i]].numpy()
+            cells, faces = tokenizer.decode(tokens)
+            assert len(faces) > 0
+            voxels = {tuple(v) for v in batch.voxel_coords[batch.voxel_coords[:, 0] == i, 1:].tolist()}
+            assert all(tuple(c) in voxels for c in cells.tolist())
+            assert np.abs(batch.points[i, :, :3].numpy()).max() <= 0.5 + 1e-3
+
+
+def test_online_augmentation_needs_stored_meshes_and_plain_shards_have_none(tmp_path):
+    shards = _prepared_with_meshes(tmp_path, store_mesh=False)
+    with tarfile.open(next(shards.glob("train-*.tar"))) as tar:
+        assert not any("mesh_" in name for name in tar.getnames())
+    online = MeshDataModule(train=str(shards), num_workers=0, augment_rotation="so3")
+    with pytest.raises(ValueError, match="--store-mesh"):
+        online.batches("train")
+    with pytest.raises(ValueError, match="augment_rotation"):
+        MeshDataModule(train=str(shards), augment_rotation="sideways")

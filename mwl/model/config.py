@@ -16,6 +16,8 @@ class ModelConfig:
     """Space partition D_0..D_{L-1}; its product is the quantisation resolution R. Powers of two."""
     center_vocab: bool = False
     """Patch centres use a second level-0 id range instead of BOS rows (must match the shards)."""
+    traversal: Literal["mwl", "paper"] = "mwl"
+    """Tokenizer traversal: the improved rules or the paper's plain rule (must match the shards)."""
     dim: int = 1024
     """Decoder width (also the point-cloud encoder's width)."""
     heads: int = 16
@@ -74,6 +76,8 @@ class ModelConfig:
             raise ValueError(
                 f"layers {self.layers} must give >= 1 block for each of the {len(self.partition)} levels"
             )
+        if self.traversal not in ("mwl", "paper"):
+            raise ValueError(f"traversal must be 'mwl' or 'paper', got {self.traversal!r}")
         if self.vertex_repr not in ("voxel", "vocab"):
             raise ValueError(f"vertex_repr must be 'voxel' or 'vocab', got {self.vertex_repr!r}")
         if self.dim % self.heads or (self.dim // self.heads) % 2:
@@ -106,7 +110,9 @@ class ModelConfig:
         """The :class:`mwl.tokenizer.MeshTokenizer` whose tokens this model reads and writes."""
         from mwl.tokenizer import MeshTokenizer
 
-        return MeshTokenizer(partition=self.partition, center_vocab=self.center_vocab)
+        return MeshTokenizer(
+            partition=self.partition, center_vocab=self.center_vocab, traversal=self.traversal
+        )
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)

@@ -2,7 +2,8 @@
 
 ``MeshTokenizer`` is what the model, the data pipeline and prediction use.
 ``get_scheme(name)`` gives any scheme of the tokenizer benchmark by name:
-``meshweaver`` (BOS form), ``center_vocab``, ``bpt``, ``naive``. Every scheme
+``meshweaver`` (BOS form), ``center_vocab``, ``meshweaver_paper`` (BOS form, the
+paper's plain traversal), ``bpt``, ``naive``. Every scheme
 has ``encode(vertices, faces)``, ``decode(tokens) -> (cells, faces)``,
 ``length(vertices, faces)`` and ``config()``. Pure numpy.
 """
@@ -13,7 +14,7 @@ from mwl.tokenizer.bpt import BptTokenizer
 from mwl.tokenizer.meshweaver import MeshTokenizer
 from mwl.tokenizer.naive import NaiveTokenizer
 
-SCHEMES = ("meshweaver", "center_vocab", "bpt", "naive")
+SCHEMES = ("meshweaver", "center_vocab", "meshweaver_paper", "bpt", "naive")
 
 
 def get_scheme(name: str) -> MeshTokenizer | BptTokenizer | NaiveTokenizer:
@@ -22,6 +23,8 @@ def get_scheme(name: str) -> MeshTokenizer | BptTokenizer | NaiveTokenizer:
         return MeshTokenizer()
     if name == "center_vocab":
         return MeshTokenizer(center_vocab=True)
+    if name == "meshweaver_paper":
+        return MeshTokenizer(traversal="paper")
     if name == "bpt":
         return BptTokenizer()
     if name == "naive":

@@ -10,7 +10,9 @@ levels of those rows. ``center_vocab`` (paper §4.3): no BOS rows; a centre's
 level-0 index is shifted by ``D0^3`` into a second range, ``EOS = 2 D0^3``.
 Inside a ring the centre's own cell separates two chains around it, and the
 last segment of a ring that starts at its highest vertex is closed implicitly
-(traversal rules 5 and 8).
+(traversal rules 5 and 8). ``traversal="paper"`` writes the paper's plain
+sequence instead (BPT's centre choice, every chain or cycle a patch of its own
+with its BOS, no implicit closing): longer, for reproducing the paper.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from mwl.tokenizer.levels import cells_to_levels, check_partition, levels_to_cel
 from mwl.tokenizer.traversal import PATCH, traverse
 
 CONFIG_VERSION = 1
+TRAVERSALS = ("mwl", "paper")  # mwl: the improved rules (default); paper: the paper's plain rule
 
 
 def as_int_tokens(tokens: Any, n_columns: int | None) -> np.ndarray | None:
@@ -116,15 +119,22 @@ class MeshTokenizer:
 
     ``partition``: digits per level, most significant first; their product is
     the quantisation resolution. ``center_vocab``: mark patch centres with a
-    second level-0 range instead of BOS rows.
+    second level-0 range instead of BOS rows. ``traversal``: ``"mwl"`` (the
+    improved rules, default) or ``"paper"`` (the paper's plain rule; the decoder
+    then never closes a ring implicitly).
     """
 
     scheme = "meshweaver"
     pad = PATCH
 
-    def __init__(self, partition: Sequence[int] = (16, 8), center_vocab: bool = False) -> None:
+    def __init__(
+        self, partition: Sequence[int] = (16, 8), center_vocab: bool = False, traversal: str = "mwl"
+    ) -> None:
+        if traversal not in TRAVERSALS:
+            raise ValueError(f"traversal must be one of {TRAVERSALS}, got {traversal!r}")
         self.partition = check_partition(partition)
         self.center_vocab = bool(center_vocab)
+        self.traversal = traversal
         self.n_levels = len(self.partition)
         self.resolution = int(np.prod(self.partition))
         cells0 = self.partition[0] ** 3
@@ -142,26 +152,36 @@ class MeshTokenizer:
 
     @property
     def name(self) -> str:
-        return "center_vocab" if self.center_vocab else "meshweaver"
+        name = "center_vocab" if self.center_vocab else "meshweaver"
+        return name if self.traversal == "mwl" else f"{name}_paper"
 
     def __repr__(self) -> str:
-        return f"MeshTokenizer(partition={self.partition}, center_vocab={self.center_vocab})"
+        return (
+            f"MeshTokenizer(partition={self.partition}, center_vocab={self.center_vocab}, "
+            f"traversal={self.traversal!r})"
+        )
 
     def __eq__(self, other: object) -> bool:
         return isinstance(other, MeshTokenizer) and self.config() == other.config()
 
     def __hash__(self) -> int:
-        return hash((self.partition, self.center_vocab))
+        return hash((self.partition, self.center_vocab, self.traversal))
 
     def config(self) -> dict[str, Any]:
-        """JSON-serialisable description; ``from_config`` rebuilds an equal tokenizer."""
-        return {
+        """JSON-serialisable description; ``from_config`` rebuilds an equal tokenizer.
+
+        ``traversal`` is only written when it is ``"paper"``, so configs (and shards) of the
+        default stay exactly what earlier versions wrote."""
+        config = {
             "scheme": self.scheme,
             "partition": list(self.partition),
             "resolution": self.resolution,
             "center_vocab": self.center_vocab,
             "version": CONFIG_VERSION,
         }
+        if self.traversal != "mwl":
+            config["traversal"] = self.traversal
+        return config
 
     @classmethod
     def from_config(cls, config: dict[str, Any]) -> MeshTokenizer:
@@ -172,7 +192,9 @@ class MeshTokenizer:
             raise ValueError(f"tokenizer config version {config.get('version')!r} is not {CONFIG_VERSION}")
         if "partition" not in config:
             raise ValueError("tokenizer config has no 'partition'")
-        tokenizer = cls(config["partition"], bool(config.get("center_vocab", False)))
+        tokenizer = cls(
+            config["partition"], bool(config.get("center_vocab", False)), config.get("traversal", "mwl")
+        )
         if config.get("resolution", tokenizer.resolution) != tokenizer.resolution:
             raise ValueError(
                 f"tokenizer config resolution {config['resolution']} is not prod(partition) = {tokenizer.resolution}"
@@ -182,7 +204,7 @@ class MeshTokenizer:
     def sequence(self, vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, list[int]]:
         """Quantised cells ``[V, 3]`` and the traversal's vertex-id sequence (``PATCH`` markers)."""
         cells, faces = quantize_mesh(vertices, faces, self.resolution, normalized=True)
-        return cells, traverse(faces, len(cells))
+        return cells, traverse(faces, len(cells), improved=self.traversal == "mwl")
 
     def encode(self, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
         """Token rows ``[L, n_levels]`` (int16, int32 when the vocabulary needs it) of one mesh.
@@ -246,7 +268,8 @@ class MeshTokenizer:
         levels[:, 0] = coarse
         cells = np.zeros((len(grid), 3), dtype=np.int64)
         cells[is_cell] = levels_to_cells(levels[is_cell], self.partition)
-        return faces_from_rows(cells, valid, patch, centre_row, self.resolution, close=True)
+        close = self.traversal == "mwl"
+        return faces_from_rows(cells, valid, patch, centre_row, self.resolution, close=close)
 
     def length(self, vertices: np.ndarray, faces: np.ndarray) -> int:
         """Number of token rows ``encode`` gives (EOS included)."""

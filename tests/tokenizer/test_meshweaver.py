@@ -214,3 +214,28 @@ def test_decode_stops_at_the_first_eos_and_ignores_the_rest():
     np.testing.assert_array_equal(decoded[1], quantize_mesh(FAN, FAN_FACES, 128)[1])
     # without its EOS the same sequence decodes the same
     np.testing.assert_array_equal(tok.decode(tokens[:-1])[1], decoded[1])
+
+
+def test_paper_traversal_is_an_option_recorded_in_the_config():
+    from mwl.model import ModelConfig
+
+    default, paper = MeshTokenizer((4, 8)), MeshTokenizer((4, 8), traversal="paper")
+    assert "traversal" not in default.config()  # configs and shards of the default are unchanged
+    assert paper.config()["traversal"] == "paper"
+    assert MeshTokenizer.from_config(paper.config()) == paper != default
+    assert ModelConfig.preset("tiny", partition=(4, 8), traversal="paper").tokenizer() == paper
+    with pytest.raises(ValueError, match="traversal"):
+        MeshTokenizer((4, 8), traversal="bpt")
+
+
+def test_paper_traversal_writes_one_patch_per_bos_and_decodes_without_implicit_closing():
+    # an open fan of three faces around vertex 0 whose first ring vertex is the highest in (z, y, x)
+    vertices = np.array([[0, 0, 0], [1, 1, 1], [2, 0, 0], [2, 2, 0], [0, 2, 0]], dtype=np.int64) * 10
+    faces = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 4]])
+    paper, ours = MeshTokenizer((4, 8), traversal="paper"), MeshTokenizer((4, 8))
+    tokens = paper.encode(vertices, faces)
+    cells, decoded = paper.decode(tokens)
+    expected = quantize_mesh(vertices, faces, 32)
+    assert np.array_equal(cells, expected[0]) and np.array_equal(decoded, expected[1])
+    # read with the improved rules, the same rows would close the fan with a fourth face
+    assert len(ours.decode(tokens)[1]) == len(faces) + 1

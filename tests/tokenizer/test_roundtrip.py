@@ -96,11 +96,12 @@ def test_shared_meshes_round_trip_exactly_and_compress_as_targeted(shared_meshes
         vertices, faces = load_mesh(path)
         vertices, _ = normalize(vertices, faces)
         expected = quantize_mesh(vertices, faces, RESOLUTION, normalized=True)
-        for scheme in SCHEMES if index % 3 == 0 else ("meshweaver", "center_vocab"):
+        for scheme in SCHEMES if index % 3 == 0 else ("meshweaver", "center_vocab", "meshweaver_paper"):
             tokens[scheme] += assert_round_trip(get_scheme(scheme), vertices, faces, expected)
             faces_seen[scheme] += len(expected[1])
     ratio = {scheme: tokens[scheme] / (9 * faces_seen[scheme]) for scheme in SCHEMES}
     assert ratio["meshweaver"] <= 0.174  # measured 0.1730
     assert ratio["center_vocab"] <= 0.150  # measured 0.1494
+    assert ratio["meshweaver"] + 0.01 <= ratio["meshweaver_paper"] <= 0.19  # measured 0.1881 (paper: 0.18)
     assert 0.2 <= ratio["bpt"] <= 0.26
     assert ratio["naive"] == 1.0

@@ -1,8 +1,10 @@
-"""Random rotation + anisotropic scale for ``mwl-data prepare --augment K``.
+"""Random rotation + anisotropic scale: offline copies (``mwl-data prepare --augment K``) and
+online augmentation in the DataModule's workers (``--data.augment_rotation``).
 
 Every copy is re-normalised into the unit cube and re-quantised by the caller,
-so an augmented copy is a genuinely different 7-bit mesh, not a moved one.
-Draws come from the per-source generator, so copies are reproducible per file.
+so an augmented copy is a genuinely different quantised mesh, not a moved one.
+Draws come from the caller's generator: per source file in ``prepare``, per
+(seed, epoch, record) in the DataModule, so both are reproducible. Pure numpy.
 """
 
 from __future__ import annotations
