@@ -25,7 +25,6 @@ from collections import Counter, deque
 from pathlib import Path
 
 from data_tools import stats as stats_lib
-from mwl.augment import ROTATIONS
 from data_tools.journal import Journal, resume_point
 from data_tools.prepare_worker import init_worker, mark_dropped, safe_process
 from data_tools.shards import (
@@ -36,6 +35,7 @@ from data_tools.shards import (
     remove_temporaries,
 )
 from data_tools.stats import write_json
+from mwl.augment import ROTATIONS
 
 log = logging.getLogger("mwl.prepare")
 

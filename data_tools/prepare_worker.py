@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mwl.augment import Augmentation, draw
 from data_tools.shards import json_bytes, npy_bytes
+from mwl.augment import Augmentation, draw
 from mwl.geometry import Normalization
 
 

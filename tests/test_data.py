@@ -14,8 +14,8 @@ import torch
 import webdataset as wds
 
 from mwl.batch import PAD, MeshBatch
-from mwl.tokenizer import MeshTokenizer
 from mwl.data import MeshDataModule, ShardBatches, ShardIndex, deal_batches, pack_batches, resolve_shards
+from mwl.tokenizer import MeshTokenizer
 
 TOKENIZER = {
     "scheme": "meshweaver",
