@@ -40,6 +40,14 @@ RESOLUTION = 32
 HELDOUT_SEED = 99
 
 
+def _shown(path: Path) -> str:
+    """``path`` relative to the repository when it lies inside it (reports stay machine-independent)."""
+    try:
+        return str(path.resolve().relative_to(REPO))
+    except ValueError:
+        return str(path)
+
+
 def tool(*args: str, threads: int | None = None) -> None:
     """Run ``mwl-data ARGS`` or ``mwl ARGS`` (first arg ``mwl``) in a fresh process; raise on failure."""
     env = dict(os.environ)
@@ -66,13 +74,14 @@ def synth_corpus(folder: Path, count: int, seeds: tuple[int, ...]) -> list[Path]
     return sorted(p for seed in seeds for p in (folder / f"seed{seed}").glob("synth-*.obj"))
 
 
-def prepare(work: Path, sources: list[Path]) -> Path:
+def prepare(work: Path, sources: list[Path], extra: tuple[str, ...] = (), name: str = "shards") -> Path:
+    """``mwl-data prepare`` of ``sources`` into ``work/name`` (resumes; ``extra``: more options)."""
     listing = work / "train.txt"
     listing.write_text("".join(f"{p.resolve()}\n" for p in sources))
-    shards = work / "shards"
+    shards = work / name
     argv = ["prepare", str(listing), str(shards), "--tokenizer-partition", PARTITION]
     argv += ["--min-faces", "50", "--max-faces", "800", "--points", "4096", "--val-fraction", "0.04"]
-    argv += ["--samples-per-shard", "64", "--workers", "2", "--quiet"]
+    argv += ["--samples-per-shard", "64", "--workers", "2", "--quiet", *extra]
     tool(*argv)
     return shards
 
@@ -316,7 +325,7 @@ def main(argv: list[str] | None = None) -> int:
     summary = {
         "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         "corpus": f"{len(sources)} synth meshes (seeds 1, 2; 150-600 faces), partition {PARTITION}",
-        "heldout": f"{len(heldout)} meshes from {heldout_dir}",
+        "heldout": f"{len(heldout)} meshes from {_shown(heldout_dir)}",
         "threads": args.threads,
         "overrides": args.overrides,
         "parameters": sum(v.numel() for v in checkpoint["state_dict"].values()),

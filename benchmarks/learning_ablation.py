@@ -59,10 +59,22 @@ VARIANTS: dict[str, dict] = {
     "full, pruning a share of 0.5": {**FULL, "prune_subvolumes": 0.5},
     "full without VF (vocab embeddings)": {**FULL, "vertex_repr": "vocab"},
     "full without CA (no cross-attention)": {**FULL, "cross_attention": False},
+    "full, the paper's traversal": {**FULL, "traversal": "paper"},
+    "full + online augmentation (up axis, scale 0.75-1.25)": FULL,
+}
+# Variants that need other shards or data options: (extra prepare options, extra fit options).
+DATA = {
+    "full, the paper's traversal": (("--traversal", "paper"), ()),
+    "full + online augmentation (up axis, scale 0.75-1.25)": (
+        ("--store-mesh",),
+        ("--data.augment_rotation=up", "--data.augment_scale=[0.75,1.25]"),
+    ),
 }
 
 
-def launch(name: str, overrides: dict, shards: Path, runs: Path, minutes: float) -> subprocess.Popen:
+def launch(
+    name: str, overrides: dict, shards: Path, runs: Path, minutes: float, extra: tuple[str, ...] = ()
+) -> subprocess.Popen:
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     slug = "".join(c if c.isalnum() else "_" for c in name)[:40]
     limit = f"00:00:{int(minutes):02d}:{int(round(minutes * 60)) % 60:02d}"
@@ -73,7 +85,7 @@ def launch(name: str, overrides: dict, shards: Path, runs: Path, minutes: float)
         f"--model.overrides={json.dumps(overrides)}",
     ]
     argv += [f"--trainer.logger.init_args.save_dir={runs}", f"--trainer.logger.init_args.name={slug}"]
-    argv += [f"--checkpoint.dirpath={runs / slug / 'checkpoints'}"]
+    argv += [f"--checkpoint.dirpath={runs / slug / 'checkpoints'}", *extra]
     log = (runs / f"{slug}.log").open("w")
     return subprocess.Popen(argv, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
 
@@ -99,10 +111,17 @@ def main(argv: list[str] | None = None) -> int:
     work = args.work.resolve()
     runs = work / "ablation"
     runs.mkdir(parents=True, exist_ok=True)
-    shards = prepare(work, synth_corpus(work / "corpus", 1200, (1, 2)))
+    sources = synth_corpus(work / "corpus", 1200, (1, 2))
     names = [n for n in VARIANTS if not args.only or any(o in n for o in args.only)]
+    shards, fit_options = {}, {}
+    for name in names:
+        prepare_options, fit_options[name] = DATA.get(name, ((), ()))
+        folder = "-".join(["shards", *(o.strip("-") for o in prepare_options)])  # e.g. shards-store-mesh
+        shards[name] = prepare(work, sources, prepare_options, folder)
     for i in range(0, len(names), 2):
-        jobs = [launch(n, VARIANTS[n], shards, runs, args.minutes) for n in names[i : i + 2]]
+        jobs = [
+            launch(n, VARIANTS[n], shards[n], runs, args.minutes, fit_options[n]) for n in names[i : i + 2]
+        ]
         if any(job.wait() for job in jobs):
             raise RuntimeError("an ablation run failed; see its log in " + str(runs))
     lines = [

@@ -109,9 +109,11 @@ def fit(work: Path, max_steps: int | None) -> dict:
     return {"steps": trainer.global_step, "metrics": metrics}
 
 
-def predict(work: Path, held_back: list[Path], checkpoint: Path | None) -> list[dict]:
+def predict(
+    work: Path, held_back: list[Path], checkpoint: Path | None, max_rows: int | None = None
+) -> list[dict]:
     """``mwl predict`` on ``held_back`` with ``checkpoint`` (``configs/learning.yaml``), or with the
-    tiny model trained in ``work`` when ``checkpoint`` is None."""
+    tiny model trained in ``work`` when ``checkpoint`` is None; ``max_rows`` bounds the decoding."""
     from mwl.cli import cli
 
     listing = work / "heldout.txt"
@@ -127,6 +129,8 @@ def predict(work: Path, held_back: list[Path], checkpoint: Path | None) -> list[
             f"--writer.output_dir={work / 'predictions'}",
         ]
         args.append("--trainer.logger=false")
+    if max_rows is not None:
+        args.append(f"--writer.max_steps={max_rows}")
     cli(["predict", *args, f"--data.predict={listing}"])
     records = []
     for path in held_back:
@@ -227,6 +231,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--max-steps", type=int, default=None, help="with --train: steps (default: the config's)"
     )
+    parser.add_argument(
+        "--max-rows", type=int, default=None, help="decoding rows per mesh (default: the writer's)"
+    )
     parser.add_argument("--fresh", action="store_true", help="delete the work folder first")
     parser.add_argument(
         "--threads",
@@ -275,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(
                 f"no checkpoint at {checkpoint}: pass --checkpoint PATH, or --train to train one"
             )
-    records = stage("predict", predict, work, held_back, checkpoint)
+    records = stage("predict", predict, work, held_back, checkpoint, args.max_rows)
     model = "tiny, trained here" if args.train else f"{checkpoint.name} (learning benchmark)"
     sheet = stage(
         "render", render, work, held_back, f"mwl demo: inputs (grey) beside outputs (blue), {model}"

@@ -348,7 +348,8 @@ class OnlineAugmentation:
     def sample(
         self, vertices: np.ndarray, faces: np.ndarray, n_points: int, rng: np.random.Generator
     ) -> dict[str, np.ndarray] | None:
-        """tokens, voxels, points of one augmented copy; None when the copy loses every face."""
+        """tokens, voxels, points of one augmented copy; None when it cannot be made (the caller
+        then keeps the stored sample)."""
         from mwl.augment import draw
         from mwl.geometry import normalize
         from mwl.preprocess import SampleRejected, prepare_sample
@@ -358,7 +359,7 @@ class OnlineAugmentation:
         moved, _ = normalize(augmentation.apply(vertices), faces)
         try:
             sample = prepare_sample(moved, faces, MeshTokenizer.from_config(self.tokenizer), n_points, rng)
-        except SampleRejected:
+        except (SampleRejected, ValueError):  # e.g. every face collapsed: train on the stored sample
             return None
         return {key: sample[key] for key in ("tokens", "voxels", "points")}
 

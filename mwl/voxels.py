@@ -69,6 +69,8 @@ def _plane_crossings(triangles: np.ndarray, axis: int) -> tuple[np.ndarray, np.n
 
 def _lattice_points(ids: np.ndarray, crossings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Integer (x, y) points inside each triangle, from its cuts by the y-planes (``_plane_crossings(.., 1)``)."""
+    if len(ids) == 0:  # no triangle reaches a y-plane (all lie between two): no lattice points
+        return ids, crossings
     key = ids * (1 << 20) + crossings[:, 1].astype(np.int64)  # one cut per (triangle, plane)
     order = np.lexsort((crossings[:, 0], key))
     key = key[order]

@@ -91,3 +91,11 @@ def test_sample_surface_area_uniform_with_unit_face_normals(rng):
 def test_voxelize_points():
     points = np.array([[-0.5, -0.5, -0.5], [0.49, 0.49, 0.49], [0.5, 0.5, 0.5], [-0.5, -0.5, -0.5]])
     assert voxelize_points(points, 4).tolist() == [[0, 0, 0], [3, 3, 3]]
+
+
+def test_triangles_that_reach_no_grid_plane_of_their_cell_columns():
+    """z-dominant triangles lying strictly between two y-planes (no y-crossing at all) once crashed."""
+    vertices = np.array([[-0.3, 0.01, 0.0], [0.3, 0.02, 0.0], [0.0, 0.03, 0.001]])  # flat in z, y in one row
+    faces = np.array([[0, 1, 2]])
+    cells = voxelize_surface(vertices, faces, 8)
+    assert {tuple(int(x) for x in c) for c in cells} == _reference_cells(vertices, faces, 8)
