@@ -5,7 +5,8 @@ corpus and shards of ``benchmarks.bench_learning`` in ``work/learning``, then tr
 ``configs/learning.yaml`` once per variant below for ``--minutes`` of wall time, two runs at a time
 with one torch thread each (the 2-core machine's budget), and reports the validation metrics at
 the first validation (end of epoch 0, the same step for every run: comparable per step) and at the
-end (comparable per wall-clock minute). Writes ``benchmarks/results/learning_ablation.md``.
+end (comparable per wall-clock minute). Writes ``benchmarks/results/learning_ablation.md``
+(with ``--only``: ``work/learning/ablation/report.md``).
 
 ``sacc`` is the scaffold-masked teacher-forced accuracy (what scaffold sampling sees); losses of
 runs trained with ``scaffold_loss`` are over the occupied candidates only, so compare losses only
@@ -141,8 +142,10 @@ def main(argv: list[str] | None = None) -> int:
             for r in (first, last)
         ]
         lines.append(f"| {name} | {cells[0]} | {cells[1]} |")
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "learning_ablation.md").write_text("\n".join(lines) + "\n")
+    # a subset (--only) is reported beside the runs; only the whole table replaces the committed one
+    target = runs / "report.md" if args.only else RESULTS / "learning_ablation.md"
+    target.parent.mkdir(parents=True, exist_ok=True)
+    target.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
 

@@ -15,7 +15,7 @@ from mwl.data import MeshDataModule
 from mwl.geometry import normalize
 from mwl.lit import MeshWeaverModule
 
-OVERRIDES = {"partition": [4, 8], "cond_tokens": 4, "prune_subvolumes": None}
+OVERRIDES = {"partition": [4, 8], "cond_tokens": 4}  # otherwise the defaults (pruning off)
 
 
 class StopWhenMemorised(L.Callback):
@@ -49,7 +49,8 @@ def face_set(cells: np.ndarray, faces: np.ndarray) -> set[tuple]:
 
 
 @pytest.mark.slow
-def test_tiny_memorises_two_meshes_and_regenerates_them(tmp_path: Path) -> None:
+@pytest.mark.parametrize("prune", [None, 0.5], ids=["default", "pruning-half"])
+def test_tiny_memorises_two_meshes_and_regenerates_them(tmp_path: Path, prune: float | None) -> None:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     torch.manual_seed(0)
@@ -63,7 +64,12 @@ def test_tiny_memorises_two_meshes_and_regenerates_them(tmp_path: Path) -> None:
     batch = next(iter(data.batches("train")))
     assert batch.batch_size == 2
     module = MeshWeaverModule(
-        "tiny", overrides=OVERRIDES, lr=3e-3, min_lr=3e-3, warmup_steps=5, weight_decay=0.0
+        "tiny",
+        overrides={**OVERRIDES, "prune_subvolumes": prune},
+        lr=3e-3,
+        min_lr=3e-3,
+        warmup_steps=5,
+        weight_decay=0.0,
     )
     stop = StopWhenMemorised(batch)
     trainer = L.Trainer(
