@@ -290,6 +290,23 @@ def _progress(quiet: bool):
     )
 
 
+# Settings added after the first release, with the value that reproduces what earlier versions
+# did: a run in OUT that predates them still resumes when they keep that value.
+LATER_SETTINGS = {"store_mesh": False, "traversal": "mwl"}
+
+
+def _comparable(signature: dict) -> dict:
+    """``signature`` without the later settings that hold their backward-compatible value."""
+    out = dict(signature)
+    for part in ("arguments", "config"):
+        settings = dict(out.get(part, {}))
+        for key, value in LATER_SETTINGS.items():
+            if settings.get(key, value) == value:
+                settings.pop(key, None)
+        out[part] = settings
+    return out
+
+
 def _open_run(
     args: argparse.Namespace, sources: list[str], config: dict
 ) -> tuple[Journal, list[dict], dict[str, ShardWriter]] | None:
@@ -310,7 +327,8 @@ def _open_run(
     }
     signature_path = state / f"signature{suffix}.json"
     journal = Journal(state / f"journal{suffix}.jsonl")
-    if signature_path.exists() and json.loads(signature_path.read_text()) != signature:
+    signature_cmp = _comparable(signature)
+    if signature_path.exists() and _comparable(json.loads(signature_path.read_text())) != signature_cmp:
         if not args.overwrite:
             log.error("%s holds a run with other settings or inputs; use --overwrite or another OUT", out)
             return None

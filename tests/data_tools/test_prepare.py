@@ -166,6 +166,22 @@ def test_interrupted_run_resumes_byte_identical(corpus, baseline, tmp_path, monk
     assert reseeded.keys() == _outputs(baseline).keys() and reseeded != _outputs(baseline)
 
 
+def test_a_run_from_before_the_later_settings_still_resumes(corpus, baseline, tmp_path):
+    import json as json_module
+
+    out = tmp_path / "old"
+    assert _call(prepare, corpus, out, "--max-file-mb", "2", *FAST) == 0
+    signature_path = out / ".prepare" / "signature.json"
+    signature = json_module.loads(signature_path.read_text())
+    for part in ("arguments", "config"):  # what an earlier mwl wrote: no store_mesh, no traversal
+        signature[part].pop("store_mesh", None)
+        signature[part].pop("traversal", None)
+    signature_path.write_text(json_module.dumps(signature))
+    assert _call(prepare, corpus, out, "--max-file-mb", "2", *FAST) == 0
+    assert _outputs(out) == _outputs(baseline)
+    assert _call(prepare, corpus, out, "--max-file-mb", "2", *FAST, "--store-mesh") == 2  # a real change
+
+
 @pytest.mark.slow
 def test_two_workers_and_two_parts_match_one_run(corpus, baseline, tmp_path):
     assert _call(prepare, corpus, tmp_path / "w2", "--max-file-mb", "2", *FAST, "--workers", "2") == 0
