@@ -118,7 +118,9 @@ def _training_record(runs: Path, seconds: float) -> dict:
     return {"train_seconds": seconds, "steps": steps, "val": last_val, "val_curve": curve, "runs": str(runs)}
 
 
-def predict(work: Path, shards: Path, heldout: list[Path], out: Path, threads: int) -> Path:
+def predict(
+    work: Path, shards: Path, heldout: list[Path], out: Path, threads: int, temperature: float | None = None
+) -> Path:
     listing = work / "heldout.txt"
     listing.write_text("".join(f"{p.resolve()}\n" for p in heldout))
     predictions = out / "predictions"
@@ -133,6 +135,8 @@ def predict(work: Path, shards: Path, heldout: list[Path], out: Path, threads: i
     ]
     argv += [f"--data.train={shards}", f"--data.predict={listing}", f"--writer.output_dir={predictions}"]
     argv += ["--writer.metrics=false"]
+    if temperature is not None:
+        argv.append(f"--writer.temperature={temperature}")
     tool(*argv, threads=threads)
     return predictions
 
@@ -283,6 +287,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--overrides", default=None, help="JSON for model.overrides (replaces the config's)")
     parser.add_argument("--sheet-rows", type=int, default=8, help="meshes on the render sheet")
     parser.add_argument("--quick", action="store_true", help="3 minutes, 200 sources (smoke test)")
+    parser.add_argument(
+        "--temperature", type=float, default=None, help="sampling temperature (default: the config's)"
+    )
     parser.add_argument("--no-train", action="store_true", help="reuse the last run's checkpoint in --work")
     parser.add_argument(
         "--ship", type=Path, default=None, help="also write a slim checkpoint here (the demo's)"
@@ -310,7 +317,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"no held-out meshes in {heldout_dir}")
     shards = prepare(work, sources)
     training = train(work, shards, args.minutes, args.threads, args.overrides, run=not args.no_train)
-    predictions = predict(work, shards, heldout, out, args.threads)
+    predictions = predict(work, shards, heldout, out, args.threads, args.temperature)
     report = evaluate(predictions, heldout_dir, out / "eval.json")
     outputs = output_stats(predictions, report)
     base = baselines(heldout_dir, out)
@@ -327,6 +334,7 @@ def main(argv: list[str] | None = None) -> int:
         "corpus": f"{len(sources)} synth meshes (seeds 1, 2; 150-600 faces), partition {PARTITION}",
         "heldout": f"{len(heldout)} meshes from {_shown(heldout_dir)}",
         "threads": args.threads,
+        "temperature": args.temperature,
         "overrides": args.overrides,
         "parameters": sum(v.numel() for v in checkpoint["state_dict"].values()),
         "eos_rate": outputs["eos_rate"],

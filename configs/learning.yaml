@@ -43,5 +43,5 @@ checkpoint:
   dirpath: work/learning/runs/learning/checkpoints
 writer:
   output_dir: work/learning/predictions
-  temperature: 0.5
+  temperature: 1.0
   max_faces: 1000

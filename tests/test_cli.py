@@ -43,7 +43,9 @@ def test_shipped_configs_exist() -> None:
 def test_every_shipped_config_loads(config: Path, capsys) -> None:
     printed = printed_config(capsys, "-c", str(config))
     assert printed["checkpoint"]["save_last"] is True
-    assert printed["data"]["train"] and printed["writer"]["temperature"] == 0.5
+    assert printed["data"]["train"]
+    # the paper's temperature, except the small learning model, measured to loop less at 1.0
+    assert printed["writer"]["temperature"] == (1.0 if config.name == "learning.yaml" else 0.5)
     model_config = ModelConfig.preset(printed["model"]["preset"], **(printed["model"]["overrides"] or {}))
     with torch.device("meta"):  # sizes without allocating the paper model
         n_params = sum(p.numel() for p in MeshWeaver(model_config).parameters())
