@@ -86,6 +86,12 @@ def prepare(work: Path, sources: list[Path], extra: tuple[str, ...] = (), name: 
     return shards
 
 
+def max_time(minutes: float) -> str:
+    """Lightning's ``trainer.max_time`` (``DD:HH:MM:SS``) for ``minutes`` of wall time."""
+    seconds = int(round(minutes * 60))
+    return f"00:{seconds // 3600:02d}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
+
+
 def train(
     work: Path, shards: Path, minutes: float, threads: int, overrides: str | None, run: bool = True
 ) -> dict:
@@ -95,7 +101,7 @@ def train(
     if not run:
         return _training_record(runs, float("nan"))
     shutil.rmtree(runs, ignore_errors=True)
-    limit = f"00:{int(minutes // 60):02d}:{int(minutes % 60):02d}:{int(round(minutes * 60)) % 60:02d}"
+    limit = max_time(minutes)
     argv = ["mwl", "fit", "-c", str(CONFIG), f"--data.train={shards}", f"--trainer.max_time={limit}"]
     argv += [f"--trainer.logger.init_args.save_dir={runs}", f"--checkpoint.dirpath={runs / 'checkpoints'}"]
     if overrides:

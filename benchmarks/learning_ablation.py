@@ -23,7 +23,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from benchmarks.bench_learning import CONFIG, REPO, RESULTS, prepare, synth_corpus
+from benchmarks.bench_learning import CONFIG, REPO, RESULTS, max_time, prepare, synth_corpus
 
 BASE = {
     "partition": [4, 8],
@@ -73,12 +73,17 @@ DATA = {
 }
 
 
+def _slug(name: str) -> str:
+    """The run folder of a variant: its name with every non-alphanumeric character as ``_``."""
+    return "".join(c if c.isalnum() else "_" for c in name)[:40]
+
+
 def launch(
     name: str, overrides: dict, shards: Path, runs: Path, minutes: float, extra: tuple[str, ...] = ()
 ) -> subprocess.Popen:
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    slug = "".join(c if c.isalnum() else "_" for c in name)[:40]
-    limit = f"00:00:{int(minutes):02d}:{int(round(minutes * 60)) % 60:02d}"
+    slug = _slug(name)
+    limit = max_time(minutes)
     argv = [sys.executable, "-m", "mwl.cli", "fit", "-c", str(CONFIG), f"--data.train={shards}"]
     argv += [
         f"--trainer.max_time={limit}",
@@ -92,7 +97,7 @@ def launch(
 
 
 def val_rows(runs: Path, name: str) -> list[dict]:
-    slug = "".join(c if c.isalnum() else "_" for c in name)[:40]
+    slug = _slug(name)
     path = sorted((runs / slug).glob("version_*/metrics.csv"))[-1]
     return [
         {"step": int(r["step"]), **{k: float(v) for k, v in r.items() if k.startswith("val/") and v}}

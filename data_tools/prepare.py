@@ -36,6 +36,7 @@ from data_tools.shards import (
 )
 from data_tools.stats import write_json
 from mwl.augment import ROTATIONS
+from mwl.tokenizer.meshweaver import TRAVERSALS
 
 log = logging.getLogger("mwl.prepare")
 
@@ -142,7 +143,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     group.add_argument(
         "--traversal",
-        choices=("mwl", "paper"),
+        choices=TRAVERSALS,
         default="mwl",
         help="tokenizer traversal: the improved rules (default) or the paper's plain rule",
     )

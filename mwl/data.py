@@ -425,27 +425,36 @@ class ShardBatches(IterableDataset):
 
     def load(self, row: int, epoch: int) -> dict[str, np.ndarray]:
         """Decode one sample (``allow_pickle=False``), subsampling points when ``num_points`` is set."""
-        index = self.index
-        name = f"{index.paths[index.shard[row]]}:{index.keys[row]}"
-        fields = FIELDS + (MESH_FIELDS if self.augmentation is not None else ())
-        arrays = {
-            field.split(".")[0]: _load_npy(
-                self.files.read(int(index.shard[row]), int(index.offsets[row, i]), int(index.sizes[row, i])),
-                f"{name}.{field}",
-            )
-            for i, field in enumerate(fields)
-        }
-        if self.augmentation is not None:
+        if (
+            self.augmentation is not None
+        ):  # a new copy from the stored mesh; the stored arrays only as fallback
+            mesh = self._read(row, MESH_FIELDS)
             rng = np.random.default_rng([self.seed, epoch, row, 1])
-            points = self.num_points or len(arrays["points"])
-            mesh = (arrays.pop("mesh_vertices"), arrays.pop("mesh_faces"))
-            return self.augmentation.sample(*mesh, points, rng) or arrays
+            points = self.num_points or len(self._read(row, ("points.npy",))["points"])
+            sample = self.augmentation.sample(mesh["mesh_vertices"], mesh["mesh_faces"], points, rng)
+            if sample is not None:
+                return sample
+            return self._read(row, FIELDS)
+        arrays = self._read(row, FIELDS)
         if self.num_points is not None:
             points = arrays["points"]
             rng = np.random.default_rng([self.seed, epoch, row])
             pick = rng.choice(len(points), self.num_points, replace=len(points) < self.num_points)
             arrays["points"] = points[np.sort(pick)] if self.shuffle else points[: self.num_points]
         return arrays
+
+    def _read(self, row: int, fields: Sequence[str]) -> dict[str, np.ndarray]:
+        """The arrays ``fields`` (members of ``FIELDS + MESH_FIELDS``) of sample ``row``, by name stem."""
+        index = self.index
+        name = f"{index.paths[index.shard[row]]}:{index.keys[row]}"
+        columns = [(FIELDS + MESH_FIELDS).index(field) for field in fields]
+        return {
+            field.split(".")[0]: _load_npy(
+                self.files.read(int(index.shard[row]), int(index.offsets[row, i]), int(index.sizes[row, i])),
+                f"{name}.{field}",
+            )
+            for field, i in zip(fields, columns, strict=True)
+        }
 
     def __iter__(self) -> Iterator[MeshBatch]:
         batches = self.rank_batches(self.epoch)[self.skip :]

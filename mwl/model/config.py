@@ -76,8 +76,10 @@ class ModelConfig:
             raise ValueError(
                 f"layers {self.layers} must give >= 1 block for each of the {len(self.partition)} levels"
             )
-        if self.traversal not in ("mwl", "paper"):
-            raise ValueError(f"traversal must be 'mwl' or 'paper', got {self.traversal!r}")
+        from mwl.tokenizer.meshweaver import TRAVERSALS
+
+        if self.traversal not in TRAVERSALS:
+            raise ValueError(f"traversal must be one of {TRAVERSALS}, got {self.traversal!r}")
         if self.vertex_repr not in ("voxel", "vocab"):
             raise ValueError(f"vertex_repr must be 'voxel' or 'vocab', got {self.vertex_repr!r}")
         if self.dim % self.heads or (self.dim // self.heads) % 2:

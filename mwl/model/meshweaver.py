@@ -85,15 +85,16 @@ class MeshWeaver(nn.Module):
             return logits
         # Class column of every slot; the null slot and padding go to a dummy column V.
         m = feats.shape[0]
-        slots, live = table[:, 1:], mask[:, 1:]  # (U, S - 1)
-        column = torch.where(live, voxels.classes[level][slots.clamp(max=m - 1)], vocab)  # (U, S - 1)
+        live = mask[:, 1:]  # (U, S - 1)
+        slots = table[:, 1:].clamp(max=m - 1)  # feature rows of the slots (padding on the last row, masked)
+        column = torch.where(live, voxels.classes[level][slots], vocab)  # (U, S - 1)
         order = queries[filled]  # (N,) query rows in grouped order
         column_q = column[:, None].expand(-1, queries.shape[1], -1)[filled]  # (N, S - 1)
         if level == 0 and self.grid.center_vocab:  # a centre id points at the same cell
             centre = torch.where(column_q < vocab, column_q + self.grid.center_offset, vocab)
             column_q = torch.cat([column_q, centre], dim=1)
         if head.pointer is not None:
-            keys = head.pointer_keys(feats)[slots.clamp(max=m - 1)]  # (U, S - 1, D)
+            keys = head.pointer_keys(feats)[slots]  # (U, S - 1, D)
             query = head.pointer_query(h, context)[queries.clamp(min=0)]  # (U, Q, D)
             scores = torch.einsum("uqd,usd->uqs", query, keys) * query.shape[-1] ** -0.5
             scores = scores[filled]  # (N, S - 1)
@@ -103,7 +104,7 @@ class MeshWeaver(nn.Module):
                         h.new_zeros(h.shape[0], 2, 3, dtype=torch.long),
                         h.new_zeros(h.shape[0], 2, dtype=torch.bool),
                     )
-                cells = voxels.feats[level].coords[slots.clamp(max=m - 1), 1:]  # (U, S - 1, 3)
+                cells = voxels.feats[level].coords[slots, 1:]  # (U, S - 1, 3)
                 cells = cells[:, None].expand(-1, queries.shape[1], -1, -1)[filled]  # (N, S - 1, 3)
                 position, present = anchors[0][order], anchors[1][order]  # (N, 2, 3), (N, 2)
                 scale = self.grid.resolution // self.grid.resolutions[level]
