@@ -10,10 +10,10 @@ uninterrupted one.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 from data_tools.shards import SPLITS
+from mwl.io import atomic_write
 
 
 class Journal:
@@ -38,9 +38,8 @@ class Journal:
         return entries
 
     def rewrite(self, entries: list[dict]) -> None:
-        temp = self.path.with_suffix(".tmp")
-        temp.write_text("".join(json.dumps(e, sort_keys=True) + "\n" for e in entries))
-        os.replace(temp, self.path)
+        with atomic_write(self.path, "w") as handle:
+            handle.write("".join(json.dumps(e, sort_keys=True) + "\n" for e in entries))
         self._handle = open(self.path, "a")  # noqa: SIM115 - closed in close()
 
     def append(self, entry: dict) -> None:

@@ -14,7 +14,8 @@ import logging
 import re
 from pathlib import Path
 
-from data_tools.stats import merge, write_json
+from data_tools.stats import merge
+from mwl.io import write_json
 
 log = logging.getLogger("mwl.merge_stats")
 PART = re.compile(r"^stats\.part-(\d+)-of-(\d+)\.json$")

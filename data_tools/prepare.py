@@ -34,8 +34,8 @@ from data_tools.shards import (
     remove_shards,
     remove_temporaries,
 )
-from data_tools.stats import write_json
 from mwl.augment import ROTATIONS
+from mwl.io import write_json
 from mwl.tokenizer.meshweaver import TRAVERSALS
 
 log = logging.getLogger("mwl.prepare")

@@ -7,11 +7,8 @@ depends on timing, so a resumed run writes the same bytes as an uninterrupted on
 
 from __future__ import annotations
 
-import json
-import os
 from collections import Counter
 from collections.abc import Iterable
-from pathlib import Path
 
 import numpy as np
 
@@ -21,13 +18,6 @@ HISTOGRAM_EDGES = {
     "tokens": [0, *range(250, 20001, 250)],
     "voxels": [0, *range(5000, 200001, 5000)],
 }
-
-
-def write_json(path: Path, value: dict) -> None:
-    """Write sorted, indented JSON atomically (temp file + rename): readers never see half a file."""
-    temp = path.with_name(f".{path.name}.tmp")
-    temp.write_text(json.dumps(value, indent=1, sort_keys=True) + "\n")
-    os.replace(temp, path)
 
 
 def histogram(values: Iterable[int], edges: list[int]) -> dict:

@@ -4,14 +4,19 @@
 with their node transforms, so a multi-part asset becomes one triangle soup in
 the frame it is displayed in. ``load_points`` reads point clouds (npy/xyz/ply).
 ``save_mesh`` writes atomically (temp file + rename) so an interrupted batch
-never leaves a half-written mesh behind. Pure numpy + trimesh, no torch.
+never leaves a half-written mesh behind; ``atomic_write`` is that rule for
+every file the package writes whole. Pure numpy + trimesh, no torch.
 """
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 
@@ -135,6 +140,45 @@ def load_points(path: str | os.PathLike, max_bytes: int | None = None) -> np.nda
     return points.astype(np.float64)
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+@contextlib.contextmanager
+def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
+    """Open a temp file beside ``path`` for writing; on success it replaces ``path`` in one rename.
+
+    Readers and resumed runs never see half a file: an exception (or a killed process) leaves
+    ``path`` as it was. The file gets the permissions of a normal ``open`` (0666 less the umask),
+    not ``mkstemp``'s 0600, so collaborators on a shared file system can read the outputs.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    descriptor, temp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        os.chmod(temp, 0o666 & ~_umask())
+        with os.fdopen(descriptor, mode) as handle:
+            yield handle
+        os.replace(temp, path)
+    except BaseException:
+        Path(temp).unlink(missing_ok=True)
+        raise
+
+
+def write_json(path: str | os.PathLike, value: dict) -> None:
+    """Write ``value`` as sorted, indented JSON atomically (the same bytes for the same value)."""
+    with atomic_write(path, "w") as handle:
+        handle.write(json.dumps(value, indent=1, sort_keys=True) + "\n")
+
+
+def write_npy(path: str | os.PathLike, array: np.ndarray) -> None:
+    """Write ``array`` as ``.npy`` atomically (no pickled objects: plain dtypes only)."""
+    with atomic_write(path) as handle:
+        np.save(handle, np.asarray(array), allow_pickle=False)
+
+
 def save_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray) -> None:
     """Write a mesh in the format its suffix names, atomically (temp file in the same folder + rename).
 
@@ -144,17 +188,10 @@ def save_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray) 
 
     path = Path(path)
     vertices, faces = validate_mesh(vertices, faces, name=str(path))
-    path.parent.mkdir(parents=True, exist_ok=True)
     mesh = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), faces, process=False)
-    descriptor, temp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        file_type = path.suffix.lower().lstrip(".")
-        with os.fdopen(descriptor, "wb") as handle:
-            if file_type == "gltf":  # one self-contained file: buffers embedded as data URIs
-                handle.write(mesh.export(file_type="gltf", embed_buffers=True)["model.gltf"])
-            else:
-                mesh.export(handle, file_type=file_type)
-        os.replace(temp, path)
-    except BaseException:
-        Path(temp).unlink(missing_ok=True)
-        raise
+    file_type = path.suffix.lower().lstrip(".")
+    with atomic_write(path) as handle:
+        if file_type == "gltf":  # one self-contained file: buffers embedded as data URIs
+            handle.write(mesh.export(file_type="gltf", embed_buffers=True)["model.gltf"])
+        else:
+            mesh.export(handle, file_type=file_type)

@@ -14,6 +14,7 @@ command line, so they live on the prediction writer (``mwl.predict``).
 from __future__ import annotations
 
 import math
+import pickle
 import time
 from functools import cached_property
 from typing import Any, Literal
@@ -40,6 +41,10 @@ class MeshWeaverModule(L.LightningModule):
             (``trainer.max_steps``, else the estimate from epochs x batches).
         weight_decay: AdamW weight decay of matrices (norms, biases and 1-D parameters get none).
         betas: AdamW betas.
+        init_weights: A Lightning checkpoint whose weights start this run (fine-tuning, or a longer
+            schedule after a finished run): the architecture must match; optimizer, schedule and
+            step count start fresh. A run resumed through ``--ckpt_path`` restores that
+            checkpoint's weights over them.
     """
 
     def __init__(
@@ -52,6 +57,7 @@ class MeshWeaverModule(L.LightningModule):
         decay_steps: int | None = None,
         weight_decay: float = 0.1,
         betas: tuple[float, float] = (0.9, 0.95),
+        init_weights: str | None = None,
     ) -> None:
         super().__init__()
         if not 0 <= min_lr <= lr:
@@ -67,6 +73,27 @@ class MeshWeaverModule(L.LightningModule):
     def tokenizer(self):
         """The tokenizer this model reads and writes (must match the shards' ``stats.json``)."""
         return self.config.tokenizer()
+
+    def setup(self, stage: str) -> None:
+        # Runs before Lightning restores a ``--ckpt_path``, whose weights then replace these.
+        if stage == "fit" and self.hparams.init_weights:
+            self.load_weights(self.hparams.init_weights)
+
+    def load_weights(self, path: str) -> None:
+        """Copy the model weights of the Lightning checkpoint ``path`` (loaded with ``weights_only``)."""
+        try:
+            checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+        except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as error:
+            raise ValueError(f"init_weights {path}: cannot read it as a checkpoint ({error})") from error
+        state = checkpoint.get("state_dict") if isinstance(checkpoint, dict) else None
+        if state is None:
+            raise ValueError(f"init_weights {path}: no 'state_dict' (not a Lightning checkpoint)")
+        own = self.state_dict()
+        state = {key: value.to(own[key].dtype) if key in own else value for key, value in state.items()}
+        try:
+            self.load_state_dict(state, strict=True)
+        except RuntimeError as error:
+            raise ValueError(f"init_weights {path}: the architecture differs ({error})") from error
 
     # ---- training and evaluation
 

@@ -19,10 +19,8 @@ input's own frame and writes ``OUT/<name>.obj`` + ``OUT/<name>.json``.
 from __future__ import annotations
 
 import glob
-import json
 import logging
 import os
-import tempfile
 import warnings
 from collections import Counter
 from collections.abc import Iterator, Sequence
@@ -37,7 +35,7 @@ from lightning.pytorch.callbacks import BasePredictionWriter
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from mwl.geometry import Normalization, dequantize
-from mwl.io import MESH_SUFFIXES, POINT_SUFFIXES, load_mesh, load_points
+from mwl.io import MESH_SUFFIXES, POINT_SUFFIXES, load_mesh, load_points, write_json, write_npy
 from mwl.preprocess import condition_from_mesh, condition_from_points
 
 log = logging.getLogger(__name__)
@@ -293,14 +291,6 @@ def prediction_loader(
 # --------------------------------------------------------------------------- the writer
 
 
-def _write_json(path: Path, data: dict) -> None:
-    """Atomic JSON write (temp file + rename), so a killed job never leaves a half file that counts as done."""
-    descriptor, temp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    with os.fdopen(descriptor, "w") as handle:
-        json.dump(data, handle, indent=2, allow_nan=True)
-    os.replace(temp, path)
-
-
 def input_reference(path: Path, preset: str, seed: int):
     """Reference samples of the input surface for ``mwl.metrics``: the mesh, or the points as given.
 
@@ -341,6 +331,8 @@ class MeshPredictionWriter(BasePredictionWriter):
         metrics_preset: ``mwl.metrics`` preset (``default`` = 100K samples, ``10k``, ``bpt``).
         preview: Also write ``OUT/<name>.png`` (input and output, several views).
         suffix: Mesh format of the outputs (``obj``, ``ply``, ``glb``, ``stl``, ``off``).
+        save_tokens: Also write the generated token rows as ``OUT/<name>.tokens.npy`` (int64
+            ``[L, n_levels]``), for analyses of the sequences themselves.
     """
 
     def __init__(
@@ -357,6 +349,7 @@ class MeshPredictionWriter(BasePredictionWriter):
         metrics_preset: str = "default",
         preview: bool = False,
         suffix: str = "obj",
+        save_tokens: bool = False,
     ) -> None:
         super().__init__(write_interval="batch")
         if temperature < 0 or (top_p is not None and not 0 < top_p <= 1) or (top_k is not None and top_k < 1):
@@ -365,6 +358,7 @@ class MeshPredictionWriter(BasePredictionWriter):
         self.sampling = SamplingConfig(temperature, top_p, top_k, seed, max_faces, max_steps, scaffold)
         self.metrics, self.metrics_preset, self.preview = metrics, metrics_preset, preview
         self.suffix = suffix.lstrip(".").lower()
+        self.save_tokens = save_tokens
         self.written: list[dict[str, Any]] = []
         self.failed: list[str] = []
 
@@ -406,6 +400,8 @@ class MeshPredictionWriter(BasePredictionWriter):
         vertices = item.normalization.invert(dequantize(cells, tokenizer.resolution))  # (V, 3) input frame
         mesh_path, json_path = self.outputs(item.name)
         save_mesh(mesh_path, vertices, faces)
+        if self.save_tokens:
+            write_npy(self.output_dir / f"{item.name}.tokens.npy", tokens.astype(np.int64))
         record: dict[str, Any] = {
             "name": item.name,
             "input": item.path,
@@ -425,7 +421,7 @@ class MeshPredictionWriter(BasePredictionWriter):
         }
         if self.preview:
             record["preview"] = str(self.render(item, vertices, faces))
-        _write_json(json_path, record)
+        write_json(json_path, record)
         return record
 
     def score(self, item: PredictItem, vertices: np.ndarray, faces: np.ndarray) -> dict[str, Any]:

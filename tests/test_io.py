@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 import trimesh
 
-from mwl.io import load_mesh, load_points, save_mesh
+from mwl.io import atomic_write, load_mesh, load_points, save_mesh, write_json, write_npy
 
 
 def _box() -> trimesh.Trimesh:
@@ -48,6 +50,23 @@ def test_save_is_atomic_and_leaves_no_temp(tmp_path):
     with pytest.raises(ValueError):
         save_mesh(tmp_path / "bad.obj", np.full((3, 3), np.nan), [[0, 1, 2]])
     assert not (tmp_path / "bad.obj").exists()
+
+
+def test_atomic_write_replaces_whole_or_not_at_all_with_normal_permissions(tmp_path):
+    target = tmp_path / "sub" / "a.json"
+    write_json(target, {"b": 1, "a": [1, 2]})
+    assert target.read_text() == '{\n "a": [\n  1,\n  2\n ],\n "b": 1\n}\n'
+    with pytest.raises(RuntimeError), atomic_write(target, "w") as handle:
+        handle.write("half")
+        raise RuntimeError("killed")
+    assert '"b": 1' in target.read_text() and sorted(p.name for p in target.parent.iterdir()) == ["a.json"]
+    previous = os.umask(0o027)
+    try:
+        write_npy(tmp_path / "t.npy", np.arange(6).reshape(2, 3))
+    finally:
+        os.umask(previous)
+    assert (tmp_path / "t.npy").stat().st_mode & 0o777 == 0o640
+    assert np.load(tmp_path / "t.npy", allow_pickle=False).tolist() == [[0, 1, 2], [3, 4, 5]]
 
 
 @pytest.mark.parametrize(

@@ -97,7 +97,9 @@ def test_writer_outputs_in_input_frame_and_skips_bad_and_finished(tmp_path: Path
         ).max()
         module.references[name] = tokenizer.encode(normalized, faces).astype(np.int64)
     out = tmp_path / "out"
-    writer = predict(module, tmp_path / "in", out, temperature=0.0, top_k=3, seed=7, max_steps=99)
+    writer = predict(
+        module, tmp_path / "in", out, temperature=0.0, top_k=3, seed=7, max_steps=99, save_tokens=True
+    )
 
     assert sorted(p.name for p in out.glob("*.obj")) == ["part0.obj", "part1.obj", "scan.obj"]
     assert len(writer.failed) == 2 and any("empty.obj" in e for e in writer.failed)
@@ -113,6 +115,10 @@ def test_writer_outputs_in_input_frame_and_skips_bad_and_finished(tmp_path: Path
         cell = (vertices.max(0) - vertices.min(0)).max() / tokenizer.resolution
         distance = np.linalg.norm(out_vertices[:, None] - vertices[None], axis=2).min(axis=1)
         assert distance.max() <= cell
+        # the generated rows themselves, as the echo model produced them; readable by a collaborator
+        tokens = np.load(out / f"{name}.tokens.npy", allow_pickle=False)
+        assert np.array_equal(tokens, module.references[name]) and tokens.dtype == np.int64
+        assert (out / f"{name}.obj").stat().st_mode & 0o044 == 0o044
         metrics = record["metrics"]
         # bpt preset (1,024 samples): a mesh against itself scores CD ~ 0.07
         assert metrics["ok"] and metrics["cd"] < 0.15 and metrics["protocol"].startswith("mwl-eval-v1/bpt")
