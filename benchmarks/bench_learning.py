@@ -32,6 +32,8 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
+from benchmarks.learning_diagnostics import along_sequences, markdown, teacher_forced
+
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
 CONFIG = REPO / "configs" / "learning.yaml"
@@ -111,9 +113,13 @@ def train(
     return _training_record(runs, time.perf_counter() - start)
 
 
-def _training_record(runs: Path, seconds: float) -> dict:
+def _training_record(runs: Path, seconds: float, upto: int | None = None) -> dict:
+    """Steps, seconds and validation curve of the run logged under ``runs`` (``upto``: only its
+    first ``upto`` steps, those of a checkpoint taken during the run)."""
     metrics_csv = sorted(runs.glob("*/version_*/metrics.csv"))[-1]
     rows = list(csv.DictReader(metrics_csv.open()))
+    if upto is not None:
+        rows = [r for r in rows if int(r["step"]) < upto]
     val = [r for r in rows if r.get("val/loss")]
     steps = max(int(r["step"]) for r in rows) + 1
     last_val = {k: float(v) for k, v in val[-1].items() if k.startswith("val/") and v} if val else {}
@@ -124,10 +130,27 @@ def _training_record(runs: Path, seconds: float) -> dict:
     return {"train_seconds": seconds, "steps": steps, "val": last_val, "val_curve": curve, "runs": str(runs)}
 
 
+def checkpoint_steps(path: Path) -> tuple[int, int]:
+    """(its own run's steps, all steps) behind a checkpoint; all steps count those of the
+    ``init_weights`` checkpoints it started from."""
+    import torch
+
+    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    steps = int(checkpoint.get("global_step", 0))
+    start = checkpoint.get("hyper_parameters", {}).get("init_weights")
+    before = checkpoint_steps(Path(start))[1] if start and Path(start).is_file() else 0
+    return steps, steps + before
+
+
 def predict(
-    work: Path, shards: Path, heldout: list[Path], out: Path, threads: int, temperature: float | None = None
+    checkpoint: Path,
+    shards: Path,
+    heldout: list[Path],
+    out: Path,
+    threads: int,
+    temperature: float | None = None,
 ) -> Path:
-    listing = work / "heldout.txt"
+    listing = out / "heldout.txt"
     listing.write_text("".join(f"{p.resolve()}\n" for p in heldout))
     predictions = out / "predictions"
     shutil.rmtree(predictions, ignore_errors=True)
@@ -137,10 +160,10 @@ def predict(
         "-c",
         str(CONFIG),
         "--ckpt_path",
-        str(work / "runs" / "checkpoints" / "last.ckpt"),
+        str(checkpoint),
     ]
     argv += [f"--data.train={shards}", f"--data.predict={listing}", f"--writer.output_dir={predictions}"]
-    argv += ["--writer.metrics=false"]
+    argv += ["--writer.metrics=false", "--writer.save_tokens=true"]
     if temperature is not None:
         argv.append(f"--writer.temperature={temperature}")
     tool(*argv, threads=threads)
@@ -276,6 +299,8 @@ def report_markdown(summary: dict, command: str) -> str:
         "![inputs (grey) beside outputs (blue)](learning_sheet.png)",
         "",
     ]
+    if summary.get("diagnostics"):
+        lines += [markdown({"checkpoint": summary["checkpoint"], **summary["diagnostics"]}), ""]
     return "\n".join(lines)
 
 
@@ -297,6 +322,13 @@ def main(argv: list[str] | None = None) -> int:
         "--temperature", type=float, default=None, help="sampling temperature (default: the config's)"
     )
     parser.add_argument("--no-train", action="store_true", help="reuse the last run's checkpoint in --work")
+    parser.add_argument(
+        "--checkpoint",
+        type=Path,
+        default=None,
+        help="score this checkpoint instead of training (its logs: two folders up, e.g. a run's"
+        " dirpath/..); steps count those of its init_weights",
+    )
     parser.add_argument(
         "--ship", type=Path, default=None, help="also write a slim checkpoint here (the demo's)"
     )
@@ -322,8 +354,19 @@ def main(argv: list[str] | None = None) -> int:
     if not heldout:
         raise SystemExit(f"no held-out meshes in {heldout_dir}")
     shards = prepare(work, sources)
-    training = train(work, shards, args.minutes, args.threads, args.overrides, run=not args.no_train)
-    predictions = predict(work, shards, heldout, out, args.threads, args.temperature)
+    if args.checkpoint is not None:
+        checkpoint = args.checkpoint.resolve()
+        own, total = checkpoint_steps(checkpoint)
+        training = _training_record(checkpoint.parent.parent, float("nan"), upto=own)
+        training["steps"], training["run_steps"] = total, own
+    else:
+        checkpoint = work / "runs" / "checkpoints" / "last.ckpt"
+        training = train(work, shards, args.minutes, args.threads, args.overrides, run=not args.no_train)
+    predictions = predict(checkpoint, shards, heldout, out, args.threads, args.temperature)
+    diagnostics = {
+        "kinds": teacher_forced(checkpoint, str(shards), args.threads),
+        "sequences": along_sequences(predictions, heldout_dir, off=1.5),
+    }
     report = evaluate(predictions, heldout_dir, out / "eval.json")
     outputs = output_stats(predictions, report)
     base = baselines(heldout_dir, out)
@@ -332,9 +375,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    checkpoint = torch.load(
-        work / "runs" / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True
-    )
+    weights = torch.load(checkpoint, map_location="cpu", weights_only=True)["state_dict"]
     summary = {
         "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         "corpus": f"{len(sources)} synth meshes (seeds 1, 2; 150-600 faces), partition {PARTITION}",
@@ -342,7 +383,8 @@ def main(argv: list[str] | None = None) -> int:
         "threads": args.threads,
         "temperature": args.temperature,
         "overrides": args.overrides,
-        "parameters": sum(v.numel() for v in checkpoint["state_dict"].values()),
+        "checkpoint": _shown(checkpoint),
+        "parameters": sum(v.numel() for v in weights.values()),
         "eos_rate": outputs["eos_rate"],
         "steps": training["steps"],
         "train_seconds": training["train_seconds"],
@@ -350,12 +392,13 @@ def main(argv: list[str] | None = None) -> int:
         "outputs": outputs,
         "eval": {k: report[k] for k in ("protocol", "n", "n_ok", "success_rate", "mean", "median")},
         "baselines": base,
+        "diagnostics": diagnostics,
         "sheet": str(sheet),
         "seconds": time.perf_counter() - begin,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     if args.ship is not None:
-        ship(work / "runs" / "checkpoints" / "last.ckpt", args.ship.resolve())
+        ship(checkpoint, args.ship.resolve())
     if args.out is None:
         command = "python -m benchmarks.bench_learning" + (" --quick" if args.quick else "")
         if args.minutes != 40.0 and not args.quick:

@@ -1,0 +1,232 @@
+"""Where the learning model goes wrong: teacher-forced accuracy per token kind, and along sampled sequences.
+
+``python -m benchmarks.learning_diagnostics --checkpoint CKPT [--shards DIR] [--predictions DIR]``
+
+1. **Per token kind** (teacher forcing on the validation shards of ``--shards``): every target
+   row is a BOS, a patch centre (the row after a BOS), a ring vertex, a separator (a ring row
+   back on the centre's own cell, rule 5 of docs/tokenizer.md) or the EOS. For each kind: rows,
+   scaffold-masked accuracy per level (what sampling sees) and whole-row accuracy (every level
+   right: the vertex lands in the right cell).
+2. **Along sampled sequences** (``--predictions``: a ``mwl predict`` output folder written with
+   ``--writer.save_tokens true``, the references found by name in ``--heldout``): each sequence is
+   decoded prefix by prefix, and every face is attributed to the tenth of the sequence where it
+   appears. Per tenth: faces, share of faces off the reference surface (centroid farther than
+   ``--off`` grid cells) and share of on-surface faces whose normal opposes the reference's
+   (flipped winding). Errors that grow along the sequence point to drift (exposure bias); errors
+   flat from the first tenth point to the per-step accuracy.
+
+Writes ``--out`` (default ``work/learning/diagnostics.json``) and prints a Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+KINDS = ("BOS", "centre", "ring", "separator", "EOS")
+TENTHS = 10
+
+
+def token_kinds(tokens: np.ndarray, length: int, bos: int, eos: int) -> np.ndarray:
+    """Kind index (into ``KINDS``) of each of the first ``length`` rows of ``tokens[T, n_levels]``."""
+    level0 = tokens[:length, 0]
+    kinds = np.full(length, KINDS.index("ring"))
+    kinds[level0 == bos] = KINDS.index("BOS")
+    kinds[level0 == eos] = KINDS.index("EOS")
+    after_bos = np.zeros(length, dtype=bool)
+    after_bos[1:] = level0[:-1] == bos
+    vertex = (level0 != bos) & (level0 != eos)
+    kinds[after_bos & vertex] = KINDS.index("centre")
+    # separator: a ring row equal to its patch's centre row
+    centre_of = np.maximum.accumulate(np.where(after_bos & vertex, np.arange(length), 0))
+    same = (tokens[:length] == tokens[centre_of]).all(axis=1)
+    kinds[vertex & ~after_bos & same & (centre_of > 0)] = KINDS.index("separator")
+    return kinds
+
+
+def teacher_forced(checkpoint: Path, shards: str, threads: int) -> dict:
+    """Scaffold-masked accuracy per token kind and level on the validation shards."""
+    import torch
+
+    from mwl.data import MeshDataModule
+    from mwl.lit import MeshWeaverModule
+
+    torch.set_num_threads(threads)
+    module = MeshWeaverModule.load_from_checkpoint(checkpoint, map_location="cpu", weights_only=True)
+    model = module.model.float().eval()
+    tokenizer = module.tokenizer
+    data = MeshDataModule(train=shards, max_tokens=4096, max_batch_size=8, num_workers=0)
+    data.setup("fit")
+    n_levels = tokenizer.n_levels
+    right = np.zeros((len(KINDS), n_levels))
+    counted = np.zeros((len(KINDS), n_levels))
+    rows_right = np.zeros(len(KINDS))
+    rows_total = np.zeros(len(KINDS))
+    with torch.no_grad():
+        for batch in data.val_dataloader():
+            tokens = batch.tokens.numpy()
+            correct = np.ones(tokens.shape[:2], dtype=bool)
+            present = np.zeros(tokens.shape[:2], dtype=bool)
+            kinds = np.full(tokens.shape[:2], -1)
+            for b, length in enumerate(batch.lengths.tolist()):
+                kinds[b, :length] = token_kinds(tokens[b], length, tokenizer.bos, tokenizer.eos)
+            for lv, (logits, target, rows, allowed) in enumerate(model.level_logits(batch, None, True)):
+                masked = logits.masked_fill(~allowed.scatter(1, target[:, None], True), -1e4)
+                hit = (masked.argmax(-1) == target).numpy()
+                r = rows.numpy()
+                kind = kinds[r[:, 0], r[:, 1]]
+                np.add.at(right[:, lv], kind, hit)
+                np.add.at(counted[:, lv], kind, 1)
+                correct[r[:, 0], r[:, 1]] &= hit
+                present[r[:, 0], r[:, 1]] = True
+            kind = kinds[present]
+            np.add.at(rows_right, kind, correct[present])
+            np.add.at(rows_total, kind, 1)
+    table = {}
+    for k, name in enumerate(KINDS):
+        table[name] = {
+            "rows": int(rows_total[k]),
+            "share": float(rows_total[k] / max(rows_total.sum(), 1)),
+            "row_accuracy": float(rows_right[k] / rows_total[k]) if rows_total[k] else None,
+            **{
+                f"acc_l{lv}": float(right[k, lv] / counted[k, lv]) if counted[k, lv] else None
+                for lv in range(n_levels)
+            },
+        }
+    return table
+
+
+def along_sequences(predictions: Path, heldout: Path, off: float, seed: int = 0) -> dict:
+    """Per tenth of each sampled sequence: faces, off-surface share, flipped share (see module doc)."""
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    from mwl.geometry import Normalization, dequantize
+    from mwl.io import load_mesh
+    from mwl.tokenizer import MeshTokenizer
+
+    faces = np.zeros(TENTHS)
+    off_surface = np.zeros(TENTHS)
+    flipped = np.zeros(TENTHS)
+    on_surface = np.zeros(TENTHS)
+    first_off = []
+    rng = np.random.default_rng(seed)
+    for record_path in sorted(predictions.glob("*.json")):
+        record = json.loads(record_path.read_text())
+        token_path = predictions / f"{record['name']}.tokens.npy"
+        reference = heldout / Path(record["input"]).name
+        if not token_path.is_file() or not reference.is_file():
+            continue
+        tokens = np.load(token_path, allow_pickle=False)
+        tokenizer = MeshTokenizer.from_config(record["tokenizer"])
+        norm = Normalization(tuple(record["normalization"]["center"]), record["normalization"]["scale"])
+        ref_vertices, ref_faces = load_mesh(reference)
+        ref = trimesh.Trimesh(norm.apply(ref_vertices), ref_faces, process=False)
+        points, face_index = trimesh.sample.sample_surface(ref, 20000, seed=int(rng.integers(2**31)))
+        tree, normals = cKDTree(points), ref.face_normals[face_index]
+        cell = 1.0 / tokenizer.resolution
+        cuts = np.linspace(0, len(tokens), TENTHS + 1).round().astype(int)
+        # a prefix may close a ring that the full sequence continues: count only the final faces
+        final = set(_face_keys(*tokenizer.decode(tokens)))
+        seen: set[tuple] = set()
+        first = None
+        for tenth in range(TENTHS):
+            cells, tri = tokenizer.decode(tokens[: cuts[tenth + 1]])
+            if len(tri) == 0:
+                continue
+            keys = _face_keys(cells, tri)
+            new = np.array([key in final and key not in seen for key in keys])
+            seen.update(keys)
+            if not new.any():
+                continue
+            corners = dequantize(cells, tokenizer.resolution)[tri[new]]  # (F, 3, 3)
+            centroid = corners.mean(axis=1)
+            normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+            distance, nearest = tree.query(centroid)
+            far = distance > off * cell
+            faces[tenth] += new.sum()
+            off_surface[tenth] += far.sum()
+            near = ~far & (np.linalg.norm(normal, axis=1) > 0)
+            on_surface[tenth] += near.sum()
+            flipped[tenth] += ((normal * normals[nearest]).sum(axis=1) < 0)[near].sum()
+            if first is None and far.any():
+                first = (cuts[tenth] + 1) / len(tokens)
+        first_off.append(1.0 if first is None else first)
+    return {
+        "sequences": len(first_off),
+        "off_cells": off,
+        "faces": faces.tolist(),
+        "off_surface_share": (off_surface / np.maximum(faces, 1)).tolist(),
+        "flipped_share": (flipped / np.maximum(on_surface, 1)).tolist(),
+        "first_off_surface_tenth_median": float(np.median(first_off)) if first_off else None,
+    }
+
+
+def _face_keys(cells: np.ndarray, faces: np.ndarray) -> list[tuple]:
+    """One hashable key per face: its three corner cells, sorted (winding and row order ignored)."""
+    return [tuple(sorted(map(tuple, cells[face].tolist()))) for face in faces]
+
+
+def markdown(result: dict) -> str:
+    lines = []
+    if "kinds" in result:
+        kinds = result["kinds"]
+        levels = sorted(k for k in next(iter(kinds.values())) if k.startswith("acc_l"))
+        lines += [
+            f"Teacher-forced, scaffold-masked accuracy per token kind (`{result['checkpoint']}`, val shards):",
+            "",
+            "| kind | rows | share | " + " | ".join(levels) + " | whole row |",
+            "| --- | ---: | ---: | " + " | ".join("---:" for _ in levels) + " | ---: |",
+        ]
+
+        def fmt(value):
+            return "—" if value is None else f"{value:.3f}"
+
+        for name, row in kinds.items():
+            cells = " | ".join(fmt(row[level]) for level in levels)
+            lines.append(
+                f"| {name} | {row['rows']} | {row['share']:.3f} | {cells} | {fmt(row['row_accuracy'])} |"
+            )
+        lines.append("")
+    if "sequences" in result:
+        seq = result["sequences"]
+        lines += [
+            f"Along {seq['sequences']} sampled sequences (faces by the tenth of the sequence they appear in; "
+            f"off surface = centroid more than {seq['off_cells']} cells from the reference):",
+            "",
+            "| tenth | " + " | ".join(str(i + 1) for i in range(TENTHS)) + " |",
+            "| --- | " + " | ".join("---:" for _ in range(TENTHS)) + " |",
+            "| faces | " + " | ".join(f"{int(x)}" for x in seq["faces"]) + " |",
+            "| off surface | " + " | ".join(f"{x:.2f}" for x in seq["off_surface_share"]) + " |",
+            "| flipped (on surface) | " + " | ".join(f"{x:.2f}" for x in seq["flipped_share"]) + " |",
+        ]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--checkpoint", type=Path, default=REPO / "checkpoints" / "learning.ckpt")
+    parser.add_argument("--shards", default=str(REPO / "work" / "learning" / "shards"))
+    parser.add_argument("--predictions", type=Path, default=None, help="predict output with tokens")
+    parser.add_argument("--heldout", type=Path, default=REPO / "work" / "learning" / "heldout" / "seed99")
+    parser.add_argument("--off", type=float, default=1.5, help="off-surface distance in grid cells")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", type=Path, default=REPO / "work" / "learning" / "diagnostics.json")
+    args = parser.parse_args(argv)
+    result: dict = {"checkpoint": str(args.checkpoint)}
+    if args.shards:
+        result["kinds"] = teacher_forced(args.checkpoint, args.shards, args.threads)
+    if args.predictions is not None:
+        result["sequences"] = along_sequences(args.predictions, args.heldout, args.off)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=1) + "\n")
+    print(markdown(result))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

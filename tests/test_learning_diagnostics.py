@@ -1,0 +1,64 @@
+"""benchmarks.learning_diagnostics: token kinds of real sequences, and a perfect sequence scored as perfect."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from test_data import small_meshes
+
+from benchmarks.learning_diagnostics import KINDS, along_sequences, token_kinds
+from mwl.geometry import normalization_of
+from mwl.io import save_mesh
+from mwl.tokenizer import MeshTokenizer
+
+
+def test_token_kinds_follow_the_patch_grammar() -> None:
+    tokenizer = MeshTokenizer(partition=(4, 8))
+    for vertices, faces in small_meshes(5):
+        tokens = tokenizer.encode(vertices, faces)
+        kinds = token_kinds(tokens, len(tokens), tokenizer.bos, tokenizer.eos)
+        names = np.array(KINDS)[kinds]
+        assert names[-1] == "EOS" and (names == "EOS").sum() == 1
+        bos = np.flatnonzero(names == "BOS")
+        assert len(bos) and bos[0] == 0 and (names[bos + 1] == "centre").all()
+        assert (names == "centre").sum() == len(bos)
+        # a separator row repeats its patch's centre; ring rows never do
+        centre_rows = np.maximum.accumulate(np.where(names == "centre", np.arange(len(names)), 0))
+        repeats = (tokens == tokens[centre_rows]).all(axis=1) & (names != "centre")
+        assert np.array_equal(
+            repeats[: len(names)] & (names != "BOS") & (names != "EOS"), names == "separator"
+        )
+
+
+def test_a_sequence_that_is_its_reference_has_no_off_surface_or_flipped_faces(tmp_path: Path) -> None:
+    tokenizer = MeshTokenizer(partition=(4, 8))
+    heldout, predictions = tmp_path / "heldout", tmp_path / "predictions"
+    predictions.mkdir()
+    for i, (vertices, faces) in enumerate(small_meshes(3, seed=1)):
+        vertices = vertices * 3.0 + 1.0  # the records carry the normalisation back to the input frame
+        save_mesh(heldout / f"m{i}.obj", vertices, faces)
+        norm = normalization_of(vertices, faces)
+        np.save(predictions / f"m{i}.tokens.npy", tokenizer.encode(norm.apply(vertices), faces))
+        record = {
+            "name": f"m{i}",
+            "input": str(heldout / f"m{i}.obj"),
+            "tokenizer": tokenizer.config(),
+            "normalization": {"center": list(norm.center), "scale": norm.scale},
+        }
+        (predictions / f"m{i}.json").write_text(json.dumps(record))
+    result = along_sequences(predictions, heldout, off=1.5)
+    assert result["sequences"] == 3 and sum(result["faces"]) > 0
+    assert max(result["off_surface_share"]) == 0 and max(result["flipped_share"]) == 0
+    assert result["first_off_surface_tenth_median"] == 1.0
+
+    # the same sequences with every fourth vertex row moved far away are caught
+    for path in predictions.glob("*.tokens.npy"):
+        tokens = np.load(path)
+        vertex = np.flatnonzero((tokens[:, 0] != tokenizer.bos) & (tokens[:, 0] != tokenizer.eos))
+        moved = tokens.copy()
+        moved[vertex[::4], 0] = (moved[vertex[::4], 0] + 37) % 64
+        np.save(path, moved)
+    broken = along_sequences(predictions, heldout, off=1.5)
+    assert max(broken["off_surface_share"]) > 0.2 and broken["first_off_surface_tenth_median"] < 0.5
