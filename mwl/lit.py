@@ -24,7 +24,7 @@ import torch
 
 from mwl.batch import MeshBatch
 from mwl.model import MeshWeaver, ModelConfig
-from mwl.predict import PredictBatch, SamplingConfig, sampling_of
+from mwl.predict import GenerationProgress, PredictBatch, SamplingConfig, input_seed, sampling_of
 
 
 class MeshWeaverModule(L.LightningModule):
@@ -139,9 +139,10 @@ class MeshWeaverModule(L.LightningModule):
         if batch.batch_size == 0:
             return []
         sampling = sampling_of(self.trainer) if self._trainer is not None else SamplingConfig()
-        generator = torch.Generator(device=self.device).manual_seed(
-            sampling.seed + 1000003 * batch.first_index
-        )
+        generators = [
+            torch.Generator(device=self.device).manual_seed(input_seed(sampling.seed, item.name))
+            for item in batch.items
+        ]
         start = time.perf_counter()
         tokens = self.model.generate(
             batch.voxel_coords,  # (M, 4)
@@ -150,8 +151,9 @@ class MeshWeaverModule(L.LightningModule):
             temperature=sampling.temperature,
             top_k=sampling.top_k,
             top_p=sampling.top_p,
-            generator=generator,
+            generator=generators,
             scaffold=sampling.scaffold,
+            progress=GenerationProgress([item.name for item in batch.items], self.tokenizer.bos),
         )
         seconds = time.perf_counter() - start
         return [

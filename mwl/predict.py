@@ -19,8 +19,10 @@ input's own frame and writes ``OUT/<name>.obj`` + ``OUT/<name>.json``.
 from __future__ import annotations
 
 import glob
+import hashlib
 import logging
 import os
+import time
 import warnings
 from collections import Counter
 from collections.abc import Iterator, Sequence
@@ -172,11 +174,6 @@ class PredictBatch:
     def batch_size(self) -> int:
         return len(self.items)
 
-    @property
-    def first_index(self) -> int:
-        """Input index of the first valid item: seeds sampling reproducibly, independent of ranks."""
-        return self.items[0].index if self.items else 0
-
     def to(self, device: torch.device | str) -> PredictBatch:
         return PredictBatch(self.voxel_coords.to(device), self.points.to(device), self.items, self.failed)
 
@@ -225,7 +222,7 @@ class PredictionInputs(IterableDataset):
     def condition(self, position: int) -> PredictItem:
         path, index = self.paths[position], self.indices[position]
         item = PredictItem(index=index, name=self.names[position], path=str(path))
-        rng = np.random.default_rng([self.seed, index])
+        rng = np.random.default_rng(input_seed(self.seed, self.names[position]))
         try:
             item.kind, data, faces = read_input(path)
             if faces is None:
@@ -251,6 +248,48 @@ class PredictionInputs(IterableDataset):
         for batch in batches:
             positions = range(batch * self.batch_size, min((batch + 1) * self.batch_size, len(self.paths)))
             yield collate_predictions([self.condition(position) for position in positions])
+
+
+class GenerationProgress:
+    """Logs a long generation's progress every ``interval`` seconds: rows decoded, rows/s, an
+    estimate of the faces so far (ring rows less two per patch) and how many inputs are done."""
+
+    def __init__(self, names: Sequence[str], bos: int | None, interval: float = 10.0) -> None:
+        self.names, self.bos, self.interval = list(names), bos, interval
+        self.start = self.last = time.perf_counter()
+
+    def __call__(self, step: int, tokens: torch.Tensor, done: torch.Tensor) -> None:
+        now = time.perf_counter()
+        if now - self.last < self.interval:
+            return
+        self.last = now
+        rows = (step + 1) * len(self.names)
+        faces = ""
+        if self.bos is not None:
+            level0 = tokens[:, :, 0]
+            patches = int((level0 == self.bos).sum())
+            ring = int((level0 >= 0).sum()) - int((level0 >= self.bos).sum()) - patches
+            faces = f", about {max(ring - patches, 0):,} faces"
+        shown = ", ".join(self.names[:3]) + (
+            f" and {len(self.names) - 3} more" if len(self.names) > 3 else ""
+        )
+        log.info(
+            "generating %s: %d rows each, %.0f rows/s%s, %d of %d done",
+            shown,
+            step + 1,
+            rows / (now - self.start),
+            faces,
+            int(done.sum()),
+            len(self.names),
+        )
+
+
+def input_seed(seed: int, name: str) -> int:
+    """The random stream of one input (its points and its sampling): a function of the run's
+    seed and the input's name only, so an output never depends on batch size, order, ranks or
+    which inputs a resumed run skips."""
+    digest = hashlib.sha256(f"{seed}\0{name}".encode("utf-8", "surrogateescape")).digest()
+    return int.from_bytes(digest[:8], "little") >> 1
 
 
 def prediction_loader(

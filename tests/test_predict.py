@@ -13,7 +13,7 @@ from test_data import small_meshes
 from mwl.data import MeshDataModule
 from mwl.io import load_mesh, save_mesh
 from mwl.lit import MeshWeaverModule
-from mwl.predict import MeshPredictionWriter, find_inputs, input_names
+from mwl.predict import GenerationProgress, MeshPredictionWriter, find_inputs, input_names
 
 PARTITION = [4, 8]
 
@@ -130,3 +130,48 @@ def test_writer_outputs_in_input_frame_and_skips_bad_and_finished(tmp_path: Path
     module.calls.clear()
     again = predict(module, tmp_path / "in", out, temperature=0.0)
     assert [r["name"] for r in again.written] == ["part1"] and len(again.failed) == 2
+
+
+def test_each_output_depends_on_the_seed_and_its_name_only(tmp_path: Path) -> None:
+    """Batch size, neighbours in the batch and resumption leave every output byte-identical."""
+    write_inputs(tmp_path / "in")
+    for i, (vertices, faces) in enumerate(small_meshes(3, seed=5)):
+        save_mesh(tmp_path / "in" / f"extra{i}.obj", vertices, faces)
+    import torch
+
+    torch.manual_seed(0)
+    module = MeshWeaverModule("tiny", overrides={"partition": PARTITION, "cond_tokens": 4})
+
+    def run(out: str, batch_size: int, seed: int = 0) -> dict[str, bytes]:
+        writer = MeshPredictionWriter(
+            str(tmp_path / out), temperature=1.0, seed=seed, max_steps=40, metrics=False, save_tokens=True
+        )
+        trainer = L.Trainer(accelerator="cpu", callbacks=[writer], logger=False, enable_progress_bar=False)
+        data = MeshDataModule(
+            predict=str(tmp_path / "in"), max_batch_size=batch_size, num_points=256, num_workers=0
+        )
+        trainer.predict(module, datamodule=data, return_predictions=False)
+        return {p.name: p.read_bytes() for p in sorted((tmp_path / out).glob("*.tokens.npy"))}
+
+    one = run("one", 1)
+    assert len(one) == 6  # 5 meshes and the point cloud; the two bad files are skipped
+    assert run("three", 3) == one
+    (tmp_path / "three" / "extra1.json").unlink()
+    (tmp_path / "three" / "extra1.tokens.npy").unlink()
+    assert run("three", 3) == one  # a resumed run regenerates the missing output exactly
+    assert run("other", 3, seed=1) != one
+
+
+def test_generation_progress_reports_rows_faces_and_done(caplog) -> None:
+    import torch
+
+    bos, eos = 64, 65  # partition (4, 8): 64 coarse cells
+    row = [bos, 3, 4, 5, 6, bos, 7, 8, 9]  # two patches: 3 + 2 ring rows -> 2 + 1 faces; b: 2 faces
+    tokens = torch.tensor([[[t, 0] for t in row], [[t, 0] for t in row[:5]] + [[eos, -1]] + [[-1, -1]] * 3])
+    progress = GenerationProgress(["a", "b"], bos, interval=0.0)
+    with caplog.at_level("INFO", logger="mwl.predict"):
+        progress(8, tokens, torch.tensor([False, True]))
+    message = caplog.records[-1].getMessage()
+    assert (
+        "generating a, b: 9 rows each" in message and "about 5 faces" in message and "1 of 2 done" in message
+    )

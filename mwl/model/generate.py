@@ -19,6 +19,7 @@ within the chosen parent) and the token grammar, so every output decodes:
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -63,17 +64,21 @@ def sample(
     temperature: float = 0.5,
     top_k: int | None = None,
     top_p: float | None = None,
-    generator: torch.Generator | None = None,
+    generator: torch.Generator | Sequence[torch.Generator] | None = None,
     scaffold: bool = True,
     use_cache: bool = True,
     use_cross_cache: bool = True,
     return_logits: bool = False,
+    progress: Callable[[int, Tensor, Tensor], None] | None = None,
 ) -> Sampled:
     """Generate up to ``max_steps`` rows for each of the ``B = points.shape[0]`` conditions.
 
     ``voxel_coords`` ``[M, 4]`` (batch index, cell at resolution R) and ``points``
     ``[B, P, 6]`` as in :class:`mwl.batch.MeshBatch`. ``temperature = 0`` is greedy;
-    ``top_k`` / ``top_p`` filter before sampling; ``generator`` makes it reproducible.
+    ``top_k`` / ``top_p`` filter before sampling; ``generator`` makes it reproducible: one
+    for the batch, or one per condition, so that each condition's output depends only on its
+    own stream, whatever else shares the batch. ``progress(step, tokens, done)`` is called
+    after every decoded row (``tokens[B, step + 1, n_levels]`` so far).
     """
     if max_steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
@@ -148,6 +153,8 @@ def sample(
         opened = grid.is_centre(row[:, 0]) if grid.center_vocab else vertex & (state.ring == -1)
         seen = seen | torch.stack([opened, vertex], dim=1)
         state = _advance(grid, state, row, parent)
+        if progress is not None:
+            progress(step, tokens[:, : step + 1], done)
         if bool(done.all()):
             break
         x = model.embedding(row, arange_b, voxels.feats)[:, None]  # (B, 1, D)
@@ -225,7 +232,8 @@ def _advance(grid, state: _Grammar, row: Tensor, fine: Tensor) -> _Grammar:
 
 
 def _pick(logits: Tensor, temperature: float, top_k: int | None, top_p: float | None, generator) -> Tensor:
-    """One choice per row of masked logits ``[B, V]``: greedy at temperature 0, else sampled."""
+    """One choice per row of masked logits ``[B, V]``: greedy at temperature 0, else sampled
+    (``generator``: None, one generator, or one per row)."""
     if temperature == 0:
         return logits.argmax(-1)
     logits = logits.float() / temperature
@@ -238,4 +246,8 @@ def _pick(logits: Tensor, temperature: float, top_k: int | None, top_p: float | 
         drop = probs.cumsum(-1) - probs > top_p  # keeps the first token always
         logits = logits.scatter(-1, order, sorted_logits.masked_fill(drop, NEG_INF))
     probs = logits.softmax(-1)
-    return torch.multinomial(probs, 1, generator=generator)[:, 0]
+    if generator is None or isinstance(generator, torch.Generator):
+        return torch.multinomial(probs, 1, generator=generator)[:, 0]
+    return torch.cat(
+        [torch.multinomial(p[None], 1, generator=g)[0] for p, g in zip(probs, generator, strict=True)]
+    )

@@ -3,6 +3,8 @@ subvolume pruning (paper §3.4), and the entry point of generation."""
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -246,10 +248,11 @@ class MeshWeaver(nn.Module):
         temperature: float = 0.5,
         top_k: int | None = None,
         top_p: float | None = None,
-        generator: torch.Generator | None = None,
+        generator: torch.Generator | Sequence[torch.Generator] | None = None,
         scaffold: bool | None = None,
         use_cache: bool = True,
         use_cross_cache: bool = True,
+        progress: Callable[[int, Tensor, Tensor], None] | None = None,
     ) -> list[np.ndarray]:
         """Sample token arrays ``[L, n_levels]`` (int64), one per batch item, each ending with
         its EOS row when one was produced within ``max_steps`` rows. See :func:`mwl.model.generate.sample`."""
@@ -267,6 +270,7 @@ class MeshWeaver(nn.Module):
             scaffold=self.config.scaffold if scaffold is None else scaffold,
             use_cache=use_cache,
             use_cross_cache=use_cross_cache,
+            progress=progress,
         )
         tokens = out.tokens.cpu().numpy()
         return [tokens[i, : int(n)] for i, n in enumerate(out.lengths.cpu())]
