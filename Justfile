@@ -3,12 +3,12 @@
 venv := ".venv"
 python := venv + "/bin/python"
 
-# Create .venv and install mwl with its dev tools (CPU torch first, so no CUDA build is pulled in).
+# Create .venv and install mwl with every extra and its dev tools (CPU torch first, so no CUDA build is pulled in).
 setup:
     test -x {{python}} || python3 -m venv {{venv}}
     {{python}} -m pip install -q --upgrade pip
     {{python}} -m pip install -q "torch==2.13.0"
-    {{python}} -m pip install -q -e ".[dev]"
+    {{python}} -m pip install -q -e ".[all,dev]"
 
 # The main job: synth corpus -> shards -> train tiny -> predict -> summary table.
 demo: setup

@@ -1,4 +1,5 @@
-"""`mwl`: the LightningCLI of MeshWeaver — ``fit``, ``validate``, ``test``, ``predict``, ``--print_config``.
+"""`mwl`: the LightningCLI of MeshWeaver — ``fit``, ``validate``, ``test``, ``predict``, ``--print_config`` —
+plus ``mwl export CKPT DIR`` (weights as safetensors + config.json, :mod:`mwl.pretrained`).
 
 Two groups beside ``model``, ``data`` and ``trainer`` are always present:
 
@@ -14,6 +15,9 @@ optimiser); sampling settings are the writer's, so the command line decides them
 
 from __future__ import annotations
 
+import importlib.util
+import sys
+
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
@@ -21,9 +25,11 @@ from mwl.data import MeshDataModule
 from mwl.lit import MeshWeaverModule
 from mwl.predict import MeshPredictionWriter
 
+# TensorBoard when installed (the `viz` extra), else CSV files: an inference-only install stays light.
+_LOGGER = "TensorBoardLogger" if importlib.util.find_spec("tensorboard") else "CSVLogger"
 TRAINER_DEFAULTS = {
     "logger": {
-        "class_path": "lightning.pytorch.loggers.TensorBoardLogger",
+        "class_path": f"lightning.pytorch.loggers.{_LOGGER}",
         "init_args": {"save_dir": "runs", "name": "mwl"},
     },
     "log_every_n_steps": 10,
@@ -49,13 +55,38 @@ def cli(args: list[str] | None = None, run: bool = True) -> MeshWeaverCLI:
         save_config_kwargs={"overwrite": True},
         args=args,
         run=run,
-        parser_kwargs={"description": "MeshWeaver: train, evaluate and sample artist-style meshes."},
+        parser_kwargs={
+            "description": "MeshWeaver: train, evaluate and sample artist-style meshes."
+            " `mwl export CKPT DIR` writes a checkpoint's weights as safetensors + config.json."
+        },
     )
 
 
-def main() -> None:
-    """Entry point of the ``mwl`` console script."""
-    cli()
+def export_main(argv: list[str]) -> int:
+    """``mwl export CKPT DIR [--half]``: a checkpoint's weights in the Hub layout, no pickle."""
+    import argparse
+
+    from mwl.pretrained import export
+
+    parser = argparse.ArgumentParser(prog="mwl export", description=export_main.__doc__)
+    parser.add_argument("checkpoint", help="a Lightning checkpoint (or a folder written by mwl export)")
+    parser.add_argument("folder", help="output folder: model.safetensors + config.json")
+    parser.add_argument("--half", action="store_true", help="store floating-point weights as float16")
+    args = parser.parse_args(argv)
+    try:
+        folder = export(args.checkpoint, args.folder, half=args.half)
+    except ValueError as error:
+        parser.exit(2, f"mwl export: {error}\n")
+    print(f"wrote {folder / 'model.safetensors'} and {folder / 'config.json'}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Entry point of the ``mwl`` console script (and of ``python -m mwl``)."""
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["export"]:
+        raise SystemExit(export_main(argv[1:]))
+    cli(argv)
 
 
 if __name__ == "__main__":

@@ -14,7 +14,6 @@ command line, so they live on the prediction writer (``mwl.predict``).
 from __future__ import annotations
 
 import math
-import pickle
 import time
 from functools import cached_property
 from typing import Any, Literal
@@ -25,6 +24,7 @@ import torch
 from mwl.batch import MeshBatch
 from mwl.model import MeshWeaver, ModelConfig
 from mwl.predict import GenerationProgress, PredictBatch, SamplingConfig, input_seed, sampling_of
+from mwl.pretrained import load_state, read_pretrained
 
 
 class MeshWeaverModule(L.LightningModule):
@@ -41,10 +41,13 @@ class MeshWeaverModule(L.LightningModule):
             (``trainer.max_steps``, else the estimate from epochs x batches).
         weight_decay: AdamW weight decay of matrices (norms, biases and 1-D parameters get none).
         betas: AdamW betas.
-        init_weights: A Lightning checkpoint whose weights start this run (fine-tuning, or a longer
-            schedule after a finished run): the architecture must match; optimizer, schedule and
-            step count start fresh. A run resumed through ``--ckpt_path`` restores that
-            checkpoint's weights over them.
+        init_weights: Weights to start from: a Lightning checkpoint, a folder written by
+            ``mwl export`` or a Hub repo id (``mwl[hub]``). Its architecture replaces the
+            preset; ``overrides`` still apply on top (e.g. training switches) and must keep the
+            parameter shapes. Optimizer, schedule and step count start fresh (fine-tuning, a
+            longer schedule after a finished run); with ``mwl predict`` it loads exported
+            weights without a Lightning checkpoint. Checkpoints of the run hold the resolved
+            architecture and the weights, so they never need the source again.
     """
 
     def __init__(
@@ -62,38 +65,25 @@ class MeshWeaverModule(L.LightningModule):
         super().__init__()
         if not 0 <= min_lr <= lr:
             raise ValueError(f"need 0 <= min_lr <= lr, got min_lr={min_lr}, lr={lr}")
-        self.config = ModelConfig.preset(preset, **(overrides or {}))
+        start = read_pretrained(init_weights) if init_weights else None
+        if start is not None:
+            self.config = ModelConfig.from_dict({**start.model, **(overrides or {})})
+        else:
+            self.config = ModelConfig.preset(preset, **(overrides or {}))
         self.save_hyperparameters()
+        self.init_weights_steps = start.steps if start is not None else 0
         # Checkpoints keep the resolved architecture as the overrides, so they rebuild the same model
         # whatever later versions change in PRESETS or in ModelConfig's defaults.
         self.hparams["overrides"] = self.config.to_dict()
+        self.hparams["init_weights"] = None  # the weights travel in the checkpoint itself
         self.model = MeshWeaver(self.config)
+        if start is not None:
+            load_state(self.model, start)
 
     @cached_property
     def tokenizer(self):
         """The tokenizer this model reads and writes (must match the shards' ``stats.json``)."""
         return self.config.tokenizer()
-
-    def setup(self, stage: str) -> None:
-        # Runs before Lightning restores a ``--ckpt_path``, whose weights then replace these.
-        if stage == "fit" and self.hparams.init_weights:
-            self.load_weights(self.hparams.init_weights)
-
-    def load_weights(self, path: str) -> None:
-        """Copy the model weights of the Lightning checkpoint ``path`` (loaded with ``weights_only``)."""
-        try:
-            checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-        except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as error:
-            raise ValueError(f"init_weights {path}: cannot read it as a checkpoint ({error})") from error
-        state = checkpoint.get("state_dict") if isinstance(checkpoint, dict) else None
-        if state is None:
-            raise ValueError(f"init_weights {path}: no 'state_dict' (not a Lightning checkpoint)")
-        own = self.state_dict()
-        state = {key: value.to(own[key].dtype) if key in own else value for key, value in state.items()}
-        try:
-            self.load_state_dict(state, strict=True)
-        except RuntimeError as error:
-            raise ValueError(f"init_weights {path}: the architecture differs ({error})") from error
 
     # ---- training and evaluation
 
@@ -193,6 +183,10 @@ class MeshWeaverModule(L.LightningModule):
         """Store the resolved architecture and tokenizer beside the weights (for tools that read checkpoints)."""
         checkpoint["model_config"] = self.config.to_dict()
         checkpoint["tokenizer"] = self.tokenizer.config()
+        checkpoint["init_weights_steps"] = self.init_weights_steps
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        self.init_weights_steps = int(checkpoint.get("init_weights_steps", 0))
 
 
 def lr_factor(step: int, warmup_steps: int, decay_steps: int, floor: float) -> float:

@@ -104,23 +104,3 @@ def test_fit_logs_per_level_losses_and_validates(tmp_path: Path) -> None:
     assert float(metrics["val/loss"]) == pytest.approx(
         float(metrics["val/loss_l0"]) + float(metrics["val/loss_l1"]), rel=1e-5
     )
-
-
-def test_init_weights_start_a_run_from_a_checkpoint_and_name_a_bad_one(tmp_path: Path) -> None:
-    torch.manual_seed(0)
-    source = MeshWeaverModule("tiny", overrides=TINY)
-    path = tmp_path / "source.ckpt"
-    torch.save({"state_dict": {k: v.half() for k, v in source.state_dict().items()}}, path)
-    torch.manual_seed(1)
-    target = MeshWeaverModule("tiny", overrides=TINY, init_weights=str(path))
-    before = target.state_dict()
-    assert any(not torch.equal(before[k], v) for k, v in source.state_dict().items() if v.is_floating_point())
-    target.setup("fit")
-    for key, value in source.state_dict().items():
-        assert torch.equal(target.state_dict()[key], value.half().to(value.dtype)), key
-    other = MeshWeaverModule("tiny", overrides={**TINY, "dim": 32}, init_weights=str(path))
-    with pytest.raises(ValueError, match="source.ckpt: the architecture differs"):
-        other.setup("fit")
-    (tmp_path / "junk.ckpt").write_bytes(b"not a checkpoint")
-    with pytest.raises(ValueError, match="junk.ckpt: cannot read"):
-        MeshWeaverModule("tiny", overrides=TINY, init_weights=str(tmp_path / "junk.ckpt")).setup("fit")

@@ -122,6 +122,14 @@ class ModelConfig:
         return d
 
     @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> ModelConfig:
+        """The config ``to_dict`` wrote (missing fields take today's defaults; unknown ones fail)."""
+        unknown = set(values) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown ModelConfig fields: {sorted(unknown)}")
+        return cls(**values)
+
+    @classmethod
     def preset(cls, name: str, **overrides: Any) -> ModelConfig:
         """A named size (``tiny``, ``small``, ``paper``) with field overrides.
 

@@ -34,6 +34,17 @@ class MeshWeaver(nn.Module):
         self.apply(_init_weights)
 
     # ------------------------------------------------------------------ conditions
+    @classmethod
+    def from_pretrained(cls, source: str) -> MeshWeaver:
+        """A model in eval mode from a folder written by ``mwl export``, a Hugging Face Hub repo id
+        (needs ``huggingface_hub``) or a Lightning checkpoint; see :mod:`mwl.pretrained`."""
+        from mwl.pretrained import load_state, read_pretrained
+
+        pretrained = read_pretrained(source)
+        model = cls(ModelConfig.from_dict(pretrained.model))
+        load_state(model, pretrained)
+        return model.eval()
+
     def encode(self, voxel_coords: Tensor, points: Tensor) -> tuple[VoxelLevels, Tensor]:
         """Voxel hierarchy with features F[l], and the global condition tokens ``[B, G, dim]``."""
         if self.voxel_encoder is not None:

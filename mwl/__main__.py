@@ -1,0 +1,5 @@
+"""``python -m mwl`` = the ``mwl`` command."""
+
+from mwl.cli import main
+
+main()
