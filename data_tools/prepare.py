@@ -324,7 +324,7 @@ def _open_run(
     signature = {
         "arguments": _arguments(args),
         "config": config,
-        "sources": hashlib.sha1("\n".join(sources).encode()).hexdigest(),
+        "sources": hashlib.sha1("\n".join(sources).encode("utf-8", "surrogateescape")).hexdigest(),
     }
     signature_path = state / f"signature{suffix}.json"
     journal = Journal(state / f"journal{suffix}.jsonl")

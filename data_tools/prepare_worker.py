@@ -32,6 +32,7 @@ def classify(message: str) -> str:
         ("no triangles", "no_triangles"),
         ("NaN", "nan_or_inf"),
         ("zero extent", "degenerate"),
+        ("coordinates too large", "huge_coordinates"),
         ("without vertices", "degenerate"),
     ):
         if needle in message:

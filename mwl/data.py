@@ -163,12 +163,7 @@ class ShardIndex:
         """Scan tar headers and the ``tokens.npy`` headers; drop samples longer than ``max_length``."""
         shard_ids, offsets, sizes, lengths, keys = [], [], [], [], []
         for shard_id, path in enumerate(shards):
-            members: dict[str, dict[str, tarfile.TarInfo]] = {}
-            with tarfile.open(path) as tar:
-                for member in tar:
-                    match = _KEY_EXT.match(member.name)
-                    if member.isfile() and match and match.group(2) in FIELDS + MESH_FIELDS:
-                        members.setdefault(match.group(1), {})[match.group(2)] = member
+            members = _shard_members(Path(path))
             with open(path, "rb") as handle:
                 for key, fields in members.items():
                     absent = [f for f in FIELDS if f not in fields]
@@ -209,6 +204,47 @@ class ShardIndex:
             self.lengths[rows],
             self.keys[rows],
         )
+
+
+def _shard_members(path: Path) -> dict[str, dict[str, tarfile.TarInfo]]:
+    """Members per sample key of an uncompressed tar shard. A truncated or corrupt shard keeps the
+    complete samples before the damage, with a warning naming the file and the byte offset."""
+    with open(path, "rb") as handle:
+        magic = handle.read(6)
+    for prefix, kind in (
+        (b"\x1f\x8b", "gzip"),
+        (b"BZh", "bzip2"),
+        (b"\xfd7zXZ", "xz"),
+        (b"\x28\xb5\x2f\xfd", "zstd"),
+    ):
+        if magic.startswith(prefix):
+            raise ValueError(
+                f"{path}: a {kind}-compressed shard; mwl reads samples by byte offset from uncompressed"
+                " .tar shards (decompress it, or prepare again)"
+            )
+    size = path.stat().st_size
+    members: dict[str, dict[str, tarfile.TarInfo]] = {}
+    damage = None
+    with tarfile.open(path, "r:") as tar:
+        try:
+            for member in tar:
+                if member.offset_data + member.size > size:
+                    damage = f"member {member.name} runs past the end of the file"
+                    break
+                match = _KEY_EXT.match(member.name)
+                if member.isfile() and match and match.group(2) in FIELDS + MESH_FIELDS:
+                    members.setdefault(match.group(1), {})[match.group(2)] = member
+        except tarfile.TarError as error:
+            damage = str(error)
+    if damage is not None:
+        complete = {key: fields for key, fields in members.items() if all(f in fields for f in FIELDS)}
+        intact = max((m.offset_data + m.size for f in complete.values() for m in f.values()), default=0)
+        rank_zero_warn(
+            f"{path}: truncated or corrupt after byte {intact} of {size} ({damage}); using the"
+            f" {len(complete)} complete samples before it"
+        )
+        members = complete
+    return members
 
 
 def _npy_shape(handle, name: str) -> tuple[int, ...]:

@@ -73,8 +73,14 @@ def normalization_of(vertices: np.ndarray, faces: np.ndarray | None = None) -> N
     if len(used) == 0:
         raise ValueError("cannot normalise a mesh without vertices")
     lo, hi = used.min(axis=0), used.max(axis=0)
-    extent = float((hi - lo).max())
-    if not np.isfinite(extent) or extent <= 0:
+    with np.errstate(over="ignore"):
+        extent = float((hi - lo).max())
+    if not np.isfinite(extent):
+        largest = float(np.abs(used).max())
+        raise ValueError(
+            f"coordinates too large: the bounding box overflows float64 (|coordinate| up to {largest:.3g})"
+        )
+    if extent <= 0:
         raise ValueError("cannot normalise a mesh whose bounding box has zero extent")
     center = (lo + hi) / 2
     return Normalization(center=tuple(float(c) for c in center), scale=extent)

@@ -117,6 +117,9 @@ def condition_from_mesh(
     return Condition(voxels=voxels, points=points, normalization=transform)
 
 
+MIN_CLOUD_POINTS = 3  # the smallest neighbourhood a PCA normal can be estimated from
+
+
 def estimate_normals(xyz: np.ndarray, k: int = NORMAL_NEIGHBOURS) -> np.ndarray:
     """Unit normals ``[N, 3]`` of a point cloud by PCA over each point's ``k`` nearest neighbours.
 
@@ -156,6 +159,8 @@ def condition_from_points(
         raise ValueError(f"point cloud must have shape (N, 3) or (N, 6) with N > 0, got {points.shape}")
     if not np.isfinite(points).all():
         raise ValueError("point cloud has NaN or infinite values")
+    if len(points) < MIN_CLOUD_POINTS:
+        raise ValueError(f"point cloud has {len(points)} points; at least {MIN_CLOUD_POINTS} are needed")
     normalized, transform = normalize(points[:, :3])
     if points.shape[1] == 6:
         normals = points[:, 3:].copy()

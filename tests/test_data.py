@@ -188,6 +188,27 @@ def test_index_reads_lengths_without_payloads(shards: Path) -> None:
     assert 0 < len(shorter) < 13 and (shorter.lengths <= 20).all()
 
 
+def test_truncated_shard_keeps_its_complete_samples_and_compressed_is_refused(tmp_path: Path) -> None:
+    import gzip
+    import warnings
+
+    root = write_random_shards(tmp_path / "s", {"train": [6]})
+    shard = root / "train-000000.tar"
+    whole = ShardIndex.build([shard])
+    data = shard.read_bytes()
+    cut = int(whole.offsets[3, 1]) + 10  # inside sample 3's voxels
+    shard.write_bytes(data[:cut])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        damaged = ShardIndex.build([shard])
+    assert list(damaged.keys) == list(whole.keys[:3])
+    message = " ".join(str(w.message) for w in caught)
+    assert str(shard) in message and f"of {cut}" in message and "3 complete samples" in message
+    shard.write_bytes(gzip.compress(data))
+    with pytest.raises(ValueError, match="train-000000.tar: a gzip-compressed shard"):
+        ShardIndex.build([shard])
+
+
 def test_batches_are_padded_mesh_batches(shards: Path) -> None:
     data = MeshDataModule(shards, max_tokens=100, max_batch_size=3, num_points=32, num_workers=0)
     data.setup("fit")

@@ -90,6 +90,17 @@ def test_condition_from_points_estimates_outward_normals(rng):
         condition_from_points(np.zeros((5, 4)), 32, 10, rng)
 
 
+def test_tiny_and_huge_inputs_are_refused_with_a_reason(rng):
+    from mwl.geometry import normalization_of
+
+    for count in (1, 2):
+        with pytest.raises(ValueError, match=f"point cloud has {count} points; at least 3"):
+            condition_from_points(rng.normal(size=(count, 3)), 32, 64, rng)
+    assert condition_from_points(rng.normal(size=(3, 3)), 32, 64, rng).points.shape == (64, 6)
+    with pytest.raises(ValueError, match="coordinates too large"):
+        normalization_of(np.array([[1e308, 0, 0], [-1e308, 1, 0], [0, 0, 1]]))
+
+
 def test_shared_meshes_prepare(shared_meshes, rng):
     for path in shared_meshes[:2]:
         vertices, faces = load_mesh(path)

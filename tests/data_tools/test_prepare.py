@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import os
 import tarfile
 from pathlib import Path
 
@@ -25,6 +26,7 @@ BROKEN = {
     "empty.obj": "empty_file",
     "nan.obj": "nan_or_inf",
     "gigantic.stl": "file_too_large",
+    "zz-huge.obj": "huge_coordinates",
 }
 
 
@@ -47,7 +49,13 @@ def _write_broken(folder: Path, good: Path) -> None:
     (folder / "nan.obj").write_text("v nan 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
     with open(folder / "gigantic.stl", "wb") as handle:  # sparse 3 MiB file, over --max-file-mb 2
         handle.truncate(3 * 2**20)
+    (folder / "zz-huge.obj").write_text(
+        "v 1e308 0 0\nv -1e308 1 0\nv 0 1e308 1\nf 1 2 3\n"
+    )  # extent overflows
     (folder / "copy.obj").write_bytes(good.read_bytes())  # exact duplicate of a source
+    # a valid source whose name is not UTF-8 (POSIX allows any bytes): prepared like any other.
+    # Both sort last, so the parts of the multi-part test keep each duplicate with its original.
+    (folder / os.fsdecode(b"zz odd \xff name.obj")).write_bytes(good.read_bytes() + b"\n# another source\n")
     (folder / "notes.txt").write_text("companion files are ignored")
 
 
@@ -85,7 +93,7 @@ def test_bad_files_are_skipped_with_reasons(baseline):
     assert reasons.get("duplicate") == 1
     failed = {Path(f["source"]).name for f in stats["failures"]}
     assert set(BROKEN) <= failed
-    assert stats["sources"]["kept"] == 5 and stats["samples"]["total"] <= 10
+    assert stats["sources"]["kept"] == 6 and stats["samples"]["total"] <= 12
     assert stats["tokenizer"] == MeshTokenizer().config()
     assert not any("notes.txt" in f["source"] for f in stats["failures"])
 
