@@ -13,6 +13,7 @@ reduction). All ranks take part in the reduction, so none can hang.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import lightning.pytorch as pl
 import numpy as np
@@ -45,6 +46,10 @@ class GenerationEval(pl.Callback):
         temperature, top_k, top_p: sampling settings passed to ``generate`` (temperature 0 = greedy).
         seed: generation and sampling seed (rank added), so runs are comparable.
         prefix: metric name prefix.
+        preview: how many of rank 0's generated meshes to draw beside their references each time
+            (0: none). The sheet is written to ``<log dir>/previews/<prefix>-step<N>.png`` and
+            sent to the logger where it takes images (TensorBoard ``add_image``, W&B
+            ``log_image``). Needs matplotlib (the ``viz`` extra).
     """
 
     def __init__(
@@ -59,13 +64,15 @@ class GenerationEval(pl.Callback):
         top_p: float | None = None,
         seed: int = 0,
         prefix: str = "val_gen",
+        preview: int = 0,
     ) -> None:
-        if every_n_epochs < 1 or num_samples < 1:
-            raise ValueError("every_n_epochs and num_samples must be at least 1")
+        if every_n_epochs < 1 or num_samples < 1 or preview < 0:
+            raise ValueError("every_n_epochs and num_samples must be at least 1, preview at least 0")
         self.every_n_epochs, self.num_samples = every_n_epochs, num_samples
         self.normalize, self.max_steps = normalize, max_steps
         self.temperature, self.top_k, self.top_p = temperature, top_k, top_p
-        self.seed, self.prefix = seed, prefix
+        self.seed, self.prefix, self.preview = seed, prefix, preview
+        self.previews: list[tuple] = []  # (reference, prediction) as (vertices, faces) pairs
         self.cache = ReferenceCache(preset=preset, seed=seed)
         self.results: list[dict] = []
         self._active = False
@@ -77,7 +84,7 @@ class GenerationEval(pl.Callback):
     def on_validation_epoch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         due = (trainer.current_epoch + 1) % self.every_n_epochs == 0 or trainer.state.fn != TrainerFn.FITTING
         self._active = due and not trainer.sanity_checking
-        self.results = []
+        self.results, self.previews = [], []
         if self._active:
             self._generator = torch.Generator(device=pl_module.device).manual_seed(
                 self.seed + trainer.global_rank
@@ -111,6 +118,8 @@ class GenerationEval(pl.Callback):
             reference = batch.tokens[i, : lengths[i]].cpu().numpy()
             tokens = tokens.cpu().numpy() if isinstance(tokens, torch.Tensor) else np.asarray(tokens)
             self.results.append(self.score(tokenizer, tokens, reference))
+            if trainer.is_global_zero and len(self.previews) < self.preview:
+                self.previews.append((_mesh(tokenizer, reference), _mesh(tokenizer, tokens)))
 
     def score(self, tokenizer, tokens: np.ndarray, reference_tokens: np.ndarray) -> dict:
         """Metrics of one generated token array against the mesh of the reference tokens."""
@@ -148,3 +157,38 @@ class GenerationEval(pl.Callback):
         values["count"] = count
         for key, value in values.items():
             pl_module.log(f"{self.prefix}/{key}", float(value), sync_dist=False, on_epoch=True, on_step=False)
+        if self.previews and trainer.is_global_zero:
+            self.log_preview(trainer)
+
+    def log_preview(self, trainer: pl.Trainer) -> Path:
+        """Draw the kept references beside their generations; write the PNG and hand it to the logger."""
+        from mwl.render import REF_COLOR, Panel, render_sheet
+
+        rows = [
+            [
+                Panel(f"reference ({len(ref[1])} faces)", *ref, REF_COLOR),
+                Panel(f"generated ({len(pred[1])} faces)", *pred),
+            ]
+            for ref, pred in self.previews
+        ]
+        root = Path(trainer.log_dir or trainer.default_root_dir)
+        path = root / "previews" / f"{self.prefix}-step{trainer.global_step}.png"
+        render_sheet(rows, path, cell_size=160, title=f"{self.prefix} at step {trainer.global_step}")
+        logger = trainer.logger
+        if logger is not None and (hasattr(logger.experiment, "add_image") or hasattr(logger, "log_image")):
+            from matplotlib.image import imread
+
+            image = imread(path)[:, :, :3]  # (H, W, 3) floats in [0, 1]
+            if hasattr(logger, "log_image"):  # W&B
+                logger.log_image(key=f"{self.prefix}/preview", images=[image], step=trainer.global_step)
+            else:  # TensorBoard
+                logger.experiment.add_image(
+                    f"{self.prefix}/preview", image, trainer.global_step, dataformats="HWC"
+                )
+        return path
+
+
+def _mesh(tokenizer, tokens: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices in [-0.5, 0.5] and faces of a token array (possibly empty)."""
+    cells, faces = tokenizer.decode(tokens)
+    return dequantize(cells, tokenizer.resolution), faces

@@ -163,3 +163,31 @@ def test_stand_alone_validate_always_runs():
     )
     (metrics,) = trainer.validate(module, loader(tokens))
     assert len(module.model.calls) == 1 and metrics["val_gen/count"] == 2
+
+
+def test_preview_sheet_is_written_and_sent_to_an_image_logger(tmp_path):
+    class ImageLogger(pl.loggers.CSVLogger):
+        images: list = []
+
+        def log_image(self, key, images, step=None):
+            self.images.append((key, images[0].shape, step))
+
+    tokens = sample_tokens()
+    logger = ImageLogger(tmp_path)
+    callback = GenerationEval(every_n_epochs=1, num_samples=2, preset="bpt", preview=2)
+    module = StandIn(tokens)
+    trainer = pl.Trainer(
+        max_epochs=1,
+        callbacks=[callback],
+        logger=logger,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+        accelerator="cpu",
+    )
+    trainer.fit(module, loader(tokens), loader(tokens))
+    sheets = list((tmp_path / "lightning_logs").rglob("previews/val_gen-step1.png"))
+    assert len(sheets) == 1 and sheets[0].stat().st_size > 1000
+    # one row per kept mesh (2), reference + generation of three views each (6 cells of 160 px)
+    assert logger.images == [("val_gen/preview", (2 * 160 + 28, 6 * 160, 3), 1)]

@@ -86,8 +86,11 @@ def test_fit_validate_test_predict_through_the_cli(tmp_path: Path) -> None:
         "--writer.metrics_preset=bpt",
         "--trainer.enable_progress_bar=false",
     ]
-    fit = cli(["fit", *common, "--trainer.max_steps=3", "--trainer.check_val_every_n_epoch=1"])
+    ema = ["--trainer.callbacks+=EMAWeightAveraging", "--trainer.callbacks.decay=0.5"]  # as docs/training.md
+    fit = cli(["fit", *common, "--trainer.max_steps=3", "--trainer.check_val_every_n_epoch=1", *ema])
     assert fit.trainer.global_step == 3
+    averaging = [c for c in fit.trainer.callbacks if type(c).__name__ == "EMAWeightAveraging"]
+    assert len(averaging) == 1 and averaging[0]._average_model is not None
     assert "val/loss" in fit.trainer.callback_metrics
     last = tmp_path / "ckpt" / "last.ckpt"
     checkpoint = torch.load(last, weights_only=True)
