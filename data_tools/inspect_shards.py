@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-EXPECTED = {"tokens.npy": ("int16", "int32"), "voxels.npy": ("int16",), "points.npy": ("float16",)}
+from mwl.schema import DTYPES, FIELDS, INDEX_NAME, STATS_NAME, split_member
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -30,7 +30,10 @@ def first_record(shard: Path) -> dict[str, object]:
     record: dict[str, object] = {}
     with tarfile.open(shard) as tar:
         for member in tar:
-            key, _, ext = member.name.partition(".")
+            parts = split_member(member.name)
+            if parts is None:
+                continue
+            key, ext = parts
             if record and key != record["__key__"]:
                 break
             record["__key__"] = key
@@ -50,7 +53,7 @@ def main(args: argparse.Namespace) -> int:
     from rich.table import Table
 
     console = Console()
-    stats_path, index_path = args.out / "stats.json", args.out / "index.json"
+    stats_path, index_path = args.out / STATS_NAME, args.out / INDEX_NAME
     if not stats_path.exists():
         console.print(
             f"[red]{stats_path} not found (run `mwl-data prepare`, or `merge-stats` for multi-part jobs)"
@@ -115,7 +118,7 @@ def main(args: argparse.Namespace) -> int:
         check = Table(title=f"first record {record['__key__']}")
         for column in ("key", "dtype", "shape", "ok"):
             check.add_column(column)
-        for key, dtypes in EXPECTED.items():
+        for key, dtypes in ((f, DTYPES[f]) for f in FIELDS):
             value = record.get(key)
             ok = value is not None and str(value.dtype) in dtypes
             check.add_row(

@@ -12,8 +12,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from data_tools.shards import SPLITS
 from mwl.io import atomic_write
+from mwl.schema import SPLITS
 
 
 class Journal:

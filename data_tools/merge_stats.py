@@ -16,6 +16,7 @@ from pathlib import Path
 
 from data_tools.stats import merge
 from mwl.io import write_json
+from mwl.schema import INDEX_NAME, STATS_NAME
 
 log = logging.getLogger("mwl.merge_stats")
 PART = re.compile(r"^stats\.part-(\d+)-of-(\d+)\.json$")
@@ -64,8 +65,8 @@ def main(args: argparse.Namespace) -> int:
             index.setdefault(split, {}).update(shards)
     index = {split: dict(sorted(shards.items())) for split, shards in index.items()}
     merged["missing_parts"] = missing
-    write_json(args.out / "stats.json", merged)
-    write_json(args.out / "index.json", index)
+    write_json(args.out / STATS_NAME, merged)
+    write_json(args.out / INDEX_NAME, index)
     log.info(
         "merged %d parts: %d samples (%d train, %d val) in %d shards",
         len(parts),

@@ -27,15 +27,10 @@ from pathlib import Path
 from data_tools import stats as stats_lib
 from data_tools.journal import Journal, resume_point
 from data_tools.prepare_worker import init_worker, mark_dropped, safe_process
-from data_tools.shards import (
-    SPLITS,
-    ShardWriter,
-    finished_shards,
-    remove_shards,
-    remove_temporaries,
-)
+from data_tools.shards import ShardWriter, finished_shards, remove_shards, remove_temporaries
 from mwl.augment import ROTATIONS
 from mwl.io import write_json
+from mwl.schema import SPLITS
 from mwl.tokenizer.meshweaver import TRAVERSALS
 
 log = logging.getLogger("mwl.prepare")

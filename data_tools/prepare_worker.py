@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from data_tools.shards import json_bytes, npy_bytes
 from mwl.augment import Augmentation, draw
 from mwl.geometry import Normalization
+from mwl.schema import json_bytes, npy_bytes
 
 
 def classify(message: str) -> str:

@@ -10,32 +10,13 @@ with a final name is always whole.
 
 from __future__ import annotations
 
-import io
-import json
 import os
 from pathlib import Path
 
-import numpy as np
+from mwl.io import write_json
+from mwl.schema import SPLITS, records_json, records_path, scan_shard, shard_name
 
 TAR_MTIME = 946684800  # 2000-01-01T00:00:00Z, fixed so archives are reproducible
-SPLITS = ("train", "val")
-
-
-def npy_bytes(array: np.ndarray) -> bytes:
-    """The ``.npy`` file of an array (no pickling possible: numeric dtypes only)."""
-    if array.dtype == object:
-        raise ValueError("refusing to write an object array (it would need pickle)")
-    buffer = io.BytesIO()
-    np.save(buffer, np.ascontiguousarray(array), allow_pickle=False)
-    return buffer.getvalue()
-
-
-def json_bytes(value: dict) -> bytes:
-    return json.dumps(value, sort_keys=True, separators=(",", ":")).encode()
-
-
-def shard_name(split: str, number: int) -> str:
-    return f"{split}-{number:06d}.tar"
 
 
 def global_shard_number(local: int, part: int, parts: int) -> int:
@@ -88,7 +69,10 @@ class ShardWriter:
         self._file.flush()
         os.fsync(self._file.fileno())
         self._file.close()
-        os.replace(self._temp, self.out / self._name)
+        final = self.out / self._name
+        # the record table first: a shard under its final name always has its table beside it
+        write_json(records_path(final), records_json(scan_shard(self._temp), self._temp.stat().st_size))
+        os.replace(self._temp, final)
         self._tar = None
 
     def write(self, record: dict[str, bytes | str]) -> None:
@@ -137,6 +121,7 @@ def remove_shards(out: Path, part: int, parts: int) -> None:
         local = 0
         while (shard := out / shard_name(split, global_shard_number(local, part, parts))).exists():
             shard.unlink()
+            records_path(shard).unlink(missing_ok=True)
             local += 1
 
 

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import tarfile
 import warnings
 from collections.abc import Callable, Iterator, Sequence
@@ -38,13 +37,10 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from mwl.augment import ROTATIONS
 from mwl.batch import PAD, MeshBatch
+from mwl.schema import ARRAY_FIELDS, FIELDS, INDEX_NAME, MESH_FIELDS, STATS_NAME, shard_table
 
-FIELDS = ("tokens.npy", "voxels.npy", "points.npy")
-# The normalised copy's mesh, written by `mwl-data prepare --store-mesh`: what online augmentation reads.
-MESH_FIELDS = ("mesh_vertices.npy", "mesh_faces.npy")
 # Each worker loads its own slice of this rank's batch plan, so the length Lightning warns about is exact.
 warnings.filterwarnings("ignore", message=r"Your `IterableDataset` has `__len__` defined")
-_KEY_EXT = re.compile(r"^((?:.*/|)[^./]+)[.]([^/]*)$")  # webdataset's key/extension split
 
 
 # --------------------------------------------------------------------------- shard discovery
@@ -55,7 +51,7 @@ def _as_list(spec: str | Sequence[str]) -> list[str]:
 
 
 def _index_json(directory: Path) -> dict:
-    path = directory / "index.json"
+    path = directory / INDEX_NAME
     if not path.is_file():
         return {}
     return json.loads(path.read_text())
@@ -99,7 +95,7 @@ def _canonical(config: dict) -> str:
 
 def shard_tokenizer_config(directory: Path, first_shard: Path | None = None) -> dict | None:
     """The tokenizer config shards in ``directory`` were written with (stats.json, else a meta.json)."""
-    stats = directory / "stats.json"
+    stats = directory / STATS_NAME
     if stats.is_file():
         config = json.loads(stats.read_text()).get("tokenizer")
         if config is not None:
@@ -160,31 +156,27 @@ class ShardIndex:
 
     @classmethod
     def build(cls, shards: Sequence[Path], max_length: int | None = None) -> ShardIndex:
-        """Scan tar headers and the ``tokens.npy`` headers; drop samples longer than ``max_length``."""
-        shard_ids, offsets, sizes, lengths, keys = [], [], [], [], []
-        for shard_id, path in enumerate(shards):
-            members = _shard_members(Path(path))
-            with open(path, "rb") as handle:
-                for key, fields in members.items():
-                    absent = [f for f in FIELDS if f not in fields]
-                    if absent:
-                        raise ValueError(f"{path}: sample {key!r} lacks {', '.join(absent)}")
-                    handle.seek(fields["tokens.npy"].offset_data)
-                    shape = _npy_shape(handle, f"{path}:{key}.tokens.npy")
-                    shard_ids.append(shard_id)
-                    offsets.append(
-                        [fields[f].offset_data if f in fields else -1 for f in FIELDS + MESH_FIELDS]
-                    )
-                    sizes.append([fields[f].size if f in fields else -1 for f in FIELDS + MESH_FIELDS])
-                    lengths.append(shape[0])
-                    keys.append(key)
+        """Each shard's record table (``mwl.schema.shard_table``: its ``.records.json``, else a scan of
+        the tar and array headers); drop samples longer than ``max_length``."""
+        tables = []
+        for path in shards:
+            table = shard_table(Path(path))
+            if table.damage is not None:
+                rank_zero_warn(
+                    f"{path}: {table.damage}; using the {len(table.keys)} complete samples before it"
+                )
+            tables.append(table)
+        width = len(ARRAY_FIELDS)
         index = cls(
             paths=[str(p) for p in shards],
-            shard=np.asarray(shard_ids, dtype=np.int32),
-            offsets=np.asarray(offsets, dtype=np.int64).reshape(-1, len(FIELDS + MESH_FIELDS)),
-            sizes=np.asarray(sizes, dtype=np.int64).reshape(-1, len(FIELDS + MESH_FIELDS)),
-            lengths=np.asarray(lengths, dtype=np.int64),
-            keys=np.asarray(keys, dtype=str),
+            shard=np.concatenate(
+                [np.full(len(t.keys), i, dtype=np.int32) for i, t in enumerate(tables)]
+                or [np.zeros(0, np.int32)]
+            ),
+            offsets=np.concatenate([t.offsets for t in tables] or [np.zeros((0, width), np.int64)]),
+            sizes=np.concatenate([t.sizes for t in tables] or [np.zeros((0, width), np.int64)]),
+            lengths=np.concatenate([t.lengths for t in tables] or [np.zeros(0, np.int64)]),
+            keys=np.asarray([k for t in tables for k in t.keys], dtype=str),
         )
         if max_length is not None:
             keep = index.lengths <= max_length
@@ -204,60 +196,6 @@ class ShardIndex:
             self.lengths[rows],
             self.keys[rows],
         )
-
-
-def _shard_members(path: Path) -> dict[str, dict[str, tarfile.TarInfo]]:
-    """Members per sample key of an uncompressed tar shard. A truncated or corrupt shard keeps the
-    complete samples before the damage, with a warning naming the file and the byte offset."""
-    with open(path, "rb") as handle:
-        magic = handle.read(6)
-    for prefix, kind in (
-        (b"\x1f\x8b", "gzip"),
-        (b"BZh", "bzip2"),
-        (b"\xfd7zXZ", "xz"),
-        (b"\x28\xb5\x2f\xfd", "zstd"),
-    ):
-        if magic.startswith(prefix):
-            raise ValueError(
-                f"{path}: a {kind}-compressed shard; mwl reads samples by byte offset from uncompressed"
-                " .tar shards (decompress it, or prepare again)"
-            )
-    size = path.stat().st_size
-    members: dict[str, dict[str, tarfile.TarInfo]] = {}
-    damage = None
-    with tarfile.open(path, "r:") as tar:
-        try:
-            for member in tar:
-                if member.offset_data + member.size > size:
-                    damage = f"member {member.name} runs past the end of the file"
-                    break
-                match = _KEY_EXT.match(member.name)
-                if member.isfile() and match and match.group(2) in FIELDS + MESH_FIELDS:
-                    members.setdefault(match.group(1), {})[match.group(2)] = member
-        except tarfile.TarError as error:
-            damage = str(error)
-    if damage is not None:
-        complete = {key: fields for key, fields in members.items() if all(f in fields for f in FIELDS)}
-        intact = max((m.offset_data + m.size for f in complete.values() for m in f.values()), default=0)
-        rank_zero_warn(
-            f"{path}: truncated or corrupt after byte {intact} of {size} ({damage}); using the"
-            f" {len(complete)} complete samples before it"
-        )
-        members = complete
-    return members
-
-
-def _npy_shape(handle, name: str) -> tuple[int, ...]:
-    try:
-        fmt = np.lib.format
-        version = fmt.read_magic(handle)
-        read_header = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
-        shape, _, dtype = read_header(handle)
-    except ValueError as error:
-        raise ValueError(f"{name}: not a .npy array ({error})") from error
-    if dtype.hasobject:
-        raise ValueError(f"{name}: object arrays are refused (nothing is unpickled)")
-    return shape
 
 
 class _ShardFiles:
@@ -480,10 +418,10 @@ class ShardBatches(IterableDataset):
         return arrays
 
     def _read(self, row: int, fields: Sequence[str]) -> dict[str, np.ndarray]:
-        """The arrays ``fields`` (members of ``FIELDS + MESH_FIELDS``) of sample ``row``, by name stem."""
+        """The arrays ``fields`` (members of ``ARRAY_FIELDS``) of sample ``row``, by name stem."""
         index = self.index
         name = f"{index.paths[index.shard[row]]}:{index.keys[row]}"
-        columns = [(FIELDS + MESH_FIELDS).index(field) for field in fields]
+        columns = [ARRAY_FIELDS.index(field) for field in fields]
         return {
             field.split(".")[0]: _load_npy(
                 self.files.read(int(index.shard[row]), int(index.offsets[row, i]), int(index.sizes[row, i])),

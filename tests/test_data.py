@@ -188,6 +188,32 @@ def test_index_reads_lengths_without_payloads(shards: Path) -> None:
     assert 0 < len(shorter) < 13 and (shorter.lengths <= 20).all()
 
 
+def test_record_tables_spare_the_tar_scan_and_stale_ones_are_ignored(tmp_path: Path, monkeypatch) -> None:
+    import tarfile
+
+    from mwl.io import write_json
+    from mwl.schema import read_records, records_json, records_path, scan_shard
+
+    root = write_random_shards(tmp_path / "s", {"train": [5, 4]})
+    shards = resolve_shards(root, "train")
+    scanned = ShardIndex.build(shards)
+    for shard in shards:
+        write_json(records_path(shard), records_json(scan_shard(shard), shard.stat().st_size))
+
+    def no_tar(*args, **kwargs):
+        raise AssertionError("a tar was opened although its record table is valid")
+
+    monkeypatch.setattr(tarfile, "open", no_tar)
+    tabled = ShardIndex.build(shards)
+    for field in ("shard", "offsets", "sizes", "lengths", "keys"):
+        assert np.array_equal(getattr(tabled, field), getattr(scanned, field)), field
+    monkeypatch.undo()
+    with open(shards[1], "ab") as handle:  # the shard changed after its table was written
+        handle.write(b"\0" * 1024)
+    assert read_records(shards[1]) is None
+    assert np.array_equal(ShardIndex.build(shards).keys, scanned.keys)
+
+
 def test_truncated_shard_keeps_its_complete_samples_and_compressed_is_refused(tmp_path: Path) -> None:
     import gzip
     import warnings

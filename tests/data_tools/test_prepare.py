@@ -126,6 +126,17 @@ def test_shards_have_design_keys_dtypes_and_consistent_content(baseline):
     assert total == stats["samples"]["total"] > 0
 
 
+def test_every_shard_has_its_record_table(baseline):
+    from mwl.schema import read_records, records_path, scan_shard
+
+    shards = sorted(baseline.glob("*.tar"))
+    assert shards and all(records_path(shard).is_file() for shard in shards)
+    for shard in shards:
+        table, scanned = read_records(shard), scan_shard(shard)
+        assert table is not None and table.keys == scanned.keys
+        assert np.array_equal(table.offsets, scanned.offsets) and np.array_equal(table.voxels, scanned.voxels)
+
+
 def test_only_npy_and_json_members(baseline):
     for shard in baseline.glob("*.tar"):
         with tarfile.open(shard) as tar:

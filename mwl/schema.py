@@ -1,0 +1,192 @@
+"""The shard format in one place: record fields and dtypes, the key split, file names, member
+bytes, and the per-shard record table that lets training start without reading a tar.
+
+A shard ``{split}-{number:06d}.tar`` holds records ``KEY.tokens.npy``, ``KEY.voxels.npy``,
+``KEY.points.npy``, ``KEY.meta.json`` and, with ``prepare --store-mesh``, ``KEY.mesh_vertices.npy``
+and ``KEY.mesh_faces.npy`` (docs/data.md). Beside it, ``prepare`` writes the shard's record
+table ``{shard}.records.json``: per record its key, token rows, voxel count and the byte
+offset and size of every array member. ``shard_table`` reads it when it matches the shard's
+size and scans the tar otherwise (older shards, or a table that was not copied along).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+SPLITS = ("train", "val")
+FIELDS = ("tokens.npy", "voxels.npy", "points.npy")  # every record
+MESH_FIELDS = ("mesh_vertices.npy", "mesh_faces.npy")  # the normalised mesh, for online augmentation
+ARRAY_FIELDS = FIELDS + MESH_FIELDS
+META_FIELD = "meta.json"
+DTYPES = {  # what prepare writes, per array member
+    "tokens.npy": ("int16", "int32"),
+    "voxels.npy": ("int16",),
+    "points.npy": ("float16",),
+    "mesh_vertices.npy": ("float32",),
+    "mesh_faces.npy": ("int32",),
+}
+INDEX_NAME, STATS_NAME = "index.json", "stats.json"
+RECORDS_SUFFIX = ".records.json"
+RECORDS_VERSION = 1
+KEY_EXT = re.compile(r"^((?:.*/|)[^./]+)[.]([^/]*)$")  # webdataset's key / extension split
+COMPRESSED = ((b"\x1f\x8b", "gzip"), (b"BZh", "bzip2"), (b"\xfd7zXZ", "xz"), (b"\x28\xb5\x2f\xfd", "zstd"))
+
+
+def shard_name(split: str, number: int) -> str:
+    return f"{split}-{number:06d}.tar"
+
+
+def split_member(name: str) -> tuple[str, str] | None:
+    """``(key, field)`` of a tar member name, as webdataset splits it; None when it has no field."""
+    match = KEY_EXT.match(name)
+    return (match.group(1), match.group(2)) if match else None
+
+
+def npy_bytes(array: np.ndarray) -> bytes:
+    """The ``.npy`` file of an array (no pickling possible: numeric dtypes only)."""
+    if array.dtype == object:
+        raise ValueError("refusing to write an object array (it would need pickle)")
+    buffer = io.BytesIO()
+    np.save(buffer, np.ascontiguousarray(array), allow_pickle=False)
+    return buffer.getvalue()
+
+
+def json_bytes(value: dict) -> bytes:
+    return json.dumps(value, sort_keys=True, separators=(",", ":")).encode()
+
+
+def npy_shape(handle, name: str) -> tuple[int, ...]:
+    """Shape from the ``.npy`` header at the handle's position; refuses object arrays."""
+    try:
+        fmt = np.lib.format
+        version = fmt.read_magic(handle)
+        read_header = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
+        shape, _, dtype = read_header(handle)
+    except ValueError as error:
+        raise ValueError(f"{name}: not a .npy array ({error})") from error
+    if dtype.hasobject:
+        raise ValueError(f"{name}: object arrays are refused (nothing is unpickled)")
+    return shape
+
+
+@dataclass
+class ShardTable:
+    """Where each record of one shard lies: what training needs to read records by offset."""
+
+    keys: list[str]
+    lengths: np.ndarray  # (n,) token rows
+    voxels: np.ndarray  # (n,) occupied voxels
+    offsets: np.ndarray  # (n, len(ARRAY_FIELDS)) byte offset of each member's data; -1: absent
+    sizes: np.ndarray  # (n, len(ARRAY_FIELDS)) its size in bytes; -1: absent
+    damage: str | None = None  # why the scan stopped early (truncated or corrupt shard)
+
+
+def scan_shard(path: Path) -> ShardTable:
+    """Read a shard's tar headers and array headers. A truncated or corrupt shard gives the
+    complete records before the damage (``damage`` says where); compressed shards are refused."""
+    import tarfile
+
+    path = Path(path)
+    with open(path, "rb") as handle:
+        magic = handle.read(6)
+    for prefix, kind in COMPRESSED:
+        if magic.startswith(prefix):
+            raise ValueError(
+                f"{path}: a {kind}-compressed shard; mwl reads samples by byte offset from uncompressed"
+                " .tar shards (decompress it, or prepare again)"
+            )
+    size = path.stat().st_size
+    members: dict[str, dict[str, tarfile.TarInfo]] = {}
+    damage = None
+    with tarfile.open(path, "r:") as tar:
+        try:
+            for member in tar:
+                if member.offset_data + member.size > size:
+                    damage = f"member {member.name} runs past the end of the file"
+                    break
+                parts = split_member(member.name)
+                if member.isfile() and parts and parts[1] in ARRAY_FIELDS:
+                    members.setdefault(parts[0], {})[parts[1]] = member
+        except tarfile.TarError as error:
+            damage = str(error)
+    if damage is not None:
+        members = {key: fields for key, fields in members.items() if all(f in fields for f in FIELDS)}
+        intact = max((m.offset_data + m.size for f in members.values() for m in f.values()), default=0)
+        damage = f"truncated or corrupt after byte {intact} of {size} ({damage})"
+    keys, lengths, voxels, offsets, sizes = [], [], [], [], []
+    with open(path, "rb") as handle:
+        for key, fields in members.items():
+            absent = [f for f in FIELDS if f not in fields]
+            if absent:
+                raise ValueError(f"{path}: sample {key!r} lacks {', '.join(absent)}")
+            shapes = []
+            for field in ("tokens.npy", "voxels.npy"):
+                handle.seek(fields[field].offset_data)
+                shapes.append(npy_shape(handle, f"{path}:{key}.{field}")[0])
+            keys.append(key)
+            lengths.append(shapes[0])
+            voxels.append(shapes[1])
+            offsets.append([fields[f].offset_data if f in fields else -1 for f in ARRAY_FIELDS])
+            sizes.append([fields[f].size if f in fields else -1 for f in ARRAY_FIELDS])
+    width = len(ARRAY_FIELDS)
+    return ShardTable(
+        keys,
+        np.asarray(lengths, dtype=np.int64),
+        np.asarray(voxels, dtype=np.int64),
+        np.asarray(offsets, dtype=np.int64).reshape(-1, width),
+        np.asarray(sizes, dtype=np.int64).reshape(-1, width),
+        damage,
+    )
+
+
+def records_path(shard: Path) -> Path:
+    return Path(f"{shard}{RECORDS_SUFFIX}")
+
+
+def records_json(table: ShardTable, shard_bytes: int) -> dict:
+    """The record table file's content (``shard_bytes``: the size it describes)."""
+    return {
+        "version": RECORDS_VERSION,
+        "bytes": shard_bytes,
+        "fields": list(ARRAY_FIELDS),
+        "keys": table.keys,
+        "lengths": table.lengths.tolist(),
+        "voxels": table.voxels.tolist(),
+        "offsets": table.offsets.tolist(),
+        "sizes": table.sizes.tolist(),
+    }
+
+
+def read_records(shard: Path) -> ShardTable | None:
+    """The shard's record table, or None when it is absent, of another version or describes a
+    file of another size (so the caller scans the tar instead)."""
+    path = records_path(shard)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    if (
+        data.get("version") != RECORDS_VERSION
+        or data.get("fields") != list(ARRAY_FIELDS)
+        or data.get("bytes") != Path(shard).stat().st_size
+    ):
+        return None
+    width = len(ARRAY_FIELDS)
+    return ShardTable(
+        list(data["keys"]),
+        np.asarray(data["lengths"], dtype=np.int64),
+        np.asarray(data["voxels"], dtype=np.int64),
+        np.asarray(data["offsets"], dtype=np.int64).reshape(-1, width),
+        np.asarray(data["sizes"], dtype=np.int64).reshape(-1, width),
+    )
+
+
+def shard_table(shard: Path) -> ShardTable:
+    """The record table of ``shard``: from its ``.records.json`` when valid, else by a scan."""
+    return read_records(shard) or scan_shard(shard)
