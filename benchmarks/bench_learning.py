@@ -149,6 +149,7 @@ def predict(
     out: Path,
     threads: int,
     temperature: float | None = None,
+    writer: tuple[str, ...] = (),
 ) -> Path:
     listing = out / "heldout.txt"
     listing.write_text("".join(f"{p.resolve()}\n" for p in heldout))
@@ -166,6 +167,7 @@ def predict(
     argv += ["--writer.metrics=false", "--writer.save_tokens=true"]
     if temperature is not None:
         argv.append(f"--writer.temperature={temperature}")
+    argv += [f"--writer.{option}" for option in writer]
     tool(*argv, threads=threads)
     return predictions
 
@@ -321,6 +323,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--temperature", type=float, default=None, help="sampling temperature (default: the config's)"
     )
+    parser.add_argument(
+        "--writer",
+        nargs="*",
+        default=[],
+        help="more sampling settings for mwl predict, e.g. orient=true top_p=0.9 (as --writer.KEY=VALUE)",
+    )
     parser.add_argument("--no-train", action="store_true", help="reuse the last run's checkpoint in --work")
     parser.add_argument(
         "--checkpoint",
@@ -362,7 +370,9 @@ def main(argv: list[str] | None = None) -> int:
     else:
         checkpoint = work / "runs" / "checkpoints" / "last.ckpt"
         training = train(work, shards, args.minutes, args.threads, args.overrides, run=not args.no_train)
-    predictions = predict(checkpoint, shards, heldout, out, args.threads, args.temperature)
+    predictions = predict(
+        checkpoint, shards, heldout, out, args.threads, args.temperature, tuple(args.writer)
+    )
     diagnostics = {
         "kinds": teacher_forced(checkpoint, str(shards), args.threads),
         "sequences": along_sequences(predictions, heldout_dir, off=1.5),
@@ -382,6 +392,7 @@ def main(argv: list[str] | None = None) -> int:
         "heldout": f"{len(heldout)} meshes from {_shown(heldout_dir)}",
         "threads": args.threads,
         "temperature": args.temperature,
+        "writer": args.writer,
         "overrides": args.overrides,
         "checkpoint": _shown(checkpoint),
         "parameters": sum(v.numel() for v in weights.values()),

@@ -143,6 +143,7 @@ class MeshWeaverModule(L.LightningModule):
             top_p=sampling.top_p,
             generator=generators,
             scaffold=sampling.scaffold,
+            orient=sampling.orient,
             progress=GenerationProgress([item.name for item in batch.items], self.tokenizer.bos),
         )
         seconds = time.perf_counter() - start

@@ -61,6 +61,7 @@ class SamplingConfig:
     max_faces: int = 8000
     max_steps: int | None = None
     scaffold: bool | None = None
+    orient: bool = False
 
     @property
     def steps_limit(self) -> int:
@@ -366,6 +367,9 @@ class MeshPredictionWriter(BasePredictionWriter):
         max_faces: Bounds generation to ``2 * max_faces`` decoding rows (unless ``max_steps``).
         max_steps: Decoding rows per mesh (overrides ``max_faces``).
         scaffold: Mask empty voxels while sampling; ``None``: the model config's default.
+        orient: Orientation guard: at the finest level, mask cells that would close a face facing
+            against the input's surface normals (mesh face normals, or the estimated normals of
+            a point cloud); see docs/model.md.
         metrics: Score each output against its input surface with ``mwl.metrics``.
         metrics_preset: ``mwl.metrics`` preset (``default`` = 100K samples, ``10k``, ``bpt``).
         preview: Also write ``OUT/<name>.png`` (input and output, several views).
@@ -384,6 +388,7 @@ class MeshPredictionWriter(BasePredictionWriter):
         max_faces: int = 8000,
         max_steps: int | None = None,
         scaffold: bool | None = None,
+        orient: bool = False,
         metrics: bool = True,
         metrics_preset: str = "default",
         preview: bool = False,
@@ -394,7 +399,9 @@ class MeshPredictionWriter(BasePredictionWriter):
         if temperature < 0 or (top_p is not None and not 0 < top_p <= 1) or (top_k is not None and top_k < 1):
             raise ValueError("need temperature >= 0, 0 < top_p <= 1 and top_k >= 1")
         self.output_dir = Path(output_dir)
-        self.sampling = SamplingConfig(temperature, top_p, top_k, seed, max_faces, max_steps, scaffold)
+        self.sampling = SamplingConfig(
+            temperature, top_p, top_k, seed, max_faces, max_steps, scaffold, orient
+        )
         self.metrics, self.metrics_preset, self.preview = metrics, metrics_preset, preview
         self.suffix = suffix.lstrip(".").lower()
         self.save_tokens = save_tokens

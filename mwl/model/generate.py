@@ -70,6 +70,7 @@ def sample(
     use_cross_cache: bool = True,
     return_logits: bool = False,
     progress: Callable[[int, Tensor, Tensor], None] | None = None,
+    orient: bool = False,
 ) -> Sampled:
     """Generate up to ``max_steps`` rows for each of the ``B = points.shape[0]`` conditions.
 
@@ -78,7 +79,9 @@ def sample(
     ``top_k`` / ``top_p`` filter before sampling; ``generator`` makes it reproducible: one
     for the batch, or one per condition, so that each condition's output depends only on its
     own stream, whatever else shares the batch. ``progress(step, tokens, done)`` is called
-    after every decoded row (``tokens[B, step + 1, n_levels]`` so far).
+    after every decoded row (``tokens[B, step + 1, n_levels]`` so far). ``orient`` (the
+    orientation guard) masks, at the finest level, the cells that would close a face whose
+    normal opposes the condition's surface normals there (:func:`_facing`).
     """
     if max_steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
@@ -132,6 +135,14 @@ def sample(
             if logits_out is not None:
                 logits_out[lv].append(logits)
             allowed = _allowed(grid, voxels, lv, parent, state, scaffold, centre_row)  # (B, V_l)
+            if orient:
+                facing = _facing(grid, points, parent, state, lv)  # (B, D^3) vertex cells
+                if lv == 0:  # the BOS / EOS (and centre-range) columns follow the vertex cells
+                    facing = torch.cat([facing, facing.new_ones(b, allowed.shape[1] - facing.shape[1])], 1)
+                else:
+                    facing = facing | special[:, None]
+                keep = (allowed & facing).any(-1, keepdim=True)
+                allowed = torch.where(keep, allowed & facing, allowed)  # never leave a row without choice
             if lv == 0:
                 allowed[~allowed.any(-1), grid.eos] = True
             else:
@@ -206,6 +217,38 @@ def _allowed(
         parts.append(patch_start)  # BOS
     parts.append(patch_end)  # EOS
     return torch.cat(parts, dim=1)
+
+
+ORIENT_NEIGHBOURS = 8  # condition points whose mean normal is the surface normal at a face
+
+
+def _facing(grid, points: Tensor, parent: Tensor, state: _Grammar, level: int) -> Tensor:
+    """Bool ``[B, D^3]``: level-``level`` candidate cells in which the face ``(centre, prev, q)``
+    can face the way the surface does, for some finest cell ``q`` of the candidate (a cell's
+    corners are tested, so a cell that straddles the boundary stays allowed). The surface
+    normal is the mean normal of the ``ORIENT_NEIGHBOURS`` condition points nearest to the
+    edge ``(centre, prev)``. True everywhere when the ring has no previous vertex (no face is
+    formed); degenerate faces are never masked, so only flips are removed.
+
+    ``points`` ``[B, P, 6]``: xyz in the normalised cube and unit normals, as the encoder sees
+    them; a decoded face ``(c, p, q)`` faces along ``(p - c) x (q - c)``."""
+    scale = grid.resolution // grid.resolutions[level]
+    cells = grid.children(parent, level)  # (B, D^3, 3) at this level's resolution
+    corner = torch.tensor(
+        [[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], device=cells.device
+    ) * (scale - 1)  # (8, 3) finest-cell offsets of a cell's corners
+    q = (cells[:, :, None] * scale + corner).float()  # (B, D^3, 8, 3) finest cells
+    centre, prev = state.centre.float(), state.prev.float()  # (B, 3)
+    edge = (prev - centre)[:, None, None].expand_as(q)
+    normal = torch.cross(edge, q - centre[:, None, None], dim=-1)  # (B, D^3, 8, 3)
+    anchor = ((centre + prev) / 2 + 0.5) / grid.resolution - 0.5  # (B, 3) in the normalised cube
+    k = min(ORIENT_NEIGHBOURS, points.shape[1])
+    nearest = torch.cdist(anchor[:, None], points[:, :, :3].float())[:, 0].topk(k, largest=False).indices
+    surface = torch.gather(points[:, :, 3:].float(), 1, nearest[..., None].expand(-1, -1, 3)).mean(
+        1
+    )  # (B, 3)
+    facing = ((normal * surface[:, None, None]).sum(-1) >= 0).any(-1)  # (B, D^3)
+    return facing | (state.ring < 1)[:, None]
 
 
 def _advance(grid, state: _Grammar, row: Tensor, fine: Tensor) -> _Grammar:

@@ -264,6 +264,7 @@ class MeshWeaver(nn.Module):
         use_cache: bool = True,
         use_cross_cache: bool = True,
         progress: Callable[[int, Tensor, Tensor], None] | None = None,
+        orient: bool = False,
     ) -> list[np.ndarray]:
         """Sample token arrays ``[L, n_levels]`` (int64), one per batch item, each ending with
         its EOS row when one was produced within ``max_steps`` rows. See :func:`mwl.model.generate.sample`."""
@@ -282,6 +283,7 @@ class MeshWeaver(nn.Module):
             use_cache=use_cache,
             use_cross_cache=use_cross_cache,
             progress=progress,
+            orient=orient,
         )
         tokens = out.tokens.cpu().numpy()
         return [tokens[i, : int(n)] for i, n in enumerate(out.lengths.cpu())]

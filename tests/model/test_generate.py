@@ -173,3 +173,38 @@ def test_grammar_masks_accept_every_tokenized_mesh(center_vocab, shared_meshes):
         vertices, faces = load_mesh(path)
         tokens = torch.from_numpy(tokenizer.encode(normalize(vertices, faces)[0], faces).astype("int64"))
         assert _grammar_rejections(model.grid, tokens) == [], path.name
+
+
+def _flipped_share(model, batch, tokens_list) -> float:
+    """Share of decoded faces whose normal opposes the mean normal of the 8 nearest condition points."""
+    tokenizer = model.config.tokenizer()
+    flipped = total = 0
+    for b, tokens in enumerate(tokens_list):
+        cells, faces = tokenizer.decode(tokens)
+        corners = (torch.as_tensor(cells, dtype=torch.float32)[faces] + 0.5) / tokenizer.resolution - 0.5
+        normal = torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        nearest = torch.cdist(corners.mean(1), batch.points[b, :, :3]).topk(8, largest=False).indices
+        surface = batch.points[b, :, 3:][nearest].mean(1)
+        flipped += int(((normal * surface).sum(-1) < 0).sum())
+        total += len(faces)
+    return flipped / max(total, 1)
+
+
+def test_orientation_guard_removes_flipped_faces(batch_of):
+    model = tiny()
+    batch = batch_of(model.config)
+    runs = {
+        orient: model.generate(
+            batch.voxel_coords,
+            batch.points,
+            max_steps=120,
+            temperature=1.0,
+            generator=torch.Generator().manual_seed(1),
+            orient=orient,
+        )
+        for orient in (False, True)
+    }
+    unguarded, guarded = (_flipped_share(model, batch, runs[o]) for o in (False, True))
+    # an untrained model winds its faces at random; what the guard leaves are the implicit
+    # closing faces and faces whose edge and centroid see different normals (at creases)
+    assert unguarded > 0.3 and guarded < unguarded / 3
