@@ -43,7 +43,8 @@ class GenerationEval(pl.Callback):
         preset: ``mwl.metrics`` preset (``default``, ``10k``, ``bpt``).
         normalize: ``each`` (protocol default) or ``reference``.
         max_steps: generation limit in rows; ``None`` = twice the longest reference of the batch.
-        temperature, top_k, top_p: sampling settings passed to ``generate`` (temperature 0 = greedy).
+        temperature, top_k, top_p, orient: sampling settings passed to ``generate`` (temperature
+            0 = greedy; ``orient``: the orientation guard, on as in ``mwl predict``).
         seed: generation and sampling seed (rank added), so runs are comparable.
         prefix: metric name prefix.
         preview: how many of rank 0's generated meshes to draw beside their references each time
@@ -62,6 +63,7 @@ class GenerationEval(pl.Callback):
         temperature: float = 0.5,
         top_k: int | None = None,
         top_p: float | None = None,
+        orient: bool = True,
         seed: int = 0,
         prefix: str = "val_gen",
         preview: int = 0,
@@ -70,7 +72,7 @@ class GenerationEval(pl.Callback):
             raise ValueError("every_n_epochs and num_samples must be at least 1, preview at least 0")
         self.every_n_epochs, self.num_samples = every_n_epochs, num_samples
         self.normalize, self.max_steps = normalize, max_steps
-        self.temperature, self.top_k, self.top_p = temperature, top_k, top_p
+        self.temperature, self.top_k, self.top_p, self.orient = temperature, top_k, top_p, orient
         self.seed, self.prefix, self.preview = seed, prefix, preview
         self.previews: list[tuple] = []  # (reference, prediction) as (vertices, faces) pairs
         self.cache = ReferenceCache(preset=preset, seed=seed)
@@ -112,6 +114,7 @@ class GenerationEval(pl.Callback):
             top_k=self.top_k,
             top_p=self.top_p,
             generator=self._generator,
+            orient=self.orient,
         )
         tokenizer = pl_module.tokenizer
         for i, tokens in enumerate(generated):

@@ -61,7 +61,7 @@ class SamplingConfig:
     max_faces: int = 8000
     max_steps: int | None = None
     scaffold: bool | None = None
-    orient: bool = False
+    orient: bool = True
 
     @property
     def steps_limit(self) -> int:
@@ -367,9 +367,10 @@ class MeshPredictionWriter(BasePredictionWriter):
         max_faces: Bounds generation to ``2 * max_faces`` decoding rows (unless ``max_steps``).
         max_steps: Decoding rows per mesh (overrides ``max_faces``).
         scaffold: Mask empty voxels while sampling; ``None``: the model config's default.
-        orient: Orientation guard: at the finest level, mask cells that would close a face facing
-            against the input's surface normals (mesh face normals, or the estimated normals of
-            a point cloud); see docs/model.md.
+        orient: Orientation guard: mask cells that could only close a face facing against the
+            input's surface normals (mesh face normals, or the estimated normals of a point
+            cloud); on by default because the learning benchmark measured it better; ``false``
+            samples as the paper does. See docs/model.md.
         metrics: Score each output against its input surface with ``mwl.metrics``.
         metrics_preset: ``mwl.metrics`` preset (``default`` = 100K samples, ``10k``, ``bpt``).
         preview: Also write ``OUT/<name>.png`` (input and output, several views).
@@ -388,7 +389,7 @@ class MeshPredictionWriter(BasePredictionWriter):
         max_faces: int = 8000,
         max_steps: int | None = None,
         scaffold: bool | None = None,
-        orient: bool = False,
+        orient: bool = True,
         metrics: bool = True,
         metrics_preset: str = "default",
         preview: bool = False,

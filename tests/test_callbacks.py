@@ -52,7 +52,16 @@ class EchoModel(torch.nn.Module):
         self.calls: list[dict] = []
 
     def generate(
-        self, voxel_coords, points, *, max_steps, temperature=0.5, top_k=None, top_p=None, generator=None
+        self,
+        voxel_coords,
+        points,
+        *,
+        max_steps,
+        temperature=0.5,
+        top_k=None,
+        top_p=None,
+        generator=None,
+        orient=False,
     ):
         self.calls.append(
             {
