@@ -412,8 +412,12 @@ def main(argv: list[str] | None = None) -> int:
         ship(checkpoint, args.ship.resolve())
     if args.out is None:
         command = "python -m benchmarks.bench_learning" + (" --quick" if args.quick else "")
-        if args.minutes != 40.0 and not args.quick:
+        if args.minutes != 40.0 and not args.quick and args.checkpoint is None:
             command += f" --minutes {args.minutes:g}"
+        if args.checkpoint is not None:
+            command += f" --checkpoint {_shown(checkpoint)}"
+        if args.writer:
+            command += " --writer " + " ".join(args.writer)
         RESULTS.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(sheet, RESULTS / "learning_sheet.png")
         (RESULTS / "learning.md").write_text(report_markdown(summary, command))

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mwl.schema import DTYPES, FIELDS, INDEX_NAME, STATS_NAME, split_member
+from mwl.schema import DTYPES, FIELDS, INDEX_NAME, SPLITS, STATS_NAME, file_sha256, records_path, split_member
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -23,6 +23,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sample", action="store_true", help="also open and check the first record")
     parser.add_argument("--failures", type=int, default=10, help="list this many dropped files (default 10)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON instead of tables")
+    parser.add_argument(
+        "--verify",
+        action="store_true",
+        help="check every shard against the size and sha256 its record table holds (exit 1 on a mismatch)",
+    )
+
+
+def verify(out: Path, index: dict) -> list[str]:
+    """Problems found checking each shard of ``index`` against its ``.records.json`` (empty: all good)."""
+    from rich.progress import track
+
+    problems = []
+    shards = [out / name for split in SPLITS for name in index.get(split, {})]
+    for shard in track(shards, description="verify", transient=True):
+        if not shard.is_file():
+            problems.append(f"{shard}: missing")
+            continue
+        try:
+            table = json.loads(records_path(shard).read_text())
+        except (OSError, ValueError):
+            problems.append(f"{shard}: no readable record table {records_path(shard).name}")
+            continue
+        if table.get("bytes") != shard.stat().st_size:
+            problems.append(
+                f"{shard}: {shard.stat().st_size} bytes, the record table says {table.get('bytes')}"
+            )
+        elif table.get("sha256") != file_sha256(shard):
+            problems.append(f"{shard}: sha256 differs from the one recorded at prepare time")
+    return problems
 
 
 def first_record(shard: Path) -> dict[str, object]:
@@ -61,6 +90,14 @@ def main(args: argparse.Namespace) -> int:
         return 1
     stats = json.loads(stats_path.read_text())
     index = json.loads(index_path.read_text()) if index_path.exists() else {}
+    if args.verify:
+        problems = verify(args.out, index)
+        for problem in problems:
+            console.print(f"[red]{problem}")
+        count = sum(len(index.get(split, {})) for split in SPLITS)
+        console.print(f"verified {count} shards: " + (f"{len(problems)} bad" if problems else "all intact"))
+        if problems:
+            return 1
     record = None
     if args.sample:
         shards = [args.out / name for split in ("train", "val") for name in index.get(split, {})]

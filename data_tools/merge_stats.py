@@ -16,7 +16,7 @@ from pathlib import Path
 
 from data_tools.stats import merge
 from mwl.io import write_json
-from mwl.schema import INDEX_NAME, STATS_NAME
+from mwl.schema import INDEX_NAME, STATS_NAME, WIDS_SUFFIX, wids_index
 
 log = logging.getLogger("mwl.merge_stats")
 PART = re.compile(r"^stats\.part-(\d+)-of-(\d+)\.json$")
@@ -67,6 +67,8 @@ def main(args: argparse.Namespace) -> int:
     merged["missing_parts"] = missing
     write_json(args.out / STATS_NAME, merged)
     write_json(args.out / INDEX_NAME, index)
+    for split, shards in index.items():
+        write_json(args.out / f"{split}{WIDS_SUFFIX}", wids_index(split, shards, args.out))
     log.info(
         "merged %d parts: %d samples (%d train, %d val) in %d shards",
         len(parts),

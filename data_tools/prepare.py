@@ -30,7 +30,7 @@ from data_tools.prepare_worker import init_worker, mark_dropped, safe_process
 from data_tools.shards import ShardWriter, finished_shards, remove_shards, remove_temporaries
 from mwl.augment import ROTATIONS
 from mwl.io import write_json
-from mwl.schema import SPLITS
+from mwl.schema import SPLITS, WIDS_SUFFIX, wids_index
 from mwl.tokenizer.meshweaver import TRAVERSALS
 
 log = logging.getLogger("mwl.prepare")
@@ -417,6 +417,9 @@ def main(args: argparse.Namespace) -> int:
     )
     write_json(out / f"stats{suffix}.json", summary)
     write_json(out / f"index{suffix}.json", index)
+    if not suffix:  # a multi-part job gets its wids indexes from merge-stats
+        for split in SPLITS:
+            write_json(out / f"{split}{WIDS_SUFFIX}", wids_index(split, index[split], out))
     write_json(
         state / f"timings{suffix}.json",
         {

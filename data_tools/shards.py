@@ -71,7 +71,7 @@ class ShardWriter:
         self._file.close()
         final = self.out / self._name
         # the record table first: a shard under its final name always has its table beside it
-        write_json(records_path(final), records_json(scan_shard(self._temp), self._temp.stat().st_size))
+        write_json(records_path(final), records_json(scan_shard(self._temp), self._temp))
         os.replace(self._temp, final)
         self._tar = None
 

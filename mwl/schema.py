@@ -4,13 +4,14 @@ bytes, and the per-shard record table that lets training start without reading a
 A shard ``{split}-{number:06d}.tar`` holds records ``KEY.tokens.npy``, ``KEY.voxels.npy``,
 ``KEY.points.npy``, ``KEY.meta.json`` and, with ``prepare --store-mesh``, ``KEY.mesh_vertices.npy``
 and ``KEY.mesh_faces.npy`` (docs/data.md). Beside it, ``prepare`` writes the shard's record
-table ``{shard}.records.json``: per record its key, token rows, voxel count and the byte
-offset and size of every array member. ``shard_table`` reads it when it matches the shard's
+table ``{shard}.records.json``: the shard's size and sha256, and per record its key, token
+rows, voxel count and the byte offset and size of every array member. ``shard_table`` reads it when it matches the shard's
 size and scans the tar otherwise (older shards, or a table that was not copied along).
 """
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import re
@@ -32,6 +33,7 @@ DTYPES = {  # what prepare writes, per array member
     "mesh_faces.npy": ("int32",),
 }
 INDEX_NAME, STATS_NAME = "index.json", "stats.json"
+WIDS_SUFFIX = ".wids.json"  # {split}.wids.json: the same shard list for webdataset's wids
 RECORDS_SUFFIX = ".records.json"
 RECORDS_VERSION = 1
 KEY_EXT = re.compile(r"^((?:.*/|)[^./]+)[.]([^/]*)$")  # webdataset's key / extension split
@@ -149,17 +151,40 @@ def records_path(shard: Path) -> Path:
     return Path(f"{shard}{RECORDS_SUFFIX}")
 
 
-def records_json(table: ShardTable, shard_bytes: int) -> dict:
-    """The record table file's content (``shard_bytes``: the size it describes)."""
+def records_json(table: ShardTable, shard: Path) -> dict:
+    """The record table file's content for ``shard`` (its size and sha256 included)."""
     return {
         "version": RECORDS_VERSION,
-        "bytes": shard_bytes,
+        "bytes": Path(shard).stat().st_size,
+        "sha256": file_sha256(shard),
         "fields": list(ARRAY_FIELDS),
         "keys": table.keys,
         "lengths": table.lengths.tolist(),
         "voxels": table.voxels.tolist(),
         "offsets": table.offsets.tolist(),
         "sizes": table.sizes.tolist(),
+    }
+
+
+def file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def wids_index(split: str, shards: dict[str, int], folder: Path) -> dict:
+    """A ``wids`` shard index (``{split}.wids.json``) of the ``shards`` (name -> samples) in ``folder``;
+    shard urls are relative to the index file."""
+    return {
+        "__kind__": "wids-shard-index-v1",
+        "wids_version": 1,
+        "name": f"mwl-{split}",
+        "shardlist": [
+            {"url": name, "nsamples": count, "filesize": (folder / name).stat().st_size}
+            for name, count in shards.items()
+        ],
     }
 
 

@@ -198,7 +198,7 @@ def test_record_tables_spare_the_tar_scan_and_stale_ones_are_ignored(tmp_path: P
     shards = resolve_shards(root, "train")
     scanned = ShardIndex.build(shards)
     for shard in shards:
-        write_json(records_path(shard), records_json(scan_shard(shard), shard.stat().st_size))
+        write_json(records_path(shard), records_json(scan_shard(shard), shard))
 
     def no_tar(*args, **kwargs):
         raise AssertionError("a tar was opened although its record table is valid")

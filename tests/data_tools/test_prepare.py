@@ -137,6 +137,24 @@ def test_every_shard_has_its_record_table(baseline):
         assert np.array_equal(table.offsets, scanned.offsets) and np.array_equal(table.voxels, scanned.voxels)
 
 
+def test_wids_index_and_verify_catch_a_changed_shard(baseline, tmp_path, capsys):
+    import shutil
+
+    index = json.loads((baseline / "index.json").read_text())
+    wids = json.loads((baseline / "train.wids.json").read_text())
+    assert wids["wids_version"] == 1 and wids["__kind__"] == "wids-shard-index-v1"
+    assert [(s["url"], s["nsamples"]) for s in wids["shardlist"]] == list(index["train"].items())
+    copy = tmp_path / "copy"
+    shutil.copytree(baseline, copy)
+    assert _call(inspect_shards, copy, "--verify") == 0
+    shard = copy / next(iter(index["train"]))
+    data = bytearray(shard.read_bytes())
+    data[600] ^= 0xFF  # one flipped byte inside the first member's data, same size
+    shard.write_bytes(bytes(data))
+    assert _call(inspect_shards, copy, "--verify") == 1
+    assert "sha256 differs" in capsys.readouterr().out
+
+
 def test_only_npy_and_json_members(baseline):
     for shard in baseline.glob("*.tar"):
         with tarfile.open(shard) as tar:
