@@ -3,8 +3,8 @@
 ``python -m benchmarks.learning_diagnostics --checkpoint CKPT [--shards DIR] [--predictions DIR]``
 
 1. **Per token kind** (teacher forcing on the validation shards of ``--shards``): every target
-   row is a BOS, a patch centre (the row after a BOS), a ring vertex, a separator (a ring row
-   back on the centre's own cell, rule 5 of docs/tokenizer.md) or the EOS. For each kind: rows,
+   row is a BOS, a patch center (the row after a BOS), a ring vertex, a separator (a ring row
+   back on the center's own cell, rule 5 of docs/tokenizer.md) or the EOS. For each kind: rows,
    scaffold-masked accuracy per level (what sampling sees) and whole-row accuracy (every level
    right: the vertex lands in the right cell).
 2. **Along sampled sequences** (``--predictions``: a ``mwl predict`` output folder written with
@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-KINDS = ("BOS", "centre", "ring", "separator", "EOS")
+KINDS = ("BOS", "center", "ring", "separator", "EOS")
 TENTHS = 10
 
 
@@ -40,11 +40,11 @@ def token_kinds(tokens: np.ndarray, length: int, bos: int, eos: int) -> np.ndarr
     after_bos = np.zeros(length, dtype=bool)
     after_bos[1:] = level0[:-1] == bos
     vertex = (level0 != bos) & (level0 != eos)
-    kinds[after_bos & vertex] = KINDS.index("centre")
-    # separator: a ring row equal to its patch's centre row
-    centre_of = np.maximum.accumulate(np.where(after_bos & vertex, np.arange(length), 0))
-    same = (tokens[:length] == tokens[centre_of]).all(axis=1)
-    kinds[vertex & ~after_bos & same & (centre_of > 0)] = KINDS.index("separator")
+    kinds[after_bos & vertex] = KINDS.index("center")
+    # separator: a ring row equal to its patch's center row
+    center_of = np.maximum.accumulate(np.where(after_bos & vertex, np.arange(length), 0))
+    same = (tokens[:length] == tokens[center_of]).all(axis=1)
+    kinds[vertex & ~after_bos & same & (center_of > 0)] = KINDS.index("separator")
     return kinds
 
 

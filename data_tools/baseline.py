@@ -41,7 +41,7 @@ def quantization_floor(
     """The mesh a perfect tokenized model at ``resolution`` would emit, in the input's frame.
 
     Normalise to the unit cube, quantise + clean + order exactly as the
-    tokenizer does (``quantize_mesh``), dequantise to cell centres, map back.
+    tokenizer does (``quantize_mesh``), dequantise to cell centers, map back.
     """
     normalized, transform = normalize(vertices, faces)
     cells, out_faces = quantize_mesh(normalized, faces, resolution, normalized=True)

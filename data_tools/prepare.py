@@ -134,7 +134,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("sample content")
     group.add_argument("--tokenizer-partition", default="16,8", help="space partition, e.g. 16,8 or 8,4,4")
     group.add_argument(
-        "--center-vocab", action="store_true", help="centre-vocabulary token form instead of BOS rows"
+        "--center-vocab", action="store_true", help="center-vocabulary token form instead of BOS rows"
     )
     group.add_argument(
         "--traversal",

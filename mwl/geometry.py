@@ -67,7 +67,7 @@ def validate_mesh(
 
 
 def normalization_of(vertices: np.ndarray, faces: np.ndarray | None = None) -> Normalization:
-    """Bounding-box centre to 0 and longest side to 1, over referenced vertices only."""
+    """Bounding-box center to 0 and longest side to 1, over referenced vertices only."""
     vertices = np.asarray(vertices, dtype=np.float64)
     used = vertices if faces is None or len(faces) == 0 else vertices[np.unique(faces)]
     if len(used) == 0:
@@ -99,7 +99,7 @@ def quantize(vertices: np.ndarray, resolution: int = DEFAULT_RESOLUTION) -> np.n
 
 
 def dequantize(cells: np.ndarray, resolution: int = DEFAULT_RESOLUTION) -> np.ndarray:
-    """Cell centres in [-0.5, 0.5]: ``(q + 0.5) / R - 0.5``."""
+    """Cell centers in [-0.5, 0.5]: ``(q + 0.5) / R - 0.5``."""
     return (np.asarray(cells, dtype=np.float64) + 0.5) / resolution - 0.5
 
 

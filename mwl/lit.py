@@ -144,6 +144,7 @@ class MeshWeaverModule(L.LightningModule):
             generator=generators,
             scaffold=sampling.scaffold,
             orient=sampling.orient,
+            surface=sampling.surface,
             progress=GenerationProgress([item.name for item in batch.items], self.tokenizer.bos),
         )
         seconds = time.perf_counter() - start

@@ -4,7 +4,7 @@ Implements the fixed protocol ``mwl-eval-v1`` (docs/evaluation.md) exactly, so
 numbers are comparable across runs, machines and peers:
 
 1. each mesh is normalised on its own (bounding box of the referenced vertices
-   centred at 0, longest side 1.9, i.e. the cube [-0.95, 0.95]); with
+   centered at 0, longest side 1.9, i.e. the cube [-0.95, 0.95]); with
    ``normalize="reference"`` the reference's transform is applied to both, which
    also penalises a global offset or scale;
 2. ``n`` area-uniform surface samples per mesh, each with its face's signed unit
@@ -86,7 +86,7 @@ def _check_options(preset: str, normalize: str) -> None:
 
 
 def eval_normalization(vertices: np.ndarray, faces: np.ndarray) -> Normalization:
-    """Bounding-box centre to 0, longest side to [-0.95, 0.95] (referenced vertices only)."""
+    """Bounding-box center to 0, longest side to [-0.95, 0.95] (referenced vertices only)."""
     unit = normalization_of(vertices, faces)  # longest side 1
     return Normalization(center=unit.center, scale=unit.scale / (2 * HALF_EXTENT))
 

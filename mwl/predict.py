@@ -62,6 +62,7 @@ class SamplingConfig:
     max_steps: int | None = None
     scaffold: bool | None = None
     orient: bool = True
+    surface: bool = False
 
     @property
     def steps_limit(self) -> int:
@@ -371,6 +372,9 @@ class MeshPredictionWriter(BasePredictionWriter):
             input's surface normals (mesh face normals, or the estimated normals of a point
             cloud); on by default because the learning benchmark measured it better; ``false``
             samples as the paper does. See docs/model.md.
+        surface: Surface guard: at the finest level, mask cells that would close a face whose
+            centroid or new edges' midpoints lie off the input's occupied voxels (dilated by one
+            cell). See docs/model.md.
         metrics: Score each output against its input surface with ``mwl.metrics``.
         metrics_preset: ``mwl.metrics`` preset (``default`` = 100K samples, ``10k``, ``bpt``).
         preview: Also write ``OUT/<name>.png`` (input and output, several views).
@@ -390,6 +394,7 @@ class MeshPredictionWriter(BasePredictionWriter):
         max_steps: int | None = None,
         scaffold: bool | None = None,
         orient: bool = True,
+        surface: bool = False,
         metrics: bool = True,
         metrics_preset: str = "default",
         preview: bool = False,

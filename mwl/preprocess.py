@@ -136,8 +136,8 @@ def estimate_normals(xyz: np.ndarray, k: int = NORMAL_NEIGHBOURS) -> np.ndarray:
     normals = np.empty_like(xyz)
     for start in range(0, len(xyz), 65536):  # bounded memory for large scans
         group = xyz[neighbours[start : start + 65536]]  # (n, k, 3)
-        centred = group - group.mean(axis=1, keepdims=True)
-        covariance = np.einsum("nki,nkj->nij", centred, centred)  # (n, 3, 3)
+        centered = group - group.mean(axis=1, keepdims=True)
+        covariance = np.einsum("nki,nkj->nij", centered, centered)  # (n, 3, 3)
         normals[start : start + 65536] = np.linalg.eigh(covariance)[1][:, :, 0]
     outward = ((xyz - xyz.mean(axis=0)) * normals).sum(axis=1) < 0
     normals[outward] *= -1

@@ -4,7 +4,7 @@ Uses matplotlib's Agg backend only (no display, no GPU, no OpenGL), so it runs
 on any server. The projection is done here in numpy (orthographic, painter's
 algorithm: faces drawn back to front) and handed to a 2-D ``PolyCollection``,
 which is far faster than ``mplot3d`` and gives pixel-exact image sizes.
-Meshes are shown y-up (the OBJ/glTF convention), each centred and scaled to fit.
+Meshes are shown y-up (the OBJ/glTF convention), each centered and scaled to fit.
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ def project(
 ) -> tuple[np.ndarray, np.ndarray]:
     """2-D triangles back to front and their shaded RGB: ``(F, 3, 2)``, ``(F, 3)``.
 
-    Vertices are centred on their box and scaled into the unit sphere first, so
+    Vertices are centered on their box and scaled into the unit sphere first, so
     no view clips and every view has the same scale. Shading is two-sided
     Lambert (``|n . light|``) plus ambient, so flipped faces stay visible.
     """

@@ -16,7 +16,7 @@ lie in, reduced to a z-range per (triangle, column) and expanded to cells. The
 test suite checks it against a brute-force separating-axis triangle–box test.
 
 Coordinates: vertices in the normalised cube ``[-0.5, 0.5]^3`` (floats) or integer
-grid cells (taken as the cell centres, like ``geometry.dequantize``). Pure numpy.
+grid cells (taken as the cell centers, like ``geometry.dequantize``). Pure numpy.
 """
 
 from __future__ import annotations

@@ -17,7 +17,7 @@ from mwl.geometry import (
 )
 
 
-def test_normalize_centres_and_scales_referenced_vertices(rng):
+def test_normalize_centers_and_scales_referenced_vertices(rng):
     vertices = rng.normal(size=(50, 3)) * [3, 1, 0.5] + [10, -4, 2]
     vertices[0] = [1e6, 1e6, 1e6]  # unreferenced: ignored
     faces = rng.integers(1, 50, size=(40, 3))
@@ -46,9 +46,9 @@ def test_quantize_formula_clip_and_dequantize(resolution, rng):
     np.testing.assert_array_equal(
         quantize(np.repeat((k / resolution - 0.5)[:, None], 3, 1), resolution)[:, 0], k
     )
-    centres = dequantize(q, resolution)
-    assert np.abs(centres - x).max() <= 0.5 / resolution + 1e-12
-    np.testing.assert_array_equal(quantize(centres, resolution), q)
+    centers = dequantize(q, resolution)
+    assert np.abs(centers - x).max() <= 0.5 / resolution + 1e-12
+    np.testing.assert_array_equal(quantize(centers, resolution), q)
 
 
 def test_clean_merges_and_drops():

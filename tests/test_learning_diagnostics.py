@@ -22,11 +22,11 @@ def test_token_kinds_follow_the_patch_grammar() -> None:
         names = np.array(KINDS)[kinds]
         assert names[-1] == "EOS" and (names == "EOS").sum() == 1
         bos = np.flatnonzero(names == "BOS")
-        assert len(bos) and bos[0] == 0 and (names[bos + 1] == "centre").all()
-        assert (names == "centre").sum() == len(bos)
-        # a separator row repeats its patch's centre; ring rows never do
-        centre_rows = np.maximum.accumulate(np.where(names == "centre", np.arange(len(names)), 0))
-        repeats = (tokens == tokens[centre_rows]).all(axis=1) & (names != "centre")
+        assert len(bos) and bos[0] == 0 and (names[bos + 1] == "center").all()
+        assert (names == "center").sum() == len(bos)
+        # a separator row repeats its patch's center; ring rows never do
+        center_rows = np.maximum.accumulate(np.where(names == "center", np.arange(len(names)), 0))
+        repeats = (tokens == tokens[center_rows]).all(axis=1) & (names != "center")
         assert np.array_equal(
             repeats[: len(names)] & (names != "BOS") & (names != "EOS"), names == "separator"
         )

@@ -35,7 +35,7 @@ def test_every_token_vertex_lies_in_an_occupied_cell(rng, center_vocab):
     assert points.shape == (256, 6)
     assert np.array_equal(voxels, np.unique(voxels, axis=0))
     rows = tokens[(tokens[:, 1:] >= 0).all(axis=1)].astype(np.int64)
-    rows[:, 0] %= tokenizer.partition[0] ** 3  # centre-vocabulary ids fold back onto the cell ids
+    rows[:, 0] %= tokenizer.partition[0] ** 3  # center-vocabulary ids fold back onto the cell ids
     cells = levels_to_cells(rows, tokenizer.partition)
     occupied = {tuple(c) for c in voxels.tolist()}
     assert len(cells) > 0 and all(tuple(c) in occupied for c in cells.tolist())

@@ -15,7 +15,7 @@ class ModelConfig:
     partition: tuple[int, ...] = (16, 8)
     """Space partition D_0..D_{L-1}; its product is the quantisation resolution R. Powers of two."""
     center_vocab: bool = False
-    """Patch centres use a second level-0 id range instead of BOS rows (must match the shards)."""
+    """Patch centers use a second level-0 id range instead of BOS rows (must match the shards)."""
     traversal: Literal["mwl", "paper"] = "mwl"
     """Tokenizer traversal: the improved rules or the paper's plain rule (must match the shards)."""
     dim: int = 1024
@@ -37,7 +37,7 @@ class ModelConfig:
     pointnet_dim: int = 128
     """Hidden width of the per-voxel PointNet."""
     voxel_neighbours: int = 8
-    """Points the per-voxel PointNet pools: the k nearest to each voxel centre (every voxel is
+    """Points the per-voxel PointNet pools: the k nearest to each voxel center (every voxel is
     informed); 0 = only the points inside the voxel (empty voxels get zeros)."""
     cond_tokens: int = 256
     """Global point-cloud tokens prepended to the decoder sequence."""
@@ -55,7 +55,7 @@ class ModelConfig:
     """Each level head also scores the occupied candidate cells by query . key(F[l][cell])."""
     locality: bool = False
     """With the pointer head: a learned bias of each candidate from its distances to the patch
-    centre and the previous vertex (not in the paper; no gain measured, see BENCHMARKS.md)."""
+    center and the previous vertex (not in the paper; no gain measured, see BENCHMARKS.md)."""
     scaffold_loss: bool = True
     """Training: the loss ranks only the classes the scaffold allows (occupied cells, BOS/EOS)."""
     scaffold: bool = True

@@ -26,7 +26,7 @@ class VertexEmbedding(nn.Module):
     ``vertex_repr = "voxel"``: concat of F[l] at the vertex's level-l cell (a learned
     per-level vector where the cell is not occupied), projected; ``"vocab"``: concat of
     static per-level embeddings. BOS/EOS/PAD rows and the sequence start have learned
-    vectors; with ``center_vocab`` patch centres add a learned role vector.
+    vectors; with ``center_vocab`` patch centers add a learned role vector.
     """
 
     def __init__(self, config: ModelConfig, grid: Grid) -> None:
@@ -38,10 +38,10 @@ class VertexEmbedding(nn.Module):
             self.empty = nn.Parameter(torch.zeros(grid.n_levels, config.encoder_dim))
             self.proj = nn.Linear(grid.n_levels * config.encoder_dim, config.dim)
         else:
-            sizes = (grid.vocab_sizes[0] - 1,) + grid.vocab_sizes[1:]  # level 0: vertex (+ centre) ids
+            sizes = (grid.vocab_sizes[0] - 1,) + grid.vocab_sizes[1:]  # level 0: vertex (+ center) ids
             self.tables = nn.ModuleList(nn.Embedding(n, config.dim) for n in sizes)
             self.proj = nn.Linear(grid.n_levels * config.dim, config.dim)
-        self.centre = nn.Parameter(torch.zeros(config.dim)) if grid.center_vocab else None
+        self.center = nn.Parameter(torch.zeros(config.dim)) if grid.center_vocab else None
 
     def start(self, batch: int) -> Tensor:
         """The input that predicts the first row: ``[B, 1, dim]``."""
@@ -61,8 +61,8 @@ class VertexEmbedding(nn.Module):
             safe = torch.where(vertex[:, None], rows, 0).clamp(min=0)
             parts = [table(safe[:, lv]) for lv, table in enumerate(self.tables)]
         x = self.proj(torch.cat(parts, dim=-1))  # (N, dim)
-        if self.centre is not None:
-            x = x + self.grid.is_centre(tok0)[:, None] * self.centre
+        if self.center is not None:
+            x = x + self.grid.is_center(tok0)[:, None] * self.center
         bos = tok0 == self.grid.bos if self.grid.bos is not None else torch.zeros_like(vertex)
         special = self.special(torch.where(bos, BOS_ROW, END_ROW))  # (N, dim)
         return torch.where(vertex[:, None], x, special)
@@ -117,7 +117,7 @@ class LevelHead(nn.Module):
 
 
 class LocalityBias(nn.Module):
-    """A learned logit bias of a candidate cell from its distances to the patch centre and to the
+    """A learned logit bias of a candidate cell from its distances to the patch center and to the
     previous vertex (in cells of the level): the next vertex of a fan lies near both."""
 
     def __init__(self, hidden: int = 16) -> None:

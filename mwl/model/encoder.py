@@ -37,7 +37,7 @@ class SparseBlock(nn.Module):
 class VoxelPointNet(nn.Module):
     """Max-pooled MLP over surface points around each occupied voxel.
 
-    Point input: offset from the cell centre (in cell units, x2) and the normal. With
+    Point input: offset from the cell center (in cell units, x2) and the normal. With
     ``neighbours = k > 0`` every voxel pools its ``k`` nearest points, so every occupied
     voxel is described by the surface near it however sparse the sampling (with 4K points
     at 32^3 only about 60 % of the voxels hold a point, at 8K points and 128^3 about 20 %);
@@ -69,26 +69,26 @@ class VoxelPointNet(nn.Module):
 
     def _nearest(self, voxels: SparseTensor, points: Tensor) -> Tensor:
         r = voxels.resolution
-        centres = (voxels.coords[:, 1:].to(points.dtype) + 0.5) / r - 0.5  # (M, 3)
-        index = nearest_points(voxels.coords[:, 0], centres, points[..., :3], self.neighbours)  # (M, k)
+        centers = (voxels.coords[:, 1:].to(points.dtype) + 0.5) / r - 0.5  # (M, 3)
+        index = nearest_points(voxels.coords[:, 0], centers, points[..., :3], self.neighbours)  # (M, k)
         flat = points.reshape(-1, points.shape[-1])  # (B*P, 6)
         near = flat[index]  # (M, k, 6)
-        local = torch.cat([(near[..., :3] - centres[:, None]) * (2 * r), near[..., 3:]], dim=-1)
+        local = torch.cat([(near[..., :3] - centers[:, None]) * (2 * r), near[..., 3:]], dim=-1)
         return self.out(self.mlp(local).amax(dim=1))  # (M, out_dim)
 
 
 @torch.no_grad()
-def nearest_points(batch: Tensor, centres: Tensor, xyz: Tensor, k: int, chunk: int = 4096) -> Tensor:
-    """Rows ``[M, k]`` of ``xyz.flatten(0, 1)`` (``[B, P, 3]``) nearest to each centre ``[M, 3]`` of
-    batch item ``batch`` ``[M]`` (brute force in chunks of ``chunk`` centres; fine on CPU and GPU)."""
+def nearest_points(batch: Tensor, centers: Tensor, xyz: Tensor, k: int, chunk: int = 4096) -> Tensor:
+    """Rows ``[M, k]`` of ``xyz.flatten(0, 1)`` (``[B, P, 3]``) nearest to each center ``[M, 3]`` of
+    batch item ``batch`` ``[M]`` (brute force in chunks of ``chunk`` centers; fine on CPU and GPU)."""
     b, p, _ = xyz.shape
     k = min(k, p)
-    out = torch.empty(centres.shape[0], k, dtype=torch.long, device=centres.device)
+    out = torch.empty(centers.shape[0], k, dtype=torch.long, device=centers.device)
     for item in range(b):
         rows = (batch == item).nonzero()[:, 0]
         for start in range(0, rows.shape[0], chunk):
             sel = rows[start : start + chunk]
-            distance = torch.cdist(centres[sel], xyz[item])  # (c, P)
+            distance = torch.cdist(centers[sel], xyz[item])  # (c, P)
             out[sel] = distance.topk(k, dim=1, largest=False).indices + item * p
     return out
 

@@ -6,13 +6,13 @@ KV cache in every layer of every level (``use_cache``) and a cross-attention KV 
 ``use_cross_cache``). Masks: the scaffold (cells without voxels get -inf, at level l > 0
 within the chosen parent) and the token grammar, so every output decodes:
 
-* BOS form: ``BOS, centre, ring, ring, [ring ...], (BOS ... | EOS)``; the first row is BOS.
-* center_vocab: ``centre', ring, ring, [ring ...], (centre' ... | EOS)``.
-* A ring vertex differs from the previous vertex. The centre may appear inside a ring
+* BOS form: ``BOS, center, ring, ring, [ring ...], (BOS ... | EOS)``; the first row is BOS.
+* center_vocab: ``center', ring, ring, [ring ...], (center' ... | EOS)``.
+* A ring vertex differs from the previous vertex. The center may appear inside a ring
   only after a segment of >= 2 vertices: it separates two chains around it, or trails
   an open chain (the tokenizer's traversal rules 5 and 8); a new segment or the next
   patch / EOS follows it. A patch ends (next patch or EOS) after a segment of >= 2
-  vertices or right after such a centre row. A cell whose every (occupied)
+  vertices or right after such a center row. A cell whose every (occupied)
   completion is forbidden is masked at the coarser levels already, so a finer level
   never runs out of choices. EOS is the fallback when nothing else is allowed.
 """
@@ -22,6 +22,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -43,14 +44,14 @@ class Sampled:
 
 @dataclass
 class _Grammar:
-    """Per-sample patch state: ``ring`` = -2 before the first patch, -1 after a BOS (centre
-    expected), else vertices of the current ring segment (since the centre or since the
-    centre row that separated it); ``separated``: the last row was such a centre row;
-    centre / previous fine cells."""
+    """Per-sample patch state: ``ring`` = -2 before the first patch, -1 after a BOS (center
+    expected), else vertices of the current ring segment (since the center or since the
+    center row that separated it); ``separated``: the last row was such a center row;
+    center / previous fine cells."""
 
     ring: Tensor
     separated: Tensor
-    centre: Tensor
+    center: Tensor
     prev: Tensor
 
 
@@ -71,6 +72,7 @@ def sample(
     return_logits: bool = False,
     progress: Callable[[int, Tensor, Tensor], None] | None = None,
     orient: bool = False,
+    surface: bool = False,
 ) -> Sampled:
     """Generate up to ``max_steps`` rows for each of the ``B = points.shape[0]`` conditions.
 
@@ -81,7 +83,10 @@ def sample(
     own stream, whatever else shares the batch. ``progress(step, tokens, done)`` is called
     after every decoded row (``tokens[B, step + 1, n_levels]`` so far). ``orient`` (the
     orientation guard) masks, at the finest level, the cells that would close a face whose
-    normal opposes the condition's surface normals there (:func:`_facing`).
+    normal opposes the condition's surface normals there (:func:`_facing`). ``surface`` (the
+    surface guard) keeps, at every level, only the cells that can close a face whose centroid
+    and new edges' midpoints lie on the occupied voxels, or when there are none the cells that
+    come nearest (:func:`_on_surface`).
     """
     if max_steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
@@ -117,12 +122,13 @@ def sample(
     state = _Grammar(
         torch.full((b,), -2, dtype=torch.long, device=device), torch.zeros_like(done), fine_zero, fine_zero
     )
-    seen = torch.zeros(b, 2, dtype=torch.bool, device=device)  # a centre / a vertex was emitted
+    seen = torch.zeros(b, 2, dtype=torch.bool, device=device)  # a center / a vertex was emitted
+    distance = _surface_distance(voxel_coords, b, grid.resolution) if surface else None
     x = model.embedding.start(b)  # (B, 1, D)
     for step in range(max_steps):
-        anchors = (torch.stack([state.centre, state.prev], dim=1), seen)  # what the locality bias reads
+        anchors = (torch.stack([state.center, state.prev], dim=1), seen)  # what the locality bias reads
         row = torch.full((b, n), PAD, dtype=torch.long, device=device)
-        special = centre_row = torch.zeros(b, dtype=torch.bool, device=device)
+        special = center_row = torch.zeros(b, dtype=torch.bool, device=device)
         parent = torch.zeros(b, 3, dtype=torch.long, device=device)  # root for level 0
         for lv in range(n):
             if lv > 0:
@@ -134,15 +140,24 @@ def sample(
             logits = model.head_logits(lv, h[:, 0], group, voxels, kv[lv], anchors=anchors)  # (B, V_l)
             if logits_out is not None:
                 logits_out[lv].append(logits)
-            allowed = _allowed(grid, voxels, lv, parent, state, scaffold, centre_row)  # (B, V_l)
+            allowed = _allowed(grid, voxels, lv, parent, state, scaffold, center_row)  # (B, V_l)
             if orient:
                 facing = _facing(grid, points, parent, state, lv)  # (B, D^3) vertex cells
-                if lv == 0:  # the BOS / EOS (and centre-range) columns follow the vertex cells
+                if lv == 0:  # the BOS / EOS (and center-range) columns follow the vertex cells
                     facing = torch.cat([facing, facing.new_ones(b, allowed.shape[1] - facing.shape[1])], 1)
                 else:
                     facing = facing | special[:, None]
                 keep = (allowed & facing).any(-1, keepdim=True)
                 allowed = torch.where(keep, allowed & facing, allowed)  # never leave a row without choice
+            if distance is not None:
+                excess = _on_surface(grid, distance, parent, state, lv)  # (B, D^3) vertex cells
+                if lv == 0:  # the BOS / EOS (and center-range) columns follow the vertex cells
+                    excess = torch.cat([excess, excess.new_zeros(b, allowed.shape[1] - excess.shape[1])], 1)
+                else:
+                    excess = excess.masked_fill(special[:, None], 0.0)
+                # the allowed cells nearest the surface: those within it, else the least far off
+                best = excess.masked_fill(~allowed, float("inf")).amin(-1, keepdim=True)
+                allowed = allowed & (excess <= best + SURFACE_TIE)
             if lv == 0:
                 allowed[~allowed.any(-1), grid.eos] = True
             else:
@@ -150,7 +165,7 @@ def sample(
             choice = _pick(logits.masked_fill(~allowed, NEG_INF), temperature, top_k, top_p, generator)
             if lv == 0:
                 special = ~grid.is_vertex(choice)
-                centre_row = grid.is_centre(choice)
+                center_row = grid.is_center(choice)
                 parent = grid.digits(choice % grid.cells0, grid.partition[0])
             else:
                 choice = torch.where(special, PAD, choice)
@@ -161,7 +176,7 @@ def sample(
         lengths = torch.where(live, step + 1, lengths)
         done |= row[:, 0] == grid.eos
         vertex = grid.is_vertex(row[:, 0])
-        opened = grid.is_centre(row[:, 0]) if grid.center_vocab else vertex & (state.ring == -1)
+        opened = grid.is_center(row[:, 0]) if grid.center_vocab else vertex & (state.ring == -1)
         seen = seen | torch.stack([opened, vertex], dim=1)
         state = _advance(grid, state, row, parent)
         if progress is not None:
@@ -182,11 +197,11 @@ def _allowed(
     parent: Tensor,
     state: _Grammar,
     scaffold: bool,
-    centre_row: Tensor,
+    center_row: Tensor,
 ) -> Tensor:
     """Bool mask ``[B, V_level]`` of the choices the scaffold and the grammar allow.
 
-    ``centre_row`` ``[B]``: the row's level-0 choice opened a patch (center_vocab), so
+    ``center_row`` ``[B]``: the row's level-0 choice opened a patch (center_vocab), so
     no ring rule applies to its finer levels."""
     b = parent.shape[0]
     batch = torch.arange(b, device=parent.device)
@@ -198,13 +213,13 @@ def _allowed(
         for d in grid.partition[level + 1 :]:
             finer *= d**3
         capacity = torch.full(cells.shape[:2], finer, dtype=torch.long, device=parent.device)
-    # Forbidden vertices: the centre until the segment has 2 vertices, and the previous
+    # Forbidden vertices: the center until the segment has 2 vertices, and the previous
     # vertex (distinct cells then, so each forbidden completion is counted once).
     scale = grid.resolution // grid.resolutions[level]
     ring = state.ring[:, None]
-    hits = (state.centre[:, None] // scale == cells).all(-1) & (ring >= 0) & (ring < 2)
+    hits = (state.center[:, None] // scale == cells).all(-1) & (ring >= 0) & (ring < 2)
     hits = hits.long() + ((state.prev[:, None] // scale == cells).all(-1) & (ring >= 1)).long()
-    vertex_ok = capacity - hits * (~centre_row[:, None]) > 0  # (B, D^3)
+    vertex_ok = capacity - hits * (~center_row[:, None]) > 0  # (B, D^3)
     if level > 0:
         return vertex_ok
     vertex_state = ring >= (0 if grid.center_vocab else -1)
@@ -223,11 +238,11 @@ ORIENT_NEIGHBOURS = 8  # condition points whose mean normal is the surface norma
 
 
 def _facing(grid, points: Tensor, parent: Tensor, state: _Grammar, level: int) -> Tensor:
-    """Bool ``[B, D^3]``: level-``level`` candidate cells in which the face ``(centre, prev, q)``
+    """Bool ``[B, D^3]``: level-``level`` candidate cells in which the face ``(center, prev, q)``
     can face the way the surface does, for some finest cell ``q`` of the candidate (a cell's
     corners are tested, so a cell that straddles the boundary stays allowed). The surface
     normal is the mean normal of the ``ORIENT_NEIGHBOURS`` condition points nearest to the
-    edge ``(centre, prev)``. True everywhere when the ring has no previous vertex (no face is
+    edge ``(center, prev)``. True everywhere when the ring has no previous vertex (no face is
     formed); degenerate faces are never masked, so only flips are removed.
 
     ``points`` ``[B, P, 6]``: xyz in the normalised cube and unit normals, as the encoder sees
@@ -238,10 +253,10 @@ def _facing(grid, points: Tensor, parent: Tensor, state: _Grammar, level: int) -
         [[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], device=cells.device
     ) * (scale - 1)  # (8, 3) finest-cell offsets of a cell's corners
     q = (cells[:, :, None] * scale + corner).float()  # (B, D^3, 8, 3) finest cells
-    centre, prev = state.centre.float(), state.prev.float()  # (B, 3)
-    edge = (prev - centre)[:, None, None].expand_as(q)
-    normal = torch.cross(edge, q - centre[:, None, None], dim=-1)  # (B, D^3, 8, 3)
-    anchor = ((centre + prev) / 2 + 0.5) / grid.resolution - 0.5  # (B, 3) in the normalised cube
+    center, prev = state.center.float(), state.prev.float()  # (B, 3)
+    edge = (prev - center)[:, None, None].expand_as(q)
+    normal = torch.cross(edge, q - center[:, None, None], dim=-1)  # (B, D^3, 8, 3)
+    anchor = ((center + prev) / 2 + 0.5) / grid.resolution - 0.5  # (B, 3) in the normalised cube
     k = min(ORIENT_NEIGHBOURS, points.shape[1])
     nearest = torch.cdist(anchor[:, None], points[:, :, :3].float())[:, 0].topk(k, largest=False).indices
     surface = torch.gather(points[:, :, 3:].float(), 1, nearest[..., None].expand(-1, -1, 3)).mean(
@@ -251,25 +266,65 @@ def _facing(grid, points: Tensor, parent: Tensor, state: _Grammar, level: int) -
     return facing | (state.ring < 1)[:, None]
 
 
+SURFACE_SLACK = 1.75  # cells: a probe within the 3x3x3 neighbourhood of an occupied cell is on the surface
+SURFACE_TIE = 0.5  # cells: when no choice is on the surface, keep those within this of the nearest
+
+
+def _surface_distance(voxel_coords: Tensor, b: int, resolution: int) -> Tensor:
+    """Float ``[B, R, R, R]``: Euclidean distance in cells from each cell to the nearest occupied one
+    (scipy's exact distance transform, once per generation; CPU, about 0.2 s per input at 128^3)."""
+    from scipy.ndimage import distance_transform_edt
+
+    empty = np.ones((b, resolution, resolution, resolution), dtype=bool)
+    c = voxel_coords.long().cpu().numpy()
+    empty[c[:, 0], c[:, 1], c[:, 2], c[:, 3]] = False
+    distance = np.stack(
+        [distance_transform_edt(e) if (~e).any() else np.full(e.shape, np.inf) for e in empty]
+    )
+    return torch.as_tensor(distance, dtype=torch.float32, device=voxel_coords.device)
+
+
+def _on_surface(grid, distance: Tensor, parent: Tensor, state: _Grammar, level: int) -> Tensor:
+    """Float ``[B, D^3]``, 0 for the level-``level`` candidate cells that can hold a ``q`` whose face
+    ``(center, prev, q)`` keeps its centroid and the midpoints of its new edges ``(prev, q)``,
+    ``(center, q)`` within ``SURFACE_SLACK`` cells of an occupied voxel. A coarse cell is judged
+    at its center with the slack widened by how far its fine cells can move each probe (the
+    distance is 1-Lipschitz), so no cell that holds a valid ``q`` is masked; else how many
+    cells its worst probe lies beyond that. 0 where no face is formed (no previous ring vertex)."""
+    scale = grid.resolution // grid.resolutions[level]
+    cells = grid.children(parent, level).float() * scale + (scale - 1) / 2  # (B, D^3, 3) centers, fine units
+    center, prev = state.center.float()[:, None], state.prev.float()[:, None]  # (B, 1, 3)
+    probes = torch.stack([(center + prev + cells) / 3, (prev + cells) / 2, (center + cells) / 2], 2)
+    index = probes.round().long().clamp(0, grid.resolution - 1)  # (B, D^3, 3 probes, 3)
+    batch = torch.arange(cells.shape[0], device=cells.device)[:, None, None].expand(index.shape[:3])
+    found = distance[batch, index[..., 0], index[..., 1], index[..., 2]]  # (B, D^3, 3)
+    reach = (scale - 1) / 2 * 3**0.5  # farthest fine cell from the center
+    slack = SURFACE_SLACK + torch.tensor([reach / 3, reach / 2, reach / 2], device=cells.device)
+    if scale > 1:
+        slack = slack + 3**0.5 / 2  # the coarse probe was rounded to a cell
+    excess = (found - slack).amax(-1).clamp(min=0)  # (B, D^3) cells beyond the slack
+    return torch.where((state.ring < 1)[:, None], 0.0, excess)
+
+
 def _advance(grid, state: _Grammar, row: Tensor, fine: Tensor) -> _Grammar:
     """Patch state after emitting ``row`` ``[B, n_levels]`` whose finest cell is ``fine`` ``[B, 3]``."""
     tok0 = row[:, 0]
     vertex = grid.is_vertex(tok0)
     if grid.center_vocab:
-        centre = grid.is_centre(tok0)
+        center = grid.is_center(tok0)
     else:
-        centre = vertex & (state.ring == -1)
-    in_ring = vertex & ~centre & (state.ring >= 0)
-    separator = in_ring & (fine == state.centre).all(-1)
+        center = vertex & (state.ring == -1)
+    in_ring = vertex & ~center & (state.ring >= 0)
+    separator = in_ring & (fine == state.center).all(-1)
     ring = torch.where(in_ring, state.ring + 1, state.ring)
-    ring = torch.where(centre | separator, 0, ring)
+    ring = torch.where(center | separator, 0, ring)
     if not grid.center_vocab:
         ring = torch.where(tok0 == grid.bos, -1, ring)
-    pick = centre[:, None]
+    pick = center[:, None]
     return _Grammar(
         ring,
         separator,
-        torch.where(pick, fine, state.centre),
+        torch.where(pick, fine, state.center),
         torch.where(vertex[:, None], fine, state.prev),
     )
 

@@ -45,11 +45,11 @@ class Grid:
         return (digits[..., 0] * d + digits[..., 1]) * d + digits[..., 2]
 
     def is_vertex(self, tok0: Tensor) -> Tensor:
-        """Rows that carry a vertex (ring vertex or, with center_vocab, a centre)."""
+        """Rows that carry a vertex (ring vertex or, with center_vocab, a center)."""
         top = 2 * self.cells0 if self.center_vocab else self.cells0
         return (tok0 >= 0) & (tok0 < top)
 
-    def is_centre(self, tok0: Tensor) -> Tensor:
+    def is_center(self, tok0: Tensor) -> Tensor:
         """center_vocab rows that start a patch (always false in the BOS form)."""
         if not self.center_vocab:
             return torch.zeros_like(tok0, dtype=torch.bool)
@@ -61,7 +61,7 @@ class Grid:
         Entries of non-vertex rows are meaningless but in range.
         """
         upto = self.n_levels if upto is None else upto
-        cell0 = rows[..., 0] % self.cells0  # centre ids (second range) fold onto their cell
+        cell0 = rows[..., 0] % self.cells0  # center ids (second range) fold onto their cell
         xyz = self.digits(cell0.clamp(min=0), self.partition[0])
         out = [xyz]
         for lv in range(1, upto):

@@ -70,7 +70,7 @@ class MeshWeaver(nn.Module):
         (``[M_l + 1, 2, H, hd]``, from :meth:`project_kv`) skips re-projecting F[l]. With the
         pointer head every occupied cell of the group adds the score ``q . k(F[l][cell])`` to
         its class. With the locality bias it also adds a learned function of the cell's
-        distances to the row's ``anchors``: fine cells ``[N, 2, 3]`` of the current patch centre
+        distances to the row's ``anchors``: fine cells ``[N, 2, 3]`` of the current patch center
         and of the previous vertex, with flags ``[N, 2]`` saying whether they exist yet (see
         :meth:`anchors`). ``candidates=True`` also returns the bool mask ``[N, V_l]`` of the
         classes the scaffold allows: occupied cells of the group, and BOS/EOS at level 0.
@@ -103,9 +103,9 @@ class MeshWeaver(nn.Module):
         column = torch.where(live, voxels.classes[level][slots], vocab)  # (U, S - 1)
         order = queries[filled]  # (N,) query rows in grouped order
         column_q = column[:, None].expand(-1, queries.shape[1], -1)[filled]  # (N, S - 1)
-        if level == 0 and self.grid.center_vocab:  # a centre id points at the same cell
-            centre = torch.where(column_q < vocab, column_q + self.grid.center_offset, vocab)
-            column_q = torch.cat([column_q, centre], dim=1)
+        if level == 0 and self.grid.center_vocab:  # a center id points at the same cell
+            center = torch.where(column_q < vocab, column_q + self.grid.center_offset, vocab)
+            column_q = torch.cat([column_q, center], dim=1)
         if head.pointer is not None:
             keys = head.pointer_keys(feats)[slots]  # (U, S - 1, D)
             query = head.pointer_query(h, context)[queries.clamp(min=0)]  # (U, Q, D)
@@ -141,20 +141,20 @@ class MeshWeaver(nn.Module):
 
     def anchors(self, tokens: Tensor) -> tuple[Tensor, Tensor]:
         """What the input of each row ``t`` of ``tokens`` ``[B, T, n]`` knows of the current patch:
-        fine cells ``[B, T, 2, 3]`` of the last centre and the last vertex among rows ``< t``, and
+        fine cells ``[B, T, 2, 3]`` of the last center and the last vertex among rows ``< t``, and
         whether each exists ``[B, T, 2]`` (the same state generation keeps, see ``generate``)."""
         b, t, _ = tokens.shape
         fine = self.grid.cells(tokens)[-1]  # (B, T, 3)
         tok0 = tokens[..., 0]
         vertex = self.grid.is_vertex(tok0)
         if self.grid.center_vocab:
-            centre = self.grid.is_centre(tok0)
+            center = self.grid.is_center(tok0)
         else:
             before = torch.cat([torch.full_like(tok0[:, :1], PAD), tok0[:, :-1]], dim=1)
-            centre = vertex & (before == self.grid.bos)
+            center = vertex & (before == self.grid.bos)
         index = torch.arange(t, device=tokens.device).expand(b, t)
         marks = []
-        for flag in (centre, vertex):
+        for flag in (center, vertex):
             last = torch.cummax(torch.where(flag, index, -1), dim=1).values  # (B, T) last row <= t
             marks.append(torch.cat([torch.full_like(last[:, :1], -1), last[:, :-1]], dim=1))  # rows < t
         last = torch.stack(marks, dim=-1)  # (B, T, 2)
@@ -265,6 +265,7 @@ class MeshWeaver(nn.Module):
         use_cross_cache: bool = True,
         progress: Callable[[int, Tensor, Tensor], None] | None = None,
         orient: bool = False,
+        surface: bool = False,
     ) -> list[np.ndarray]:
         """Sample token arrays ``[L, n_levels]`` (int64), one per batch item, each ending with
         its EOS row when one was produced within ``max_steps`` rows. See :func:`mwl.model.generate.sample`."""
@@ -284,6 +285,7 @@ class MeshWeaver(nn.Module):
             use_cross_cache=use_cross_cache,
             progress=progress,
             orient=orient,
+            surface=surface,
         )
         tokens = out.tokens.cpu().numpy()
         return [tokens[i, : int(n)] for i, n in enumerate(out.lengths.cpu())]

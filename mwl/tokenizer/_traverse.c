@@ -33,7 +33,7 @@ typedef struct {
     int improved;
     uint8_t *seen; /* per fan position: its face is visited */
     i64 *arc_i, *arc_j, *gap, *bound;
-    /* trails of a non-manifold centre (rule 7) */
+    /* trails of a non-manifold center (rule 7) */
     i64 *edge_a, *edge_b, *key_vertex, *key_out, *key_surplus, *key_start, *key_left, *succ, *trail, *trail_start;
     i64 *table; /* open addressing: vertex -> key + 1, 0 when empty */
     i64 table_mask;
@@ -56,8 +56,8 @@ static inline i64 max_of(const i64 *x, Py_ssize_t n) {
     return m;
 }
 
-/* Rule 8: close the last segment implicitly, or mark it open with a trailing centre. */
-static inline int needs_trailing_centre(const Patch *p, Py_ssize_t segment) {
+/* Rule 8: close the last segment implicitly, or mark it open with a trailing center. */
+static inline int needs_trailing_center(const Patch *p, Py_ssize_t segment) {
     Py_ssize_t n = p->ring_n - segment;
     return n >= 3 && p->ring[segment] == max_of(p->ring + segment, n);
 }
@@ -87,8 +87,8 @@ static void walk(State *s, i64 start, i64 *trail_n, i64 *n_trails) {
     }
 }
 
-/* A non-manifold centre: its link's unvisited edges split into trails (rules 7, 8). */
-static void general(State *s, i64 centre, i64 lo, i64 hi, Patch *p) {
+/* A non-manifold center: its link's unvisited edges split into trails (rules 7, 8). */
+static void general(State *s, i64 center, i64 lo, i64 hi, Patch *p) {
     i64 n_edges = 0, n_keys = 0;
     for (i64 q = lo; q < hi; q++)
         if (!s->seen[q]) {
@@ -137,7 +137,7 @@ static void general(State *s, i64 centre, i64 lo, i64 hi, Patch *p) {
     for (i64 t = 0; t < n_trails; t++) {
         if (t == last) continue;
         for (i64 k = s->trail_start[t]; k < s->trail_start[t + 1]; k++) push(p, s->trail[k]);
-        push(p, centre);
+        push(p, center);
     }
     const i64 *chain = s->trail + s->trail_start[last];
     i64 n = s->trail_start[last + 1] - s->trail_start[last];
@@ -155,7 +155,7 @@ static void general(State *s, i64 centre, i64 lo, i64 hi, Patch *p) {
         for (i64 q = lo; q < hi; q++) /* an emitted face closes it already */
             if (s->seen[q] && ((s->a[q] == end && s->b[q] == first) || (s->a[q] == first && s->b[q] == end)))
                 return;
-        push(p, centre);
+        push(p, center);
     }
 }
 
@@ -178,8 +178,8 @@ static i64 find_arcs(State *s, const uint8_t *flags, i64 j, i64 stop, i64 gap, i
     return n_arcs;
 }
 
-/* A centre where several open fans meet (a bowtie, rule 3). */
-static void several_fans(State *s, i64 centre, i64 lo, i64 hi, Patch *p) {
+/* A center where several open fans meet (a bowtie, rule 3). */
+static void several_fans(State *s, i64 center, i64 lo, i64 hi, Patch *p) {
     const uint8_t *flags = s->seen + lo;
     const i64 *fa = s->a + lo, *fb = s->b + lo;
     Py_ssize_t k0 = 0, k1 = s->n_fan_starts, n_bounds = 0;
@@ -221,26 +221,26 @@ static void several_fans(State *s, i64 centre, i64 lo, i64 hi, Patch *p) {
         if (n > 0 && s->gap[n] == 2) {
             push(p, fa[i - 1]);
         } else if (n > 0 && s->gap[n] > 2) {
-            push(p, centre);
+            push(p, center);
             segment = p->ring_n;
         }
         push(p, fa[i]);
         for (i64 q = i; q < s->arc_j[n]; q++) push(p, fb[q]);
     }
     i64 after = s->arc_j[n_arcs - 1];
-    if (needs_trailing_centre(p, segment) && (after == fan_end || !flags[after] || fb[after] != p->ring[segment]))
-        push(p, centre);
+    if (needs_trailing_center(p, segment) && (after == fan_end || !flags[after] || fb[after] != p->ring[segment]))
+        push(p, center);
 }
 
-/* A manifold centre with one closed fan (cyclic) or one open fan. */
-static void one_fan(State *s, i64 centre, i64 lo, i64 hi, Patch *p) {
+/* A manifold center with one closed fan (cyclic) or one open fan. */
+static void one_fan(State *s, i64 center, i64 lo, i64 hi, Patch *p) {
     const uint8_t *flags = s->seen + lo;
     const i64 *fb = s->b + lo;
     i64 d = hi - lo, n_arcs = 0, segment = 0;
-    if (s->closed[centre]) {
+    if (s->closed[center]) {
         i64 cut = 0;
         while (cut < d && !flags[cut]) cut++;
-        if (cut == d) { /* every face around the centre is unvisited: a closed fan */
+        if (cut == d) { /* every face around the center is unvisited: a closed fan */
             push_span(p, lo, hi);
             if (!s->improved) {
                 start_chain(p);
@@ -294,12 +294,12 @@ static void one_fan(State *s, i64 centre, i64 lo, i64 hi, Patch *p) {
             if (!s->improved) start_chain(p);
             else if (m > 0 && s->gap[n] == 2) from = i - 2;
             else if (m > 0 && s->gap[n] > 2) {
-                push(p, centre);
+                push(p, center);
                 segment = p->ring_n;
             }
             for (i64 q = from; q < j; q++) push(p, B2(q));
         }
-        if (s->improved && needs_trailing_centre(p, segment) && B2(j) != p->ring[segment]) push(p, centre);
+        if (s->improved && needs_trailing_center(p, segment) && B2(j) != p->ring[segment]) push(p, center);
 #undef F2
 #undef B2
         return;
@@ -314,21 +314,21 @@ static void one_fan(State *s, i64 centre, i64 lo, i64 hi, Patch *p) {
         if (!s->improved) start_chain(p);
         else if (n > 0 && s->gap[n] == 2) push(p, fb[i - 2]);
         else if (n > 0 && s->gap[n] > 2) {
-            push(p, centre);
+            push(p, center);
             segment = p->ring_n;
         }
         push(p, i == 0 ? s->a[lo] : fb[i - 1]);
         for (i64 q = i; q < j; q++) push(p, fb[q]);
     }
-    if (s->improved && needs_trailing_centre(p, segment) && (j == d || fb[j] != p->ring[segment])) push(p, centre);
+    if (s->improved && needs_trailing_center(p, segment) && (j == d || fb[j] != p->ring[segment])) push(p, center);
 }
 
-static void patch(State *s, i64 centre, Patch *p) {
+static void patch(State *s, i64 center, Patch *p) {
     p->ring_n = p->chain_n = p->span_n = 0;
-    i64 lo = s->offsets[centre], hi = s->offsets[centre + 1];
-    if (!s->manifold[centre]) general(s, centre, lo, hi, p);
-    else if (s->several[centre]) several_fans(s, centre, lo, hi, p);
-    else one_fan(s, centre, lo, hi, p);
+    i64 lo = s->offsets[center], hi = s->offsets[center + 1];
+    if (!s->manifold[center]) general(s, center, lo, hi, p);
+    else if (s->several[center]) several_fans(s, center, lo, hi, p);
+    else one_fan(s, center, lo, hi, p);
 }
 
 /* How many runs of unvisited faces a patch adds around its ring vertices (rule 2).
@@ -378,8 +378,8 @@ static void mark(State *s, const Patch *p, uint8_t value) {
 static void cheapest(State *s, i64 face, Patch *scratch, i64 *extra, i64 *faces) {
     double best = 0.0;
     for (int k = 0; k < 3; k++) {
-        i64 centre = s->flat[3 * face + k], n = unvisited(s, centre);
-        patch(s, centre, scratch);
+        i64 center = s->flat[3 * face + k], n = unvisited(s, center);
+        patch(s, center, scratch);
         i64 e = scratch->ring_n + 2 - n + fragmentation(s, scratch);
         double cost = (double)e / (double)(n + 1);
         if (k == 0 || cost < best) {
@@ -406,14 +406,14 @@ static int out_reserve(Out *o, Py_ssize_t extra) {
     return 0;
 }
 
-static int emit(Out *o, i64 centre, const Patch *p) {
+static int emit(Out *o, i64 center, const Patch *p) {
     Py_ssize_t n_chains = p->chain_n ? p->chain_n : 1;
     if (out_reserve(o, p->ring_n + 2 * n_chains)) return -1;
     for (Py_ssize_t c = 0; c < n_chains; c++) {
         Py_ssize_t from = p->chain_n ? p->chain[c] : 0;
         Py_ssize_t to = p->chain_n && c + 1 < p->chain_n ? p->chain[c + 1] : p->ring_n;
         o->v[o->n++] = PATCH;
-        o->v[o->n++] = centre;
+        o->v[o->n++] = center;
         memcpy(o->v + o->n, p->ring + from, (size_t)(to - from) * sizeof(i64));
         o->n += to - from;
     }
@@ -457,17 +457,17 @@ static int run(State *s, i64 n_faces, i64 max_degree, Out *out) {
         i64 c[3] = {s->flat[3 * first], s->flat[3 * first + 1], s->flat[3 * first + 2]};
         i64 n[3] = {unvisited(s, c[0]), unvisited(s, c[1]), unvisited(s, c[2])};
         if (!s->improved) { /* the corner with the most unvisited faces, ties to the first */
-            i64 centre = n[0] >= n[1] && n[0] >= n[2] ? c[0] : n[1] >= n[2] ? c[1] : c[2];
-            patch(s, centre, &patches[0]);
-            if (emit(out, centre, &patches[0])) goto done;
+            i64 center = n[0] >= n[1] && n[0] >= n[2] ? c[0] : n[1] >= n[2] ? c[1] : c[2];
+            patch(s, center, &patches[0]);
+            if (emit(out, center, &patches[0])) goto done;
             mark(s, &patches[0], 1);
             continue;
         }
         int best = 0;
-        i64 centre = -1, best_n = 0;
+        i64 center = -1, best_n = 0;
         double best_cost = 0.0;
         for (int k = 0; k < 3; k++) {
-            Patch *candidate = &patches[centre < 0 ? 0 : 1 - best];
+            Patch *candidate = &patches[center < 0 ? 0 : 1 - best];
             patch(s, c[k], candidate);
             i64 extra = candidate->ring_n + 2 - n[k] + fragmentation(s, candidate), pooled = n[k] + 1;
             mark(s, candidate, 1); /* as if this patch were taken: the next patch's cost too (rule 2) */
@@ -481,14 +481,14 @@ static int run(State *s, i64 n_faces, i64 max_degree, Out *out) {
             }
             mark(s, candidate, 0);
             double cost = (double)extra / (double)pooled;
-            if (centre < 0 || cost < best_cost || (cost == best_cost && n[k] > best_n)) {
+            if (center < 0 || cost < best_cost || (cost == best_cost && n[k] > best_n)) {
                 best = (int)(candidate - patches);
-                centre = c[k];
+                center = c[k];
                 best_cost = cost;
                 best_n = n[k];
             }
         }
-        if (emit(out, centre, &patches[best])) goto done;
+        if (emit(out, center, &patches[best])) goto done;
         mark(s, &patches[best], 1);
     }
     ok = 0;

@@ -4,14 +4,14 @@ A mesh becomes ``tokens[L, n_levels]``: the patch sequence of
 :mod:`mwl.tokenizer.traversal` with each vertex written as its per-level voxel
 indices (:mod:`mwl.tokenizer.levels`).
 
-BOS form (default): ``BOS, centre, ring..., BOS, centre, ring..., EOS`` with
+BOS form (default): ``BOS, center, ring..., BOS, center, ring..., EOS`` with
 ``BOS = D0^3`` and ``EOS = D0^3 + 1`` at level 0 and ``PAD = -1`` in the other
-levels of those rows. ``center_vocab`` (paper §4.3): no BOS rows; a centre's
+levels of those rows. ``center_vocab`` (paper §4.3): no BOS rows; a center's
 level-0 index is shifted by ``D0^3`` into a second range, ``EOS = 2 D0^3``.
-Inside a ring the centre's own cell separates two chains around it, and the
+Inside a ring the center's own cell separates two chains around it, and the
 last segment of a ring that starts at its highest vertex is closed implicitly
 (traversal rules 5 and 8). ``traversal="paper"`` writes the paper's plain
-sequence instead (BPT's centre choice, every chain or cycle a patch of its own
+sequence instead (BPT's center choice, every chain or cycle a patch of its own
 with its BOS, no implicit closing): longer, for reproducing the paper.
 """
 
@@ -46,15 +46,15 @@ def as_int_tokens(tokens: Any, n_columns: int | None) -> np.ndarray | None:
 
 
 def _closing_faces(
-    key: np.ndarray, ring: np.ndarray, patch: np.ndarray, centre: np.ndarray
+    key: np.ndarray, ring: np.ndarray, patch: np.ndarray, center: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Implicit closing faces (traversal rule 8) and the row each one follows.
 
     ``key``: int64 ``[L]`` canonical (z, y, x) key of each row's cell; ``ring``:
-    bool ``[L]`` ring rows that are not the centre; ``centre``: int64 ``[L]``
-    centre key per row. A patch's last segment (a run of ``ring`` rows that
+    bool ``[L]`` ring rows that are not the center; ``center``: int64 ``[L]``
+    center key per row. A patch's last segment (a run of ``ring`` rows that
     ends where the patch ends) of three rows or more whose first row has the
-    highest key closes with ``(centre, last, first)``.
+    highest key closes with ``(center, last, first)``.
     """
     link = ring[1:] & ring[:-1] & (patch[1:] == patch[:-1])  # rows i and i + 1 in one run
     same_next = np.append(link, False)
@@ -68,14 +68,14 @@ def _closing_faces(
     run_max = np.maximum.reduceat(key[rows], np.flatnonzero(start[rows])) if len(rows) else key[:0]
     close = patch_end[last] & (last - first >= 2) & (key[first] == run_max)
     first, last = first[close], last[close]
-    return np.stack([centre[last], key[last], key[first]], axis=1), last
+    return np.stack([center[last], key[last], key[first]], axis=1), last
 
 
 def faces_from_rows(
     cells: np.ndarray,
     valid: np.ndarray,
     patch: np.ndarray,
-    centre_row: np.ndarray,
+    center_row: np.ndarray,
     resolution: int,
     close: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -83,23 +83,23 @@ def faces_from_rows(
 
     ``cells``: int64 ``[L, 3]`` per row (anything where not ``valid``);
     ``valid``: bool ``[L]`` rows that are ring vertices; ``patch``: int64 ``[L]``
-    patch id per row; ``centre_row``: int64 ``[P]`` row of each patch's centre
+    patch id per row; ``center_row``: int64 ``[P]`` row of each patch's center
     (-1: the patch has none). Consecutive valid rows of one patch form a face
-    with its centre; ``close`` adds the implicit closing faces of traversal
+    with its center; ``close`` adds the implicit closing faces of traversal
     rule 8. Degenerate and repeated faces are dropped (the first copy is kept),
     so any input gives a valid mesh.
     """
     empty = np.zeros((0, 3), dtype=np.int64)
     if len(cells) < 2:
         return empty, empty
-    row_centre = centre_row[patch]
-    valid = valid & (row_centre >= 0)
+    row_center = center_row[patch]
+    valid = valid & (row_center >= 0)
     key = (cells[:, 2] * resolution + cells[:, 1]) * resolution + cells[:, 0]  # canonical (z, y, x) order
-    centre = np.where(valid, key[np.maximum(row_centre, 0)], -1)
+    center = np.where(valid, key[np.maximum(row_center, 0)], -1)
     pair = np.flatnonzero(valid[1:] & valid[:-1] & (patch[1:] == patch[:-1])) + 1  # second row of each pair
-    tri = np.stack([centre[pair], key[pair - 1], key[pair]], axis=1)  # (F, 3) cell keys
+    tri = np.stack([center[pair], key[pair - 1], key[pair]], axis=1)  # (F, 3) cell keys
     if close:
-        extra, after = _closing_faces(key, valid & (key != centre), patch, centre)
+        extra, after = _closing_faces(key, valid & (key != center), patch, center)
         tri = np.insert(tri, np.searchsorted(pair, after, side="right"), extra, axis=0)  # each after its row
     tri = tri[(tri[:, 0] != tri[:, 1]) & (tri[:, 1] != tri[:, 2]) & (tri[:, 0] != tri[:, 2])]
     if len(tri) == 0:
@@ -118,7 +118,7 @@ class MeshTokenizer:
     """Vertex-level tokenizer with multi-level indices; see the module docstring for the format.
 
     ``partition``: digits per level, most significant first; their product is
-    the quantisation resolution. ``center_vocab``: mark patch centres with a
+    the quantisation resolution. ``center_vocab``: mark patch centers with a
     second level-0 range instead of BOS rows. ``traversal``: ``"mwl"`` (the
     improved rules, default) or ``"paper"`` (the paper's plain rule; the decoder
     then never closes a ring implicitly).
@@ -232,7 +232,7 @@ class MeshTokenizer:
 
         Never raises on an integer array: rows after the first EOS are ignored,
         rows with an index out of range break the ring, patches without a valid
-        centre and degenerate or repeated faces are dropped. Anything that is not
+        center and degenerate or repeated faces are dropped. Anything that is not
         a 2-D integer array with ``n_levels`` columns decodes to an empty mesh.
         """
         grid = as_int_tokens(tokens, self.n_levels)
@@ -251,25 +251,25 @@ class MeshTokenizer:
             starts = (level0 >= cells0) & (level0 < 2 * cells0)
             coarse = np.where(starts, level0 - cells0, level0)
             is_cell = fine_ok & (coarse >= 0) & (coarse < cells0)
-            centre_flag = starts & is_cell
+            center_flag = starts & is_cell
         else:
             starts = level0 == self.bos
             coarse = level0
             is_cell = fine_ok & (coarse >= 0) & (coarse < cells0)
-            centre_flag = np.zeros(len(grid), dtype=bool)
-            centre_flag[1:] = starts[:-1] & is_cell[1:]
+            center_flag = np.zeros(len(grid), dtype=bool)
+            center_flag[1:] = starts[:-1] & is_cell[1:]
         patch = np.cumsum(starts)  # patch 0: rows before the first patch start, never decoded
-        centre_row = np.full(int(patch[-1]) + 1 if len(patch) else 1, -1, dtype=np.int64)
-        centre_rows = np.flatnonzero(centre_flag)
-        centre_row[patch[centre_rows]] = centre_rows
-        centre_row[0] = -1
-        valid = is_cell & ~centre_flag
+        center_row = np.full(int(patch[-1]) + 1 if len(patch) else 1, -1, dtype=np.int64)
+        center_rows = np.flatnonzero(center_flag)
+        center_row[patch[center_rows]] = center_rows
+        center_row[0] = -1
+        valid = is_cell & ~center_flag
         levels = grid.copy()
         levels[:, 0] = coarse
         cells = np.zeros((len(grid), 3), dtype=np.int64)
         cells[is_cell] = levels_to_cells(levels[is_cell], self.partition)
         close = self.traversal == "mwl"
-        return faces_from_rows(cells, valid, patch, centre_row, self.resolution, close=close)
+        return faces_from_rows(cells, valid, patch, center_row, self.resolution, close=close)
 
     def length(self, vertices: np.ndarray, faces: np.ndarray) -> int:
         """Number of token rows ``encode`` gives (EOS included)."""

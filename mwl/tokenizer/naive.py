@@ -41,15 +41,15 @@ class NaiveTokenizer:
         n = len(coords) // 9
         vertex = coords[: 9 * n].reshape(n, 3, 3)  # (F, corner, xyz)
         ok = ((vertex >= 0) & (vertex < self.resolution)).all(axis=(1, 2))
-        # each face as a patch of its own: centre = first corner, ring = the other two
+        # each face as a patch of its own: center = first corner, ring = the other two
         cells = np.stack([vertex[ok, 1], vertex[ok, 2]], axis=1).reshape(-1, 3)
-        centres = vertex[ok, 0]
-        all_cells = np.concatenate([cells, centres])
+        centers = vertex[ok, 0]
+        all_cells = np.concatenate([cells, centers])
         n_ok = int(ok.sum())
         valid = np.concatenate([np.ones(2 * n_ok, dtype=bool), np.zeros(n_ok, dtype=bool)])
         patch = np.concatenate([np.repeat(np.arange(n_ok), 2), np.full(n_ok, -1)])
-        centre_row = 2 * n_ok + np.arange(n_ok)
-        return faces_from_rows(all_cells, valid, patch, centre_row, self.resolution)
+        center_row = 2 * n_ok + np.arange(n_ok)
+        return faces_from_rows(all_cells, valid, patch, center_row, self.resolution)
 
     def length(self, vertices: np.ndarray, faces: np.ndarray) -> int:
         return len(self.encode(vertices, faces))

@@ -1,14 +1,14 @@
 """Patch traversal of a triangle mesh (paper §3.2, after BPT), shared by every patch scheme.
 
 The traversal turns a cleaned, canonically ordered face list into one flat list
-of vertex ids: ``PATCH`` (-1) opens a patch, the next id is its centre, the ids
-after it are its ring. Consecutive ring vertices ``a, b`` around centre ``c``
+of vertex ids: ``PATCH`` (-1) opens a patch, the next id is its center, the ids
+after it are its ring. Consecutive ring vertices ``a, b`` around center ``c``
 stand for the face ``(c, a, b)`` in the mesh's winding; a pair that contains
 ``c`` itself stands for no face. Rules, in order:
 
 1. Faces are visited in canonical order (``mwl.geometry.canonical_order``);
    the first unvisited face opens the next patch.
-2. Its centre is one of that face's corners. Plain (BPT) rule: the corner with
+2. Its center is one of that face's corners. Plain (BPT) rule: the corner with
    the most unvisited incident faces, ties to the first corner (the face's
    lowest vertex id, then in winding order). ``improved`` rule: the corner
    whose patch, together with the cheapest patch the next unvisited face
@@ -21,8 +21,8 @@ stand for the face ``(c, a, b)`` in the mesh's winding; a pair that contains
    negative): every new run costs a row when those faces are taken later.
    On the shared meshes: 0.1771 (own patch, no fragmentation) -> 0.1737
    (fragmentation) -> 0.1730 (and the next patch).
-3. The patch takes *every* unvisited face around the centre. Walking around
-   the centre in winding order splits them into arcs (open chains: the fan
+3. The patch takes *every* unvisited face around the center. Walking around
+   the center in winding order splits them into arcs (open chains: the fan
    ends at a boundary or an already visited face) or one full cycle (a closed
    fan). A vertex where several open fans meet (a "bowtie") is walked fan by
    fan; arcs of different fans are never joined (rule 5).
@@ -32,21 +32,21 @@ stand for the face ``(c, a, b)`` in the mesh's winding; a pair that contains
    or two already visited faces: the ring walks through the gap, which
    re-emits those faces and the decoder drops them as duplicates; a gap of one
    face costs nothing, a gap of two one row. Arcs that cannot be joined are
-   separated by the centre itself inside the ring (its pairs are degenerate,
+   separated by the center itself inside the ring (its pairs are degenerate,
    so they stand for no face): one row, against two for a new patch. Around
    a closed fan with gaps the ring starts after the widest gap.
-6. Plain rule: every arc or cycle is a patch of its own, with the same centre.
-7. Centres on a non-manifold edge (three or more faces, or two of opposite
+6. Plain rule: every arc or cycle is a patch of its own, with the same center.
+7. Centers on a non-manifold edge (three or more faces, or two of opposite
    winding), or with a closed fan beside other fans, have their link (the
    directed opposite edges) split greedily into trails, cycles last; every
    face is still emitted, so the encoding stays lossless, only less compact.
 8. ``improved``, implicit closing: the decoder closes the last segment
-   ``s_1..s_k`` of a ring (after the last centre inside it, ``k >= 3``) with
+   ``s_1..s_k`` of a ring (after the last center inside it, ``k >= 3``) with
    the face ``(c, s_k, s_1)`` when ``s_1`` is the segment's highest vertex in
    canonical (z, y, x) order. A closed fan is written starting at its highest
    vertex without the repeat (one row less) and placed last in its patch; an
    open last segment that happens to start at its highest vertex gets a
-   trailing centre, unless the closing face is an already emitted face (the
+   trailing center, unless the closing face is an already emitted face (the
    decoder then drops it as a duplicate).
 
 The fan structure is built with numpy: per vertex its corners (a face's
@@ -257,7 +257,7 @@ def traverse(
     """Patch sequence of a cleaned, canonically ordered mesh as vertex ids with ``PATCH`` markers.
 
     ``faces``: int64 ``[F, 3]``, every vertex id in ``[0, n_vertices)``, no
-    degenerate or duplicate faces. Returns ``[PATCH, centre, ring..., PATCH, ...]``.
+    degenerate or duplicate faces. Returns ``[PATCH, center, ring..., PATCH, ...]``.
     ``backend``: ``"native"`` (the C loop of ``_traverse.c``), ``"python"``
     (this module's loop, the reference) or None for :data:`BACKEND` (native
     where it is built); both give the same sequence.
@@ -330,8 +330,8 @@ def _traverse_python(faces: np.ndarray, fans: _Fans, improved: bool) -> list[int
             seen[m] = 0
         return change
 
-    def general(centre: int, lo: int, hi: int) -> tuple[list, list[tuple[int, int]]]:
-        """Ring (improved) or chains (plain) and fan spans of a non-manifold centre (rules 7, 8)."""
+    def general(center: int, lo: int, hi: int) -> tuple[list, list[tuple[int, int]]]:
+        """Ring (improved) or chains (plain) and fan spans of a non-manifold center (rules 7, 8)."""
         edges, spans = [], []
         for q in range(lo, hi):
             if not seen[q]:
@@ -347,7 +347,7 @@ def _traverse_python(faces: np.ndarray, fans: _Fans, improved: bool) -> list[int
         ring: list[int] = []
         for chain in chains[:-1]:
             ring += chain
-            ring.append(centre)
+            ring.append(center)
         last = chains[-1]
         if last[0] == last[-1]:
             top = last.index(max(last))
@@ -358,7 +358,7 @@ def _traverse_python(faces: np.ndarray, fans: _Fans, improved: bool) -> list[int
             if open_end(last, 0):
                 emitted = {(fan_a[q], fan_b[q]) for q in range(lo, hi) if seen[q]}
                 if (e, s) not in emitted and (s, e) not in emitted:
-                    ring.append(centre)
+                    ring.append(center)
         return ring, spans
 
     def find_arcs(flags: bytearray, j: int, stop: int, gap: int, arcs: list, gaps: list) -> None:
@@ -374,9 +374,9 @@ def _traverse_python(faces: np.ndarray, fans: _Fans, improved: bool) -> list[int
             arcs.append((i, j))
             i = flags.find(0, j, stop)
 
-    def join(ring: list[int], centre: int, arcs: list, gaps: list[int], fb: list[int], d: int) -> int:
+    def join(ring: list[int], center: int, arcs: list, gaps: list[int], fb: list[int], d: int) -> int:
         """Append the ring pieces of ``arcs[1:]`` (one fan, ``fb[i - 1]`` is ``a`` of ``i``) to
-        ``ring``: through a gap of two, after the centre past a wider one (rule 5); returns
+        ``ring``: through a gap of two, after the center past a wider one (rule 5); returns
         where the last segment starts."""
         segment = 0
         for (i, j), g in zip(arcs[1:], gaps[1:], strict=True):
@@ -384,7 +384,7 @@ def _traverse_python(faces: np.ndarray, fans: _Fans, improved: bool) -> list[int
                 ring += fb[i - 2 : j] if i >= 2 else fb[i - 2 + d : j + d]
                 continue
             if g > 2:
-                ring.append(centre)
+                ring.append(center)
                 segment = len(ring)
             ring += fb[i - 1 : j]
         return segment
@@ -393,8 +393,8 @@ def _traverse_python(faces: np.ndarray, fans: _Fans, improved: bool) -> list[int
         """The last segment would be closed implicitly (rule 8): three rows or more, highest first."""
         return len(ring) - segment >= 3 and ring[segment] == max(ring[segment:])
 
-    def several_fans(centre: int, lo: int, hi: int) -> tuple[list, list[tuple[int, int]]]:
-        """Ring (improved) or chains (plain) and fan spans of a centre where open fans meet (rule 3)."""
+    def several_fans(center: int, lo: int, hi: int) -> tuple[list, list[tuple[int, int]]]:
+        """Ring (improved) or chains (plain) and fan spans of a center where open fans meet (rule 3)."""
         flags = seen[lo:hi]
         fa, fb = fan_a[lo:hi], fan_b[lo:hi]
         arcs: list[tuple[int, int]] = []
@@ -419,7 +419,7 @@ def _traverse_python(faces: np.ndarray, fans: _Fans, improved: bool) -> list[int
             if g == 2:
                 ring.append(fa[i - 1])
             elif g > 2:
-                ring.append(centre)
+                ring.append(center)
                 segment = len(ring)
             ring.append(fa[i])
             ring += fb[i:j]
@@ -428,27 +428,27 @@ def _traverse_python(faces: np.ndarray, fans: _Fans, improved: bool) -> list[int
             if (
                 after == fan_end or not flags[after] or fb[after] != ring[segment]
             ):  # not the visited face after
-                ring.append(centre)
+                ring.append(center)
         return ring, spans
 
-    def patch(centre: int) -> tuple[list, list[tuple[int, int]]]:
-        """Ring (improved) or chains (plain) and the fan spans of the faces of the patch around ``centre``.
+    def patch(center: int) -> tuple[list, list[tuple[int, int]]]:
+        """Ring (improved) or chains (plain) and the fan spans of the faces of the patch around ``center``.
 
         Within one fan ``a`` of a position is ``b`` of the one before, so a ring
         piece ``[a_i, b_i, ..., b_(j-1)]`` is the slice ``b[i - 1:j]``.
         """
-        lo, hi = offsets[centre], offsets[centre + 1]
-        if not manifold[centre]:
-            return general(centre, lo, hi)
-        if several[centre]:
-            return several_fans(centre, lo, hi)
+        lo, hi = offsets[center], offsets[center + 1]
+        if not manifold[center]:
+            return general(center, lo, hi)
+        if several[center]:
+            return several_fans(center, lo, hi)
         flags = seen[lo:hi]
         d = hi - lo
         arcs: list[tuple[int, int]] = []  # runs [i, j) of unvisited faces, in winding order
         gaps: list[int] = []  # the visited faces before each arc
-        if closed_fan[centre]:
+        if closed_fan[center]:
             cut = flags.find(1) + 1
-            if not cut:  # every face around the centre is unvisited: a closed fan
+            if not cut:  # every face around the center is unvisited: a closed fan
                 fb = fan_b[lo:hi]
                 if not improved:
                     return [fb[-1:] + fb], [(lo, hi)]
@@ -476,9 +476,9 @@ def _traverse_python(faces: np.ndarray, fans: _Fans, improved: bool) -> list[int
                 return [fb[i - 1 : j] for i, j in arcs], spans
             i, j = arcs[0]
             ring = fb[i - 1 : j]
-            segment = join(ring, centre, arcs, gaps, fb, d)
+            segment = join(ring, center, arcs, gaps, fb, d)
             if open_end(ring, segment) and fb[arcs[-1][1]] != ring[segment]:
-                ring.append(centre)  # the visited face after the last arc does not close it
+                ring.append(center)  # the visited face after the last arc does not close it
             return ring, spans
         # one open fan: arcs in winding order, the first may start at the fan's open end
         fa0 = fan_a[lo]
@@ -489,18 +489,18 @@ def _traverse_python(faces: np.ndarray, fans: _Fans, improved: bool) -> list[int
             return [[fa0] + fb[:j] if i == 0 else fb[i - 1 : j] for i, j in arcs], spans
         i, j = arcs[0]
         ring = [fa0] + fb[:j] if i == 0 else fb[i - 1 : j]
-        segment = join(ring, centre, arcs, gaps, fb, d)  # a gap of two starts at i >= 3 here
+        segment = join(ring, center, arcs, gaps, fb, d)  # a gap of two starts at i >= 3 here
         j = arcs[-1][1]
         if open_end(ring, segment) and (j == d or fb[j] != ring[segment]):
-            ring.append(centre)
+            ring.append(center)
         return ring, spans
 
     def cheapest(face: int) -> tuple[int, int]:
         """Extra rows and faces of the cheapest patch that ``face`` could open (rule 2, one step)."""
         best: tuple[float, int, int] | None = None
-        for centre in flat[3 * face : 3 * face + 3]:
-            n = degree[centre] - count_seen(1, offsets[centre], offsets[centre + 1])
-            ring, spans = patch(centre)
+        for center in flat[3 * face : 3 * face + 3]:
+            n = degree[center] - count_seen(1, offsets[center], offsets[center + 1])
+            ring, spans = patch(center)
             extra = len(ring) + 2 - n + fragmentation(spans)  # may be negative
             if best is None or extra / (n + 1) < best[0]:
                 best = (extra / (n + 1), extra, n)
@@ -517,15 +517,15 @@ def _traverse_python(faces: np.ndarray, fans: _Fans, improved: bool) -> list[int
         n1 = degree[c1] - count_seen(1, offsets[c1], offsets[c1 + 1])
         n2 = degree[c2] - count_seen(1, offsets[c2], offsets[c2 + 1])
         if not improved:  # the corner with the most unvisited faces, ties to the first
-            centre = c0 if n0 >= n1 and n0 >= n2 else c1 if n1 >= n2 else c2
-            chains, spans = patch(centre)
+            center = c0 if n0 >= n1 and n0 >= n2 else c1 if n1 >= n2 else c2
+            chains, spans = patch(center)
             for chain in chains:
                 out.append(PATCH)
-                out.append(centre)
+                out.append(center)
                 out += chain
             visit(spans)
             continue
-        centre, ring, spans, best_cost, best_n = -1, [], [], 0.0, 0
+        center, ring, spans, best_cost, best_n = -1, [], [], 0.0, 0
         for candidate, n in ((c0, n0), (c1, n1), (c2, n2)):
             other, other_spans = patch(candidate)
             extra = len(other) + 2 - n + fragmentation(other_spans)
@@ -543,10 +543,10 @@ def _traverse_python(faces: np.ndarray, fans: _Fans, improved: bool) -> list[int
             for p in marked:
                 seen[p] = 0
             cost = extra / pooled
-            if centre < 0 or cost < best_cost or (cost == best_cost and n > best_n):
-                centre, ring, spans, best_cost, best_n = candidate, other, other_spans, cost, n
+            if center < 0 or cost < best_cost or (cost == best_cost and n > best_n):
+                center, ring, spans, best_cost, best_n = candidate, other, other_spans, cost, n
         out.append(PATCH)
-        out.append(centre)
+        out.append(center)
         out += ring
         visit(spans)
     return out

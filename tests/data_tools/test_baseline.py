@@ -39,12 +39,12 @@ def test_qem_halves_the_faces_and_keeps_the_frame(reference, tmp_path):
     assert result["ok"] and result["cd"] < 0.04 and result["nc"] > 0.95
 
 
-def test_quantize_floor_lies_on_the_cell_centres(reference, tmp_path):
+def test_quantize_floor_lies_on_the_cell_centers(reference, tmp_path):
     folder, vertices, faces = reference
     assert run([str(folder), str(tmp_path / "q"), "--method", "quantize", "--resolution", "16"]) == 0
     out_vertices, out_faces = load_mesh(tmp_path / "q" / "egg.obj")
     _, transform = normalize(vertices, faces)
-    grid = (transform.apply(out_vertices) + 0.5) * 16 - 0.5  # cell centres -> integers
+    grid = (transform.apply(out_vertices) + 0.5) * 16 - 0.5  # cell centers -> integers
     assert np.allclose(grid, np.round(grid), atol=1e-6)
     assert len(out_faces) == len(quantize_mesh(vertices, faces, 16)[1])
     coarse = evaluate_meshes(out_vertices, out_faces, vertices, faces, preset="bpt")["cd"]

@@ -45,14 +45,14 @@ def test_cached_generation_logits_equal_the_full_forward(batch_of, config):
 
 
 def _check_grammar(grid, rows):
-    """Ring segments of >= 2 vertices, closed by the next patch, EOS or a centre row; no
-    ring vertex equal to its predecessor, and the centre only after such a segment."""
+    """Ring segments of >= 2 vertices, closed by the next patch, EOS or a center row; no
+    ring vertex equal to its predecessor, and the center only after such a segment."""
     cells = grid.cells(rows)[-1]  # (L, 3)
     vertex = grid.is_vertex(rows[:, 0])
-    starts = grid.is_centre(rows[:, 0]) if grid.center_vocab else torch.roll(rows[:, 0] == grid.bos, 1)
+    starts = grid.is_center(rows[:, 0]) if grid.center_vocab else torch.roll(rows[:, 0] == grid.bos, 1)
     if not grid.center_vocab:
         assert rows[0, 0] == grid.bos
-    segment, separated, centre, prev = None, False, None, None
+    segment, separated, center, prev = None, False, None, None
     for i in range(rows.shape[0]):
         if not vertex[i] or (starts[i] and grid.center_vocab):
             assert segment is None or segment >= 2 or separated, "patch closed with < 2 ring vertices"
@@ -61,11 +61,11 @@ def _check_grammar(grid, rows):
             if not vertex[i]:
                 continue
         if starts[i] and (grid.center_vocab or i > 0):
-            segment, separated, centre, prev = 0, False, cells[i], cells[i]
+            segment, separated, center, prev = 0, False, cells[i], cells[i]
             continue
         assert not torch.equal(cells[i], prev), "ring vertex repeats its predecessor"
-        separated = torch.equal(cells[i], centre)
-        assert not separated or segment >= 2, "centre inside a ring before a 2-vertex segment"
+        separated = torch.equal(cells[i], center)
+        assert not separated or segment >= 2, "center inside a ring before a 2-vertex segment"
         segment, prev = 0 if separated else segment + 1, cells[i]
 
 
@@ -123,7 +123,7 @@ def test_generation_stops_each_sample_at_the_first_allowed_eos(batch_of, center_
 
     model.decoder.heads[0].register_forward_hook(favour_eos)
     out = _run(model, batch, 40)
-    # BOS, centre, two ring vertices, EOS (center_vocab: centre', two ring vertices, EOS)
+    # BOS, center, two ring vertices, EOS (center_vocab: center', two ring vertices, EOS)
     shortest = 4 if center_vocab else 5
     assert out.lengths.tolist() == [shortest, shortest]
     assert (out.tokens[:, -1, 0] == eos).all()
@@ -152,7 +152,7 @@ def _grammar_rejections(grid, rows: torch.Tensor) -> list[tuple[int, int]]:
         for lv in range(grid.n_levels):
             if lv > 0 and bool(special[0]):
                 break
-            allowed = _allowed(grid, None, lv, parent, state, False, grid.is_centre(row[:, 0]))
+            allowed = _allowed(grid, None, lv, parent, state, False, grid.is_center(row[:, 0]))
             if not bool(allowed[0, row[0, lv]]):
                 rejected.append((i, lv))
             d = grid.partition[lv]
@@ -208,3 +208,55 @@ def test_orientation_guard_removes_flipped_faces(batch_of):
     # an untrained model winds its faces at random; what the guard leaves are the implicit
     # closing faces and faces whose edge and centroid see different normals (at creases)
     assert unguarded > 0.3 and guarded < unguarded / 3
+
+
+def test_surface_guard_scores_candidates_by_their_distance_from_the_surface():
+    from mwl.model.generate import _on_surface, _surface_distance
+    from mwl.model.grid import Grid
+
+    grid = Grid((4, 8), center_vocab=False)  # 32^3, coarse cells of 8^3
+    plane = torch.tensor([[0, x, y, 10] for x in range(32) for y in range(32)])  # occupied: z = 10
+    distance = _surface_distance(plane, 1, 32)
+    center, prev = torch.tensor([[8, 8, 10]]), torch.tensor([[12, 8, 10]])
+    state = _Grammar(torch.tensor([1]), torch.tensor([False]), center, prev)
+    fine = _on_surface(grid, distance, torch.tensor([[1, 1, 1]]), state, 1)[0]  # coarse cell z 8..15
+    cells = grid.children(torch.tensor([[1, 1, 1]]), 1)[0]
+    on_plane = (cells[:, 2] - 10).abs() <= 1  # probes then lie within one cell of the plane
+    assert (fine[on_plane] == 0).all() and (fine[(cells[:, 2] - 10).abs() >= 4] > 0).all()
+    coarse = _on_surface(grid, distance, torch.zeros(1, 3, dtype=torch.long), state, 0)[0]
+    holders = grid.children(torch.zeros(1, 3, dtype=torch.long), 0)[0][:, 2] == 1  # coarse z = 1 holds z = 10
+    assert (coarse[holders] == 0).all() and (coarse[~holders] > 0).any()
+    # no face yet (the ring has no previous vertex): nothing is scored
+    first = _Grammar(torch.tensor([0]), torch.tensor([False]), center, prev)
+    assert (_on_surface(grid, distance, torch.tensor([[1, 1, 1]]), first, 1) == 0).all()
+
+
+def test_surface_guard_keeps_faces_on_the_occupied_voxels(batch_of):
+    from mwl.model.generate import SURFACE_SLACK, _surface_distance
+
+    model = tiny()
+    batch = batch_of(model.config)
+    tokenizer = model.config.tokenizer()
+    distance = _surface_distance(batch.voxel_coords, 2, tokenizer.resolution)
+
+    def off_share(surface: bool) -> float:
+        runs = model.generate(
+            batch.voxel_coords,
+            batch.points,
+            max_steps=120,
+            temperature=1.0,
+            generator=torch.Generator().manual_seed(1),
+            surface=surface,
+        )
+        off = total = 0
+        for b, tokens in enumerate(runs):
+            cells, faces = tokenizer.decode(tokens)
+            centroid = torch.as_tensor(cells, dtype=torch.float32)[faces].mean(1).round().long()
+            off += int((distance[b, centroid[:, 0], centroid[:, 1], centroid[:, 2]] > SURFACE_SLACK).sum())
+            total += len(faces)
+        return off / max(total, 1)
+
+    unguarded, guarded = off_share(False), off_share(True)
+    # an untrained model jumps between random coarse cells, so many faces cannot be on the surface;
+    # the guard still picks the nearest fine cells
+    assert unguarded > 0.3 and guarded < unguarded - 0.05

@@ -197,13 +197,13 @@ def test_every_voxel_pools_its_nearest_points():
 
     torch.manual_seed(0)
     xyz = torch.rand(2, 50, 3) - 0.5
-    centres = torch.rand(30, 3) - 0.5
+    centers = torch.rand(30, 3) - 0.5
     batch = torch.tensor([0] * 10 + [1] * 20)
-    index = nearest_points(batch, centres, xyz, k=4, chunk=7)
+    index = nearest_points(batch, centers, xyz, k=4, chunk=7)
     flat = xyz.reshape(-1, 3)
     for m in range(30):
         item = int(batch[m])
-        brute = torch.cdist(centres[m : m + 1], xyz[item])[0].argsort()[:4] + item * 50
+        brute = torch.cdist(centers[m : m + 1], xyz[item])[0].argsort()[:4] + item * 50
         assert set(index[m].tolist()) == set(brute.tolist())
         assert (index[m] // 50 == item).all()
     assert torch.isfinite(flat[index]).all()

@@ -36,9 +36,9 @@ def test_closed_fan_row_by_row():
 
 def test_center_vocab_row_by_row():
     tok = MeshTokenizer(center_vocab=True)
-    centre = rows(tok, C)[0]
-    centre[0] += tok.center_offset
-    assert tok.encode(FAN, FAN_FACES).tolist() == [centre] + rows(tok, N, W, S, E) + [[tok.eos, -1]]
+    center = rows(tok, C)[0]
+    center[0] += tok.center_offset
+    assert tok.encode(FAN, FAN_FACES).tolist() == [center] + rows(tok, N, W, S, E) + [[tok.eos, -1]]
 
 
 def test_open_chain_starts_at_its_open_end():
@@ -47,9 +47,9 @@ def test_open_chain_starts_at_its_open_end():
     assert tok.encode(FAN, faces).tolist() == [[tok.bos, -1]] + rows(tok, C, E, N, W, S) + [[tok.eos, -1]]
 
 
-def test_centre_choice_prefers_the_cheaper_patch():
+def test_center_choice_prefers_the_cheaper_patch():
     # two faces (c, N, W), (c, W, S): around c the chain N W S starts at its highest vertex and
-    # would need a trailing centre (rule 8); around W the chain S c N costs one row less.
+    # would need a trailing center (rule 8); around W the chain S c N costs one row less.
     cells = np.array([S, W, C, N])
     faces = np.array([[2, 3, 1], [2, 1, 0]])
     tok = MeshTokenizer()

@@ -15,7 +15,7 @@ FACES = np.array([[2, 3, 4], [2, 4, 1], [2, 1, 0], [2, 0, 3]])
 
 def test_bpt_tokens_by_hand():
     bpt = BptTokenizer()
-    assert (bpt.offsets, bpt.block_base, bpt.centre_base, bpt.eos) == (4096, 4096, 4608, 5120)
+    assert (bpt.offsets, bpt.block_base, bpt.center_base, bpt.eos) == (4096, 4096, 4608, 5120)
 
     def block(q):
         return ((q[0] // 16) * 8 + q[1] // 16) * 8 + q[2] // 16
@@ -24,7 +24,7 @@ def test_bpt_tokens_by_hand():
         return ((q[0] % 16) * 16 + q[1] % 16) * 16 + q[2] % 16
 
     tokens = bpt.encode(CELLS, FACES).tolist()
-    assert tokens[0] == bpt.centre_base + block((17, 1, 0)) and tokens[1] == offset((17, 1, 0))
+    assert tokens[0] == bpt.center_base + block((17, 1, 0)) and tokens[1] == offset((17, 1, 0))
     assert tokens[-1] == bpt.eos
     # one patch: the ring in winding order with its first vertex repeated (5 offsets), a block
     # token only where the block differs from the previous vertex's (never a redundant one)

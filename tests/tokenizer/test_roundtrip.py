@@ -61,7 +61,7 @@ def meshes(draw) -> tuple[np.ndarray, np.ndarray]:
     if draw(st.booleans()):  # isolated vertices
         vertices = np.concatenate([vertices, rng.normal(size=(5, 3)) * 4])
     # into the normalised cube; scale so that integer coordinates land exactly on cell borders
-    # (k / R - 0.5) or in cell centres, as the draw decides
+    # (k / R - 0.5) or in cell centers, as the draw decides
     lo = vertices.min(axis=0)
     step = draw(st.sampled_from([1.0, 1.5, 0.5, 3.0])) / RESOLUTION
     vertices = (vertices - lo) * step - 0.5
