@@ -114,10 +114,13 @@ def train(
 
 
 def _training_record(runs: Path, seconds: float, upto: int | None = None) -> dict:
-    """Steps, seconds and validation curve of the run logged under ``runs`` (``upto``: only its
-    first ``upto`` steps, those of a checkpoint taken during the run)."""
-    metrics_csv = sorted(runs.glob("*/version_*/metrics.csv"))[-1]
-    rows = list(csv.DictReader(metrics_csv.open()))
+    """Steps, seconds and validation curve of the run logged under ``runs`` (every version folder,
+    so a resumed run counts whole; ``upto``: only its first ``upto`` steps, those of a checkpoint
+    taken during the run)."""
+    # a resumed run logs to a new version folder: read them all, in order
+    rows = [
+        row for path in sorted(runs.glob("*/version_*/metrics.csv")) for row in csv.DictReader(path.open())
+    ]
     if upto is not None:
         rows = [r for r in rows if int(r["step"]) < upto]
     val = [r for r in rows if r.get("val/loss")]
