@@ -406,7 +406,7 @@ class MeshPredictionWriter(BasePredictionWriter):
             raise ValueError("need temperature >= 0, 0 < top_p <= 1 and top_k >= 1")
         self.output_dir = Path(output_dir)
         self.sampling = SamplingConfig(
-            temperature, top_p, top_k, seed, max_faces, max_steps, scaffold, orient
+            temperature, top_p, top_k, seed, max_faces, max_steps, scaffold, orient, surface
         )
         self.metrics, self.metrics_preset, self.preview = metrics, metrics_preset, preview
         self.suffix = suffix.lstrip(".").lower()

@@ -98,7 +98,15 @@ def test_writer_outputs_in_input_frame_and_skips_bad_and_finished(tmp_path: Path
         module.references[name] = tokenizer.encode(normalized, faces).astype(np.int64)
     out = tmp_path / "out"
     writer = predict(
-        module, tmp_path / "in", out, temperature=0.0, top_k=3, seed=7, max_steps=99, save_tokens=True
+        module,
+        tmp_path / "in",
+        out,
+        temperature=0.0,
+        top_k=3,
+        seed=7,
+        max_steps=99,
+        save_tokens=True,
+        surface=True,
     )
 
     assert sorted(p.name for p in out.glob("*.obj")) == ["part0.obj", "part1.obj", "scan.obj"]
@@ -106,6 +114,7 @@ def test_writer_outputs_in_input_frame_and_skips_bad_and_finished(tmp_path: Path
     assert all(
         call["temperature"] == 0.0 and call["top_k"] == 3 and call["max_steps"] == 99 for call in module.calls
     )
+    assert all(call["surface"] and call["orient"] for call in module.calls)  # the guards reach generate
     for name, (vertices, faces) in meshes.items():
         record = json.loads((out / f"{name}.json").read_text())
         assert record["faces"] == len(faces) > 0 and record["eos"] and record["frame"] == "input"
