@@ -83,10 +83,10 @@ def export_main(argv: list[str]) -> int:
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the ``mwl`` console script (and of ``python -m mwl``)."""
-    argv = sys.argv[1:] if argv is None else argv
-    if argv[:1] == ["export"]:
-        raise SystemExit(export_main(argv[1:]))
-    cli(argv)
+    given = sys.argv[1:] if argv is None else argv
+    if given[:1] == ["export"]:
+        raise SystemExit(export_main(given[1:]))
+    cli(argv)  # None: LightningCLI reads sys.argv itself (passing both makes it warn)
 
 
 if __name__ == "__main__":
