@@ -188,7 +188,9 @@ class MeshWeaverModule(L.LightningModule):
         checkpoint["init_weights_steps"] = self.init_weights_steps
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        self.init_weights_steps = int(checkpoint.get("init_weights_steps", 0))
+        # a checkpoint from before this key keeps what __init__ read from its init_weights
+        if "init_weights_steps" in checkpoint:
+            self.init_weights_steps = int(checkpoint["init_weights_steps"])
 
 
 def lr_factor(step: int, warmup_steps: int, decay_steps: int, floor: float) -> float:
