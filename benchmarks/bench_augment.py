@@ -11,7 +11,6 @@ batch of ``B`` meshes needs ``B / (t * rate)`` workers to be fed.
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import sys
 import time
@@ -19,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks import shared_meshes_dir
 from benchmarks.run_all import machine
 
 REPO = Path(__file__).resolve().parents[1]
@@ -31,7 +31,7 @@ def meshes() -> list[tuple[str, np.ndarray, np.ndarray]]:
     from mwl.geometry import normalize
     from mwl.io import load_mesh
 
-    folder = Path(os.environ.get("MWL_SHARED_MESHES", REPO.parent / "shared" / "meshes"))
+    folder = shared_meshes_dir()
     found = []
     for path in sorted(folder.glob("*")) if folder.is_dir() else []:
         try:

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks import shared_meshes_dir
 from benchmarks.run_all import machine
 from data_tools.baseline import qem, quantization_floor
 from mwl.io import load_mesh
@@ -48,10 +49,6 @@ DOCUMENTED = {
 }
 # Shared-mesh file prefixes: scanned / CAD test models vs. low-poly game-art assets.
 CLASSIC = ("c3dtm", "igl", "trimesh")
-
-
-def shared_meshes_dir() -> Path:
-    return Path(os.environ.get("MWL_SHARED_MESHES", REPO.parent / "shared" / "meshes"))
 
 
 def corpus(quick: bool) -> tuple[list[tuple[str, str, np.ndarray, np.ndarray]], str]:

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks import shared_meshes_dir
 from benchmarks.run_all import machine
 
 REPO = Path(__file__).resolve().parents[1]
@@ -31,10 +32,6 @@ TRAIN_MESH = "igl__truck.obj"  # 4,155 faces after 7-bit quantisation
 WINDOWS = ((1, 250), (250, 500), (500, 1000), (1000, 2000))
 DECODER_PROBE = (256, 4096)  # channels, tokens
 ENCODER_PROBE = 64  # channels
-
-
-def shared_meshes_dir() -> Path:
-    return Path(os.environ.get("MWL_SHARED_MESHES", REPO.parent / "shared" / "meshes"))
 
 
 def load_sample(kind: str) -> tuple[str, dict]:

@@ -22,6 +22,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from benchmarks import shared_meshes_dir
+
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results" / "prepare.md"
 STAGES = ("load", "quantize", "tokenize", "voxelize", "sample")
@@ -38,7 +40,7 @@ def _cpu_model() -> str:
 
 
 def _corpus(quick: bool, scratch: Path) -> tuple[Path, str]:
-    shared = Path(os.environ.get("MWL_SHARED_MESHES", REPO.parent / "shared" / "meshes"))
+    shared = shared_meshes_dir()
     meshes = sorted(shared.glob("*.obj")) if shared.is_dir() else []
     if meshes:
         chosen = meshes[::4] if quick else meshes

@@ -14,13 +14,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import tempfile
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+from benchmarks import shared_meshes_dir
 from benchmarks.run_all import machine
 from data_tools.bench_tokenizer import benchmark, mesh_paths, plot_ratios
 from mwl.tokenizer import SCHEMES, traversal
@@ -40,7 +40,7 @@ TARGETS = (
 
 def corpus(workdir: Path) -> tuple[list[Path], str]:
     """The shared meshes, or a freshly generated synth corpus when they are absent."""
-    folder = Path(os.environ.get("MWL_SHARED_MESHES", REPO.parent / "shared" / "meshes"))
+    folder = shared_meshes_dir()
     if folder.is_dir() and any(folder.glob("*.obj")):
         return sorted(folder.glob("*.obj")), f"`{folder.name}/` ({folder})"
     from data_tools.cli import main as data_cli

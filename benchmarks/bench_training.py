@@ -25,6 +25,7 @@ import lightning as L
 import numpy as np
 import torch
 
+from benchmarks import shared_meshes_dir
 from benchmarks.run_all import machine
 
 REPO = Path(__file__).resolve().parents[1]
@@ -55,10 +56,6 @@ class Throughput(L.Callback):
             self.out.write_text(
                 json.dumps({"tokens": float(tokens), "seconds": seconds, "world": trainer.world_size})
             )
-
-
-def shared_meshes_dir() -> Path:
-    return Path(os.environ.get("MWL_SHARED_MESHES", REPO.parent / "shared" / "meshes"))
 
 
 def corpus(count: int, max_faces: int = 2000) -> tuple[str, list[tuple[np.ndarray, np.ndarray]]]:

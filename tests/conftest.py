@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from benchmarks import shared_meshes_dir
+
 REPO = Path(__file__).resolve().parents[1]
-SHARED_MESHES = Path(os.environ.get("MWL_SHARED_MESHES", REPO.parent / "shared" / "meshes"))
+SHARED_MESHES = shared_meshes_dir()
 
 
 def shared_mesh_paths() -> list[Path]:

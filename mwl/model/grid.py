@@ -9,9 +9,10 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from mwl.batch import PAD
 from mwl.sparse import SparseTensor, group_table
 
-PAD = -1
+__all__ = ["PAD", "Grid", "VoxelLevels"]
 
 
 class Grid:
