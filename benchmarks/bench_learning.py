@@ -244,6 +244,7 @@ def ship(checkpoint: Path, target: Path) -> Path:
         "hyper_parameters",
         "model_config",
         "tokenizer",
+        "init_weights_steps",
     )
     slim = {key: full[key] for key in keep if key in full}
     slim["state_dict"] = {k: v.half() if v.is_floating_point() else v for k, v in full["state_dict"].items()}
@@ -262,14 +263,20 @@ def report_markdown(summary: dict, command: str) -> str:
 
     ev, base, out = summary["eval"], summary["baselines"], summary["outputs"]
     val = summary["training"]["val"]
+    seconds = summary["training"]["train_seconds"]
+    trained = f"{summary['training']['steps']} steps"
+    trained += (
+        f" in {seconds / 60:.1f} min of wall time"
+        if math.isfinite(seconds)
+        else f" (checkpoint `{summary['checkpoint']}`, steps counted through its init_weights)"
+    )
     lines = [
         "## Learning: generation on unseen shapes",
         "",
         f"`{command}` — {summary['date']}, {machine()}.",
         "",
         f"Corpus: {summary['corpus']}. Held out: {summary['heldout']}. Config `configs/learning.yaml`"
-        f" ({summary['parameters'] / 1e6:.2f}M parameters), {summary['training']['steps']} steps in"
-        f" {summary['training']['train_seconds'] / 60:.1f} min of wall time, {summary['threads']} torch thread(s).",
+        f" ({summary['parameters'] / 1e6:.2f}M parameters), {trained}, {summary['threads']} torch thread(s).",
         "",
         "| method | median CD | median HD | median NC | median abs NC | success |",
         "| --- | ---: | ---: | ---: | ---: | ---: |",
