@@ -40,6 +40,7 @@ CONFIG = REPO / "configs" / "learning.yaml"
 PARTITION = "4,8"  # must match model.overrides.partition in configs/learning.yaml
 RESOLUTION = 32
 HELDOUT_SEED = 99
+SHOWN_SAMPLING = ("temperature", "top_p", "top_k", "scaffold", "orient", "surface")
 
 
 def _shown(path: Path) -> str:
@@ -220,6 +221,7 @@ def output_stats(predictions: Path, report: dict) -> dict:
         "watertight_share": watertight / n,
         "steps_median": sorted(r["steps"] for r in records)[len(records) // 2] if records else 0,
         "generation_seconds": sum(r["seconds"] / max(r["batch_size"], 1) for r in records),
+        "sampling": records[0]["sampling"] if records else None,
     }
 
 
@@ -307,6 +309,9 @@ def report_markdown(summary: dict, command: str) -> str:
         f"Outputs: EOS rate {fmt(out['eos_rate'], 2)}, median output/input faces {fmt(out['face_ratio_median'], 2)},"
         f" watertight {fmt(out['watertight_share'], 2)}, median decoded rows {out['steps_median']},"
         f" generation {out['generation_seconds']:.0f} s in all.",
+        "Sampling: "
+        + ", ".join(f"{k} {v}" for k, v in (out.get("sampling") or {}).items() if k in SHOWN_SAMPLING)
+        + " (orient, surface: the guards of docs/model.md).",
         "",
         "![inputs (grey) beside outputs (blue)](learning_sheet.png)",
         "",
