@@ -356,6 +356,9 @@ def test_list_sources_and_merge_refuses_missing_parts(tmp_path):
     (tmp_path / "in" / ".cache").mkdir()
     for name in ("b.obj", "sub/a.GLB", "sub/a.bin", "a.mtl", ".cache/x.obj", "c.fbx"):
         (tmp_path / "in" / name).write_text("x")
+    (tmp_path / "in" / "sub" / "loop").symlink_to("..")  # a symlink loop is not followed forever
+    (tmp_path / "in" / "dangling.obj").symlink_to("nowhere.obj")  # nor is a dangling link a source
+    (tmp_path / "in" / "empty").mkdir()
     found = [Path(p).relative_to(tmp_path / "in").as_posix() for p in prepare.list_sources(tmp_path / "in")]
     assert found == ["b.obj", "c.fbx", "sub/a.GLB"]
     listing = tmp_path / "in" / "list.txt"
