@@ -37,7 +37,19 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from mwl.augment import ROTATIONS
 from mwl.batch import PAD, MeshBatch
-from mwl.schema import ARRAY_FIELDS, FIELDS, INDEX_NAME, MESH_FIELDS, STATS_NAME, shard_table
+from mwl.schema import (
+    ARRAY_FIELDS,
+    FIELDS,
+    INDEX_NAME,
+    MESH_FIELDS,
+    STATS_NAME,
+    child_of,
+    is_url,
+    open_binary,
+    parent_of,
+    read_text,
+    shard_table,
+)
 
 # Each worker loads its own slice of this rank's batch plan, so the length Lightning warns about is exact.
 warnings.filterwarnings("ignore", message=r"Your `IterableDataset` has `__len__` defined")
@@ -57,15 +69,36 @@ def _index_json(directory: Path) -> dict:
     return json.loads(path.read_text())
 
 
-def resolve_shards(spec: str | Sequence[str], split: str) -> list[Path]:
-    """Shard paths of ``split`` ("train" or "val") named by ``spec``.
+def resolve_shards(spec: str | Sequence[str], split: str) -> list[Path | str]:
+    """Shard locations of ``split`` ("train" or "val") named by ``spec``.
 
     ``spec`` is a brace pattern (``shards/train-{000000..000009}.tar``), a plain
     path, a directory (its ``index.json`` lists the split's shards, else
-    ``<split>-*.tar`` inside it), or a list of these.
+    ``<split>-*.tar`` inside it), or a list of these. Remote shards are fsspec URLs
+    (``s3://``, ``gs://``, ``https://``, …, with the matching fsspec backend installed):
+    a URL ending in ``.tar`` (brace patterns too) is a shard, any other URL a folder whose
+    ``index.json`` lists them. Samples are read by byte offset (range requests), so
+    ``pipe:`` streams cannot be read and are refused.
     """
-    paths: list[Path] = []
+    paths: list[Path | str] = []
     for item in _as_list(spec):
+        text = str(item)
+        if text.startswith("pipe:"):
+            raise ValueError(
+                f"{text}: pipe: streams cannot be read by byte offset; give the shards as paths or "
+                "fsspec URLs (s3://, gs://, https://), which mwl reads with range requests"
+            )
+        if is_url(text):
+            if text.endswith(".tar") or "{" in text:
+                paths += list(braceexpand(text))
+                continue
+            listing = read_text(child_of(text, INDEX_NAME))
+            if listing is None:
+                raise ValueError(
+                    f"{text}: no {INDEX_NAME} there (a remote folder needs one to list its shards)"
+                )
+            paths += [child_of(text, name) for name in sorted(json.loads(listing).get(split, {}))]
+            continue
         path = Path(item)
         if path.is_dir():
             listed = _index_json(path).get(split)
@@ -75,7 +108,7 @@ def resolve_shards(spec: str | Sequence[str], split: str) -> list[Path]:
             paths += [path / name for name in names]
         else:
             paths += [Path(p) for p in braceexpand(str(item))]
-    missing = [str(p) for p in paths if not p.is_file()]
+    missing = [str(p) for p in paths if not is_url(p) and not Path(p).is_file()]
     if missing:
         raise ValueError(
             f"{split} shards not found: {', '.join(missing[:5])}{' …' if len(missing) > 5 else ''}"
@@ -85,35 +118,42 @@ def resolve_shards(spec: str | Sequence[str], split: str) -> list[Path]:
 
 def sibling_val_spec(train: str | Sequence[str]) -> list[str]:
     """The ``val-*`` shards beside the train shards: what validation reads by default."""
-    directories = {Path(p) if Path(p).is_dir() else Path(p).parent for p in _as_list(train)}
-    return [str(d) for d in sorted(directories)]
+    directories = set()
+    for item in _as_list(train):
+        if is_url(item):  # a remote folder, or the folder of a remote shard pattern
+            directories.add(
+                str(parent_of(item)) if str(item).endswith(".tar") or "{" in str(item) else str(item)
+            )
+        else:
+            directories.add(str(Path(item) if Path(item).is_dir() else Path(item).parent))
+    return sorted(directories)
 
 
 def _canonical(config: dict) -> str:
     return json.dumps(config, sort_keys=True)
 
 
-def shard_tokenizer_config(directory: Path, first_shard: Path | None = None) -> dict | None:
+def shard_tokenizer_config(directory: Path | str, first_shard: Path | str | None = None) -> dict | None:
     """The tokenizer config shards in ``directory`` were written with (stats.json, else a meta.json)."""
-    stats = directory / STATS_NAME
-    if stats.is_file():
-        config = json.loads(stats.read_text()).get("tokenizer")
+    stats = read_text(child_of(directory, STATS_NAME))
+    if stats is not None:
+        config = json.loads(stats).get("tokenizer")
         if config is not None:
             return config
     if first_shard is None:
         return None
-    with tarfile.open(first_shard) as tar:
+    with open_binary(first_shard) as raw, tarfile.open(fileobj=raw, mode="r:") as tar:
         for member in tar:
             if member.name.endswith(".meta.json"):
                 return json.loads(tar.extractfile(member).read()).get("tokenizer")
     return None
 
 
-def check_tokenizer(shards: Sequence[Path], expected: dict) -> None:
+def check_tokenizer(shards: Sequence[Path | str], expected: dict) -> None:
     """Refuse shards whose tokenizer config differs from the model's, printing both."""
-    by_directory: dict[Path, Path] = {}
+    by_directory: dict[Path | str, Path | str] = {}
     for shard in shards:
-        by_directory.setdefault(shard.parent, shard)
+        by_directory.setdefault(parent_of(shard), shard)
     for directory, first in by_directory.items():
         found = shard_tokenizer_config(directory, first)
         if found is None:
@@ -160,7 +200,7 @@ class ShardIndex:
         the tar and array headers); drop samples longer than ``max_length``."""
         tables = []
         for path in shards:
-            table = shard_table(Path(path))
+            table = shard_table(path)
             if table.damage is not None:
                 rank_zero_warn(
                     f"{path}: {table.damage}; using the {len(table.keys)} complete samples before it"
@@ -211,7 +251,7 @@ class _ShardFiles:
             self._handles, self._pid = {}, os.getpid()
         handle = self._handles.get(shard)
         if handle is None:
-            handle = self._handles[shard] = open(self.paths[shard], "rb")  # noqa: SIM115 (kept open on purpose)
+            handle = self._handles[shard] = open_binary(self.paths[shard])  # kept open on purpose
         handle.seek(offset)
         return handle.read(size)
 
@@ -592,7 +632,7 @@ class MeshDataModule(L.LightningDataModule):
         world_size, rank = self._distributed()
         augmentation = None
         if split == "train" and (self.augment_rotation != "none" or self.augment_scale != (1.0, 1.0)):
-            tokenizer = self._tokenizer_config() or shard_tokenizer_config(Path(index.paths[0]).parent)
+            tokenizer = self._tokenizer_config() or shard_tokenizer_config(parent_of(index.paths[0]))
             augmentation = OnlineAugmentation(
                 tokenizer, self.augment_rotation, self.augment_scale, self.up_axis
             )

@@ -40,6 +40,47 @@ KEY_EXT = re.compile(r"^((?:.*/|)[^./]+)[.]([^/]*)$")  # webdataset's key / exte
 COMPRESSED = ((b"\x1f\x8b", "gzip"), (b"BZh", "bzip2"), (b"\xfd7zXZ", "xz"), (b"\x28\xb5\x2f\xfd", "zstd"))
 
 
+def is_url(location: str | Path) -> bool:
+    """Whether ``location`` names a remote file (``s3://``, ``gs://``, ``https://``, … through fsspec)."""
+    return "://" in str(location) and not str(location).startswith("file://")
+
+
+def open_binary(location: str | Path):
+    """A seekable binary file for a local path or an fsspec URL (remote reads use range requests)."""
+    if is_url(location):
+        import fsspec
+
+        return fsspec.open(str(location), "rb").open()
+    return open(str(location).removeprefix("file://"), "rb")
+
+
+def location_size(location: str | Path) -> int:
+    if is_url(location):
+        import fsspec
+
+        fs, path = fsspec.core.url_to_fs(str(location))
+        return int(fs.size(path))
+    return Path(str(location).removeprefix("file://")).stat().st_size
+
+
+def read_text(location: str | Path) -> str | None:
+    """The text of a local or remote file; None when it does not exist."""
+    try:
+        with open_binary(location) as handle:
+            return handle.read().decode("utf-8")
+    except (OSError, FileNotFoundError):
+        return None
+
+
+def parent_of(location: str | Path) -> str | Path:
+    """The folder of a shard: a Path locally, the URL up to its last ``/`` remotely."""
+    return str(location).rsplit("/", 1)[0] if is_url(location) else Path(location).parent
+
+
+def child_of(folder: str | Path, name: str) -> str | Path:
+    return f"{str(folder).rstrip('/')}/{name}" if is_url(folder) else Path(folder) / name
+
+
 def shard_name(split: str, number: int) -> str:
     return f"{split}-{number:06d}.tar"
 
@@ -89,13 +130,12 @@ class ShardTable:
     damage: str | None = None  # why the scan stopped early (truncated or corrupt shard)
 
 
-def scan_shard(path: Path) -> ShardTable:
+def scan_shard(path: str | Path) -> ShardTable:
     """Read a shard's tar headers and array headers. A truncated or corrupt shard gives the
     complete records before the damage (``damage`` says where); compressed shards are refused."""
     import tarfile
 
-    path = Path(path)
-    with open(path, "rb") as handle:
+    with open_binary(path) as handle:
         magic = handle.read(6)
     for prefix, kind in COMPRESSED:
         if magic.startswith(prefix):
@@ -103,10 +143,10 @@ def scan_shard(path: Path) -> ShardTable:
                 f"{path}: a {kind}-compressed shard; mwl reads samples by byte offset from uncompressed"
                 " .tar shards (decompress it, or prepare again)"
             )
-    size = path.stat().st_size
+    size = location_size(path)
     members: dict[str, dict[str, tarfile.TarInfo]] = {}
     damage = None
-    with tarfile.open(path, "r:") as tar:
+    with open_binary(path) as raw, tarfile.open(fileobj=raw, mode="r:") as tar:
         try:
             for member in tar:
                 if member.offset_data + member.size > size:
@@ -122,7 +162,7 @@ def scan_shard(path: Path) -> ShardTable:
         intact = max((m.offset_data + m.size for f in members.values() for m in f.values()), default=0)
         damage = f"truncated or corrupt after byte {intact} of {size} ({damage})"
     keys, lengths, voxels, offsets, sizes = [], [], [], [], []
-    with open(path, "rb") as handle:
+    with open_binary(path) as handle:
         for key, fields in members.items():
             absent = [f for f in FIELDS if f not in fields]
             if absent:
@@ -147,8 +187,8 @@ def scan_shard(path: Path) -> ShardTable:
     )
 
 
-def records_path(shard: Path) -> Path:
-    return Path(f"{shard}{RECORDS_SUFFIX}")
+def records_path(shard: str | Path) -> str | Path:
+    return f"{shard}{RECORDS_SUFFIX}" if is_url(shard) else Path(f"{shard}{RECORDS_SUFFIX}")
 
 
 def records_json(table: ShardTable, shard: Path) -> dict:
@@ -188,18 +228,19 @@ def wids_index(split: str, shards: dict[str, int], folder: Path) -> dict:
     }
 
 
-def read_records(shard: Path) -> ShardTable | None:
+def read_records(shard: str | Path) -> ShardTable | None:
     """The shard's record table, or None when it is absent, of another version or describes a
     file of another size (so the caller scans the tar instead)."""
-    path = records_path(shard)
+    text = read_text(records_path(shard))
     try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError):
+        data = json.loads(text) if text is not None else None
+    except ValueError:
         return None
     if (
-        data.get("version") != RECORDS_VERSION
+        not isinstance(data, dict)
+        or data.get("version") != RECORDS_VERSION
         or data.get("fields") != list(ARRAY_FIELDS)
-        or data.get("bytes") != Path(shard).stat().st_size
+        or data.get("bytes") != location_size(shard)
     ):
         return None
     width = len(ARRAY_FIELDS)
@@ -212,6 +253,6 @@ def read_records(shard: Path) -> ShardTable | None:
     )
 
 
-def shard_table(shard: Path) -> ShardTable:
+def shard_table(shard: str | Path) -> ShardTable:
     """The record table of ``shard``: from its ``.records.json`` when valid, else by a scan."""
     return read_records(shard) or scan_shard(shard)

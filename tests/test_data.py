@@ -214,6 +214,81 @@ def test_record_tables_spare_the_tar_scan_and_stale_ones_are_ignored(tmp_path: P
     assert np.array_equal(ShardIndex.build(shards).keys, scanned.keys)
 
 
+class _RangeHandler:
+    """An http.server handler that serves a folder with HTTP range requests (what fsspec uses)."""
+
+    @staticmethod
+    def make(folder: Path):
+        import http.server
+
+        class Handler(http.server.SimpleHTTPRequestHandler):
+            def __init__(self, *args, **kwargs):
+                super().__init__(*args, directory=str(folder), **kwargs)
+
+            def log_message(self, *args):  # quiet
+                pass
+
+            def send_head(self):
+                path = Path(self.translate_path(self.path))
+                if not path.is_file():
+                    self.send_error(404)
+                    return None
+                data = path.read_bytes()
+                header = self.headers.get("Range")
+                start, end = 0, len(data) - 1
+                if header and header.startswith("bytes="):
+                    first, _, last = header[6:].partition("-")
+                    start = int(first) if first else len(data) - int(last)
+                    end = min(int(last), len(data) - 1) if first and last else len(data) - 1
+                    self.send_response(206)
+                    self.send_header("Content-Range", f"bytes {start}-{end}/{len(data)}")
+                else:
+                    self.send_response(200)
+                self.send_header("Accept-Ranges", "bytes")
+                self.send_header("Content-Length", str(end - start + 1))
+                self.end_headers()
+                import io
+
+                return io.BytesIO(data[start : end + 1])
+
+        return Handler
+
+
+def test_shards_over_http_match_the_local_ones_and_pipe_is_refused(tmp_path: Path) -> None:
+    import http.server
+    import threading
+
+    from mwl.io import write_json
+    from mwl.schema import records_json, records_path, scan_shard
+
+    root = write_random_shards(tmp_path / "s", {"train": [5, 4], "val": [3]})
+    for shard in root.glob("*.tar"):
+        write_json(records_path(shard), records_json(scan_shard(shard), shard))
+    (root / "train-000001.tar.records.json").unlink()  # one shard without its table: scanned remotely
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _RangeHandler.make(root))
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    url = f"http://127.0.0.1:{server.server_address[1]}"
+    try:
+        remote = MeshDataModule(url, max_tokens=100, max_batch_size=3, num_points=32, num_workers=0)
+        local = MeshDataModule(str(root), max_tokens=100, max_batch_size=3, num_points=32, num_workers=0)
+        for data in (remote, local):
+            data.setup("fit")
+        assert [str(p) for p in resolve_shards(url, "train")] == [f"{url}/train-00000{i}.tar" for i in (0, 1)]
+        for split in ("train", "val"):
+            ours, theirs = list(remote.batches(split)), list(local.batches(split))
+            assert len(ours) == len(theirs) > 0
+            for a, b in zip(ours, theirs, strict=True):
+                assert torch.equal(a.tokens, b.tokens) and torch.equal(a.points, b.points)
+        pattern = f"{url}/train-{{000000..000001}}.tar"
+        assert np.array_equal(
+            ShardIndex.build(resolve_shards(pattern, "train")).lengths, local.index("train").lengths
+        )
+    finally:
+        server.shutdown()
+    with pytest.raises(ValueError, match="pipe: streams cannot be read by byte offset"):
+        resolve_shards("pipe:cat train-000000.tar", "train")
+
+
 def test_truncated_shard_keeps_its_complete_samples_and_compressed_is_refused(tmp_path: Path) -> None:
     import gzip
     import warnings
