@@ -55,6 +55,8 @@ from mwl.schema import (
 warnings.filterwarnings("ignore", message=r"Your `IterableDataset` has `__len__` defined")
 
 
+DEFAULT_PREDICT_POINTS = 8192  # points per input when --data.num_points is null
+
 # --------------------------------------------------------------------------- shard discovery
 
 
@@ -665,16 +667,26 @@ class MeshDataModule(L.LightningDataModule):
         return [] if dataset is None else self._loader(dataset, lambda: (0, 0))
 
     def predict_dataloader(self) -> DataLoader:
-        from mwl.predict import prediction_loader
+        from mwl.predict import prediction_loader, prediction_writer
 
         if self.predict is None:
             raise ValueError("MeshDataModule: no prediction inputs given (--data.predict FILES_OR_FOLDERS)")
+        trainer = self.trainer
+        if trainer is None or trainer.lightning_module is None:
+            raise ValueError(
+                "MeshDataModule: prediction needs the model attached (it sets the grid resolution)"
+            )
+        writer = prediction_writer(trainer)  # its seed and its finished outputs
         return prediction_loader(
             self.predict,
-            self.trainer,
-            num_points=self.num_points,
+            resolution=trainer.lightning_module.tokenizer.resolution,
+            num_points=self.num_points or DEFAULT_PREDICT_POINTS,
             num_workers=self.num_workers,
             batch_size=self.max_batch_size,
+            seed=writer.sampling.seed if writer is not None else 0,
+            world_size=trainer.world_size,
+            rank=trainer.global_rank,
+            is_done=writer.is_done if writer is not None else None,
         )
 
     # ---- resumable data order

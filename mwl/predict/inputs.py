@@ -1,0 +1,230 @@
+"""Prediction inputs: finding, naming and reading them, conditioning each one, batching them."""
+
+from __future__ import annotations
+
+import glob
+import logging
+import os
+import warnings
+from collections import Counter
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+
+from mwl.geometry import Normalization
+from mwl.io import MESH_SUFFIXES, POINT_SUFFIXES, load_mesh, load_points
+from mwl.predict.sampling import input_seed
+from mwl.preprocess import condition_from_mesh, condition_from_points
+
+log = logging.getLogger("mwl.predict")
+
+
+INPUT_SUFFIXES = tuple(sorted(set(MESH_SUFFIXES) | set(POINT_SUFFIXES)))
+# Batches carry their inputs' names and indices themselves; Lightning's batch-index tracking is not needed.
+warnings.filterwarnings("ignore", message=r"Couldn't infer the batch indices fetched from your dataloader")
+
+
+def find_inputs(spec: str | Sequence[str]) -> list[Path]:
+    """Input files named by ``spec``: files, folders (searched recursively), globs, or ``.txt`` lists of these.
+
+    Only files with a mesh or point-cloud suffix are taken from folders and globs;
+    a named file is taken as is (a bad one is reported when it is read).
+    """
+    items = [spec] if isinstance(spec, str | os.PathLike) else list(spec)
+    found: list[Path] = []
+    for item in map(str, items):
+        path = Path(item)
+        if path.is_dir():
+            found += sorted(p for p in path.rglob("*") if p.is_file() and p.suffix.lower() in INPUT_SUFFIXES)
+        elif path.suffix.lower() == ".txt" and path.is_file() and not _is_point_text(path):
+            lines = [line.strip() for line in path.read_text().splitlines()]
+            found += find_inputs(
+                [str(path.parent / line) for line in lines if line and not line.startswith("#")]
+            )
+        elif glob.has_magic(item):
+            found += sorted(
+                Path(p) for p in glob.glob(item, recursive=True) if Path(p).suffix.lower() in INPUT_SUFFIXES
+            )
+        else:
+            found.append(path)
+    unique = list(dict.fromkeys(p.resolve() if p.exists() else p for p in found))
+    return unique
+
+
+def _is_point_text(path: Path) -> bool:
+    """A ``.txt`` whose first line holds numbers is a point cloud, not a list of paths."""
+    with open(path, errors="replace") as handle:
+        first = handle.readline().replace(",", " ").split()
+    try:
+        [float(x) for x in first]
+    except ValueError:
+        return False
+    return len(first) in (3, 6)
+
+
+def input_names(paths: Sequence[Path]) -> list[str]:
+    """Output names: the file stem; `stem_suffix` where stems collide, numbered `stem_suffix_N` if that still collides."""
+    stems = Counter(p.stem for p in paths)
+    base = [f"{p.stem}_{p.suffix.lstrip('.').lower()}" if stems[p.stem] > 1 else p.stem for p in paths]
+    repeats, seen = Counter(base), Counter()
+    names = []
+    for name in base:  # same stem and suffix in different folders: number them
+        names.append(f"{name}_{seen[name]}" if repeats[name] > 1 else name)
+        seen[name] += 1
+    return names
+
+
+def is_point_cloud(path: Path) -> bool:
+    """Whether ``path`` is read as a point cloud: npy/xyz/txt/pts always, ply when it has no faces."""
+    suffix = path.suffix.lower()
+    if suffix in (".npy", ".xyz", ".txt", ".pts"):
+        return True
+    if suffix != ".ply":
+        return False
+    with open(path, "rb") as handle:
+        header = handle.read(4096).split(b"end_header")[0]
+    return b"element face 0" in header or b"element face" not in header
+
+
+def read_input(path: Path) -> tuple[str, np.ndarray, np.ndarray | None]:
+    """(kind, vertices or points, faces or None) of one input; ``ValueError`` naming the file when bad."""
+    if is_point_cloud(path):
+        return "points", load_points(path), None
+    vertices, faces = load_mesh(path)
+    return "mesh", vertices, faces
+
+
+@dataclass
+class PredictItem:
+    """One input, conditioned (or the reason it could not be)."""
+
+    index: int
+    name: str
+    path: str
+    kind: str = ""
+    voxels: np.ndarray | None = None  # (M, 3) int16
+    points: np.ndarray | None = None  # (P, 6) float32
+    normalization: Normalization | None = None
+    error: str | None = None
+
+
+@dataclass
+class PredictBatch:
+    """The valid items of a prediction batch as model inputs, plus the items that failed."""
+
+    voxel_coords: torch.Tensor  # (M, 4) [batch_index, x, y, z]
+    points: torch.Tensor  # (B, P, 6)
+    items: list[PredictItem] = field(default_factory=list)
+    failed: list[PredictItem] = field(default_factory=list)
+
+    @property
+    def batch_size(self) -> int:
+        return len(self.items)
+
+    def to(self, device: torch.device | str) -> PredictBatch:
+        return PredictBatch(self.voxel_coords.to(device), self.points.to(device), self.items, self.failed)
+
+
+def collate_predictions(items: list[PredictItem]) -> PredictBatch:
+    good = [item for item in items if item.error is None]
+    bad = [item for item in items if item.error is not None]
+    if not good:
+        return PredictBatch(torch.zeros(0, 4, dtype=torch.int64), torch.zeros(0, 0, 6), [], bad)
+    voxels = np.concatenate(
+        [np.column_stack([np.full(len(it.voxels), i), it.voxels]) for i, it in enumerate(good)]
+    ).astype(np.int64)  # (M, 4)
+    points = np.stack([it.points for it in good]).astype(np.float32)  # (B, P, 6)
+    return PredictBatch(torch.from_numpy(voxels), torch.from_numpy(points), good, bad)
+
+
+class PredictionInputs(IterableDataset):
+    """This rank's inputs as ``PredictBatch``es, conditioned in worker processes.
+
+    Batches are formed before they are dealt to workers (worker ``w`` builds batches
+    ``w, w + num_workers, …``), so ``len()`` is exact and Lightning, which stops after
+    ``len()`` batches, never drops an input. Bad inputs come out in ``PredictBatch.failed``.
+    """
+
+    def __init__(
+        self,
+        paths: Sequence[Path],
+        names: Sequence[str],
+        indices: Sequence[int],
+        resolution: int,
+        num_points: int,
+        batch_size: int,
+        seed: int = 0,
+    ) -> None:
+        self.paths, self.names, self.indices = list(paths), list(names), list(indices)
+        self.resolution, self.num_points, self.batch_size, self.seed = (
+            resolution,
+            num_points,
+            batch_size,
+            seed,
+        )
+
+    def __len__(self) -> int:
+        return -(-len(self.paths) // self.batch_size)
+
+    def condition(self, position: int) -> PredictItem:
+        path, index = self.paths[position], self.indices[position]
+        item = PredictItem(index=index, name=self.names[position], path=str(path))
+        rng = np.random.default_rng(input_seed(self.seed, self.names[position]))
+        try:
+            item.kind, data, faces = read_input(path)
+            if faces is None:
+                condition = condition_from_points(data, self.resolution, self.num_points, rng)
+            else:
+                condition = condition_from_mesh(data, faces, self.resolution, self.num_points, rng)
+        except ValueError as error:
+            message = str(error)
+            item.error = message if str(path) in message else f"{path}: {message}"
+            return item
+        item.voxels, item.points, item.normalization = (
+            condition.voxels,
+            condition.points,
+            condition.normalization,
+        )
+        return item
+
+    def __iter__(self) -> Iterator[PredictBatch]:
+        batches = range(len(self))
+        worker = get_worker_info()
+        if worker is not None:
+            batches = batches[worker.id :: worker.num_workers]
+        for batch in batches:
+            positions = range(batch * self.batch_size, min((batch + 1) * self.batch_size, len(self.paths)))
+            yield collate_predictions([self.condition(position) for position in positions])
+
+
+def prediction_loader(
+    spec: str | Sequence[str],
+    *,
+    resolution: int,
+    num_points: int,
+    num_workers: int,
+    batch_size: int,
+    seed: int = 0,
+    world_size: int = 1,
+    rank: int = 0,
+    is_done: Callable[[str], bool] | None = None,
+) -> DataLoader:
+    """The DataLoader of ``mwl predict``: this rank's inputs (input ``i`` goes to rank
+    ``i % world_size``) without those ``is_done`` reports finished, in batches of ``batch_size``,
+    conditioned at ``resolution`` with ``num_points`` points from the input's own ``seed`` stream."""
+    paths = find_inputs(spec)
+    if not paths:
+        raise ValueError(f"no prediction inputs found in {spec}")
+    names = input_names(paths)
+    pending = [i for i in range(len(paths)) if not (is_done is not None and is_done(names[i]))]
+    if len(pending) < len(paths) and rank == 0:
+        log.warning("skipping %d of %d inputs whose outputs exist", len(paths) - len(pending), len(paths))
+    mine = pending[rank::world_size]
+    dataset = PredictionInputs(
+        [paths[i] for i in mine], [names[i] for i in mine], mine, resolution, num_points, batch_size, seed
+    )
+    return DataLoader(dataset, batch_size=None, num_workers=num_workers)

@@ -1,0 +1,212 @@
+"""`MeshPredictionWriter`: decode generated tokens, write meshes and records in the input's frame."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import numpy as np
+from lightning.pytorch.callbacks import BasePredictionWriter
+
+from mwl.geometry import dequantize
+from mwl.io import write_json, write_npy
+from mwl.predict.inputs import PredictBatch, PredictItem, read_input
+from mwl.predict.sampling import SamplingConfig
+
+log = logging.getLogger("mwl.predict")
+
+
+def prediction_writer(trainer: L.Trainer | None) -> MeshPredictionWriter | None:
+    """The trainer's ``MeshPredictionWriter`` (the one ``mwl predict`` configures), if any."""
+    writers = (
+        [c for c in trainer.callbacks if isinstance(c, MeshPredictionWriter)] if trainer is not None else []
+    )
+    return writers[0] if writers else None
+
+
+def sampling_of(trainer: L.Trainer) -> SamplingConfig:
+    """The sampling settings of the trainer's ``MeshPredictionWriter`` (defaults when it has none)."""
+    writer = prediction_writer(trainer)
+    return writer.sampling if writer is not None else SamplingConfig()
+
+
+def input_reference(path: Path, preset: str, seed: int):
+    """Reference samples of the input surface for ``mwl.metrics``: the mesh, or the points as given.
+
+    A point cloud has no faces to sample, so its own points (at most the preset's
+    count, normals estimated when absent) stand in for the reference samples.
+    """
+    from scipy.spatial import cKDTree
+
+    from mwl.metrics import PROTOCOLS, ReferenceSamples, eval_normalization, reference_samples
+    from mwl.preprocess import estimate_normals
+
+    kind, data, faces = read_input(path)
+    if faces is not None:
+        return reference_samples(data, faces, preset, seed)
+    rng = np.random.default_rng(seed)
+    n = PROTOCOLS[preset].samples
+    data = data[rng.choice(len(data), n, replace=False)] if len(data) > n else data
+    transform = eval_normalization(data[:, :3], None)
+    xyz = transform.apply(data[:, :3])
+    normals = data[:, 3:] if data.shape[1] == 6 else estimate_normals(xyz)
+    normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    return ReferenceSamples(preset, seed, transform, xyz, normals, cKDTree(xyz))
+
+
+class MeshPredictionWriter(BasePredictionWriter):
+    """Decode generated tokens and write ``OUT/<name>.obj`` + ``OUT/<name>.json`` per input.
+
+    Args:
+        output_dir: Folder for the outputs (created).
+        temperature: Sampling temperature (paper: 0.5); 0 = greedy.
+        top_p: Nucleus sampling threshold (``None``: off).
+        top_k: Keep the k most likely ids per level (``None``: off).
+        seed: Sampling seed; input ``i`` of a run always gets the same stream.
+        max_faces: Bounds generation to ``2 * max_faces`` decoding rows (unless ``max_steps``).
+        max_steps: Decoding rows per mesh (overrides ``max_faces``).
+        scaffold: Mask empty voxels while sampling; ``None``: the model config's default.
+        orient: Orientation guard: mask cells that could only close a face facing against the
+            input's surface normals (mesh face normals, or the estimated normals of a point
+            cloud); on by default because the learning benchmark measured it better; ``false``
+            samples as the paper does. See docs/model.md.
+        surface: Surface guard: at the finest level, mask cells that would close a face whose
+            centroid or new edges' midpoints lie off the input's occupied voxels (dilated by one
+            cell). See docs/model.md.
+        metrics: Score each output against its input surface with ``mwl.metrics``.
+        metrics_preset: ``mwl.metrics`` preset (``default`` = 100K samples, ``10k``, ``bpt``).
+        preview: Also write ``OUT/<name>.png`` (input and output, several views).
+        suffix: Mesh format of the outputs (``obj``, ``ply``, ``glb``, ``stl``, ``off``).
+        save_tokens: Also write the generated token rows as ``OUT/<name>.tokens.npy`` (int64
+            ``[L, n_levels]``), for analyses of the sequences themselves.
+    """
+
+    def __init__(
+        self,
+        output_dir: str = "predictions",
+        temperature: float = 0.5,
+        top_p: float | None = None,
+        top_k: int | None = None,
+        seed: int = 0,
+        max_faces: int = 8000,
+        max_steps: int | None = None,
+        scaffold: bool | None = None,
+        orient: bool = True,
+        surface: bool = False,
+        metrics: bool = True,
+        metrics_preset: str = "default",
+        preview: bool = False,
+        suffix: str = "obj",
+        save_tokens: bool = False,
+    ) -> None:
+        super().__init__(write_interval="batch")
+        if temperature < 0 or (top_p is not None and not 0 < top_p <= 1) or (top_k is not None and top_k < 1):
+            raise ValueError("need temperature >= 0, 0 < top_p <= 1 and top_k >= 1")
+        self.output_dir = Path(output_dir)
+        self.sampling = SamplingConfig(
+            temperature, top_p, top_k, seed, max_faces, max_steps, scaffold, orient, surface
+        )
+        self.metrics, self.metrics_preset, self.preview = metrics, metrics_preset, preview
+        self.suffix = suffix.lstrip(".").lower()
+        self.save_tokens = save_tokens
+        self.written: list[dict[str, Any]] = []
+        self.failed: list[str] = []
+
+    def outputs(self, name: str) -> tuple[Path, Path]:
+        return self.output_dir / f"{name}.{self.suffix}", self.output_dir / f"{name}.json"
+
+    def is_done(self, name: str) -> bool:
+        return all(p.is_file() for p in self.outputs(name))
+
+    def on_predict_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self.output_dir.mkdir(parents=True, exist_ok=True)
+        self.written, self.failed = [], []
+
+    def write_on_batch_end(
+        self,
+        trainer: L.Trainer,
+        pl_module: L.LightningModule,
+        prediction: list[dict[str, Any]],
+        batch_indices: Sequence[int] | None,
+        batch: PredictBatch,
+        batch_idx: int,
+        dataloader_idx: int = 0,
+    ) -> None:
+        for item in batch.failed:
+            self.failed.append(item.error)
+            log.error("skipped input: %s", item.error)
+        for item, result in zip(batch.items, prediction, strict=True):
+            self.written.append(self.write(item, result, pl_module))
+
+    def write(
+        self, item: PredictItem, result: dict[str, Any], pl_module: L.LightningModule
+    ) -> dict[str, Any]:
+        """Decode, map back to the input's frame, write the mesh, the JSON and (optionally) a preview."""
+        from mwl.io import save_mesh
+
+        tokenizer = pl_module.tokenizer
+        tokens = np.asarray(result["tokens"])
+        cells, faces = tokenizer.decode(tokens)
+        vertices = item.normalization.invert(dequantize(cells, tokenizer.resolution))  # (V, 3) input frame
+        mesh_path, json_path = self.outputs(item.name)
+        save_mesh(mesh_path, vertices, faces)
+        if self.save_tokens:
+            write_npy(self.output_dir / f"{item.name}.tokens.npy", tokens.astype(np.int64))
+        record: dict[str, Any] = {
+            "name": item.name,
+            "input": item.path,
+            "kind": item.kind,
+            "output": str(mesh_path),
+            "faces": int(len(faces)),
+            "vertices": int(len(vertices)),
+            "steps": int(result["steps"]),
+            "eos": bool(len(tokens) and tokens[-1, 0] == tokenizer.eos),
+            "seconds": float(result["seconds"]),
+            "batch_size": int(result["batch_size"]),
+            "sampling": asdict(self.sampling),
+            "tokenizer": tokenizer.config(),
+            "frame": "input",
+            "normalization": {"center": list(item.normalization.center), "scale": item.normalization.scale},
+            "metrics": self.score(item, vertices, faces) if self.metrics else None,
+        }
+        if self.preview:
+            record["preview"] = str(self.render(item, vertices, faces))
+        write_json(json_path, record)
+        return record
+
+    def score(self, item: PredictItem, vertices: np.ndarray, faces: np.ndarray) -> dict[str, Any]:
+        """``mwl.metrics`` of the output against the input surface (NaN with ``ok: false`` on failure)."""
+        from mwl.metrics import evaluate_meshes, failed_result, protocol_name
+
+        if len(faces) == 0:
+            return failed_result(
+                protocol_name(self.metrics_preset, "each", self.sampling.seed), "prediction has no faces"
+            )
+        reference = input_reference(Path(item.path), self.metrics_preset, self.sampling.seed)
+        result = evaluate_meshes(vertices, faces, reference=reference)
+        if item.kind == "points":
+            result["reference"] = f"input points ({len(reference.points)})"
+        return result
+
+    def render(self, item: PredictItem, vertices: np.ndarray, faces: np.ndarray) -> Path:
+        from mwl.render import render_preview
+
+        kind, data, ref_faces = read_input(Path(item.path))
+        reference = (data, ref_faces) if ref_faces is not None else None
+        return render_preview(
+            vertices, faces, self.output_dir / f"{item.name}.png", reference=reference, title=item.name
+        )
+
+    def on_predict_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        rank = f"rank {trainer.global_rank}: " if trainer.world_size > 1 else ""
+        log.warning(
+            "%swrote %d meshes to %s, skipped %d bad inputs",
+            rank,
+            len(self.written),
+            self.output_dir,
+            len(self.failed),
+        )
