@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import yaml
@@ -108,3 +109,34 @@ def test_fit_validate_test_predict_through_the_cli(tmp_path: Path) -> None:
     record = json.loads((tmp_path / "out" / "part0.json").read_text())
     assert record["sampling"]["temperature"] == 0 and record["sampling"]["max_steps"] == 40
     assert record["steps"] <= 40 and set(record) >= {"faces", "vertices", "seconds", "metrics", "output"}
+
+    # exported weights predict without a Lightning checkpoint, and give the same tokens
+    from mwl.pretrained import export
+
+    export(last, tmp_path / "export")
+    common_exported = [a for a in common if not a.startswith("--writer.output_dir")]
+    common_exported.append(f"--writer.output_dir={tmp_path / 'out-exported'}")
+    cli(
+        [
+            "predict",
+            *common_exported,
+            f"--model.init_weights={tmp_path / 'export'}",
+            f"--data.predict={inputs}",
+            "--writer.temperature=0",
+            "--writer.save_tokens=true",
+        ]
+    )
+    cli(
+        [
+            "predict",
+            *common,
+            f"--ckpt_path={last}",
+            f"--data.predict={inputs}",
+            "--writer.temperature=0",
+            f"--writer.output_dir={tmp_path / 'out-ckpt'}",
+            "--writer.save_tokens=true",
+        ]
+    )
+    for name in ("part0", "part1", "scan"):
+        exported = np.load(tmp_path / "out-exported" / f"{name}.tokens.npy")
+        assert np.array_equal(exported, np.load(tmp_path / "out-ckpt" / f"{name}.tokens.npy")), name
