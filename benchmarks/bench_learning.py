@@ -136,14 +136,13 @@ def _training_record(runs: Path, seconds: float, upto: int | None = None) -> dic
 
 def checkpoint_steps(path: Path) -> tuple[int, int]:
     """(its own run's steps, all steps) behind a checkpoint; all steps count those of the
-    ``init_weights`` checkpoints it started from."""
+    ``init_weights`` it started from (``mwl.pretrained``)."""
     import torch
 
-    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    steps = int(checkpoint.get("global_step", 0))
-    start = checkpoint.get("hyper_parameters", {}).get("init_weights")
-    before = checkpoint_steps(Path(start))[1] if start and Path(start).is_file() else 0
-    return steps, steps + before
+    from mwl.pretrained import read_pretrained
+
+    own = int(torch.load(path, map_location="cpu", weights_only=True).get("global_step", 0))
+    return own, read_pretrained(path).steps
 
 
 def predict(
