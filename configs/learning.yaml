@@ -43,6 +43,6 @@ checkpoint:
   dirpath: work/learning/runs/learning/checkpoints
 writer:
   output_dir: work/learning/predictions
-  temperature: 1.0  # measured better than the paper's 0.5 for this model (benchmarks/results/learning.md)
+  temperature: 0.85  # best of 0.7, 0.85, 1.0 for the shipped model (benchmarks/results/learning_sampling.md)
   surface: true  # the surface guard (docs/model.md); the orientation guard is on by default
   max_faces: 1000
