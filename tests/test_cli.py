@@ -47,7 +47,9 @@ def test_every_shipped_config_loads(config: Path, capsys) -> None:
     assert printed["data"]["train"]
     # the paper's temperature, except the small learning model, measured best at 0.85 with the guards
     assert printed["writer"]["temperature"] == (0.85 if config.name == "learning.yaml" else 0.5)
-    assert printed["writer"]["orient"] is True and printed["writer"]["surface"] == (config.name == "learning.yaml")
+    assert printed["writer"]["orient"] is True and printed["writer"]["surface"] == (
+        config.name == "learning.yaml"
+    )
     model_config = ModelConfig.preset(printed["model"]["preset"], **(printed["model"]["overrides"] or {}))
     with torch.device("meta"):  # sizes without allocating the paper model
         n_params = sum(p.numel() for p in MeshWeaver(model_config).parameters())
