@@ -54,6 +54,7 @@ def teacher_forced(checkpoint: Path, shards: str, threads: int) -> dict:
 
     from mwl.data import MeshDataModule
     from mwl.lit import MeshWeaverModule
+    from mwl.model.meshweaver import scaffold_masked
 
     torch.set_num_threads(threads)
     module = MeshWeaverModule.load_from_checkpoint(checkpoint, map_location="cpu", weights_only=True)
@@ -75,7 +76,7 @@ def teacher_forced(checkpoint: Path, shards: str, threads: int) -> dict:
             for b, length in enumerate(batch.lengths.tolist()):
                 kinds[b, :length] = token_kinds(tokens[b], length, tokenizer.bos, tokenizer.eos)
             for lv, (logits, target, rows, allowed) in enumerate(model.level_logits(batch, None, True)):
-                masked = logits.masked_fill(~allowed.scatter(1, target[:, None], True), -1e4)
+                masked = scaffold_masked(logits, allowed, target)
                 hit = (masked.argmax(-1) == target).numpy()
                 r = rows.numpy()
                 kind = kinds[r[:, 0], r[:, 1]]
@@ -131,14 +132,14 @@ def along_sequences(predictions: Path, heldout: Path, off: float, seed: int = 0)
         cell = 1.0 / tokenizer.resolution
         cuts = np.linspace(0, len(tokens), TENTHS + 1).round().astype(int)
         # a prefix may close a ring that the full sequence continues: count only the final faces
-        final = set(_face_keys(*tokenizer.decode(tokens)))
+        final = set(_corner_keys(*tokenizer.decode(tokens)))
         seen: set[tuple] = set()
         first = None
         for tenth in range(TENTHS):
             cells, tri = tokenizer.decode(tokens[: cuts[tenth + 1]])
             if len(tri) == 0:
                 continue
-            keys = _face_keys(cells, tri)
+            keys = _corner_keys(cells, tri)
             new = np.array([key in final and key not in seen for key in keys])
             seen.update(keys)
             if not new.any():
@@ -166,7 +167,7 @@ def along_sequences(predictions: Path, heldout: Path, off: float, seed: int = 0)
     }
 
 
-def _face_keys(cells: np.ndarray, faces: np.ndarray) -> list[tuple]:
+def _corner_keys(cells: np.ndarray, faces: np.ndarray) -> list[tuple]:
     """One hashable key per face: its three corner cells, sorted (winding and row order ignored)."""
     return [tuple(sorted(map(tuple, cells[face].tolist()))) for face in faces]
 

@@ -71,6 +71,11 @@ def _index_json(directory: Path) -> dict:
     return json.loads(path.read_text())
 
 
+def _names_shards(url: str) -> bool:
+    """A remote spec that names shards (a ``.tar`` or a brace pattern), not a folder."""
+    return url.endswith(".tar") or "{" in url
+
+
 def resolve_shards(spec: str | Sequence[str], split: str) -> list[Path | str]:
     """Shard locations of ``split`` ("train" or "val") named by ``spec``.
 
@@ -91,7 +96,7 @@ def resolve_shards(spec: str | Sequence[str], split: str) -> list[Path | str]:
                 "fsspec URLs (s3://, gs://, https://), which mwl reads with range requests"
             )
         if is_url(text):
-            if text.endswith(".tar") or "{" in text:
+            if _names_shards(text):
                 paths += list(braceexpand(text))
                 continue
             listing = read_text(child_of(text, INDEX_NAME))
@@ -123,9 +128,7 @@ def sibling_val_spec(train: str | Sequence[str]) -> list[str]:
     directories = set()
     for item in _as_list(train):
         if is_url(item):  # a remote folder, or the folder of a remote shard pattern
-            directories.add(
-                str(parent_of(item)) if str(item).endswith(".tar") or "{" in str(item) else str(item)
-            )
+            directories.add(str(parent_of(item)) if _names_shards(str(item)) else str(item))
         else:
             directories.add(str(Path(item) if Path(item).is_dir() else Path(item).parent))
     return sorted(directories)
@@ -441,9 +444,7 @@ class ShardBatches(IterableDataset):
 
     def load(self, row: int, epoch: int) -> dict[str, np.ndarray]:
         """Decode one sample (``allow_pickle=False``), subsampling points when ``num_points`` is set."""
-        if (
-            self.augmentation is not None
-        ):  # a new copy from the stored mesh; the stored arrays only as fallback
+        if self.augmentation is not None:  # a new copy from the stored mesh; stored arrays as fallback
             mesh = self._read(row, MESH_FIELDS)
             rng = np.random.default_rng([self.seed, epoch, row, 1])
             points = self.num_points or len(self._read(row, ("points.npy",))["points"])

@@ -68,7 +68,7 @@ def read_text(location: str | Path) -> str | None:
     try:
         with open_binary(location) as handle:
             return handle.read().decode("utf-8")
-    except (OSError, FileNotFoundError):
+    except OSError:  # FileNotFoundError included, also for a URL that answers 404
         return None
 
 
@@ -135,20 +135,21 @@ def scan_shard(path: str | Path) -> ShardTable:
     complete records before the damage (``damage`` says where); compressed shards are refused."""
     import tarfile
 
-    with open_binary(path) as handle:
-        magic = handle.read(6)
-    for prefix, kind in COMPRESSED:
-        if magic.startswith(prefix):
-            raise ValueError(
-                f"{path}: a {kind}-compressed shard; mwl reads samples by byte offset from uncompressed"
-                " .tar shards (decompress it, or prepare again)"
-            )
     size = location_size(path)
     members: dict[str, dict[str, tarfile.TarInfo]] = {}
     damage = None
-    with open_binary(path) as raw, tarfile.open(fileobj=raw, mode="r:") as tar:
+    keys, lengths, voxels, offsets, sizes = [], [], [], [], []
+    with open_binary(path) as handle:  # one handle (one connection for a URL) for the whole scan
+        magic = handle.read(6)
+        for prefix, kind in COMPRESSED:
+            if magic.startswith(prefix):
+                raise ValueError(
+                    f"{path}: a {kind}-compressed shard; mwl reads samples by byte offset from"
+                    " uncompressed .tar shards (decompress it, or prepare again)"
+                )
+        handle.seek(0)
         try:
-            for member in tar:
+            for member in tarfile.open(fileobj=handle, mode="r:"):
                 if member.offset_data + member.size > size:
                     damage = f"member {member.name} runs past the end of the file"
                     break
@@ -157,12 +158,10 @@ def scan_shard(path: str | Path) -> ShardTable:
                     members.setdefault(parts[0], {})[parts[1]] = member
         except tarfile.TarError as error:
             damage = str(error)
-    if damage is not None:
-        members = {key: fields for key, fields in members.items() if all(f in fields for f in FIELDS)}
-        intact = max((m.offset_data + m.size for f in members.values() for m in f.values()), default=0)
-        damage = f"truncated or corrupt after byte {intact} of {size} ({damage})"
-    keys, lengths, voxels, offsets, sizes = [], [], [], [], []
-    with open_binary(path) as handle:
+        if damage is not None:
+            members = {key: fields for key, fields in members.items() if all(f in fields for f in FIELDS)}
+            intact = max((m.offset_data + m.size for f in members.values() for m in f.values()), default=0)
+            damage = f"truncated or corrupt after byte {intact} of {size} ({damage})"
         for key, fields in members.items():
             absent = [f for f in FIELDS if f not in fields]
             if absent:

@@ -96,15 +96,13 @@ def loader(tokens: list[np.ndarray]) -> torch.utils.data.DataLoader:
 
 def fit(callback: GenerationEval, tokens: list[np.ndarray], **trainer_kwargs) -> tuple[pl.Trainer, StandIn]:
     module = StandIn(tokens)
+    settings = dict(max_epochs=2, logger=False, num_sanity_val_steps=1) | trainer_kwargs
     trainer = pl.Trainer(
-        max_epochs=2,
         callbacks=[callback],
-        logger=False,
         enable_checkpointing=False,
         enable_progress_bar=False,
         enable_model_summary=False,
-        num_sanity_val_steps=1,
-        **trainer_kwargs,
+        **settings,
     )
     trainer.fit(module, loader(tokens), loader(tokens))
     return trainer, module
@@ -184,18 +182,7 @@ def test_preview_sheet_is_written_and_sent_to_an_image_logger(tmp_path):
     tokens = sample_tokens()
     logger = ImageLogger(tmp_path)
     callback = GenerationEval(every_n_epochs=1, num_samples=2, preset="bpt", preview=2)
-    module = StandIn(tokens)
-    trainer = pl.Trainer(
-        max_epochs=1,
-        callbacks=[callback],
-        logger=logger,
-        enable_checkpointing=False,
-        enable_progress_bar=False,
-        enable_model_summary=False,
-        num_sanity_val_steps=0,
-        accelerator="cpu",
-    )
-    trainer.fit(module, loader(tokens), loader(tokens))
+    fit(callback, tokens, max_epochs=1, logger=logger, num_sanity_val_steps=0, accelerator="cpu")
     sheets = list((tmp_path / "lightning_logs").rglob("previews/val_gen-step1.png"))
     assert len(sheets) == 1 and sheets[0].stat().st_size > 1000
     # one row per kept mesh (2), reference + generation of three views each (6 cells of 160 px)

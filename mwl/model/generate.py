@@ -82,7 +82,7 @@ def sample(
     for the batch, or one per condition, so that each condition's output depends only on its
     own stream, whatever else shares the batch. ``progress(step, tokens, done)`` is called
     after every decoded row (``tokens[B, step + 1, n_levels]`` so far). ``orient`` (the
-    orientation guard) masks, at the finest level, the cells that would close a face whose
+    orientation guard) masks, at every level, the cells that could only close a face whose
     normal opposes the condition's surface normals there (:func:`_facing`). ``surface`` (the
     surface guard) keeps, at every level, only the cells that can close a face whose centroid
     and new edges' midpoints lie on the occupied voxels, or when there are none the cells that
@@ -141,23 +141,12 @@ def sample(
             if logits_out is not None:
                 logits_out[lv].append(logits)
             allowed = _allowed(grid, voxels, lv, parent, state, scaffold, center_row)  # (B, V_l)
-            if orient:
-                facing = _facing(grid, points, parent, state, lv)  # (B, D^3) vertex cells
-                if lv == 0:  # the BOS / EOS (and center-range) columns follow the vertex cells
-                    facing = torch.cat([facing, facing.new_ones(b, allowed.shape[1] - facing.shape[1])], 1)
-                else:
-                    facing = facing | special[:, None]
-                keep = (allowed & facing).any(-1, keepdim=True)
-                allowed = torch.where(keep, allowed & facing, allowed)  # never leave a row without choice
-            if distance is not None:
-                excess = _on_surface(grid, distance, parent, state, lv)  # (B, D^3) vertex cells
-                if lv == 0:  # the BOS / EOS (and center-range) columns follow the vertex cells
-                    excess = torch.cat([excess, excess.new_zeros(b, allowed.shape[1] - excess.shape[1])], 1)
-                else:
-                    excess = excess.masked_fill(special[:, None], 0.0)
-                # the allowed cells nearest the surface: those within it, else the least far off
-                best = excess.masked_fill(~allowed, float("inf")).amin(-1, keepdim=True)
-                allowed = allowed & (excess <= best + SURFACE_TIE)
+            if orient:  # facing cells; when none is allowed, the row keeps its choices
+                flipped = (~_facing(grid, points, parent, state, lv)).float()  # (B, D^3)
+                allowed = _prefer(allowed, flipped, special, lv, tie=0.0)
+            if distance is not None:  # cells on the surface, else the least far off
+                excess = _on_surface(grid, distance, parent, state, lv)  # (B, D^3)
+                allowed = _prefer(allowed, excess, special, lv, tie=SURFACE_TIE)
             if lv == 0:
                 allowed[~allowed.any(-1), grid.eos] = True
             else:
@@ -232,6 +221,21 @@ def _allowed(
         parts.append(patch_start)  # BOS
     parts.append(patch_end)  # EOS
     return torch.cat(parts, dim=1)
+
+
+def _prefer(allowed: Tensor, penalty: Tensor, special: Tensor, level: int, tie: float) -> Tensor:
+    """The ``allowed`` choices ``[B, V_level]`` whose ``penalty`` (``[B, D^3]``, over the vertex
+    cells) lies within ``tie`` of the lowest allowed one: a guard's preference that never leaves a
+    row without a choice. The BOS / EOS (and center-range) columns after the vertex cells at
+    level 0, and the finer levels of BOS / EOS rows (``special``), carry no penalty."""
+    if level == 0:
+        penalty = torch.cat(
+            [penalty, penalty.new_zeros(penalty.shape[0], allowed.shape[1] - penalty.shape[1])], 1
+        )
+    else:
+        penalty = penalty.masked_fill(special[:, None], 0.0)
+    best = penalty.masked_fill(~allowed, float("inf")).amin(-1, keepdim=True)  # (B, 1)
+    return allowed & (penalty <= best + tie)
 
 
 ORIENT_NEIGHBOURS = 8  # condition points whose mean normal is the surface normal at a face

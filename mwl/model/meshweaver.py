@@ -185,7 +185,7 @@ class MeshWeaver(nn.Module):
         for lv, (logits, target, _, allowed) in enumerate(levels):
             scaffolded = None
             if allowed is not None:
-                scaffolded = logits.masked_fill(~allowed.scatter(1, target[:, None], True), -1e4)
+                scaffolded = scaffold_masked(logits, allowed, target)
             if masked:
                 logits = scaffolded
             if target.numel():
@@ -289,6 +289,12 @@ class MeshWeaver(nn.Module):
         )
         tokens = out.tokens.cpu().numpy()
         return [tokens[i, : int(n)] for i, n in enumerate(out.lengths.cpu())]
+
+
+def scaffold_masked(logits: Tensor, allowed: Tensor, target: Tensor) -> Tensor:
+    """``logits`` ``[N, V]`` with the classes the scaffold forbids pushed far down (the target
+    always stays a candidate): what the scaffold-masked loss ranks and ``sacc`` scores."""
+    return logits.masked_fill(~allowed.scatter(1, target[:, None], True), -1e4)
 
 
 def sample_groups(group: Tensor, batch: Tensor, k: float) -> Tensor:

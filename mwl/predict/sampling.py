@@ -16,7 +16,7 @@ log = logging.getLogger("mwl.predict")
 
 @dataclass(frozen=True)
 class SamplingConfig:
-    """How meshes are sampled; owned by the prediction writer (see the module docstring)."""
+    """How meshes are sampled; owned by the prediction writer (see :mod:`mwl.predict`)."""
 
     temperature: float = 0.5
     top_p: float | None = None

@@ -175,6 +175,14 @@ def test_grammar_masks_accept_every_tokenized_mesh(center_vocab, shared_meshes):
         assert _grammar_rejections(model.grid, tokens) == [], path.name
 
 
+def _guarded(model, batch, **guards):
+    """120 rows sampled at temperature 1.0 with a fixed seed, with the guards given."""
+    generator = torch.Generator().manual_seed(1)
+    return model.generate(
+        batch.voxel_coords, batch.points, max_steps=120, temperature=1.0, generator=generator, **guards
+    )
+
+
 def _flipped_share(model, batch, tokens_list) -> float:
     """Share of decoded faces whose normal opposes the mean normal of the 8 nearest condition points."""
     tokenizer = model.config.tokenizer()
@@ -193,17 +201,7 @@ def _flipped_share(model, batch, tokens_list) -> float:
 def test_orientation_guard_removes_flipped_faces(batch_of):
     model = tiny()
     batch = batch_of(model.config)
-    runs = {
-        orient: model.generate(
-            batch.voxel_coords,
-            batch.points,
-            max_steps=120,
-            temperature=1.0,
-            generator=torch.Generator().manual_seed(1),
-            orient=orient,
-        )
-        for orient in (False, True)
-    }
+    runs = {orient: _guarded(model, batch, orient=orient) for orient in (False, True)}
     unguarded, guarded = (_flipped_share(model, batch, runs[o]) for o in (False, True))
     # an untrained model winds its faces at random; what the guard leaves are the implicit
     # closing faces and faces whose edge and centroid see different normals (at creases)
@@ -240,14 +238,7 @@ def test_surface_guard_keeps_faces_on_the_occupied_voxels(batch_of):
     distance = _surface_distance(batch.voxel_coords, 2, tokenizer.resolution)
 
     def off_share(surface: bool) -> float:
-        runs = model.generate(
-            batch.voxel_coords,
-            batch.points,
-            max_steps=120,
-            temperature=1.0,
-            generator=torch.Generator().manual_seed(1),
-            surface=surface,
-        )
+        runs = _guarded(model, batch, surface=surface)
         off = total = 0
         for b, tokens in enumerate(runs):
             cells, faces = tokenizer.decode(tokens)
