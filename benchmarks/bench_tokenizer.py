@@ -1,12 +1,12 @@
 """Tokenizer benchmark: MeshWeaver's vertex-level tokens against BPT and the naive scheme, side by side.
 
 ``python -m benchmarks.bench_tokenizer [--quick] [--repeats N]`` measures every scheme of
-``mwl.tokenizer.SCHEMES`` on ../shared/meshes (``MWL_SHARED_MESHES``; the synth corpus
-when absent) with ``data_tools.bench_tokenizer.benchmark`` and writes
+``mwl.tokenizer.SCHEMES`` on the real mesh collection (``benchmarks.shared_meshes_dir``;
+the synth corpus when absent) with ``data_tools.bench_tokenizer.benchmark`` and writes
 ``benchmarks/results/tokenizer.md`` (summary, targets of issue 2, largest mesh),
 ``tokenizer_ratios.png`` (ratio per mesh per scheme) and ``tokenizer.json`` (the
 ``mwl-data bench-tokenizer --json`` document). Where the C patch loop is built,
-meshweaver is timed once more with the Python loop. ``--quick``: every fourth
+meshweaver is timed once more with the Python loop (``backend="python"``). ``--quick``: every fourth
 mesh, one run.
 """
 
@@ -23,7 +23,7 @@ from typing import Any
 from benchmarks import shared_meshes_dir
 from benchmarks.run_all import machine
 from data_tools.bench_tokenizer import benchmark, mesh_paths, plot_ratios
-from mwl.tokenizer import SCHEMES, traversal
+from mwl.tokenizer import SCHEMES
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
@@ -66,7 +66,7 @@ def report(
         "Round trip exact = decoded cells and faces equal `quantize_mesh`'s output array for array.",
         "Speed = faces / CPU seconds of one process (median of the repeats per mesh), quantisation included.",
         f"Patch loop: {next(iter(results.values()))['traversal_backend']} "
-        "(`mwl.tokenizer.traversal.BACKEND`; bpt uses it too).",
+        "(the tokenizers' `backend`; bpt uses it too).",
         "",
         "| scheme | meshes | faces | tokens | ratio | mean ratio | exact round trips | encode faces/s | decode faces/s | failed |",
         "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
@@ -126,10 +126,10 @@ def main(argv: list[str] | None = None) -> int:
             paths = paths[::4]
         results = benchmark(paths, SCHEMES, repeats=1 if args.quick else args.repeats)
         fallback = None
-        if traversal.BACKEND == "native":
-            with traversal.use_backend("python"):
-                fallback = benchmark(paths, ["meshweaver"], repeats=1 if args.quick else args.repeats)
-            fallback = fallback["meshweaver"]
+        if results["meshweaver"]["traversal_backend"] == "native":
+            fallback = benchmark(
+                paths, ["meshweaver"], repeats=1 if args.quick else args.repeats, backend="python"
+            )["meshweaver"]
             if fallback["tokens"] != results["meshweaver"]["tokens"]:
                 raise RuntimeError("the Python and C patch loops gave different token counts")
     RESULTS.mkdir(parents=True, exist_ok=True)

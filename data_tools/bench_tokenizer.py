@@ -78,9 +78,11 @@ def benchmark(
     schemes: Sequence[str],
     repeats: int = 3,
     progress: bool = True,
+    backend: str | None = None,
 ) -> dict[str, dict[str, Any]]:
     """Per scheme: totals, ratios, round trips, throughput, failures and one row per mesh.
 
+    ``backend``: the traversal's patch loop (``native``, ``python``, None: native where built).
     Returns ``{scheme: {compression_ratio, mean_ratio, meshes, faces, tokens,
     roundtrip_exact, roundtrip_total, encode_faces_per_s, decode_faces_per_s,
     failed, per_mesh, config, traversal_backend}}``; see docs/tokenizer.md.
@@ -90,8 +92,10 @@ def benchmark(
     from mwl.geometry import normalize, quantize_mesh
     from mwl.io import load_mesh
     from mwl.tokenizer import get_scheme
+    from mwl.tokenizer.traversal import resolve_backend
 
-    tokenizers = {name: get_scheme(name) for name in schemes}
+    backend = resolve_backend(backend)
+    tokenizers = {name: get_scheme(name, backend) for name in schemes}
     rows: dict[str, list[dict[str, Any]]] = {name: [] for name in schemes}
     failed: dict[str, dict[str, str]] = {name: {} for name in schemes}
     with Progress(disable=not progress, transient=True) as bar:
@@ -131,12 +135,12 @@ def benchmark(
                         "decode_s": decode_s,
                     }
                 )
-    return {name: _summary(rows[name], failed[name], tokenizers[name].config()) for name in schemes}
+    return {name: _summary(rows[name], failed[name], tokenizers[name].config(), backend) for name in schemes}
 
 
-def _summary(rows: list[dict[str, Any]], failed: dict[str, str], config: dict[str, Any]) -> dict[str, Any]:
-    from mwl.tokenizer import traversal
-
+def _summary(
+    rows: list[dict[str, Any]], failed: dict[str, str], config: dict[str, Any], backend: str
+) -> dict[str, Any]:
     faces = sum(r["faces"] for r in rows)
     tokens = sum(r["tokens"] for r in rows)
     encode_s = sum(r["encode_s"] for r in rows)
@@ -154,7 +158,7 @@ def _summary(rows: list[dict[str, Any]], failed: dict[str, str], config: dict[st
         "failed": failed,
         "per_mesh": rows,
         "config": config,
-        "traversal_backend": traversal.BACKEND,
+        "traversal_backend": backend,
     }
 
 
@@ -225,9 +229,11 @@ def plot_ratios(results: dict[str, dict[str, Any]], path: Path) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from mwl.tokenizer import SCHEMES, traversal
+    from mwl.tokenizer import SCHEMES
+    from mwl.tokenizer.traversal import resolve_backend
 
     try:
+        backend = resolve_backend(args.traversal)  # ValueError: native asked for but not built
         paths = mesh_paths(args.input)
     except ValueError as error:
         print(f"error: {error}")
@@ -238,12 +244,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"error: no mesh files in {args.input}")
         return 2
     schemes = list(SCHEMES) if args.scheme == "all" else [args.scheme]
-    try:
-        with traversal.use_backend(args.traversal or traversal.BACKEND):
-            results = benchmark(paths, schemes, repeats=args.repeats)
-    except ValueError as error:  # the native loop asked for but not built
-        print(f"error: {error}")
-        return 2
+    results = benchmark(paths, schemes, repeats=args.repeats, backend=backend)
     print_table(results)
     skipped: dict[tuple[str, str], list[str]] = {}
     for name, r in results.items():

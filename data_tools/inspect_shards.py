@@ -12,10 +12,14 @@ import io
 import json
 import tarfile
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from mwl.schema import DTYPES, FIELDS, INDEX_NAME, SPLITS, STATS_NAME, file_sha256, records_path, split_member
+
+if TYPE_CHECKING:
+    from rich.console import Console
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -77,9 +81,86 @@ def _bar(count: int, peak: int, width: int = 40) -> str:
     return "█" * round(width * count / peak) if peak else ""
 
 
+def _print_summary(console: Console, out: Path, stats: dict, index: dict) -> None:
+    """The totals table: sources, samples, shards, faces and tokens, tokenizer, quality counts."""
+    from rich.table import Table
+
+    table = Table(title=f"{out}", show_header=False)
+    sources, samples, totals = stats["sources"], stats["samples"], stats["totals"]
+    rows = [
+        ("sources", f"{sources['total']} ({sources['kept']} kept, {sources['dropped']} dropped)"),
+        ("samples", f"{samples['total']} ({samples['train']} train, {samples['val']} val)"),
+        ("shards", ", ".join(f"{len(index.get(s, {}))} {s}" for s in ("train", "val"))),
+        ("faces / tokens", f"{totals['faces']:,} / {totals['tokens']:,}"),
+        ("compression ratio", f"{totals['compression_ratio']:.4f}" if totals["compression_ratio"] else "-"),
+        ("tokenizer", json.dumps(stats["tokenizer"])),
+    ]
+    rows += [(f"quality: {k}", str(v)) for k, v in stats["quality"].items()]
+    for name, value in rows:
+        table.add_row(name, value)
+    console.print(table)
+
+
+def _print_drops(console: Console, stats: dict) -> None:
+    """One table of reasons per kind of drop (whole sources, single copies), most frequent first."""
+    from rich.table import Table
+
+    for title, reasons in (
+        ("dropped sources", stats["sources"]["dropped_by_reason"]),
+        ("dropped copies", stats["samples"]["dropped_by_reason"]),
+    ):
+        if reasons:
+            drops = Table(title=title)
+            drops.add_column("reason")
+            drops.add_column("count", justify="right")
+            for reason, count in sorted(reasons.items(), key=lambda item: -item[1]):
+                drops.add_row(reason, str(count))
+            console.print(drops)
+
+
+def _print_histograms(console: Console, stats: dict) -> None:
+    """A bar chart per histogram of ``stats.json``, from its first to its last non-empty bin."""
+    from rich.table import Table
+
+    for name, hist in stats["histograms"].items():
+        counts, edges = hist["counts"], hist["edges"]
+        nonzero = [i for i, c in enumerate(counts) if c]
+        if not nonzero:
+            continue
+        chart = Table(title=f"{name} per sample")
+        chart.add_column("bin")
+        chart.add_column("count", justify="right")
+        chart.add_column("")
+        for i in range(nonzero[0], nonzero[-1] + 1):
+            label = f"{edges[i]}–{edges[i + 1]}" if i + 1 < len(edges) else f">= {edges[i]}"
+            chart.add_row(label, str(counts[i]), _bar(counts[i], max(counts)))
+        console.print(chart)
+
+
+def _print_record_check(console: Console, record: dict[str, object]) -> None:
+    """Each shard field of ``record`` against the dtypes the shard format allows, and its meta.json."""
+    from rich.table import Table
+
+    check = Table(title=f"first record {record['__key__']}")
+    for column in ("key", "dtype", "shape", "ok"):
+        check.add_column(column)
+    for key, dtypes in ((f, DTYPES[f]) for f in FIELDS):
+        value = record.get(key)
+        ok = value is not None and str(value.dtype) in dtypes
+        check.add_row(
+            key, str(getattr(value, "dtype", "-")), str(getattr(value, "shape", "-")), "✓" if ok else "✗"
+        )
+    check.add_row(
+        "meta.json",
+        "json",
+        str(len(record.get("meta.json", {}))) + " keys",
+        "✓" if "meta.json" in record else "✗",
+    )
+    console.print(check)
+
+
 def main(args: argparse.Namespace) -> int:
     from rich.console import Console
-    from rich.table import Table
 
     console = Console()
     stats_path, index_path = args.out / STATS_NAME, args.out / INDEX_NAME
@@ -110,62 +191,11 @@ def main(args: argparse.Namespace) -> int:
             }
         print(json.dumps(summary, indent=1))
         return 0
-
-    table = Table(title=f"{args.out}", show_header=False)
-    sources, samples, totals = stats["sources"], stats["samples"], stats["totals"]
-    rows = [
-        ("sources", f"{sources['total']} ({sources['kept']} kept, {sources['dropped']} dropped)"),
-        ("samples", f"{samples['total']} ({samples['train']} train, {samples['val']} val)"),
-        ("shards", ", ".join(f"{len(index.get(s, {}))} {s}" for s in ("train", "val"))),
-        ("faces / tokens", f"{totals['faces']:,} / {totals['tokens']:,}"),
-        ("compression ratio", f"{totals['compression_ratio']:.4f}" if totals["compression_ratio"] else "-"),
-        ("tokenizer", json.dumps(stats["tokenizer"])),
-    ]
-    rows += [(f"quality: {k}", str(v)) for k, v in stats["quality"].items()]
-    for name, value in rows:
-        table.add_row(name, value)
-    console.print(table)
-    for title, reasons in (
-        ("dropped sources", sources["dropped_by_reason"]),
-        ("dropped copies", samples["dropped_by_reason"]),
-    ):
-        if reasons:
-            drops = Table(title=title)
-            drops.add_column("reason")
-            drops.add_column("count", justify="right")
-            for reason, count in sorted(reasons.items(), key=lambda item: -item[1]):
-                drops.add_row(reason, str(count))
-            console.print(drops)
-    for name, hist in stats["histograms"].items():
-        counts, edges = hist["counts"], hist["edges"]
-        nonzero = [i for i, c in enumerate(counts) if c]
-        if not nonzero:
-            continue
-        chart = Table(title=f"{name} per sample")
-        chart.add_column("bin")
-        chart.add_column("count", justify="right")
-        chart.add_column("")
-        for i in range(nonzero[0], nonzero[-1] + 1):
-            label = f"{edges[i]}–{edges[i + 1]}" if i + 1 < len(edges) else f">= {edges[i]}"
-            chart.add_row(label, str(counts[i]), _bar(counts[i], max(counts)))
-        console.print(chart)
+    _print_summary(console, args.out, stats, index)
+    _print_drops(console, stats)
+    _print_histograms(console, stats)
     for failure in stats["failures"][: args.failures]:
         console.print(f"[yellow]dropped[/] {failure['source']}: {failure['reason']} ({failure['message']})")
     if record is not None:
-        check = Table(title=f"first record {record['__key__']}")
-        for column in ("key", "dtype", "shape", "ok"):
-            check.add_column(column)
-        for key, dtypes in ((f, DTYPES[f]) for f in FIELDS):
-            value = record.get(key)
-            ok = value is not None and str(value.dtype) in dtypes
-            check.add_row(
-                key, str(getattr(value, "dtype", "-")), str(getattr(value, "shape", "-")), "✓" if ok else "✗"
-            )
-        check.add_row(
-            "meta.json",
-            "json",
-            str(len(record.get("meta.json", {}))) + " keys",
-            "✓" if "meta.json" in record else "✗",
-        )
-        console.print(check)
+        _print_record_check(console, record)
     return 0

@@ -1,10 +1,13 @@
-/* The patch loop of mwl.tokenizer.traversal in C: the same rules, the same output.
+/* The patch loop of mwl.tokenizer.traversal in C (its "native" backend): the same rules, the same output.
  *
- * mwl/tokenizer/traversal.py is the reference (its module docstring states the
- * rules) and the fallback where this extension is not built; the tests check
- * that both give the same sequence on every mesh they generate. Inputs are the
- * fan structure that traversal._Fans builds with numpy, passed as contiguous
- * buffers; the result is the same list of vertex ids with PATCH (-1) markers.
+ * mwl/tokenizer/traversal.py is the reference and the fallback where this
+ * extension is not built: its module docstring states the rules 1-8 that the
+ * comments here cite by number (docs/tokenizer.md uses the same numbers), and
+ * its _PatchLoop has one method per rule with the same name as the function
+ * here. The tests check that both give the same sequence on every mesh they
+ * generate. Inputs are the fan structure that traversal._Fans builds with numpy,
+ * passed as contiguous buffers; the result is the same list of vertex ids with
+ * PATCH (-1) markers.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -15,8 +18,9 @@
 typedef int64_t i64;
 
 #define PATCH (-1)
+#define NO_FACE (-1) /* rings: no visited face after the last arc (the fan ends there) */
 
-/* One patch candidate: its ring (improved) or its chains one after another (plain). */
+/* One patch candidate: its ring (improved) or its chains one after another (plain, rule 6). */
 typedef struct {
     i64 *ring;
     Py_ssize_t ring_n;
@@ -30,9 +34,12 @@ typedef struct {
     const i64 *offsets, *a, *b, *pos_a, *pos_b, *first_corner, *flat, *fan_starts;
     const uint8_t *manifold, *closed, *several;
     Py_ssize_t n_fan_starts;
+    i64 n_faces;
     int improved;
     uint8_t *seen; /* per fan position: its face is visited */
     i64 *arc_i, *arc_j, *gap, *bound;
+    i64 *a2, *b2;     /* a closed fan's a and b twice over (rule 3) */
+    uint8_t *flags2;  /* and its visited flags */
     /* trails of a non-manifold center (rule 7) */
     i64 *edge_a, *edge_b, *key_vertex, *key_out, *key_surplus, *key_start, *key_left, *succ, *trail, *trail_start;
     i64 *table; /* open addressing: vertex -> key + 1, 0 when empty */
@@ -56,8 +63,8 @@ static inline i64 max_of(const i64 *x, Py_ssize_t n) {
     return m;
 }
 
-/* Rule 8: close the last segment implicitly, or mark it open with a trailing center. */
-static inline int needs_trailing_center(const Patch *p, Py_ssize_t segment) {
+/* Rule 8: the decoder closes the segment ring[segment:] implicitly: three rows or more, the first the highest. */
+static inline int closes_implicitly(const Patch *p, Py_ssize_t segment) {
     Py_ssize_t n = p->ring_n - segment;
     return n >= 3 && p->ring[segment] == max_of(p->ring + segment, n);
 }
@@ -87,8 +94,10 @@ static void walk(State *s, i64 start, i64 *trail_n, i64 *n_trails) {
     }
 }
 
-/* A non-manifold center: its link's unvisited edges split into trails (rules 7, 8). */
-static void general(State *s, i64 center, i64 lo, i64 hi, Patch *p) {
+/* Rules 7 and 8, a center without a fan order: its link's unvisited edges as trails; plain, each its
+   own chain; improved, one ring with the center between trails and a closed trail last (the decoder
+   closes it, started at its highest vertex). */
+static void non_manifold(State *s, i64 center, i64 lo, i64 hi, Patch *p) {
     i64 n_edges = 0, n_keys = 0;
     for (i64 q = lo; q < hi; q++)
         if (!s->seen[q]) {
@@ -159,8 +168,9 @@ static void general(State *s, i64 center, i64 lo, i64 hi, Patch *p) {
     }
 }
 
-/* Append the runs [i, j) of unvisited positions in [j, stop) to the arcs and the visited faces
-   before each to the gaps (the first counts `gap` more); returns the new number of arcs. */
+/* The runs [i, j) of unvisited positions in flags[j:stop] (the arcs of rule 3) appended to the arcs,
+   and the visited faces before each to the gaps (rule 5; the first counts `gap` more); returns the
+   new number of arcs. */
 static i64 find_arcs(State *s, const uint8_t *flags, i64 j, i64 stop, i64 gap, i64 n_arcs) {
     i64 i = j;
     while (i < stop && flags[i]) i++;
@@ -178,10 +188,94 @@ static i64 find_arcs(State *s, const uint8_t *flags, i64 j, i64 stop, i64 gap, i
     return n_arcs;
 }
 
-/* A center where several open fans meet (a bowtie, rule 3). */
-static void several_fans(State *s, i64 center, i64 lo, i64 hi, Patch *p) {
+/* Rules 4, 5, 6 and 8: the rings of a manifold center's arcs (fa, fb: a and b of its fan), taken in
+   order from arc `first` on, wrapping around. Each arc starts at its open end, a_i, b_i, ..., b_(j-1)
+   (rule 4). Plain: every arc a chain of its own (rule 6). Improved: one ring, through a gap of one or
+   two visited faces, else after the center (rule 5); the last segment gets a trailing center where
+   the decoder would close it and the visited face after the last arc, (a_j, b_j) with
+   b_j = closing_b (NO_FACE: the fan ends there), does not already (rule 8). */
+static void rings(State *s, i64 center, const i64 *fa, const i64 *fb, i64 first, i64 n_arcs, i64 closing_b,
+                  Patch *p) {
+    Py_ssize_t segment = 0; /* where the last segment starts in the ring */
+    for (i64 m = 0; m < n_arcs; m++) {
+        i64 n = first + m < n_arcs ? first + m : first + m - n_arcs, i = s->arc_i[n];
+        if (!s->improved) start_chain(p);
+        else if (m > 0 && s->gap[n] == 2) push(p, fa[i - 1]); /* walk through both visited faces */
+        else if (m > 0 && s->gap[n] > 2) {
+            push(p, center);
+            segment = p->ring_n;
+        }
+        push(p, fa[i]); /* after a gap of one this walks through it for free */
+        for (i64 q = i; q < s->arc_j[n]; q++) push(p, fb[q]);
+    }
+    if (s->improved && closes_implicitly(p, segment) && closing_b != p->ring[segment]) push(p, center);
+}
+
+/* Rule 3, one open fan: its arcs in winding order; the first may start at the fan's open end. */
+static void open_fan(State *s, i64 center, i64 lo, i64 hi, Patch *p) {
+    i64 d = hi - lo, n_arcs = find_arcs(s, s->seen + lo, 0, d, 0, 0);
+    for (i64 n = 0; n < n_arcs; n++) push_span(p, lo + s->arc_i[n], lo + s->arc_j[n]);
+    i64 j = s->arc_j[n_arcs - 1];
+    rings(s, center, s->a + lo, s->b + lo, 0, n_arcs, j < d ? s->b[lo + j] : NO_FACE, p);
+}
+
+/* Rules 4 and 8, a closed fan none of whose faces is visited: plain, the cycle repeats its first
+   vertex; improved, it starts at its highest vertex without the repeat (the decoder closes it). */
+static void whole_closed_fan(State *s, i64 lo, i64 hi, Patch *p) {
+    const i64 *fb = s->b + lo;
+    i64 d = hi - lo;
+    push_span(p, lo, hi);
+    if (!s->improved) {
+        start_chain(p);
+        push(p, fb[d - 1]);
+        for (i64 q = 0; q < d; q++) push(p, fb[q]);
+        return;
+    }
+    i64 top = 0;
+    for (i64 q = 1; q < d; q++)
+        if (fb[q] > fb[top]) top = q;
+    for (i64 q = top; q < d; q++) push(p, fb[q]);
+    for (i64 q = 0; q < top; q++) push(p, fb[q]);
+}
+
+/* Rule 3, one closed fan: a cycle when none of its faces is visited, else its arcs, walked once around
+   the doubled fan from just after the first visited face and opened after the widest gap (rule 5: the
+   narrow gaps are the ones the ring can walk through). */
+static void closed_fan(State *s, i64 center, i64 lo, i64 hi, Patch *p) {
     const uint8_t *flags = s->seen + lo;
-    const i64 *fa = s->a + lo, *fb = s->b + lo;
+    i64 d = hi - lo, cut = 0;
+    while (cut < d && !flags[cut]) cut++;
+    if (cut == d) {
+        whole_closed_fan(s, lo, hi, p);
+        return;
+    }
+    for (int k = 0; k < 2; k++) { /* the doubled fan: position x is x mod d */
+        memcpy(s->flags2 + k * d, flags, (size_t)d);
+        memcpy(s->a2 + k * d, s->a + lo, (size_t)d * sizeof(i64));
+        memcpy(s->b2 + k * d, s->b + lo, (size_t)d * sizeof(i64));
+    }
+    i64 stop = cut + 1 + d; /* position stop - 1 is that first visited face again */
+    i64 n_arcs = find_arcs(s, s->flags2, cut + 1, stop, 0, 0);
+    s->gap[0] += stop - s->arc_j[n_arcs - 1]; /* the trailing gap continues the first */
+    i64 widest = 0;
+    for (i64 n = 1; n < n_arcs; n++)
+        if (s->gap[n] > s->gap[widest]) widest = n;
+    for (i64 n = 0; n < n_arcs; n++) { /* back from the doubled fan */
+        i64 i = s->arc_i[n], j = s->arc_j[n];
+        if (j <= d) push_span(p, lo + i, lo + j);
+        else if (i >= d) push_span(p, lo + i - d, lo + j - d);
+        else {
+            push_span(p, lo + i, hi);
+            push_span(p, lo, lo + j - d);
+        }
+    }
+    i64 last = (widest + n_arcs - 1) % n_arcs;
+    rings(s, center, s->a2, s->b2, widest, n_arcs, s->b2[s->arc_j[last]], p);
+}
+
+/* Rule 3, a center where several open fans meet (a bowtie): fan by fan; a gap of 3 before each later
+   fan's arcs makes them separators (rule 5), as arcs of different fans share no face. */
+static void several_fans(State *s, i64 center, i64 lo, i64 hi, Patch *p) {
     Py_ssize_t k0 = 0, k1 = s->n_fan_starts, n_bounds = 0;
     { /* bisect the sorted fan starts for [lo, hi) */
         Py_ssize_t l = 0, r = s->n_fan_starts;
@@ -202,136 +296,25 @@ static void several_fans(State *s, i64 center, i64 lo, i64 hi, Patch *p) {
     i64 n_arcs = 0, fan_end = 0;
     for (Py_ssize_t n = 0; n + 1 < n_bounds; n++) {
         i64 found = n_arcs, from = s->bound[n], stop = s->bound[n + 1];
-        /* a gap of more than 2: a separator, arcs of different fans are never joined */
-        n_arcs = find_arcs(s, flags, from, stop, n == 0 ? from : 3, n_arcs);
+        n_arcs = find_arcs(s, s->seen + lo, from, stop, n == 0 ? from : 3, n_arcs);
         if (n_arcs > found) fan_end = stop; /* the end of the fan the last arc lies in */
     }
     for (i64 n = 0; n < n_arcs; n++) push_span(p, lo + s->arc_i[n], lo + s->arc_j[n]);
-    if (!s->improved) {
-        for (i64 n = 0; n < n_arcs; n++) {
-            start_chain(p);
-            push(p, fa[s->arc_i[n]]);
-            for (i64 q = s->arc_i[n]; q < s->arc_j[n]; q++) push(p, fb[q]);
-        }
-        return;
-    }
-    Py_ssize_t segment = 0;
-    for (i64 n = 0; n < n_arcs; n++) {
-        i64 i = s->arc_i[n];
-        if (n > 0 && s->gap[n] == 2) {
-            push(p, fa[i - 1]);
-        } else if (n > 0 && s->gap[n] > 2) {
-            push(p, center);
-            segment = p->ring_n;
-        }
-        push(p, fa[i]);
-        for (i64 q = i; q < s->arc_j[n]; q++) push(p, fb[q]);
-    }
-    i64 after = s->arc_j[n_arcs - 1];
-    if (needs_trailing_center(p, segment) && (after == fan_end || !flags[after] || fb[after] != p->ring[segment]))
-        push(p, center);
+    i64 j = s->arc_j[n_arcs - 1];
+    rings(s, center, s->a + lo, s->b + lo, 0, n_arcs, j < fan_end ? s->b[lo + j] : NO_FACE, p);
 }
 
-/* A manifold center with one closed fan (cyclic) or one open fan. */
-static void one_fan(State *s, i64 center, i64 lo, i64 hi, Patch *p) {
-    const uint8_t *flags = s->seen + lo;
-    const i64 *fb = s->b + lo;
-    i64 d = hi - lo, n_arcs = 0, segment = 0;
-    if (s->closed[center]) {
-        i64 cut = 0;
-        while (cut < d && !flags[cut]) cut++;
-        if (cut == d) { /* every face around the center is unvisited: a closed fan */
-            push_span(p, lo, hi);
-            if (!s->improved) {
-                start_chain(p);
-                push(p, fb[d - 1]);
-                for (i64 q = 0; q < d; q++) push(p, fb[q]);
-                return;
-            }
-            i64 top = 0;
-            for (i64 q = 1; q < d; q++)
-                if (fb[q] > fb[top]) top = q;
-            for (i64 q = top; q < d; q++) push(p, fb[q]);
-            for (i64 q = 0; q < top; q++) push(p, fb[q]);
-            return;
-        }
-        /* walk the doubled fan from just after the first visited face, once around;
-           position p of the doubled fan is (p mod d), and b of position -1 is b of d - 1 */
-#define F2(x) flags[(x) % d]
-#define B2(x) fb[((x) + d) % d]
-        cut++;
-        i64 stop = cut + d, j = cut, i = cut;
-        while (i < stop && F2(i)) i++;
-        while (i < stop) {
-            s->gap[n_arcs] = i - j;
-            j = i;
-            while (!F2(j)) j++; /* position stop - 1 is that first visited face again */
-            s->arc_i[n_arcs] = i;
-            s->arc_j[n_arcs] = j;
-            n_arcs++;
-            i = j;
-            while (i < stop && F2(i)) i++;
-        }
-        s->gap[0] += stop - j; /* the trailing gap continues the first; open the ring at the widest */
-        i64 widest = 0;
-        for (i64 n = 1; n < n_arcs; n++)
-            if (s->gap[n] > s->gap[widest]) widest = n;
-        for (i64 n = 0; n < n_arcs; n++) {
-            i = s->arc_i[n];
-            j = s->arc_j[n];
-            if (j <= d) push_span(p, lo + i, lo + j);
-            else if (i >= d) push_span(p, lo + i - d, lo + j - d);
-            else {
-                push_span(p, lo + i, hi);
-                push_span(p, lo, lo + j - d);
-            }
-        }
-        for (i64 m = 0; m < n_arcs; m++) {
-            i64 n = (widest + m) % n_arcs;
-            i = s->arc_i[n];
-            j = s->arc_j[n];
-            i64 from = i - 1;
-            if (!s->improved) start_chain(p);
-            else if (m > 0 && s->gap[n] == 2) from = i - 2;
-            else if (m > 0 && s->gap[n] > 2) {
-                push(p, center);
-                segment = p->ring_n;
-            }
-            for (i64 q = from; q < j; q++) push(p, B2(q));
-        }
-        if (s->improved && needs_trailing_center(p, segment) && B2(j) != p->ring[segment]) push(p, center);
-#undef F2
-#undef B2
-        return;
-    }
-    /* one open fan: arcs in winding order, the first may start at the fan's open end */
-    i64 i, j = 0;
-    n_arcs = find_arcs(s, flags, 0, d, 0, 0);
-    for (i64 n = 0; n < n_arcs; n++) {
-        i = s->arc_i[n];
-        j = s->arc_j[n];
-        push_span(p, lo + i, lo + j);
-        if (!s->improved) start_chain(p);
-        else if (n > 0 && s->gap[n] == 2) push(p, fb[i - 2]);
-        else if (n > 0 && s->gap[n] > 2) {
-            push(p, center);
-            segment = p->ring_n;
-        }
-        push(p, i == 0 ? s->a[lo] : fb[i - 1]);
-        for (i64 q = i; q < j; q++) push(p, fb[q]);
-    }
-    if (s->improved && needs_trailing_center(p, segment) && (j == d || fb[j] != p->ring[segment])) push(p, center);
-}
-
+/* Rule 3: the patch of every unvisited face around `center`. */
 static void patch(State *s, i64 center, Patch *p) {
     p->ring_n = p->chain_n = p->span_n = 0;
     i64 lo = s->offsets[center], hi = s->offsets[center + 1];
-    if (!s->manifold[center]) general(s, center, lo, hi, p);
+    if (!s->manifold[center]) non_manifold(s, center, lo, hi, p);
     else if (s->several[center]) several_fans(s, center, lo, hi, p);
-    else one_fan(s, center, lo, hi, p);
+    else if (s->closed[center]) closed_fan(s, center, lo, hi, p);
+    else open_fan(s, center, lo, hi, p);
 }
 
-/* How many runs of unvisited faces a patch adds around its ring vertices (rule 2).
+/* Rule 2: how many runs of unvisited faces a patch adds around its ring vertices.
    A vertex's runs are its fan positions k that are unvisited after a visited one
    (k - 1; before the first position of an open fan counts as visited, a closed
    fan wraps around), so marking position m changes only the terms at m and at
@@ -358,6 +341,7 @@ static i64 fragmentation(State *s, const Patch *p) {
     return change;
 }
 
+/* How many faces around `c` are not visited yet. */
 static inline i64 unvisited(const State *s, i64 c) {
     i64 n = 0;
     for (i64 q = s->offsets[c]; q < s->offsets[c + 1]; q++) n += !s->seen[q];
@@ -374,13 +358,17 @@ static void mark(State *s, const Patch *p, uint8_t value) {
         }
 }
 
-/* Extra rows (may be negative) and faces of the cheapest patch that `face` could open. */
+/* Rule 2: the rows a patch of n faces costs beyond one per face (BOS, center and ring, less the
+   faces), plus the runs it leaves to later patches; may be negative. */
+static inline i64 extra_rows(State *s, const Patch *p, i64 n) { return p->ring_n + 2 - n + fragmentation(s, p); }
+
+/* Rule 2, the look-ahead: extra rows and faces of the cheapest patch that `face` could open. */
 static void cheapest(State *s, i64 face, Patch *scratch, i64 *extra, i64 *faces) {
     double best = 0.0;
     for (int k = 0; k < 3; k++) {
         i64 center = s->flat[3 * face + k], n = unvisited(s, center);
         patch(s, center, scratch);
-        i64 e = scratch->ring_n + 2 - n + fragmentation(s, scratch);
+        i64 e = extra_rows(s, scratch, n);
         double cost = (double)e / (double)(n + 1);
         if (k == 0 || cost < best) {
             best = cost;
@@ -388,6 +376,49 @@ static void cheapest(State *s, i64 face, Patch *scratch, i64 *extra, i64 *faces)
             *faces = n;
         }
     }
+}
+
+/* Rule 2, plain: the corner with the most unvisited faces, ties to the first. Returns the center;
+   its patch is *p. */
+static i64 plain_center(State *s, i64 face, Patch *p) {
+    const i64 *c = s->flat + 3 * face;
+    i64 n[3] = {unvisited(s, c[0]), unvisited(s, c[1]), unvisited(s, c[2])};
+    i64 center = n[0] >= n[1] && n[0] >= n[2] ? c[0] : n[1] >= n[2] ? c[1] : c[2];
+    patch(s, center, p);
+    return center;
+}
+
+/* Rule 2, improved: the corner whose patch and the next patch after it cost the fewest extra rows per
+   face (one step of look-ahead: a center that leaves the next face a poor choice is no bargain), ties
+   to more faces of its own, then the first corner. Returns the center; its patch is patches[*best]
+   (patches 0 and 1 take turns as the best so far and the one being scored, 2 is the look-ahead). */
+static i64 improved_center(State *s, i64 face, Patch patches[3], int *best) {
+    i64 center = -1, best_n = 0;
+    double best_cost = 0.0;
+    for (int k = 0; k < 3; k++) {
+        i64 corner = s->flat[3 * face + k], n = unvisited(s, corner);
+        Patch *candidate = &patches[center < 0 ? 0 : 1 - *best];
+        patch(s, corner, candidate);
+        i64 extra = extra_rows(s, candidate, n), pooled = n + 1;
+        mark(s, candidate, 1); /* as if this patch were taken */
+        i64 after = face + 1;
+        while (after < s->n_faces && s->seen[s->first_corner[after]]) after++;
+        if (after < s->n_faces) {
+            i64 next_extra, next_faces;
+            cheapest(s, after, &patches[2], &next_extra, &next_faces);
+            extra += next_extra;
+            pooled += next_faces + 1;
+        }
+        mark(s, candidate, 0);
+        double cost = (double)extra / (double)pooled;
+        if (center < 0 || cost < best_cost || (cost == best_cost && n > best_n)) {
+            *best = (int)(candidate - patches);
+            center = corner;
+            best_cost = cost;
+            best_n = n;
+        }
+    }
+    return center;
 }
 
 typedef struct {
@@ -420,10 +451,11 @@ static int emit(Out *o, i64 center, const Patch *p) {
     return 0;
 }
 
-static int run(State *s, i64 n_faces, i64 max_degree, Out *out) {
+/* Rule 1: the first unvisited face in canonical order opens the next patch, until none is left. */
+static int run(State *s, i64 max_degree, Out *out) {
     size_t D = (size_t)max_degree + 2;
     int ok = -1;
-    i64 *block = calloc(47 * D, sizeof(i64));
+    i64 *block = calloc(52 * D, sizeof(i64));
     size_t table_size = 16;
     while (table_size < 8 * D) table_size *= 2;
     s->table = calloc(table_size, sizeof(i64));
@@ -435,6 +467,9 @@ static int run(State *s, i64 n_faces, i64 max_degree, Out *out) {
     s->arc_j = TAKE(D);
     s->gap = TAKE(D);
     s->bound = TAKE(D);
+    s->a2 = TAKE(2 * D);
+    s->b2 = TAKE(2 * D);
+    s->flags2 = (uint8_t *)TAKE(D); /* 2 D bytes */
     s->edge_a = TAKE(D);
     s->edge_b = TAKE(D);
     s->key_vertex = TAKE(2 * D);
@@ -452,42 +487,10 @@ static int run(State *s, i64 n_faces, i64 max_degree, Out *out) {
         patches[k].span = TAKE(4 * D);
     }
 #undef TAKE
-    for (i64 first = 0; first < n_faces; first++) {
-        if (s->seen[s->first_corner[first]]) continue;
-        i64 c[3] = {s->flat[3 * first], s->flat[3 * first + 1], s->flat[3 * first + 2]};
-        i64 n[3] = {unvisited(s, c[0]), unvisited(s, c[1]), unvisited(s, c[2])};
-        if (!s->improved) { /* the corner with the most unvisited faces, ties to the first */
-            i64 center = n[0] >= n[1] && n[0] >= n[2] ? c[0] : n[1] >= n[2] ? c[1] : c[2];
-            patch(s, center, &patches[0]);
-            if (emit(out, center, &patches[0])) goto done;
-            mark(s, &patches[0], 1);
-            continue;
-        }
+    for (i64 face = 0; face < s->n_faces; face++) {
+        if (s->seen[s->first_corner[face]]) continue;
         int best = 0;
-        i64 center = -1, best_n = 0;
-        double best_cost = 0.0;
-        for (int k = 0; k < 3; k++) {
-            Patch *candidate = &patches[center < 0 ? 0 : 1 - best];
-            patch(s, c[k], candidate);
-            i64 extra = candidate->ring_n + 2 - n[k] + fragmentation(s, candidate), pooled = n[k] + 1;
-            mark(s, candidate, 1); /* as if this patch were taken: the next patch's cost too (rule 2) */
-            i64 after = first + 1;
-            while (after < n_faces && s->seen[s->first_corner[after]]) after++;
-            if (after < n_faces) {
-                i64 next_extra, next_faces;
-                cheapest(s, after, &patches[2], &next_extra, &next_faces);
-                extra += next_extra;
-                pooled += next_faces + 1;
-            }
-            mark(s, candidate, 0);
-            double cost = (double)extra / (double)pooled;
-            if (center < 0 || cost < best_cost || (cost == best_cost && n[k] > best_n)) {
-                best = (int)(candidate - patches);
-                center = c[k];
-                best_cost = cost;
-                best_n = n[k];
-            }
-        }
+        i64 center = s->improved ? improved_center(s, face, patches, &best) : plain_center(s, face, &patches[0]);
         if (emit(out, center, &patches[best])) goto done;
         mark(s, &patches[best], 1);
     }
@@ -536,6 +539,7 @@ static PyObject *traverse(PyObject *self, PyObject *args) {
     s.closed = buf[9].buf;
     s.several = buf[10].buf;
     s.improved = improved;
+    s.n_faces = n_corners / 3;
     i64 max_degree = 0;
     for (Py_ssize_t v = 0; v < n_vertices; v++)
         if (s.offsets[v + 1] - s.offsets[v] > max_degree) max_degree = s.offsets[v + 1] - s.offsets[v];
@@ -546,7 +550,7 @@ static PyObject *traverse(PyObject *self, PyObject *args) {
     }
     int failed;
     Py_BEGIN_ALLOW_THREADS
-    failed = run(&s, n_corners / 3, max_degree, &out);
+    failed = run(&s, max_degree, &out);
     Py_END_ALLOW_THREADS
     if (failed) {
         PyErr_NoMemory();

@@ -21,19 +21,26 @@ import numpy as np
 
 from mwl.geometry import DEFAULT_RESOLUTION, quantize_mesh
 from mwl.tokenizer.meshweaver import as_int_tokens, faces_from_rows
-from mwl.tokenizer.traversal import PATCH, traverse
+from mwl.tokenizer.traversal import PATCH, resolve_backend, traverse
 
 
 class BptTokenizer:
-    """``encode`` -> int ``[L]`` tokens; ``decode`` -> (cells, faces)."""
+    """``encode`` -> int ``[L]`` tokens; ``decode`` -> (cells, faces).
+
+    ``backend``: the traversal's patch loop, as for ``MeshTokenizer`` (same tokens
+    either way, so it is no part of :meth:`config`).
+    """
 
     scheme = "bpt"
     name = "bpt"
 
-    def __init__(self, resolution: int = DEFAULT_RESOLUTION, block_size: int = 16) -> None:
+    def __init__(
+        self, resolution: int = DEFAULT_RESOLUTION, block_size: int = 16, backend: str | None = None
+    ) -> None:
         resolution, block_size = int(resolution), int(block_size)
         if block_size < 1 or resolution < 2 or resolution % block_size:
             raise ValueError(f"block_size {block_size} must divide resolution {resolution}")
+        self.backend = resolve_backend(backend)
         self.resolution = resolution
         self.block_size = block_size
         self.blocks = resolution // block_size
@@ -56,7 +63,7 @@ class BptTokenizer:
 
     def encode(self, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
         cells, faces = quantize_mesh(vertices, faces, self.resolution, normalized=True)
-        seq = np.asarray(traverse(faces, len(cells), improved=False), dtype=np.int64)
+        seq = np.asarray(traverse(faces, len(cells), improved=False, backend=self.backend), dtype=np.int64)
         marker = seq == PATCH
         center = marker[np.flatnonzero(~marker) - 1] if len(seq) else np.zeros(0, dtype=bool)
         q = cells[seq[~marker]]

@@ -24,7 +24,7 @@ import numpy as np
 
 from mwl.geometry import _first_of_each, canonical_faces, quantize_mesh
 from mwl.tokenizer.levels import cells_to_levels, check_partition, levels_to_cells
-from mwl.tokenizer.traversal import PATCH, traverse
+from mwl.tokenizer.traversal import PATCH, resolve_backend, traverse
 
 CONFIG_VERSION = 1
 TRAVERSALS = ("mwl", "paper")  # mwl: the improved rules (default); paper: the paper's plain rule
@@ -121,20 +121,27 @@ class MeshTokenizer:
     the quantisation resolution. ``center_vocab``: mark patch centers with a
     second level-0 range instead of BOS rows. ``traversal``: ``"mwl"`` (the
     improved rules, default) or ``"paper"`` (the paper's plain rule; the decoder
-    then never closes a ring implicitly).
+    then never closes a ring implicitly). ``backend``: the traversal's patch loop,
+    ``"native"`` (C) or ``"python"`` (the reference), None for native where it is
+    built; both write the same tokens, so it is no part of :meth:`config` or equality.
     """
 
     scheme = "meshweaver"
     pad = PATCH
 
     def __init__(
-        self, partition: Sequence[int] = (16, 8), center_vocab: bool = False, traversal: str = "mwl"
+        self,
+        partition: Sequence[int] = (16, 8),
+        center_vocab: bool = False,
+        traversal: str = "mwl",
+        backend: str | None = None,
     ) -> None:
         if traversal not in TRAVERSALS:
             raise ValueError(f"traversal must be one of {TRAVERSALS}, got {traversal!r}")
         self.partition = check_partition(partition)
         self.center_vocab = bool(center_vocab)
         self.traversal = traversal
+        self.backend = resolve_backend(backend)
         self.n_levels = len(self.partition)
         self.resolution = int(np.prod(self.partition))
         cells0 = self.partition[0] ** 3
@@ -204,7 +211,7 @@ class MeshTokenizer:
     def sequence(self, vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, list[int]]:
         """Quantised cells ``[V, 3]`` and the traversal's vertex-id sequence (``PATCH`` markers)."""
         cells, faces = quantize_mesh(vertices, faces, self.resolution, normalized=True)
-        return cells, traverse(faces, len(cells), improved=self.traversal == "mwl")
+        return cells, traverse(faces, len(cells), improved=self.traversal == "mwl", backend=self.backend)
 
     def encode(self, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
         """Token rows ``[L, n_levels]`` (int16, int32 when the vocabulary needs it) of one mesh.

@@ -4,14 +4,19 @@ The traversal turns a cleaned, canonically ordered face list into one flat list
 of vertex ids: ``PATCH`` (-1) opens a patch, the next id is its center, the ids
 after it are its ring. Consecutive ring vertices ``a, b`` around center ``c``
 stand for the face ``(c, a, b)`` in the mesh's winding; a pair that contains
-``c`` itself stands for no face. Rules, in order:
+``c`` itself stands for no face. ``improved`` (the default, ``traversal="mwl"``
+of the tokenizer) follows every rule below; the plain rule (BPT's, and the
+paper's ``traversal="paper"``) leaves out the parts marked ``improved``. These
+numbers are the ones used everywhere: in the functions below, in
+``_traverse.c``, in docs/tokenizer.md and in the model's grammar masks.
 
-1. Faces are visited in canonical order (``mwl.geometry.canonical_order``);
-   the first unvisited face opens the next patch.
-2. Its center is one of that face's corners. Plain (BPT) rule: the corner with
-   the most unvisited incident faces, ties to the first corner (the face's
-   lowest vertex id, then in winding order). ``improved`` rule: the corner
-   whose patch, together with the cheapest patch the next unvisited face
+1. Order. Faces are visited in canonical order (``mwl.geometry.canonical_order``);
+   the first unvisited face opens the next patch, so the sequence is a
+   function of the mesh alone.
+2. Center. The center is one of that face's corners. Plain (BPT) rule: the
+   corner with the most unvisited incident faces, ties to the first corner
+   (the face's lowest vertex id, then in winding order). ``improved`` rule: the
+   corner whose patch, together with the cheapest patch the next unvisited face
    could then open, costs the fewest extra rows per face,
    ``(extra_1 + extra_2) / (faces_1 + 1 + faces_2 + 1)``, ties to more faces
    (of its own patch), then the first corner. A patch's extra rows are
@@ -21,26 +26,29 @@ stand for the face ``(c, a, b)`` in the mesh's winding; a pair that contains
    negative): every new run costs a row when those faces are taken later.
    On the shared meshes: 0.1771 (own patch, no fragmentation) -> 0.1737
    (fragmentation) -> 0.1730 (and the next patch).
-3. The patch takes *every* unvisited face around the center. Walking around
-   the center in winding order splits them into arcs (open chains: the fan
-   ends at a boundary or an already visited face) or one full cycle (a closed
-   fan). A vertex where several open fans meet (a "bowtie") is walked fan by
-   fan; arcs of different fans are never joined (rule 5).
-4. A chain starts at its open end, so one chain costs one ring vertex more
-   than it has faces; a cycle repeats its first vertex at the end (plain rule).
-5. ``improved``: consecutive arcs are joined when the gap between them is one
-   or two already visited faces: the ring walks through the gap, which
-   re-emits those faces and the decoder drops them as duplicates; a gap of one
-   face costs nothing, a gap of two one row. Arcs that cannot be joined are
-   separated by the center itself inside the ring (its pairs are degenerate,
-   so they stand for no face): one row, against two for a new patch. Around
-   a closed fan with gaps the ring starts after the widest gap.
+3. Whole fans. The patch takes *every* unvisited face around the center, so
+   no face near it is left for a later, costlier patch. Walking around the
+   center in winding order splits them into arcs (open chains: the fan ends at
+   a boundary or an already visited face) or one full cycle (a closed fan). A
+   vertex where several open fans meet (a "bowtie") is walked fan by fan; arcs
+   of different fans are never joined (rule 5).
+4. Open end first. A chain starts at its open end, so one chain of ``m``
+   faces costs ``m + 1`` ring vertices; a cycle repeats its first vertex at the
+   end (plain rule).
+5. Joining (``improved``). Consecutive arcs are joined when the gap between
+   them is one or two already visited faces: the ring walks through the gap,
+   which re-emits those faces and the decoder drops them as duplicates; a gap
+   of one face costs nothing, a gap of two one row. Arcs that cannot be joined
+   are separated by the center itself inside the ring (its pairs are
+   degenerate, so they stand for no face): one row, against two for a new
+   patch. Around a closed fan with gaps the ring starts after the widest gap.
 6. Plain rule: every arc or cycle is a patch of its own, with the same center.
-7. Centers on a non-manifold edge (three or more faces, or two of opposite
-   winding), or with a closed fan beside other fans, have their link (the
-   directed opposite edges) split greedily into trails, cycles last; every
-   face is still emitted, so the encoding stays lossless, only less compact.
-8. ``improved``, implicit closing: the decoder closes the last segment
+7. Non-manifold centers. Centers on a non-manifold edge (three or more faces,
+   or two of opposite winding), or with a closed fan beside other fans, have no
+   fan order; their link (the directed opposite edges) is split greedily into
+   trails, cycles last. Every face is still emitted, so the encoding stays
+   lossless, only less compact.
+8. Implicit closing (``improved``). The decoder closes the last segment
    ``s_1..s_k`` of a ring (after the last center inside it, ``k >= 3``) with
    the face ``(c, s_k, s_1)`` when ``s_1`` is the segment's highest vertex in
    canonical (z, y, x) order. A closed fan is written starting at its highest
@@ -51,19 +59,18 @@ stand for the face ``(c, a, b)`` in the mesh's winding; a pair that contains
 
 The fan structure is built with numpy: per vertex its corners (a face's
 vertex) in fan order with their opposite edge ``a -> b`` (half-edge twins by
-one sort, fan order by list ranking). The greedy loop over it runs in C
-(``_traverse.c``, built at install, several times faster) or, where no
-compiler was available, in the Python of this module: the reference, with
-the same output (the tests check both on every mesh they generate). Its state
-is one visited flag per fan position, set at all three corners of a face.
+one sort, fan order by list ranking). The greedy loop over it runs in one of
+two backends with the same output (the tests check both on every mesh they
+generate): ``"native"``, the C of ``_traverse.c`` (built at install, several
+times faster), or ``"python"``, :class:`_PatchLoop` in this module (the
+reference, and the fallback where no compiler was available). Callers choose
+one explicitly (``MeshTokenizer(backend=...)``, :func:`traverse`); the loop's
+state is one visited flag per fan position, set at all three corners of a face.
 """
 
 from __future__ import annotations
 
-import os
 from bisect import bisect_left
-from collections.abc import Iterator
-from contextlib import contextmanager
 
 import numpy as np
 
@@ -73,29 +80,23 @@ except ImportError:  # not built (no C compiler at install): the Python loop giv
     _native = None
 
 BACKENDS = ("native", "python")
-# the default backend of ``traverse``; MWL_TRAVERSAL_BACKEND=python forces the reference loop
-BACKEND = os.environ.get("MWL_TRAVERSAL_BACKEND") or ("python" if _native is None else "native")
 
 
-def _check_backend(backend: str) -> None:
+def resolve_backend(backend: str | None) -> str:
+    """``backend`` checked, or for None the default: ``"native"`` where ``_traverse.c`` is built, else ``"python"``.
+
+    Both backends give the same sequence, so the choice is about speed only.
+    ``ValueError`` for an unknown name, or for ``"native"`` where it is not built.
+    """
+    if backend is None:
+        return "python" if _native is None else "native"
     if backend not in BACKENDS:
         raise ValueError(f"traversal backend {backend!r} is not 'native' or 'python'")
     if backend == "native" and _native is None:
         raise ValueError(
             "the native traversal backend is not built (mwl/tokenizer/_traverse.c); use 'python'"
         )
-
-
-@contextmanager
-def use_backend(backend: str) -> Iterator[None]:
-    """Make ``backend`` the default of :func:`traverse` (and so of every tokenizer) inside the block."""
-    global BACKEND
-    _check_backend(backend)
-    previous, BACKEND = BACKEND, backend
-    try:
-        yield
-    finally:
-        BACKEND = previous
+    return backend
 
 
 PATCH = -1
@@ -258,56 +259,159 @@ def traverse(
 
     ``faces``: int64 ``[F, 3]``, every vertex id in ``[0, n_vertices)``, no
     degenerate or duplicate faces. Returns ``[PATCH, center, ring..., PATCH, ...]``.
+    ``improved``: every rule of the module docstring (else the plain rule).
     ``backend``: ``"native"`` (the C loop of ``_traverse.c``), ``"python"``
-    (this module's loop, the reference) or None for :data:`BACKEND` (native
-    where it is built); both give the same sequence.
+    (:class:`_PatchLoop`, the reference) or None for :func:`resolve_backend`'s
+    default; both give the same sequence.
     """
     faces = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
-    if backend is None:
-        backend = BACKEND
-    _check_backend(backend)
+    backend = resolve_backend(backend)
     fans = _Fans(faces, n_vertices)
-    if backend == "native":
-        return _native.traverse(
-            faces.reshape(-1),
-            fans.offsets,
-            fans.a,
-            fans.b,
-            fans.pos_a,
-            fans.pos_b,
-            fans.first_corner,
-            fans.fan_starts,
-            fans.manifold,
-            fans.closed,
-            fans.several,
-            improved,
-        )
-    return _traverse_python(faces, fans, improved)
+    if backend == "python":
+        return _PatchLoop(faces, fans, improved).run()
+    return _native.traverse(
+        faces.reshape(-1),
+        fans.offsets,
+        fans.a,
+        fans.b,
+        fans.pos_a,
+        fans.pos_b,
+        fans.first_corner,
+        fans.fan_starts,
+        fans.manifold,
+        fans.closed,
+        fans.several,
+        improved,
+    )
 
 
-def _traverse_python(faces: np.ndarray, fans: _Fans, improved: bool) -> list[int]:
-    """The patch loop in Python over lists: the reference for ``_traverse.c``."""
-    offsets, fan_a, fan_b = fans.offsets.tolist(), fans.a.tolist(), fans.b.tolist()
-    pos_a, pos_b, first_corner = fans.pos_a.tolist(), fans.pos_b.tolist(), fans.first_corner.tolist()
-    manifold, closed_fan, several = fans.manifold.tolist(), fans.closed.tolist(), fans.several.tolist()
-    fan_starts = fans.fan_starts.tolist()
-    degree = np.diff(fans.offsets).tolist()
-    flat = faces.reshape(-1).tolist()
-    seen = bytearray(len(flat))  # per fan position: its face is visited
-    ones = b"\x01" * (max(degree, default=0) + 1)
-    count_seen = seen.count
+Spans = list[tuple[int, int]]  # fan positions [q0, q1) of a patch's faces
+Rings = list[list[int]]  # a patch's rings: one (improved) or one per chain (plain, rule 6)
 
-    def visit(spans: list[tuple[int, int]]) -> None:
-        """Mark the faces at fan positions ``q0:q1`` of every span visited, at all three corners."""
+
+def _find_arcs(flags: bytearray, start: int, stop: int, gap: int) -> tuple[Spans, list[int]]:
+    """The runs ``[i, j)`` of unvisited positions in ``flags[start:stop]`` and the visited faces
+    before each (the first counts ``gap`` more): the arcs of rule 3 and the gaps of rule 5."""
+    arcs: Spans = []
+    gaps: list[int] = []
+    j = start
+    i = flags.find(0, j, stop)
+    while i >= 0:
+        gaps.append(gap + i - j)
+        gap = 0
+        j = flags.find(1, i, stop)
+        if j < 0:
+            j = stop
+        arcs.append((i, j))
+        i = flags.find(0, j, stop)
+    return arcs, gaps
+
+
+def _closes_implicitly(ring: list[int], segment: int) -> bool:
+    """Rule 8: the decoder closes the segment ``ring[segment:]``: three rows or more, the first the highest."""
+    return len(ring) - segment >= 3 and ring[segment] == max(ring[segment:])
+
+
+class _PatchLoop:
+    """The greedy patch loop in Python: the reference for ``_traverse.c``, one method per rule.
+
+    It holds the fan structure of :class:`_Fans` as lists and ``seen``, one
+    visited flag per fan position (a face is marked at all three corners):
+    the loop reads a few elements at a time, where lists are much faster than
+    numpy arrays. Within one fan ``a`` of a position is ``b`` of the one
+    before, so the ring piece of an arc ``[i, j)`` is ``a_i, b_i, ..., b_(j-1)``.
+    """
+
+    def __init__(self, faces: np.ndarray, fans: _Fans, improved: bool) -> None:
+        self.improved = improved
+        self.flat = faces.reshape(-1).tolist()
+        self.offsets = fans.offsets.tolist()
+        self.a, self.b = fans.a.tolist(), fans.b.tolist()
+        self.pos_a, self.pos_b = fans.pos_a.tolist(), fans.pos_b.tolist()
+        self.first_corner = fans.first_corner.tolist()
+        self.fan_starts = fans.fan_starts.tolist()
+        self.manifold = fans.manifold.tolist()
+        self.closed = fans.closed.tolist()
+        self.several = fans.several.tolist()
+        self.seen = bytearray(len(self.flat))
+        max_degree = int(np.diff(fans.offsets).max(initial=0))
+        self.fill = {0: bytes(max_degree + 1), 1: b"\x01" * (max_degree + 1)}
+
+    def run(self) -> list[int]:
+        """Rule 1: the first unvisited face in canonical order opens the next patch, until none is left."""
+        out: list[int] = []
+        for face in range(len(self.first_corner)):
+            if self.seen[self.first_corner[face]]:
+                continue
+            center, rings, spans = self.improved_center(face) if self.improved else self.plain_center(face)
+            for ring in rings:
+                out.append(PATCH)
+                out.append(center)
+                out += ring
+            self.mark(spans, 1)
+        return out
+
+    def unvisited(self, center: int) -> int:
+        """How many faces around ``center`` are not visited yet."""
+        lo, hi = self.offsets[center], self.offsets[center + 1]
+        return hi - lo - self.seen.count(1, lo, hi)
+
+    def mark(self, spans: Spans, value: int) -> None:
+        """Set the visited flag of the faces at fan positions ``q0:q1`` of every span, at all three corners."""
+        seen, fill = self.seen, self.fill[value]
         for q0, q1 in spans:
-            seen[q0:q1] = ones[: q1 - q0]
-            for q in pos_a[q0:q1]:
-                seen[q] = 1
-            for q in pos_b[q0:q1]:
-                seen[q] = 1
+            seen[q0:q1] = fill[: q1 - q0]
+            for q in self.pos_a[q0:q1]:
+                seen[q] = value
+            for q in self.pos_b[q0:q1]:
+                seen[q] = value
 
-    def fragmentation(spans: list[tuple[int, int]]) -> int:
-        """How many runs of unvisited faces a patch adds around its ring vertices (rule 2).
+    def plain_center(self, face: int) -> tuple[int, Rings, Spans]:
+        """Rule 2, plain: the corner with the most unvisited faces, ties to the first (``max`` keeps it)."""
+        center = max(self.flat[3 * face : 3 * face + 3], key=self.unvisited)
+        return (center, *self.patch(center))
+
+    def improved_center(self, face: int) -> tuple[int, Rings, Spans]:
+        """Rule 2, ``improved``: the corner whose patch and the next patch after it cost the fewest
+        extra rows per face (one step of look-ahead: a center that leaves the next face a poor
+        choice is no bargain), ties to more faces of its own, then the first corner."""
+        best = None
+        for center in self.flat[3 * face : 3 * face + 3]:
+            n = self.unvisited(center)
+            rings, spans = self.patch(center)
+            extra, pooled = self.extra_rows(rings[0], n, spans), n + 1
+            self.mark(spans, 1)  # as if this patch were taken
+            after = face + 1
+            while after < len(self.first_corner) and self.seen[self.first_corner[after]]:
+                after += 1
+            if after < len(self.first_corner):
+                next_extra, next_n = self.cheapest(after)
+                extra += next_extra
+                pooled += next_n + 1
+            self.mark(spans, 0)
+            cost = extra / pooled
+            if best is None or cost < best[0] or (cost == best[0] and n > best[1]):
+                best = (cost, n, center, rings, spans)
+        return best[2:]
+
+    def cheapest(self, face: int) -> tuple[int, int]:
+        """Rule 2, the look-ahead: extra rows and faces of the cheapest patch that ``face`` could open."""
+        best = None
+        for center in self.flat[3 * face : 3 * face + 3]:
+            n = self.unvisited(center)
+            rings, spans = self.patch(center)
+            extra = self.extra_rows(rings[0], n, spans)
+            if best is None or extra / (n + 1) < best[0]:
+                best = (extra / (n + 1), extra, n)
+        return best[1], best[2]
+
+    def extra_rows(self, ring: list[int], n: int, spans: Spans) -> int:
+        """Rule 2: the rows a patch of ``n`` faces costs beyond one per face (BOS, center and ring,
+        less the faces), plus the runs it leaves to later patches; may be negative."""
+        return len(ring) + 2 - n + self.fragmentation(spans)
+
+    def fragmentation(self, spans: Spans) -> int:
+        """Rule 2: how many runs of unvisited faces a patch adds around its ring vertices.
 
         A vertex's runs are its fan positions ``k`` that are unvisited after a
         visited one (``k - 1``; before the first position of an open fan counts
@@ -315,30 +419,136 @@ def _traverse_python(faces: np.ndarray, fans: _Fans, improved: bool) -> list[int
         changes only the terms at ``m`` and ``m + 1``: the sum of those changes,
         with the patch's positions marked 2 meanwhile.
         """
-        ends = [(fan_a[q], pos_a[q]) for q0, q1 in spans for q in range(q0, q1)]
-        ends += [(fan_b[q], pos_b[q]) for q0, q1 in spans for q in range(q0, q1)]
+        seen, offsets, closed = self.seen, self.offsets, self.closed
+        a, b, pos_a, pos_b = self.a, self.b, self.pos_a, self.pos_b
+        ends = [(a[q], pos_a[q]) for q0, q1 in spans for q in range(q0, q1)]
+        ends += [(b[q], pos_b[q]) for q0, q1 in spans for q in range(q0, q1)]
         for _, m in ends:
             seen[m] = 2
         change = 0
         for v, m in ends:
             lo, hi = offsets[v], offsets[v + 1]
-            before = m - 1 if m > lo else hi - 1 if closed_fan[v] else -1
-            after = m + 1 if m + 1 < hi else lo if closed_fan[v] else -1
+            before = m - 1 if m > lo else hi - 1 if closed[v] else -1
+            after = m + 1 if m + 1 < hi else lo if closed[v] else -1
             change -= before < 0 or seen[before] == 1  # m started a run
             change += after >= 0 and seen[after] == 0  # m + 1 starts one now
         for _, m in ends:
             seen[m] = 0
         return change
 
-    def general(center: int, lo: int, hi: int) -> tuple[list, list[tuple[int, int]]]:
-        """Ring (improved) or chains (plain) and fan spans of a non-manifold center (rules 7, 8)."""
-        edges, spans = [], []
-        for q in range(lo, hi):
-            if not seen[q]:
-                edges.append((fan_a[q], fan_b[q]))
-                spans.append((q, q + 1))
+    def patch(self, center: int) -> tuple[Rings, Spans]:
+        """Rule 3: the rings and fan spans of the patch of *every* unvisited face around ``center``."""
+        lo, hi = self.offsets[center], self.offsets[center + 1]
+        if not self.manifold[center]:
+            return self.non_manifold(center, lo, hi)
+        if self.several[center]:
+            return self.several_fans(center, lo, hi)
+        if self.closed[center]:
+            return self.closed_fan(center, lo, hi)
+        return self.open_fan(center, lo, hi)
+
+    def open_fan(self, center: int, lo: int, hi: int) -> tuple[Rings, Spans]:
+        """Rule 3, one open fan: its arcs in winding order; the first may start at the fan's open end."""
+        d = hi - lo
+        arcs, gaps = _find_arcs(self.seen[lo:hi], 0, d, 0)
+        j = arcs[-1][1]
+        closing_b = self.b[lo + j] if j < d else None  # the fan ends after the last arc
+        rings = self.rings(center, self.a[lo:hi], self.b[lo:hi], arcs, gaps, closing_b)
+        return rings, [(lo + i, lo + j) for i, j in arcs]
+
+    def closed_fan(self, center: int, lo: int, hi: int) -> tuple[Rings, Spans]:
+        """Rule 3, one closed fan: a cycle when none of its faces is visited, else its arcs, walked
+        once around the doubled fan from just after the first visited face and opened after the
+        widest gap (rule 5: the narrow gaps are the ones the ring can walk through)."""
+        flags = self.seen[lo:hi]
+        d = hi - lo
+        cut = flags.find(1) + 1
+        if not cut:
+            return self.whole_closed_fan(lo, hi)
+        stop = cut + d  # position stop - 1 is that first visited face again
+        arcs, gaps = _find_arcs(flags * 2, cut, stop, 0)
+        gaps[0] += stop - arcs[-1][1]  # the trailing gap continues the first
+        widest = gaps.index(max(gaps))
+        arcs, gaps = arcs[widest:] + arcs[:widest], gaps[widest:] + gaps[:widest]
+        a, b = self.a[lo:hi] * 2, self.b[lo:hi] * 2
+        rings = self.rings(center, a, b, arcs, gaps, b[arcs[-1][1]])
+        spans: Spans = []
+        for i, j in arcs:  # back from the doubled fan
+            if j <= d:
+                spans.append((lo + i, lo + j))
+            elif i >= d:
+                spans.append((lo + i - d, lo + j - d))
+            else:
+                spans += ((lo + i, hi), (lo, lo + j - d))
+        return rings, spans
+
+    def whole_closed_fan(self, lo: int, hi: int) -> tuple[Rings, Spans]:
+        """Rules 4 and 8, a closed fan none of whose faces is visited: plain, the cycle repeats its
+        first vertex; ``improved``, it starts at its highest vertex without the repeat (the decoder
+        closes it)."""
+        b = self.b[lo:hi]
+        if not self.improved:
+            return [b[-1:] + b], [(lo, hi)]
+        top = b.index(max(b))
+        return [b[top:] + b[:top]], [(lo, hi)]
+
+    def several_fans(self, center: int, lo: int, hi: int) -> tuple[Rings, Spans]:
+        """Rule 3, a center where several open fans meet (a bowtie): fan by fan; a gap of 3 before
+        each later fan's arcs makes them separators (rule 5), as arcs of different fans share no face."""
+        flags = self.seen[lo:hi]
+        window = self.fan_starts[bisect_left(self.fan_starts, lo) : bisect_left(self.fan_starts, hi)]
+        bounds = [p - lo for p in window] + [hi - lo]
+        arcs: Spans = []
+        gaps: list[int] = []
+        fan_end = 0
+        for n in range(len(bounds) - 1):
+            fan_arcs, fan_gaps = _find_arcs(flags, bounds[n], bounds[n + 1], bounds[n] if n == 0 else 3)
+            if fan_arcs:
+                fan_end = bounds[n + 1]  # the end of the fan the last arc lies in
+            arcs += fan_arcs
+            gaps += fan_gaps
+        j = arcs[-1][1]
+        closing_b = self.b[lo + j] if j < fan_end else None
+        rings = self.rings(center, self.a[lo:hi], self.b[lo:hi], arcs, gaps, closing_b)
+        return rings, [(lo + i, lo + j) for i, j in arcs]
+
+    def rings(
+        self, center: int, a: list[int], b: list[int], arcs: Spans, gaps: list[int], closing_b: int | None
+    ) -> Rings:
+        """Rules 4, 5, 6 and 8: the rings of a manifold center's ``arcs`` (``a``, ``b`` of its fan).
+
+        Each arc starts at its open end, ``a_i, b_i, ..., b_(j-1)`` (rule 4).
+        Plain: every arc is a ring of its own (rule 6). ``improved``: one
+        ring, through a gap of one or two visited faces, else after the center
+        (rule 5); the last segment gets a trailing center where the decoder
+        would close it and the visited face after the last arc, ``(a_j, b_j)``
+        with ``b_j`` = ``closing_b`` (None: the fan ends there), does not
+        already (rule 8).
+        """
+        if not self.improved:
+            return [[a[i]] + b[i:j] for i, j in arcs]
+        ring: list[int] = []
+        segment = 0  # where the last segment starts in ring
+        for n, ((i, j), gap) in enumerate(zip(arcs, gaps, strict=True)):
+            if n and gap == 2:
+                ring.append(a[i - 1])  # walk through both visited faces: one row
+            elif n and gap > 2:
+                ring.append(center)
+                segment = len(ring)
+            ring.append(a[i])  # after a gap of one this walks through it for free
+            ring += b[i:j]
+        if _closes_implicitly(ring, segment) and closing_b != ring[segment]:
+            ring.append(center)
+        return [ring]
+
+    def non_manifold(self, center: int, lo: int, hi: int) -> tuple[Rings, Spans]:
+        """Rules 7 and 8, a center without a fan order: its link's unvisited edges as trails; plain,
+        each its own ring; ``improved``, one ring with the center between trails and a closed trail
+        last (the decoder closes it, started at its highest vertex)."""
+        edges = [(self.a[q], self.b[q]) for q in range(lo, hi) if not self.seen[q]]
+        spans = [(q, q + 1) for q in range(lo, hi) if not self.seen[q]]
         chains = _trails(edges)
-        if not improved:
+        if not self.improved:
             return chains, spans
         closed = [c for c in chains if c[0] == c[-1]]
         if closed:
@@ -351,202 +561,11 @@ def _traverse_python(faces: np.ndarray, fans: _Fans, improved: bool) -> list[int
         last = chains[-1]
         if last[0] == last[-1]:
             top = last.index(max(last))
-            ring += last[top:-1] + last[:top]
-        else:
-            ring += last
+            return [ring + last[top:-1] + last[:top]], spans
+        ring += last
+        if _closes_implicitly(last, 0):
             s, e = last[0], last[-1]
-            if open_end(last, 0):
-                emitted = {(fan_a[q], fan_b[q]) for q in range(lo, hi) if seen[q]}
-                if (e, s) not in emitted and (s, e) not in emitted:
-                    ring.append(center)
-        return ring, spans
-
-    def find_arcs(flags: bytearray, j: int, stop: int, gap: int, arcs: list, gaps: list) -> None:
-        """Append the runs ``[i, j)`` of unvisited positions in ``[j, stop)`` to ``arcs`` and the
-        visited faces before each to ``gaps`` (the first counts ``gap`` more)."""
-        i = flags.find(0, j, stop)
-        while i >= 0:
-            gaps.append(gap + i - j)
-            gap = 0
-            j = flags.find(1, i, stop)
-            if j < 0:
-                j = stop
-            arcs.append((i, j))
-            i = flags.find(0, j, stop)
-
-    def join(ring: list[int], center: int, arcs: list, gaps: list[int], fb: list[int], d: int) -> int:
-        """Append the ring pieces of ``arcs[1:]`` (one fan, ``fb[i - 1]`` is ``a`` of ``i``) to
-        ``ring``: through a gap of two, after the center past a wider one (rule 5); returns
-        where the last segment starts."""
-        segment = 0
-        for (i, j), g in zip(arcs[1:], gaps[1:], strict=True):
-            if g == 2:
-                ring += fb[i - 2 : j] if i >= 2 else fb[i - 2 + d : j + d]
-                continue
-            if g > 2:
+            emitted = {(self.a[q], self.b[q]) for q in range(lo, hi) if self.seen[q]}
+            if (e, s) not in emitted and (s, e) not in emitted:
                 ring.append(center)
-                segment = len(ring)
-            ring += fb[i - 1 : j]
-        return segment
-
-    def open_end(ring: list[int], segment: int) -> bool:
-        """The last segment would be closed implicitly (rule 8): three rows or more, highest first."""
-        return len(ring) - segment >= 3 and ring[segment] == max(ring[segment:])
-
-    def several_fans(center: int, lo: int, hi: int) -> tuple[list, list[tuple[int, int]]]:
-        """Ring (improved) or chains (plain) and fan spans of a center where open fans meet (rule 3)."""
-        flags = seen[lo:hi]
-        fa, fb = fan_a[lo:hi], fan_b[lo:hi]
-        arcs: list[tuple[int, int]] = []
-        gaps: list[int] = []
-        bounds = [p - lo for p in fan_starts[bisect_left(fan_starts, lo) : bisect_left(fan_starts, hi)]]
-        bounds.append(hi - lo)
-        for n in range(len(bounds) - 1):
-            found = len(arcs)
-            # a gap of more than 2: a separator, arcs of different fans are never joined
-            find_arcs(flags, bounds[n], bounds[n + 1], bounds[n] if n == 0 else 3, arcs, gaps)
-            if len(arcs) > found:
-                fan_end = bounds[n + 1]  # the end of the fan the last arc lies in
-        spans = [(lo + i, lo + j) for i, j in arcs]
-        if not improved:
-            return [[fa[i]] + fb[i:j] for i, j in arcs], spans
-        i, j = arcs[0]
-        ring = [fa[i]] + fb[i:j]
-        segment = 0  # where the last segment starts in ring
-        for n in range(1, len(arcs)):
-            i, j = arcs[n]
-            g = gaps[n]
-            if g == 2:
-                ring.append(fa[i - 1])
-            elif g > 2:
-                ring.append(center)
-                segment = len(ring)
-            ring.append(fa[i])
-            ring += fb[i:j]
-        if open_end(ring, segment):
-            after = arcs[-1][1]
-            if (
-                after == fan_end or not flags[after] or fb[after] != ring[segment]
-            ):  # not the visited face after
-                ring.append(center)
-        return ring, spans
-
-    def patch(center: int) -> tuple[list, list[tuple[int, int]]]:
-        """Ring (improved) or chains (plain) and the fan spans of the faces of the patch around ``center``.
-
-        Within one fan ``a`` of a position is ``b`` of the one before, so a ring
-        piece ``[a_i, b_i, ..., b_(j-1)]`` is the slice ``b[i - 1:j]``.
-        """
-        lo, hi = offsets[center], offsets[center + 1]
-        if not manifold[center]:
-            return general(center, lo, hi)
-        if several[center]:
-            return several_fans(center, lo, hi)
-        flags = seen[lo:hi]
-        d = hi - lo
-        arcs: list[tuple[int, int]] = []  # runs [i, j) of unvisited faces, in winding order
-        gaps: list[int] = []  # the visited faces before each arc
-        if closed_fan[center]:
-            cut = flags.find(1) + 1
-            if not cut:  # every face around the center is unvisited: a closed fan
-                fb = fan_b[lo:hi]
-                if not improved:
-                    return [fb[-1:] + fb], [(lo, hi)]
-                top = fb.index(max(fb))
-                return fb[top:] + fb[:top], [(lo, hi)]
-            # walk the doubled fan from just after the first visited face, once around
-            flags *= 2
-            fb = fan_b[lo:hi] * 2
-            stop = cut + d  # position stop - 1 is that first visited face again
-            find_arcs(flags, cut, stop, 0, arcs, gaps)
-            gaps[0] += stop - arcs[-1][1]  # the trailing gap continues the first; open the ring at the widest
-            widest = gaps.index(max(gaps))
-            if widest:
-                arcs = arcs[widest:] + arcs[:widest]
-                gaps = gaps[widest:] + gaps[:widest]
-            spans = []
-            for i, j in arcs:
-                if j <= d:
-                    spans.append((lo + i, lo + j))
-                elif i >= d:
-                    spans.append((lo + i - d, lo + j - d))
-                else:
-                    spans += ((lo + i, hi), (lo, lo + j - d))
-            if not improved:
-                return [fb[i - 1 : j] for i, j in arcs], spans
-            i, j = arcs[0]
-            ring = fb[i - 1 : j]
-            segment = join(ring, center, arcs, gaps, fb, d)
-            if open_end(ring, segment) and fb[arcs[-1][1]] != ring[segment]:
-                ring.append(center)  # the visited face after the last arc does not close it
-            return ring, spans
-        # one open fan: arcs in winding order, the first may start at the fan's open end
-        fa0 = fan_a[lo]
-        fb = fan_b[lo:hi]
-        find_arcs(flags, 0, d, 0, arcs, gaps)
-        spans = [(lo + i, lo + j) for i, j in arcs]
-        if not improved:
-            return [[fa0] + fb[:j] if i == 0 else fb[i - 1 : j] for i, j in arcs], spans
-        i, j = arcs[0]
-        ring = [fa0] + fb[:j] if i == 0 else fb[i - 1 : j]
-        segment = join(ring, center, arcs, gaps, fb, d)  # a gap of two starts at i >= 3 here
-        j = arcs[-1][1]
-        if open_end(ring, segment) and (j == d or fb[j] != ring[segment]):
-            ring.append(center)
-        return ring, spans
-
-    def cheapest(face: int) -> tuple[int, int]:
-        """Extra rows and faces of the cheapest patch that ``face`` could open (rule 2, one step)."""
-        best: tuple[float, int, int] | None = None
-        for center in flat[3 * face : 3 * face + 3]:
-            n = degree[center] - count_seen(1, offsets[center], offsets[center + 1])
-            ring, spans = patch(center)
-            extra = len(ring) + 2 - n + fragmentation(spans)  # may be negative
-            if best is None or extra / (n + 1) < best[0]:
-                best = (extra / (n + 1), extra, n)
-        return best[1], best[2]
-
-    n_faces = len(faces)
-    out: list[int] = []
-    for first in range(n_faces):
-        if seen[first_corner[first]]:
-            continue
-        k = 3 * first
-        c0, c1, c2 = flat[k], flat[k + 1], flat[k + 2]
-        n0 = degree[c0] - count_seen(1, offsets[c0], offsets[c0 + 1])
-        n1 = degree[c1] - count_seen(1, offsets[c1], offsets[c1 + 1])
-        n2 = degree[c2] - count_seen(1, offsets[c2], offsets[c2 + 1])
-        if not improved:  # the corner with the most unvisited faces, ties to the first
-            center = c0 if n0 >= n1 and n0 >= n2 else c1 if n1 >= n2 else c2
-            chains, spans = patch(center)
-            for chain in chains:
-                out.append(PATCH)
-                out.append(center)
-                out += chain
-            visit(spans)
-            continue
-        center, ring, spans, best_cost, best_n = -1, [], [], 0.0, 0
-        for candidate, n in ((c0, n0), (c1, n1), (c2, n2)):
-            other, other_spans = patch(candidate)
-            extra = len(other) + 2 - n + fragmentation(other_spans)
-            marked = [p for q0, q1 in other_spans for q in range(q0, q1) for p in (q, pos_a[q], pos_b[q])]
-            for p in marked:  # as if this patch were taken: the next patch's cost too (rule 2)
-                seen[p] = 1
-            after = first + 1
-            while after < n_faces and seen[first_corner[after]]:
-                after += 1
-            pooled = n + 1
-            if after < n_faces:
-                next_extra, next_n = cheapest(after)
-                extra += next_extra
-                pooled += next_n + 1
-            for p in marked:
-                seen[p] = 0
-            cost = extra / pooled
-            if center < 0 or cost < best_cost or (cost == best_cost and n > best_n):
-                center, ring, spans, best_cost, best_n = candidate, other, other_spans, cost, n
-        out.append(PATCH)
-        out.append(center)
-        out += ring
-        visit(spans)
-    return out
+        return [ring], spans

@@ -1,10 +1,7 @@
-"""The C patch loop (``_traverse.c``) and the Python reference give the same sequence."""
+"""The C patch loop (``_traverse.c``) and the Python reference give the same sequence; the
+tokenizers pass their ``backend`` down to the traversal."""
 
 from __future__ import annotations
-
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -13,8 +10,8 @@ from test_roundtrip import RESOLUTION, meshes
 
 from mwl.geometry import normalize, quantize_mesh
 from mwl.io import load_mesh
-from mwl.tokenizer import traversal
-from mwl.tokenizer.traversal import PATCH, traverse
+from mwl.tokenizer import BptTokenizer, MeshTokenizer, get_scheme, traversal
+from mwl.tokenizer.traversal import PATCH, resolve_backend, traverse
 
 native = pytest.mark.skipif(traversal._native is None, reason="the C traversal is not built")
 
@@ -29,7 +26,8 @@ def test_native_backend_is_built_and_the_default():
     """A plain `pip install` builds the C loop; without a C compiler this test fails, and encode
     falls back to the Python loop (same output, about a twentieth of the speed)."""
     assert traversal._native is not None, "mwl/tokenizer/_traverse.c was not compiled: install a C compiler"
-    assert traversal.BACKEND == "native"
+    assert resolve_backend(None) == "native"
+    assert MeshTokenizer().backend == BptTokenizer().backend == "native"
 
 
 @native
@@ -64,10 +62,27 @@ def test_backends_agree_on_shared_meshes(shared_meshes):
 def test_unknown_backend_is_a_value_error():
     with pytest.raises(ValueError, match="backend 'fast'"):
         traverse(np.array([[0, 1, 2]]), 3, backend="fast")
+    with pytest.raises(ValueError, match="backend 'fast'"):
+        MeshTokenizer(backend="fast")
+    with pytest.raises(ValueError, match="backend 'fast'"):
+        get_scheme("naive", backend="fast")
 
 
-def test_environment_forces_the_python_loop():
-    code = "from mwl.tokenizer import traversal; print(traversal.BACKEND)"
-    env = dict(os.environ, MWL_TRAVERSAL_BACKEND="python")
-    result = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
-    assert result.stdout.strip() == "python"
+@native
+def test_tokenizers_pass_their_backend_down(monkeypatch):
+    """The backend reaches ``traverse``, and it is no part of the config: same tokens, equal tokenizers."""
+    calls = []
+    run = traversal._PatchLoop.run
+    monkeypatch.setattr(traversal._PatchLoop, "run", lambda loop: calls.append(loop) or run(loop))
+    vertices = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1]]) / 2 - 0.25
+    faces = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 1]])
+    for scheme in ("meshweaver", "meshweaver_paper", "bpt"):
+        native_tokens = get_scheme(scheme, backend="native").encode(vertices, faces)
+        assert not calls
+        python = get_scheme(scheme, backend="python")
+        assert np.array_equal(python.encode(vertices, faces), native_tokens)
+        assert len(calls) == 1
+        calls.clear()
+        assert python.config() == get_scheme(scheme, backend="native").config()
+    assert MeshTokenizer(backend="python") == MeshTokenizer(backend="native")
+    assert "backend" not in MeshTokenizer(backend="python").config()
