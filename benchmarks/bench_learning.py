@@ -14,8 +14,8 @@
    watertight share, the baselines) and ``OUT/sheet.png`` (inputs beside outputs).
 
 Without ``--out`` the results go to ``work/learning/`` and the report to
-``benchmarks/results/learning.md`` (+ ``learning_sheet.png``). ``--overrides JSON`` replaces
-``model.overrides`` of the config (ablations); ``--threads`` sets torch's threads.
+``benchmarks/results/learning.md`` (+ ``learning_sheet.png``). ``--arch JSON`` sets fields of
+``model.arch`` on top of the config's (ablations); ``--threads`` sets torch's threads.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ from benchmarks.learning_diagnostics import along_sequences, markdown, teacher_f
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
 CONFIG = REPO / "configs" / "learning.yaml"
-PARTITION = "4,8"  # must match model.overrides.partition in configs/learning.yaml
+PARTITION = "4,8"  # must match model.arch.partition in configs/learning.yaml
 RESOLUTION = 32
 HELDOUT_SEED = 99
 SHOWN_SAMPLING = ("temperature", "top_p", "top_k", "scaffold", "orient", "surface")
@@ -95,9 +95,7 @@ def max_time(minutes: float) -> str:
     return f"00:{seconds // 3600:02d}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
 
 
-def train(
-    work: Path, shards: Path, minutes: float, threads: int, overrides: str | None, run: bool = True
-) -> dict:
+def train(work: Path, shards: Path, minutes: float, threads: int, arch: str | None, run: bool = True) -> dict:
     """``mwl fit`` for ``minutes`` of wall time from scratch (``run=False``: read the last run's logs);
     returns steps, seconds, last val metrics."""
     runs = work / "runs"
@@ -107,8 +105,8 @@ def train(
     limit = max_time(minutes)
     argv = ["mwl", "fit", "-c", str(CONFIG), f"--data.train={shards}", f"--trainer.max_time={limit}"]
     argv += [f"--trainer.logger.init_args.save_dir={runs}", f"--checkpoint.dirpath={runs / 'checkpoints'}"]
-    if overrides:
-        argv.append(f"--model.overrides={overrides}")
+    if arch:
+        argv.append(f"--model.arch={arch}")
     start = time.perf_counter()
     tool(*argv, threads=threads)
     return _training_record(runs, time.perf_counter() - start)
@@ -331,7 +329,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sources", type=int, default=1200, help="training sources to synthesise (>= 1000)")
     parser.add_argument("--heldout-count", type=int, default=32, help="synth held-out meshes (no --heldout)")
     parser.add_argument("--threads", type=int, default=max(1, (os.cpu_count() or 1)), help="torch threads")
-    parser.add_argument("--overrides", default=None, help="JSON for model.overrides (replaces the config's)")
+    parser.add_argument("--arch", default=None, help="JSON of model.arch fields, on top of the config's")
     parser.add_argument("--sheet-rows", type=int, default=8, help="meshes on the render sheet")
     parser.add_argument("--quick", action="store_true", help="3 minutes, 200 sources (smoke test)")
     parser.add_argument(
@@ -383,7 +381,7 @@ def main(argv: list[str] | None = None) -> int:
         training["steps"], training["run_steps"] = total, own
     else:
         checkpoint = work / "runs" / "checkpoints" / "last.ckpt"
-        training = train(work, shards, args.minutes, args.threads, args.overrides, run=not args.no_train)
+        training = train(work, shards, args.minutes, args.threads, args.arch, run=not args.no_train)
     predictions = predict(
         checkpoint, shards, heldout, out, args.threads, args.temperature, tuple(args.writer)
     )
@@ -407,7 +405,7 @@ def main(argv: list[str] | None = None) -> int:
         "threads": args.threads,
         "temperature": args.temperature,
         "writer": args.writer,
-        "overrides": args.overrides,
+        "arch": args.arch,
         "checkpoint": _shown(checkpoint),
         "parameters": sum(v.numel() for v in weights.values()),
         "eos_rate": outputs["eos_rate"],

@@ -102,9 +102,10 @@ def make_batches(meshes, max_tokens: int):
 def train_tokens_per_second(batches, prune: int | None, warmup: int, steps: int) -> float:
     """Tokens/s of forward + backward + clip + AdamW over ``steps`` batches after ``warmup``."""
     from mwl.lit import MeshWeaverModule
+    from mwl.model import ModelConfig
 
     torch.manual_seed(0)
-    module = MeshWeaverModule("tiny", overrides={"partition": list(PARTITION), "prune_subvolumes": prune})
+    module = MeshWeaverModule(ModelConfig.preset("tiny", partition=PARTITION, prune_subvolumes=prune))
     optimizer = module.configure_optimizers()["optimizer"]
     module.train()
     tokens, start = 0, None
@@ -176,6 +177,7 @@ def gpu_paper(steps: int) -> dict | None:
     from mwl.geometry import normalize
     from mwl.io import load_mesh
     from mwl.lit import MeshWeaverModule
+    from mwl.model import ModelConfig
     from mwl.preprocess import prepare_sample
     from mwl.tokenizer import MeshTokenizer
 
@@ -188,7 +190,7 @@ def gpu_paper(steps: int) -> dict | None:
     vertices = normalize(vertices, faces)[0]
     sample = prepare_sample(vertices, faces, MeshTokenizer(), 8192, np.random.default_rng(0))
     batch = collate([{k: sample[k] for k in ("tokens", "voxels", "points")}]).to("cuda")
-    module = MeshWeaverModule("paper").cuda()
+    module = MeshWeaverModule(ModelConfig.preset("paper")).cuda()
     optimizer = module.configure_optimizers()["optimizer"]
     torch.cuda.reset_peak_memory_stats()
     times = []

@@ -88,7 +88,7 @@ def launch(
     argv += [
         f"--trainer.max_time={limit}",
         "--data.num_workers=0",
-        f"--model.overrides={json.dumps(overrides)}",
+        f"--model.arch={json.dumps(overrides)}",
     ]
     argv += [f"--trainer.logger.init_args.save_dir={runs}", f"--trainer.logger.init_args.name={slug}"]
     argv += [f"--checkpoint.dirpath={runs / slug / 'checkpoints'}", *extra]

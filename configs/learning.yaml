@@ -17,9 +17,9 @@ trainer:
     init_args:
       save_dir: work/learning/runs
       name: learning
+preset: tiny  # starting values of model.arch; the fields below apply on top
 model:
-  preset: tiny
-  overrides:
+  arch:
     partition: [4, 8]
     dim: 128
     heads: 4

@@ -32,8 +32,8 @@ trainer:
     init_args:
       save_dir: runs
       name: paper
+preset: paper  # starting values of model.arch; the fields below apply on top
 model:
-  preset: paper
   lr: 1.0e-4
   min_lr: 1.0e-5
   warmup_steps: 2000

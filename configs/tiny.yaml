@@ -20,9 +20,9 @@ trainer:
     init_args:
       save_dir: work/demo/runs
       name: tiny
+preset: tiny  # starting values of model.arch; the fields below apply on top
 model:
-  preset: tiny
-  overrides:
+  arch:
     partition: [4, 8]
   lr: 3.0e-3
   min_lr: 3.0e-4

@@ -35,7 +35,7 @@ REPO = Path(__file__).resolve().parents[1]
 TINY = REPO / "configs" / "tiny.yaml"
 LEARNING = REPO / "configs" / "learning.yaml"
 SHIPPED = REPO / "checkpoints" / "learning.ckpt"  # written by `python -m benchmarks.bench_learning --ship`
-PARTITION = "4,8"  # must match model.overrides.partition in configs/tiny.yaml and configs/learning.yaml
+PARTITION = "4,8"  # must match model.arch.partition in configs/tiny.yaml and configs/learning.yaml
 
 
 def run_stage(module_name: str, argv: list[str]) -> None:

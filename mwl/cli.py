@@ -9,20 +9,30 @@ Two groups beside ``model``, ``data`` and ``trainer`` are always present:
 - ``writer``: the ``MeshPredictionWriter`` of ``mwl predict`` (output folder and
   sampling settings; inert in the other sub-commands).
 
-A checkpoint's hyper-parameters restore the ``model`` group (architecture and
-optimiser); sampling settings are the writer's, so the command line decides them.
+The architecture is the typed ``model.arch`` group (every ``ModelConfig`` field,
+with its docstring, in ``--help``). ``--preset tiny|small|paper`` and
+``--model.init_weights`` choose its starting values; fields given in a config file or
+on the command line apply on top, and ``--print_config`` prints the result. A
+checkpoint's hyper-parameters (``--ckpt_path``) restore the whole ``model`` group
+(architecture and optimiser); sampling settings are the writer's, so the command
+line decides them.
 """
 
 from __future__ import annotations
 
 import importlib.util
 import sys
+from dataclasses import asdict
+from pathlib import Path
+from typing import Literal
 
+import jsonargparse
 from lightning.pytorch.callbacks import ModelCheckpoint
-from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
+from lightning.pytorch.cli import ArgsType, LightningArgumentParser, LightningCLI
 
 from mwl.data import MeshDataModule
-from mwl.lit import MeshWeaverModule
+from mwl.lit import MeshWeaverModule, upgrade_hparams
+from mwl.model.config import ModelConfig
 from mwl.predict import MeshPredictionWriter
 
 # TensorBoard when installed (the `viz` extra), else CSV files: an inference-only install stays light.
@@ -36,13 +46,73 @@ TRAINER_DEFAULTS = {
 }
 
 
+# ModelConfig documents each field in a docstring under it; --help shows them.
+jsonargparse.set_parsing_settings(docstring_parse_attribute_docstrings=True)
+
+
 class MeshWeaverCLI(LightningCLI):
-    """LightningCLI with the checkpoint and writer groups (see the module docstring)."""
+    """LightningCLI with the checkpoint and writer groups, the ``--preset`` starting point
+    of the architecture, and checkpoints of every format version (see the module docstring)."""
 
     def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
+        parser.add_argument(
+            "--preset",
+            type=Literal["tiny", "small", "paper"] | None,
+            default=None,
+            help="Starting values of model.arch: a named size (tiny: CPU minutes, small, paper:"
+            " ~600M parameters); fields given in the config or on the command line apply on top."
+            " model.init_weights, when given, replaces it with the weights' architecture."
+            " Default: the tiny preset.",
+        )
         parser.add_lightning_class_args(ModelCheckpoint, "checkpoint")
         parser.set_defaults({"checkpoint.save_last": True})
         parser.add_lightning_class_args(MeshPredictionWriter, "writer")
+
+    def parse_arguments(self, parser: LightningArgumentParser, args: ArgsType) -> None:
+        """Parse twice when the architecture has a starting point: the first pass finds the
+        preset or ``model.init_weights``, which become the defaults of ``model.arch`` for the
+        second, so explicit fields win and ``--print_config`` shows the resolved result."""
+        if isinstance(args, dict | jsonargparse.Namespace):
+            return super().parse_arguments(parser, args)
+        argv = list(sys.argv[1:] if args is None else args)
+        first = parser.parse_args([a for a in argv if not a.startswith("--print_config")])
+        subcommand = first.get("subcommand")
+        start = _starting_arch(first[subcommand] if subcommand else first)
+        if start is not None:
+            self._parser(subcommand).set_defaults({"model.arch": asdict(start)})
+        return super().parse_arguments(parser, args)
+
+    def _parse_ckpt_path(self) -> None:
+        """Restore the ``model`` group from ``--ckpt_path``'s hyper-parameters (as LightningCLI
+        does), upgraded first when the checkpoint predates the typed ``model.arch``."""
+        import torch
+
+        subcommand = self.config.get("subcommand")
+        ckpt_path = self.config[subcommand].get("ckpt_path") if subcommand else None
+        if not ckpt_path or not Path(ckpt_path).is_file():
+            return
+        checkpoint = torch.load(ckpt_path, weights_only=True, map_location="cpu")
+        hparams = dict(checkpoint.get("hyper_parameters", {}))
+        hparams.pop("_instantiator", None)
+        if hparams:
+            hparams = upgrade_hparams(hparams, source=str(ckpt_path))
+            self.config = self.parser.parse_object({subcommand: {"model": hparams}}, self.config)
+
+
+def _starting_arch(group: jsonargparse.Namespace) -> ModelConfig | None:
+    """The architecture ``model.arch`` starts from: ``--model.init_weights``'s, else
+    ``--preset``'s (``None``: neither given, the signature's default stays)."""
+    from mwl.pretrained import read_pretrained
+
+    if source := group.get("model.init_weights"):
+        try:
+            return ModelConfig.from_dict(read_pretrained(source).model)
+        except ValueError as error:
+            raise SystemExit(f"error: --model.init_weights: {error}") from error
+    if (preset := group.get("preset")) is not None:
+        # the partition given decides how many levels the preset's layers are spread over
+        return ModelConfig.preset(preset, partition=tuple(group.get("model.arch.partition")))
+    return None
 
 
 def cli(args: list[str] | None = None, run: bool = True) -> MeshWeaverCLI:

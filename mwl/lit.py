@@ -1,10 +1,12 @@
 """`MeshWeaverModule`: the LightningModule that trains, evaluates and samples a `MeshWeaver`.
 
-The architecture is a named preset plus field overrides (``ModelConfig.preset``),
-so a YAML config stays short and ``--print_config`` shows exactly what was
-chosen; unknown fields fail at start-up. Subvolume pruning is the model's
-``prune_subvolumes`` switch: the loss the model returns is already the pruned one
-(docs/model.md), and every per-level loss and accuracy it reports is logged.
+The architecture is one typed ``ModelConfig`` (``model.arch``): every field shows in
+``mwl fit --help`` with its docstring, unknown fields fail when the command line is
+parsed, and ``--print_config`` prints the resolved architecture. Named sizes
+(``--preset tiny|small|paper``, :mod:`mwl.cli`) only choose the fields' starting values.
+Subvolume pruning is the model's ``prune_subvolumes`` switch: the loss the model returns
+is already the pruned one (docs/model.md), and every per-level loss and accuracy it
+reports is logged.
 
 Sampling settings for ``predict`` are deliberately *not* hyper-parameters of
 this module: LightningCLI restores a checkpoint's hyper-parameters over the
@@ -15,14 +17,16 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 from functools import cached_property
-from typing import Any, Literal
+from typing import Any
 
 import lightning as L
 import torch
 
 from mwl.batch import MeshBatch
 from mwl.model import MeshWeaver, ModelConfig
+from mwl.model.config import TINY
 from mwl.predict import GenerationProgress, PredictBatch, SamplingConfig, input_seed, sampling_of
 from mwl.pretrained import load_state, read_pretrained
 
@@ -31,9 +35,9 @@ class MeshWeaverModule(L.LightningModule):
     """MeshWeaver with AdamW, linear warm-up and cosine decay (paper: 1e-4 -> 1e-5).
 
     Args:
-        preset: Model size: ``tiny`` (CPU minutes), ``small`` or ``paper`` (about 600M parameters).
-        overrides: ``ModelConfig`` fields that replace the preset's, e.g.
-            ``{dim: 128, prune_subvolumes: null, partition: [8, 16]}``.
+        arch: The architecture. Default: the ``tiny`` preset, or with ``init_weights`` the
+            source's architecture. From Python: ``MeshWeaverModule(ModelConfig.preset("small",
+            dim=384))``.
         lr: Peak learning rate, reached after ``warmup_steps``.
         min_lr: Final learning rate of the cosine decay.
         warmup_steps: Linear warm-up steps from 0 to ``lr``.
@@ -42,18 +46,18 @@ class MeshWeaverModule(L.LightningModule):
         weight_decay: AdamW weight decay of matrices (norms, biases and 1-D parameters get none).
         betas: AdamW betas.
         init_weights: Weights to start from: a Lightning checkpoint, a folder written by
-            ``mwl export`` or a Hub repo id (``mwl[hub]``). Its architecture replaces the
-            preset; ``overrides`` still apply on top (e.g. training switches) and must keep the
-            parameter shapes. Optimizer, schedule and step count start fresh (fine-tuning, a
-            longer schedule after a finished run); with ``mwl predict`` it loads exported
-            weights without a Lightning checkpoint. Checkpoints of the run hold the resolved
-            architecture and the weights, so they never need the source again.
+            ``mwl export`` or a Hub repo id (``mwl[hub]``). On the command line its
+            architecture is the starting value of ``arch`` (fields given explicitly still
+            apply, e.g. training switches, and must keep the parameter shapes). Optimizer,
+            schedule and step count start fresh (fine-tuning, a longer schedule after a
+            finished run); with ``mwl predict`` it loads exported weights without a Lightning
+            checkpoint. Checkpoints of the run hold the resolved architecture and the
+            weights, so they never need the source again.
     """
 
     def __init__(
         self,
-        preset: Literal["tiny", "small", "paper"] = "tiny",
-        overrides: dict[str, Any] | None = None,
+        arch: ModelConfig = TINY,
         lr: float = 1e-4,
         min_lr: float = 1e-5,
         warmup_steps: int = 1000,
@@ -65,17 +69,17 @@ class MeshWeaverModule(L.LightningModule):
         super().__init__()
         if not 0 <= min_lr <= lr:
             raise ValueError(f"need 0 <= min_lr <= lr, got min_lr={min_lr}, lr={lr}")
+        if not isinstance(arch, ModelConfig):
+            raise TypeError(f"arch must be a ModelConfig, got {type(arch).__name__}")
         start = read_pretrained(init_weights) if init_weights else None
-        if start is not None:
-            self.config = ModelConfig.from_dict({**start.model, **(overrides or {})})
-        else:
-            self.config = ModelConfig.preset(preset, **(overrides or {}))
+        if start is not None and arch is TINY:  # not given: the source's architecture
+            arch = ModelConfig.from_dict(start.model)
+        self.config = replace(arch)  # a copy: the default is shared
         self.save_hyperparameters()
-        self.init_weights_steps = start.steps if start is not None else 0
-        # Checkpoints keep the resolved architecture as the overrides, so they rebuild the same model
-        # whatever later versions change in PRESETS or in ModelConfig's defaults.
-        self.hparams["overrides"] = self.config.to_dict()
+        # hyper-parameters hold plain values (checkpoints load with weights_only=True)
+        self.hparams["arch"] = self.config.to_dict()
         self.hparams["init_weights"] = None  # the weights travel in the checkpoint itself
+        self.init_weights_steps = start.steps if start is not None else 0
         self.model = MeshWeaver(self.config)
         if start is not None:
             load_state(self.model, start)
@@ -191,6 +195,20 @@ class MeshWeaverModule(L.LightningModule):
         # a checkpoint from before this key keeps what __init__ read from its init_weights
         if "init_weights_steps" in checkpoint:
             self.init_weights_steps = int(checkpoint["init_weights_steps"])
+
+
+def upgrade_hparams(hparams: dict[str, Any], source: str = "checkpoint") -> dict[str, Any]:
+    """A checkpoint's hyper-parameters in today's form: those written before the typed
+    ``arch`` (a ``preset`` name plus an ``overrides`` dict) become one resolved ``arch``."""
+    if "arch" in hparams:
+        return hparams
+    upgraded = dict(hparams)
+    preset, overrides = upgraded.pop("preset", "tiny"), upgraded.pop("overrides", None) or {}
+    try:
+        upgraded["arch"] = ModelConfig.preset(preset, **overrides).to_dict()
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{source}: cannot read its model hyper-parameters ({error})") from error
+    return upgraded
 
 
 def lr_factor(step: int, warmup_steps: int, decay_steps: int, floor: float) -> float:

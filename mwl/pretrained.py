@@ -60,7 +60,7 @@ def _read_checkpoint(path: Path) -> Pretrained:
         raise ValueError(f"{path}: cannot read it as a checkpoint ({error})") from error
     if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
         raise ValueError(f"{path}: no 'state_dict' (not a Lightning checkpoint)")
-    model = checkpoint.get("model_config") or checkpoint.get("hyper_parameters", {}).get("overrides")
+    model = checkpoint.get("model_config") or checkpoint.get("hyper_parameters", {}).get("arch")
     if not model:
         raise ValueError(f"{path}: the checkpoint holds no resolved model config")
     state = {

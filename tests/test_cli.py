@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -50,7 +51,7 @@ def test_every_shipped_config_loads(config: Path, capsys) -> None:
     assert printed["writer"]["orient"] is True and printed["writer"]["surface"] == (
         config.name == "learning.yaml"
     )
-    model_config = ModelConfig.preset(printed["model"]["preset"], **(printed["model"]["overrides"] or {}))
+    model_config = ModelConfig.from_dict(printed["model"]["arch"])  # --print_config shows it resolved
     with torch.device("meta"):  # sizes without allocating the paper model
         n_params = sum(p.numel() for p in MeshWeaver(model_config).parameters())
     assert n_params > 0
@@ -69,6 +70,47 @@ def test_command_line_overrides_the_config(capsys) -> None:
     assert printed["writer"]["temperature"] == 0.2 and printed["model"]["lr"] == 0.01
 
 
+def test_help_documents_every_architecture_field(capsys) -> None:
+    with pytest.raises(SystemExit):
+        cli(["fit", "--help"])
+    shown = capsys.readouterr().out
+    for field in dataclasses.fields(ModelConfig):
+        assert f"--model.arch.{field.name}" in shown, field.name
+    assert "Points the per-voxel PointNet pools" in shown  # the field's docstring
+
+
+def test_unknown_architecture_fields_fail_at_parse_time(capsys) -> None:
+    with pytest.raises(SystemExit) as done:
+        cli(["fit", "--model.arch.dimm=3", "--print_config"])
+    assert done.value.code != 0 and "dimm" in capsys.readouterr().err
+
+
+def test_preset_starts_the_architecture_and_explicit_fields_win(capsys) -> None:
+    printed = printed_config(capsys, "--preset=small", "--model.arch.dim=96", "--model.arch.heads=4")
+    expected = ModelConfig.preset("small", dim=96, heads=4)
+    assert ModelConfig.from_dict(printed["model"]["arch"]) == expected
+    assert ModelConfig.from_dict(printed_config(capsys)["model"]["arch"]) == ModelConfig.preset("tiny")
+    # a three-level partition spreads the preset's finer blocks over both finer levels
+    three = printed_config(capsys, "--preset=small", "--model.arch.partition=[8,4,4]")
+    assert three["model"]["arch"]["layers"] == [6, 1, 1]
+
+
+def test_init_weights_starts_the_architecture(tmp_path: Path, capsys) -> None:
+    from mwl.lit import MeshWeaverModule
+    from mwl.pretrained import export
+
+    source = MeshWeaverModule(ModelConfig.preset("tiny", dim=96, partition=(4, 8)))
+    checkpoint = {"state_dict": source.state_dict(), "hyper_parameters": dict(source.hparams)}
+    source.on_save_checkpoint(checkpoint)
+    torch.save(checkpoint, tmp_path / "a.ckpt")
+    export(tmp_path / "a.ckpt", tmp_path / "export")
+    printed = printed_config(
+        capsys, f"--model.init_weights={tmp_path / 'export'}", "--model.arch.prune_subvolumes=0.5"
+    )
+    arch = ModelConfig.from_dict(printed["model"]["arch"])
+    assert arch == dataclasses.replace(source.config, prune_subvolumes=0.5)
+
+
 @pytest.mark.slow
 def test_fit_validate_test_predict_through_the_cli(tmp_path: Path) -> None:
     meshes = small_meshes(6)
@@ -82,7 +124,7 @@ def test_fit_validate_test_predict_through_the_cli(tmp_path: Path) -> None:
         "--data.num_workers=0",
         "--data.num_points=128",
         "--data.max_tokens=400",
-        f"--model.overrides={OVERRIDES}",
+        f"--model.arch={OVERRIDES}",
         f"--trainer.logger.init_args.save_dir={tmp_path / 'runs'}",
         f"--checkpoint.dirpath={tmp_path / 'ckpt'}",
         f"--writer.output_dir={tmp_path / 'out'}",
@@ -143,3 +185,18 @@ def test_fit_validate_test_predict_through_the_cli(tmp_path: Path) -> None:
     for name in ("part0", "part1", "scan"):
         exported = np.load(tmp_path / "out-exported" / f"{name}.tokens.npy")
         assert np.array_equal(exported, np.load(tmp_path / "out-ckpt" / f"{name}.tokens.npy")), name
+
+    # a checkpoint from before the typed architecture (preset + overrides) still predicts the same
+    legacy = torch.load(last, weights_only=True)
+    hparams = legacy["hyper_parameters"]
+    hparams["preset"], hparams["overrides"] = "tiny", hparams.pop("arch")
+    torch.save(legacy, tmp_path / "legacy.ckpt")
+    out_legacy = tmp_path / "out-legacy"
+    argv = [a for a in common if not a.startswith("--writer.output_dir")] + [
+        f"--writer.output_dir={out_legacy}"
+    ]
+    argv += [f"--ckpt_path={tmp_path / 'legacy.ckpt'}", f"--data.predict={inputs}", "--writer.temperature=0"]
+    cli(["predict", *argv, "--writer.save_tokens=true"])
+    for name in ("part0", "part1", "scan"):
+        tokens = np.load(out_legacy / f"{name}.tokens.npy")
+        assert np.array_equal(tokens, np.load(tmp_path / "out-ckpt" / f"{name}.tokens.npy")), name

@@ -66,7 +66,7 @@ def test_ddp_fit_and_predict_on_two_cpu_processes(tmp_path: Path) -> None:
         "--data.num_workers=0",
         "--data.num_points=64",
         "--data.max_batch_size=1",
-        f"--model.overrides={OVERRIDES}",
+        f"--model.arch={OVERRIDES}",
         f"--trainer.logger.init_args.save_dir={tmp_path / 'runs'}",
         f"--checkpoint.dirpath={tmp_path / 'ckpt'}",
         f"--writer.output_dir={tmp_path / 'out'}",

@@ -11,9 +11,10 @@ import torch
 from test_data import small_meshes, write_mesh_shards
 
 from mwl.data import MeshDataModule
-from mwl.lit import MeshWeaverModule, lr_factor
+from mwl.lit import MeshWeaverModule, lr_factor, upgrade_hparams
+from mwl.model import ModelConfig
 
-TINY = {"partition": [4, 8], "cond_tokens": 4}
+TINY = ModelConfig.preset("tiny", partition=(4, 8), cond_tokens=4)
 
 
 def test_lr_factor_warms_up_then_decays_to_the_floor() -> None:
@@ -26,34 +27,44 @@ def test_lr_factor_warms_up_then_decays_to_the_floor() -> None:
     assert factors[110] == pytest.approx(0.1) and factors[129] == pytest.approx(0.1)
 
 
-def test_preset_and_overrides_build_the_model() -> None:
-    module = MeshWeaverModule(
-        "tiny", overrides={"dim": 32, "heads": 2, "partition": [8, 8], "layers": [1, 1]}
-    )
+def test_the_typed_architecture_builds_the_model() -> None:
+    module = MeshWeaverModule(ModelConfig.preset("tiny", dim=32, heads=2, partition=(8, 8), layers=(1, 1)))
     assert module.config.dim == 32 and module.config.partition == (8, 8)
     assert module.tokenizer.config()["partition"] == [8, 8]
-    assert module.hparams.overrides["dim"] == 32
-    with pytest.raises(ValueError, match="no_such_field"):
-        MeshWeaverModule("tiny", overrides={"no_such_field": 1})
+    assert module.hparams.arch["dim"] == 32
+    assert MeshWeaverModule().config == ModelConfig.preset("tiny")  # the default architecture
+    with pytest.raises(TypeError, match="ModelConfig"):
+        MeshWeaverModule({"dim": 32})
     with pytest.raises(ValueError, match="min_lr"):
-        MeshWeaverModule("tiny", lr=1e-5, min_lr=1e-4)
+        MeshWeaverModule(lr=1e-5, min_lr=1e-4)
 
 
 def test_checkpoint_hyper_parameters_hold_the_resolved_architecture(monkeypatch) -> None:
     from mwl.model import config as model_config
 
-    module = MeshWeaverModule("tiny", overrides={"dim": 32, "heads": 2})
+    module = MeshWeaverModule(ModelConfig.preset("tiny", dim=32, heads=2))
     saved = dict(module.hparams)
-    assert saved["overrides"] == module.config.to_dict()  # every field, not just the ones given
+    assert saved["arch"] == module.config.to_dict()  # every field, as plain values
     # a later version changes the preset: the checkpoint still rebuilds the same model
     monkeypatch.setitem(model_config.PRESETS, "tiny", {**model_config.PRESETS["tiny"], "cond_layers": 3})
-    rebuilt = MeshWeaverModule(**{k: v for k, v in saved.items() if not k.startswith("_")})
+    kwargs = upgrade_hparams({k: v for k, v in saved.items() if not k.startswith("_")})
+    rebuilt = MeshWeaverModule(**{**kwargs, "arch": ModelConfig.from_dict(kwargs["arch"])})
     assert rebuilt.config == module.config
-    assert MeshWeaverModule("tiny", overrides={"dim": 32, "heads": 2}).config != module.config
+    assert ModelConfig.preset("tiny", dim=32, heads=2) != module.config
+
+
+def test_checkpoints_from_before_the_typed_architecture_are_upgraded() -> None:
+    legacy = {"preset": "tiny", "overrides": {"dim": 32, "heads": 2}, "lr": 1e-3}
+    upgraded = upgrade_hparams(legacy)
+    assert "preset" not in upgraded and "overrides" not in upgraded and upgraded["lr"] == 1e-3
+    assert upgraded["arch"] == ModelConfig.preset("tiny", dim=32, heads=2).to_dict()
+    assert upgrade_hparams(upgraded) == upgraded  # today's form passes through
+    with pytest.raises(ValueError, match="old.ckpt.*dimm"):
+        upgrade_hparams({"preset": "tiny", "overrides": {"dimm": 3}}, source="old.ckpt")
 
 
 def test_optimizer_groups_and_schedule() -> None:
-    module = MeshWeaverModule("tiny", overrides=TINY, lr=1e-3, min_lr=1e-4, warmup_steps=4, decay_steps=10)
+    module = MeshWeaverModule(TINY, lr=1e-3, min_lr=1e-4, warmup_steps=4, decay_steps=10)
     config = module.configure_optimizers()
     optimizer, scheduler = config["optimizer"], config["lr_scheduler"]["scheduler"]
     decay, no_decay = optimizer.param_groups
@@ -75,7 +86,7 @@ def test_fit_logs_per_level_losses_and_validates(tmp_path: Path) -> None:
     meshes = small_meshes(6)
     root = write_mesh_shards(tmp_path / "shards", {"train": [meshes[:2], meshes[2:4]], "val": [meshes[4:]]})
     torch.manual_seed(0)
-    module = MeshWeaverModule("tiny", overrides=TINY, lr=3e-3, warmup_steps=1)
+    module = MeshWeaverModule(TINY, lr=3e-3, warmup_steps=1)
     data = MeshDataModule(str(root), max_tokens=400, max_batch_size=2, num_points=128, num_workers=0)
     trainer = L.Trainer(
         accelerator="cpu",

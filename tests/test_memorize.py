@@ -14,6 +14,7 @@ from test_data import write_mesh_shards
 from mwl.data import MeshDataModule
 from mwl.geometry import normalize
 from mwl.lit import MeshWeaverModule
+from mwl.model import ModelConfig
 
 OVERRIDES = {"partition": [4, 8], "cond_tokens": 4}  # otherwise the defaults (pruning off)
 
@@ -64,8 +65,7 @@ def test_tiny_memorises_two_meshes_and_regenerates_them(tmp_path: Path, prune: f
     batch = next(iter(data.batches("train")))
     assert batch.batch_size == 2
     module = MeshWeaverModule(
-        "tiny",
-        overrides={**OVERRIDES, "prune_subvolumes": prune},
+        ModelConfig.preset("tiny", **OVERRIDES, prune_subvolumes=prune),
         lr=3e-3,
         min_lr=3e-3,
         warmup_steps=5,

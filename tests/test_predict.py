@@ -13,6 +13,7 @@ from test_data import small_meshes
 from mwl.data import MeshDataModule
 from mwl.io import load_mesh, save_mesh
 from mwl.lit import MeshWeaverModule
+from mwl.model import ModelConfig
 from mwl.predict import GenerationProgress, MeshPredictionWriter, find_inputs, input_names
 
 PARTITION = [4, 8]
@@ -38,7 +39,7 @@ class EchoModule(MeshWeaverModule):
     """Generates the input mesh's own tokens: the writer must then reproduce the input exactly."""
 
     def __init__(self, references: dict[str, np.ndarray], **kwargs) -> None:
-        super().__init__("tiny", overrides={"partition": PARTITION, "cond_tokens": 4})
+        super().__init__(ModelConfig.preset("tiny", partition=PARTITION, cond_tokens=4))
         self.references = references
         self.calls: list[dict] = []
 
@@ -149,7 +150,7 @@ def test_each_output_depends_on_the_seed_and_its_name_only(tmp_path: Path) -> No
     import torch
 
     torch.manual_seed(0)
-    module = MeshWeaverModule("tiny", overrides={"partition": PARTITION, "cond_tokens": 4})
+    module = MeshWeaverModule(ModelConfig.preset("tiny", partition=PARTITION, cond_tokens=4))
 
     def run(out: str, batch_size: int, seed: int = 0) -> dict[str, bytes]:
         writer = MeshPredictionWriter(

@@ -52,7 +52,7 @@ def run(tmp_path: Path, name: str, shards: Path, *extra: str) -> tuple[L.Trainer
         "--data.num_workers=1",
         "--data.num_points=64",
         "--data.max_batch_size=1",
-        f"--model.overrides={OVERRIDES}",
+        f"--model.arch={OVERRIDES}",
         "--model.warmup_steps=2",
         "--trainer.max_steps=8",
         "--checkpoint.every_n_train_steps=3",

@@ -190,3 +190,6 @@ PRESETS: dict[str, dict[str, Any]] = {
         fourier_freqs=8,
     ),
 }
+
+TINY = ModelConfig.preset("tiny")
+"""The ``tiny`` preset: the default architecture of ``MeshWeaverModule`` and of ``mwl fit``."""

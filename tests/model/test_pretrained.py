@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -12,10 +13,10 @@ import torch
 
 from mwl.cli import main as mwl_main
 from mwl.lit import MeshWeaverModule
-from mwl.model import MeshWeaver
+from mwl.model import MeshWeaver, ModelConfig
 from mwl.pretrained import read_pretrained
 
-TINY = {"partition": [4, 8], "cond_tokens": 4}
+TINY = ModelConfig.preset("tiny", partition=(4, 8), cond_tokens=4)
 
 
 def _checkpoint(path: Path, module: MeshWeaverModule, steps: int) -> Path:
@@ -37,7 +38,7 @@ def _logits(model: MeshWeaver, batch) -> list[torch.Tensor]:
 
 def test_export_then_from_pretrained_gives_identical_logits(tmp_path: Path, batch_of) -> None:
     torch.manual_seed(0)
-    module = MeshWeaverModule("tiny", overrides=TINY)
+    module = MeshWeaverModule(TINY)
     ckpt = _checkpoint(tmp_path / "run.ckpt", module, steps=7)
     with pytest.raises(SystemExit) as exit_code:
         mwl_main(["export", str(ckpt), str(tmp_path / "export")])
@@ -57,22 +58,24 @@ def test_export_then_from_pretrained_gives_identical_logits(tmp_path: Path, batc
 
 def test_init_weights_from_an_export_starts_a_run_and_counts_its_steps(tmp_path: Path, batch_of) -> None:
     torch.manual_seed(0)
-    source = MeshWeaverModule("tiny", overrides={**TINY, "dim": 96})
+    source = MeshWeaverModule(replace(TINY, dim=96))
     from mwl.pretrained import export
 
     export(_checkpoint(tmp_path / "a.ckpt", source, steps=11), tmp_path / "export", half=True)
-    # the architecture comes from the export (the preset's dim 64 is not used); fp16 weights cast back
+    # no arch given: the architecture comes from the export (not the default's dim 64)
+    assert MeshWeaverModule(init_weights=str(tmp_path / "export")).config == source.config
+    # a training switch on top of the source's architecture; fp16 weights cast back
     started = MeshWeaverModule(
-        "tiny", overrides={"prune_subvolumes": 0.5}, init_weights=str(tmp_path / "export")
+        replace(source.config, prune_subvolumes=0.5), init_weights=str(tmp_path / "export")
     )
     assert started.config.dim == 96 and started.config.prune_subvolumes == 0.5
-    assert started.hparams["init_weights"] is None and started.hparams["overrides"]["dim"] == 96
+    assert started.hparams["init_weights"] is None and started.hparams["arch"]["dim"] == 96
     for key, value in source.model.state_dict().items():
         assert torch.equal(started.model.state_dict()[key], value.half().to(value.dtype)), key
     # a checkpoint of the new run counts the steps behind its start
     assert read_pretrained(_checkpoint(tmp_path / "b.ckpt", started, steps=3)).steps == 14
     with pytest.raises(ValueError, match="export: the architecture differs"):
-        MeshWeaverModule("tiny", overrides={"heads": 2, "dim": 64}, init_weights=str(tmp_path / "export"))
+        MeshWeaverModule(replace(TINY, heads=2, dim=64), init_weights=str(tmp_path / "export"))
 
 
 def test_bad_starting_points_name_the_file_and_the_reason(tmp_path: Path) -> None:
