@@ -192,9 +192,25 @@ class MeshWeaverModule(L.LightningModule):
         checkpoint["init_weights_steps"] = self.init_weights_steps
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Before the weights are loaded: take the step count behind the run's start, and the
+        checkpoint's architecture when this module was built without it (Lightning's
+        ``load_from_checkpoint`` of a checkpoint written before the typed ``arch``, whose
+        hyper-parameters it cannot pass on)."""
         # a checkpoint from before this key keeps what __init__ read from its init_weights
         if "init_weights_steps" in checkpoint:
             self.init_weights_steps = int(checkpoint["init_weights_steps"])
+        saved = checkpoint.get("model_config")
+        if saved is None or ModelConfig.from_dict(saved) == self.config:
+            return
+        if self._trainer is not None:  # the optimizer already holds this model's parameters
+            raise ValueError(
+                "the checkpoint's architecture differs from the configured model.arch; resume with"
+                " --ckpt_path PATH (which restores the checkpoint's model group) or the same config"
+            )
+        self.config = ModelConfig.from_dict(saved)
+        self.hparams["arch"] = self.config.to_dict()
+        self.__dict__.pop("tokenizer", None)  # the cached property follows the new config
+        self.model = MeshWeaver(self.config)
 
 
 def upgrade_hparams(hparams: dict[str, Any], source: str = "checkpoint") -> dict[str, Any]:

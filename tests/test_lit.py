@@ -53,6 +53,25 @@ def test_checkpoint_hyper_parameters_hold_the_resolved_architecture(monkeypatch)
     assert ModelConfig.preset("tiny", dim=32, heads=2) != module.config
 
 
+def test_load_from_checkpoint_reads_a_checkpoint_from_before_the_typed_architecture(tmp_path: Path) -> None:
+    import lightning
+
+    module = MeshWeaverModule(ModelConfig.preset("tiny", dim=32, heads=2, partition=(4, 8)))
+    checkpoint = {
+        "state_dict": module.state_dict(),
+        "hyper_parameters": {"preset": "tiny", "overrides": module.config.to_dict(), "lr": 1e-4},
+        "pytorch-lightning_version": lightning.__version__,
+    }
+    module.on_save_checkpoint(checkpoint)
+    torch.save(checkpoint, tmp_path / "old.ckpt")
+    loaded = MeshWeaverModule.load_from_checkpoint(
+        tmp_path / "old.ckpt", map_location="cpu", weights_only=True
+    )
+    assert loaded.config == module.config and loaded.tokenizer.resolution == 32
+    for key, value in module.state_dict().items():
+        assert torch.equal(loaded.state_dict()[key], value), key
+
+
 def test_checkpoints_from_before_the_typed_architecture_are_upgraded() -> None:
     legacy = {"preset": "tiny", "overrides": {"dim": 32, "heads": 2}, "lr": 1e-3}
     upgraded = upgrade_hparams(legacy)

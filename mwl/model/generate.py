@@ -123,7 +123,7 @@ def sample(
         torch.full((b,), -2, dtype=torch.long, device=device), torch.zeros_like(done), fine_zero, fine_zero
     )
     seen = torch.zeros(b, 2, dtype=torch.bool, device=device)  # a center / a vertex was emitted
-    distance = _surface_distance(voxel_coords, b, grid.resolution) if surface else None
+    guards = _Guards.build(voxel_coords, points, grid.resolution, orient, surface)
     x = model.embedding.start(b)  # (B, 1, D)
     for step in range(max_steps):
         anchors = (torch.stack([state.center, state.prev], dim=1), seen)  # what the locality bias reads
@@ -140,17 +140,7 @@ def sample(
             logits = model.head_logits(lv, h[:, 0], group, voxels, kv[lv], anchors=anchors)  # (B, V_l)
             if logits_out is not None:
                 logits_out[lv].append(logits)
-            allowed = _allowed(grid, voxels, lv, parent, state, scaffold, center_row)  # (B, V_l)
-            if orient:  # facing cells; when none is allowed, the row keeps its choices
-                flipped = (~_facing(grid, points, parent, state, lv)).float()  # (B, D^3)
-                allowed = _prefer(allowed, flipped, special, lv, tie=0.0)
-            if distance is not None:  # cells on the surface, else the least far off
-                excess = _on_surface(grid, distance, parent, state, lv)  # (B, D^3)
-                allowed = _prefer(allowed, excess, special, lv, tie=SURFACE_TIE)
-            if lv == 0:
-                allowed[~allowed.any(-1), grid.eos] = True
-            else:
-                allowed |= special[:, None]
+            allowed = _choices(grid, voxels, lv, parent, state, scaffold, center_row, special, guards)
             choice = _pick(logits.masked_fill(~allowed, NEG_INF), temperature, top_k, top_p, generator)
             if lv == 0:
                 special = ~grid.is_vertex(choice)
@@ -177,6 +167,55 @@ def sample(
     tokens = tokens[:, :steps]
     logits = [torch.stack(ls, dim=1)[:, :steps] for ls in logits_out] if logits_out is not None else None
     return Sampled(tokens, lengths, logits)
+
+
+@dataclass
+class _Guards:
+    """What the sampling guards read: the condition points ``[B, P, 6]`` and a k-d tree of each
+    condition's points (orientation guard; ``None``: off), and the distance field
+    ``[B, R, R, R]`` (surface guard; ``None``: off)."""
+
+    points: Tensor | None
+    trees: list | None
+    distance: Tensor | None
+
+    @classmethod
+    def build(
+        cls, voxel_coords: Tensor, points: Tensor, resolution: int, orient: bool, surface: bool
+    ) -> _Guards:
+        from scipy.spatial import cKDTree
+
+        trees = [cKDTree(p[:, :3].double().cpu().numpy()) for p in points] if orient else None
+        distance = _surface_distance(voxel_coords, points.shape[0], resolution) if surface else None
+        return cls(points if orient else None, trees, distance)
+
+
+def _choices(
+    grid,
+    voxels: VoxelLevels,
+    level: int,
+    parent: Tensor,
+    state: _Grammar,
+    scaffold: bool,
+    center_row: Tensor,
+    special: Tensor,
+    guards: _Guards,
+) -> Tensor:
+    """Bool ``[B, V_level]``: what the row may choose at ``level``: the scaffold and the grammar
+    (:func:`_allowed`), narrowed by the guards, never empty (EOS at level 0; the finer levels
+    of a BOS / EOS row, ``special``, are free)."""
+    allowed = _allowed(grid, voxels, level, parent, state, scaffold, center_row)  # (B, V_l)
+    if guards.points is not None:  # facing cells; when none is allowed, the row keeps its choices
+        flipped = (~_facing(grid, guards, parent, state, level)).float()  # (B, D^3)
+        allowed = _prefer(allowed, flipped, special, level, tie=0.0)
+    if guards.distance is not None:  # cells on the surface, else the least far off
+        excess = _on_surface(grid, guards.distance, parent, state, level)  # (B, D^3)
+        allowed = _prefer(allowed, excess, special, level, tie=SURFACE_TIE)
+    if level == 0:
+        allowed[~allowed.any(-1), grid.eos] = True
+    else:
+        allowed |= special[:, None]
+    return allowed
 
 
 def _allowed(
@@ -241,16 +280,21 @@ def _prefer(allowed: Tensor, penalty: Tensor, special: Tensor, level: int, tie: 
 ORIENT_NEIGHBOURS = 8  # condition points whose mean normal is the surface normal at a face
 
 
-def _facing(grid, points: Tensor, parent: Tensor, state: _Grammar, level: int) -> Tensor:
+def _facing(grid, guards: _Guards, parent: Tensor, state: _Grammar, level: int) -> Tensor:
     """Bool ``[B, D^3]``: level-``level`` candidate cells in which the face ``(center, prev, q)``
-    can face the way the surface does, for some finest cell ``q`` of the candidate (a cell's
-    corners are tested, so a cell that straddles the boundary stays allowed). The surface
-    normal is the mean normal of the ``ORIENT_NEIGHBOURS`` condition points nearest to the
-    edge ``(center, prev)``. True everywhere when the ring has no previous vertex (no face is
-    formed); degenerate faces are never masked, so only flips are removed.
+    can face the way the surface does, for some finest cell ``q`` of the candidate. True
+    everywhere when the ring has no previous vertex (no face is formed); degenerate faces are
+    never masked, so only flips are removed.
 
-    ``points`` ``[B, P, 6]``: xyz in the normalised cube and unit normals, as the encoder sees
-    them; a decoded face ``(c, p, q)`` faces along ``(p - c) x (q - c)``."""
+    The surface normal is the mean normal of the ``ORIENT_NEIGHBOURS`` condition points nearest
+    to an anchor. At the finest level the anchor is each candidate face's own centroid (where
+    the face lies, so edges and thin parts are judged right: the learning benchmark measured
+    about 4 % of the on-surface face area wound wrong with one anchor per row). At coarser
+    levels, where a candidate is a block of cells, it is the edge ``(center, prev)``, and a
+    block's corners are tested, so a block that straddles the boundary stays allowed.
+
+    ``guards.points`` ``[B, P, 6]``: xyz in the normalised cube and unit normals, as the encoder
+    sees them; a decoded face ``(c, p, q)`` faces along ``(p - c) x (q - c)``."""
     scale = grid.resolution // grid.resolutions[level]
     cells = grid.children(parent, level)  # (B, D^3, 3) at this level's resolution
     corner = torch.tensor(
@@ -260,13 +304,22 @@ def _facing(grid, points: Tensor, parent: Tensor, state: _Grammar, level: int) -
     center, prev = state.center.float(), state.prev.float()  # (B, 3)
     edge = (prev - center)[:, None, None].expand_as(q)
     normal = torch.cross(edge, q - center[:, None, None], dim=-1)  # (B, D^3, 8, 3)
-    anchor = ((center + prev) / 2 + 0.5) / grid.resolution - 0.5  # (B, 3) in the normalised cube
-    k = min(ORIENT_NEIGHBOURS, points.shape[1])
-    nearest = torch.cdist(anchor[:, None], points[:, :, :3].float())[:, 0].topk(k, largest=False).indices
-    surface = torch.gather(points[:, :, 3:].float(), 1, nearest[..., None].expand(-1, -1, 3)).mean(
-        1
-    )  # (B, 3)
-    facing = ((normal * surface[:, None, None]).sum(-1) >= 0).any(-1)  # (B, D^3)
+    if scale == 1:
+        anchor = (center[:, None] + prev[:, None] + q[:, :, 0]) / 3  # (B, D^3, 3) face centroids
+    else:
+        anchor = ((center + prev) / 2)[:, None]  # (B, 1, 3) the edge's midpoint
+    anchor = ((anchor + 0.5) / grid.resolution - 0.5).double().cpu().numpy()  # normalised cube
+    k = min(ORIENT_NEIGHBOURS, guards.points.shape[1])
+    nearest = np.stack(
+        [tree.query(a, k=k)[1].reshape(len(a), k) for tree, a in zip(guards.trees, anchor, strict=True)]
+    )
+    nearest = torch.as_tensor(nearest, device=cells.device)  # (B, A, k), A = D^3 or 1
+    b, a = nearest.shape[:2]
+    found = torch.gather(
+        guards.points[:, None, :, 3:].float().expand(b, a, -1, 3), 2, nearest[..., None].expand(-1, -1, -1, 3)
+    )  # (B, A, k, 3)
+    surface = found.mean(2)  # (B, A, 3)
+    facing = ((normal * surface[:, :, None]).sum(-1) >= 0).any(-1)  # (B, D^3)
     return facing | (state.ring < 1)[:, None]
 
 
