@@ -119,7 +119,7 @@ def generation(
     the no-cache mode (slow) runs once."""
     import torch
 
-    from mwl.model import MeshWeaver, ModelConfig
+    from mwl.model import MeshWeaver, ModelConfig, SamplingConfig
     from mwl.model.generate import sample as generate
 
     torch.manual_seed(0)
@@ -147,8 +147,7 @@ def generation(
             model,
             batch.voxel_coords,
             batch.points,
-            max_steps=min(steps, budget),
-            temperature=1.0,
+            SamplingConfig(max_steps=min(steps, budget), temperature=1.0, orient=False),  # as the paper
             generator=generator,
             use_cache=use_cache,
             use_cross_cache=use_cross,

@@ -13,6 +13,7 @@ reduction). All ranks take part in the reduction, so none can hang.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import lightning.pytorch as pl
@@ -23,6 +24,7 @@ from lightning.pytorch.trainer.states import TrainerFn
 from mwl.batch import MeshBatch
 from mwl.geometry import dequantize
 from mwl.metrics import ReferenceCache, evaluate_meshes
+from mwl.model.generate import SamplingConfig
 
 LOGGED = ("cd", "hd", "nc", "abs_nc")
 
@@ -43,8 +45,9 @@ class GenerationEval(pl.Callback):
         preset: ``mwl.metrics`` preset (``default``, ``10k``, ``bpt``).
         normalize: ``each`` (protocol default) or ``reference``.
         max_steps: generation limit in rows; ``None`` = twice the longest reference of the batch.
-        temperature, top_k, top_p, orient: sampling settings passed to ``generate`` (temperature
-            0 = greedy; ``orient``: the orientation guard, on as in ``mwl predict``).
+        temperature, top_k, top_p, orient, surface: sampling settings, as ``mwl predict``'s
+            (one :class:`mwl.model.generate.SamplingConfig`; temperature 0 = greedy; the
+            orientation guard on, the surface guard off by default).
         seed: generation and sampling seed (rank added), so runs are comparable.
         prefix: metric name prefix.
         preview: how many of rank 0's generated meshes to draw beside their references each time
@@ -64,6 +67,7 @@ class GenerationEval(pl.Callback):
         top_k: int | None = None,
         top_p: float | None = None,
         orient: bool = True,
+        surface: bool = False,
         seed: int = 0,
         prefix: str = "val_gen",
         preview: int = 0,
@@ -71,8 +75,10 @@ class GenerationEval(pl.Callback):
         if every_n_epochs < 1 or num_samples < 1 or preview < 0:
             raise ValueError("every_n_epochs and num_samples must be at least 1, preview at least 0")
         self.every_n_epochs, self.num_samples = every_n_epochs, num_samples
-        self.normalize, self.max_steps = normalize, max_steps
-        self.temperature, self.top_k, self.top_p, self.orient = temperature, top_k, top_p, orient
+        self.normalize = normalize
+        self.sampling = SamplingConfig(
+            temperature, top_p, top_k, seed, max_steps=max_steps, orient=orient, surface=surface
+        )
         self.seed, self.prefix, self.preview = seed, prefix, preview
         self.previews: list[tuple] = []  # (reference, prediction) as (vertices, faces) pairs
         self.cache = ReferenceCache(preset=preset, seed=seed)
@@ -109,12 +115,8 @@ class GenerationEval(pl.Callback):
         generated = pl_module.model.generate(
             batch.voxel_coords[keep],  # (M', 4) cells of the first `take` items
             batch.points[:take],  # (take, P, 6)
-            max_steps=self.max_steps or 2 * max(lengths),
-            temperature=self.temperature,
-            top_k=self.top_k,
-            top_p=self.top_p,
+            replace(self.sampling, max_steps=self.sampling.max_steps or 2 * max(lengths)),
             generator=self._generator,
-            orient=self.orient,
         )
         tokenizer = pl_module.tokenizer
         for i, tokens in enumerate(generated):

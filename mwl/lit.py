@@ -141,14 +141,8 @@ class MeshWeaverModule(L.LightningModule):
         tokens = self.model.generate(
             batch.voxel_coords,  # (M, 4)
             batch.points,  # (B, P, 6)
-            max_steps=sampling.steps_limit,
-            temperature=sampling.temperature,
-            top_k=sampling.top_k,
-            top_p=sampling.top_p,
+            sampling,
             generator=generators,
-            scaffold=sampling.scaffold,
-            orient=sampling.orient,
-            surface=sampling.surface,
             progress=GenerationProgress([item.name for item in batch.items], self.tokenizer.bos),
         )
         seconds = time.perf_counter() - start

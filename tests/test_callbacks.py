@@ -51,22 +51,11 @@ class EchoModel(torch.nn.Module):
         self.references = references
         self.calls: list[dict] = []
 
-    def generate(
-        self,
-        voxel_coords,
-        points,
-        *,
-        max_steps,
-        temperature=0.5,
-        top_k=None,
-        top_p=None,
-        generator=None,
-        orient=False,
-    ):
+    def generate(self, voxel_coords, points, sampling, *, generator=None):
         self.calls.append(
             {
                 "items": points.shape[0],
-                "max_steps": max_steps,
+                "max_steps": sampling.max_steps,
                 "coords_batches": voxel_coords[:, 0].unique().tolist(),
             }
         )

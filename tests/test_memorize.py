@@ -14,7 +14,7 @@ from test_data import write_mesh_shards
 from mwl.data import MeshDataModule
 from mwl.geometry import normalize
 from mwl.lit import MeshWeaverModule
-from mwl.model import ModelConfig
+from mwl.model import ModelConfig, SamplingConfig
 
 OVERRIDES = {"partition": [4, 8], "cond_tokens": 4}  # otherwise the defaults (pruning off)
 
@@ -88,9 +88,8 @@ def test_tiny_memorises_two_meshes_and_regenerates_them(tmp_path: Path, prune: f
         assert min(stop.accuracy.values()) >= 0.99, stop.accuracy
 
         module.eval()
-        generated = module.model.generate(
-            batch.voxel_coords, batch.points, max_steps=int(batch.lengths.max()) + 8, temperature=0.0
-        )
+        settings = SamplingConfig(max_steps=int(batch.lengths.max()) + 8, temperature=0.0)
+        generated = module.model.generate(batch.voxel_coords, batch.points, settings)
     finally:
         torch.set_num_threads(threads)
     tokenizer = module.tokenizer

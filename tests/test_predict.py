@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 from pathlib import Path
 
 import lightning as L
@@ -44,8 +45,8 @@ class EchoModule(MeshWeaverModule):
         self.calls: list[dict] = []
 
     def predict_step(self, batch, batch_idx):
-        def generate(voxel_coords, points, **kwargs):
-            self.calls.append(kwargs)
+        def generate(voxel_coords, points, sampling, **kwargs):
+            self.calls.append(asdict(sampling))
             return [self.references.get(item.name, np.zeros((0, 2), np.int64)) for item in batch.items]
 
         self.model.generate = generate

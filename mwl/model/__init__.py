@@ -2,6 +2,7 @@
 next-vertex decoder, the teacher-forced training forward and batched generation."""
 
 from mwl.model.config import PRESETS, ModelConfig
+from mwl.model.generate import SamplingConfig
 from mwl.model.meshweaver import MeshWeaver
 
-__all__ = ["PRESETS", "MeshWeaver", "ModelConfig"]
+__all__ = ["PRESETS", "MeshWeaver", "ModelConfig", "SamplingConfig"]

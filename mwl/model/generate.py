@@ -31,6 +31,48 @@ from mwl.model.grid import PAD, VoxelLevels
 NEG_INF = float("-inf")
 
 
+@dataclass(frozen=True)
+class SamplingConfig:
+    """How meshes are sampled: the one set of settings that :func:`sample`,
+    ``MeshWeaver.generate``, the prediction writer and ``GenerationEval`` take.
+
+    ``temperature`` 0 is greedy (the paper samples at 0.5); ``top_k`` / ``top_p`` filter
+    before sampling. ``seed``: each input's stream is ``input_seed(seed, name)`` in
+    ``mwl predict``. Rows per mesh: ``max_steps``, else ``2 * max_faces``. ``scaffold``:
+    mask empty voxels (``None``: the model config's default). ``orient`` and ``surface``:
+    the orientation and surface guards (docs/model.md; ours, not the paper's)."""
+
+    temperature: float = 0.5
+    top_p: float | None = None
+    top_k: int | None = None
+    seed: int = 0
+    max_faces: int = 8000
+    max_steps: int | None = None
+    scaffold: bool | None = None
+    orient: bool = True
+    surface: bool = False
+
+    def __post_init__(self) -> None:
+        if self.temperature < 0:
+            raise ValueError(f"temperature must be >= 0, got {self.temperature}")
+        if self.top_p is not None and not 0 < self.top_p <= 1:
+            raise ValueError(f"top_p must be in (0, 1], got {self.top_p}")
+        if self.top_k is not None and self.top_k < 1:
+            raise ValueError(f"top_k must be >= 1, got {self.top_k}")
+        if self.max_faces < 1 or (self.max_steps is not None and self.max_steps < 1):
+            raise ValueError(
+                f"need max_faces >= 1 and max_steps >= 1, got {self.max_faces}, {self.max_steps}"
+            )
+
+    @property
+    def steps_limit(self) -> int:
+        """Decoding rows allowed: ``max_steps``, else ``2 * max_faces`` (a mesh needs ~1.6 rows per face)."""
+        return self.max_steps if self.max_steps is not None else 2 * self.max_faces
+
+
+DEFAULT_SAMPLING = SamplingConfig()
+
+
 @dataclass
 class Sampled:
     """Generated rows ``tokens`` ``[B, L, n_levels]`` (PAD after each length), ``lengths`` ``[B]``
@@ -60,36 +102,29 @@ def sample(
     model,
     voxel_coords: Tensor,
     points: Tensor,
+    sampling: SamplingConfig = DEFAULT_SAMPLING,
     *,
-    max_steps: int,
-    temperature: float = 0.5,
-    top_k: int | None = None,
-    top_p: float | None = None,
     generator: torch.Generator | Sequence[torch.Generator] | None = None,
-    scaffold: bool = True,
     use_cache: bool = True,
     use_cross_cache: bool = True,
     return_logits: bool = False,
     progress: Callable[[int, Tensor, Tensor], None] | None = None,
-    orient: bool = False,
-    surface: bool = False,
 ) -> Sampled:
-    """Generate up to ``max_steps`` rows for each of the ``B = points.shape[0]`` conditions.
+    """Generate up to ``sampling.steps_limit`` rows for each of the ``B = points.shape[0]`` conditions.
 
     ``voxel_coords`` ``[M, 4]`` (batch index, cell at resolution R) and ``points``
-    ``[B, P, 6]`` as in :class:`mwl.batch.MeshBatch`. ``temperature = 0`` is greedy;
-    ``top_k`` / ``top_p`` filter before sampling; ``generator`` makes it reproducible: one
-    for the batch, or one per condition, so that each condition's output depends only on its
-    own stream, whatever else shares the batch. ``progress(step, tokens, done)`` is called
-    after every decoded row (``tokens[B, step + 1, n_levels]`` so far). ``orient`` (the
-    orientation guard) masks, at every level, the cells that could only close a face whose
-    normal opposes the condition's surface normals there (:func:`_facing`). ``surface`` (the
-    surface guard) keeps, at every level, only the cells that can close a face whose centroid
-    and new edges' midpoints lie on the occupied voxels, or when there are none the cells that
-    come nearest (:func:`_on_surface`).
+    ``[B, P, 6]`` as in :class:`mwl.batch.MeshBatch`; ``sampling`` says how
+    (:class:`SamplingConfig`). ``generator`` makes it reproducible: one for the batch, or
+    one per condition, so that each condition's output depends only on its own stream,
+    whatever else shares the batch. ``progress(step, tokens, done)`` is called after every
+    decoded row (``tokens[B, step + 1, n_levels]`` so far). The orientation guard masks, at
+    every level, the cells that could only close a face whose normal opposes the condition's
+    surface normals there (:func:`_facing`). The surface guard keeps, at every level, only the
+    cells that can close a face whose centroid and new edges' midpoints lie on the occupied
+    voxels, or when there are none the cells that come nearest (:func:`_on_surface`).
     """
-    if max_steps < 1:
-        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    max_steps = sampling.steps_limit
+    scaffold = model.config.scaffold if sampling.scaffold is None else sampling.scaffold
     grid, dec = model.grid, model.decoder
     n = grid.n_levels
     b = points.shape[0]
@@ -123,7 +158,7 @@ def sample(
         torch.full((b,), -2, dtype=torch.long, device=device), torch.zeros_like(done), fine_zero, fine_zero
     )
     seen = torch.zeros(b, 2, dtype=torch.bool, device=device)  # a center / a vertex was emitted
-    guards = _Guards.build(voxel_coords, points, grid.resolution, orient, surface)
+    guards = _Guards.build(voxel_coords, points, grid.resolution, sampling.orient, sampling.surface)
     x = model.embedding.start(b)  # (B, 1, D)
     for step in range(max_steps):
         anchors = (torch.stack([state.center, state.prev], dim=1), seen)  # what the locality bias reads
@@ -141,7 +176,7 @@ def sample(
             if logits_out is not None:
                 logits_out[lv].append(logits)
             allowed = _choices(grid, voxels, lv, parent, state, scaffold, center_row, special, guards)
-            choice = _pick(logits.masked_fill(~allowed, NEG_INF), temperature, top_k, top_p, generator)
+            choice = _pick(logits.masked_fill(~allowed, NEG_INF), sampling, generator)
             if lv == 0:
                 special = ~grid.is_vertex(choice)
                 center_row = grid.is_center(choice)
@@ -386,9 +421,10 @@ def _advance(grid, state: _Grammar, row: Tensor, fine: Tensor) -> _Grammar:
     )
 
 
-def _pick(logits: Tensor, temperature: float, top_k: int | None, top_p: float | None, generator) -> Tensor:
+def _pick(logits: Tensor, sampling: SamplingConfig, generator) -> Tensor:
     """One choice per row of masked logits ``[B, V]``: greedy at temperature 0, else sampled
     (``generator``: None, one generator, or one per row)."""
+    temperature, top_k, top_p = sampling.temperature, sampling.top_k, sampling.top_p
     if temperature == 0:
         return logits.argmax(-1)
     logits = logits.float() / temperature

@@ -14,6 +14,7 @@ from mwl.batch import MeshBatch
 from mwl.model.config import ModelConfig
 from mwl.model.decoder import Decoder, VertexEmbedding
 from mwl.model.encoder import PointCloudEncoder, SparseVoxelEncoder
+from mwl.model.generate import DEFAULT_SAMPLING, SamplingConfig
 from mwl.model.grid import PAD, Grid, VoxelLevels
 from mwl.sparse import SparseTensor, group_table
 
@@ -254,38 +255,27 @@ class MeshWeaver(nn.Module):
         self,
         voxel_coords: Tensor,
         points: Tensor,
+        sampling: SamplingConfig = DEFAULT_SAMPLING,
         *,
-        max_steps: int,
-        temperature: float = 0.5,
-        top_k: int | None = None,
-        top_p: float | None = None,
         generator: torch.Generator | Sequence[torch.Generator] | None = None,
-        scaffold: bool | None = None,
         use_cache: bool = True,
         use_cross_cache: bool = True,
         progress: Callable[[int, Tensor, Tensor], None] | None = None,
-        orient: bool = False,
-        surface: bool = False,
     ) -> list[np.ndarray]:
         """Sample token arrays ``[L, n_levels]`` (int64), one per batch item, each ending with
-        its EOS row when one was produced within ``max_steps`` rows. See :func:`mwl.model.generate.sample`."""
+        its EOS row when one was produced within ``sampling.steps_limit`` rows. See
+        :func:`mwl.model.generate.sample`."""
         from mwl.model.generate import sample
 
         out = sample(
             self,
             voxel_coords,
             points,
-            max_steps=max_steps,
-            temperature=temperature,
-            top_k=top_k,
-            top_p=top_p,
+            sampling,
             generator=generator,
-            scaffold=self.config.scaffold if scaffold is None else scaffold,
             use_cache=use_cache,
             use_cross_cache=use_cross_cache,
             progress=progress,
-            orient=orient,
-            surface=surface,
         )
         tokens = out.tokens.cpu().numpy()
         return [tokens[i, : int(n)] for i, n in enumerate(out.lengths.cpu())]

@@ -16,6 +16,7 @@ input's own frame and writes ``OUT/<name>.obj`` + ``OUT/<name>.json``.
   hyper-parameters cannot override them.
 """
 
+from mwl.model.generate import SamplingConfig
 from mwl.predict.inputs import (
     INPUT_SUFFIXES,
     PredictBatch,
@@ -28,7 +29,7 @@ from mwl.predict.inputs import (
     prediction_loader,
     read_input,
 )
-from mwl.predict.sampling import GenerationProgress, SamplingConfig, input_seed
+from mwl.predict.sampling import GenerationProgress, input_seed
 from mwl.predict.writer import MeshPredictionWriter, input_reference, prediction_writer, sampling_of
 
 __all__ = [

@@ -1,5 +1,5 @@
-"""How meshes are sampled at prediction time: the settings the writer owns, each input's
-random stream, and the progress of a long generation."""
+"""Prediction-time sampling helpers: each input's random stream and the progress of a long
+generation (the settings themselves: :class:`mwl.model.generate.SamplingConfig`)."""
 
 from __future__ import annotations
 
@@ -7,31 +7,10 @@ import hashlib
 import logging
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import torch
 
 log = logging.getLogger("mwl.predict")
-
-
-@dataclass(frozen=True)
-class SamplingConfig:
-    """How meshes are sampled; owned by the prediction writer (see :mod:`mwl.predict`)."""
-
-    temperature: float = 0.5
-    top_p: float | None = None
-    top_k: int | None = None
-    seed: int = 0
-    max_faces: int = 8000
-    max_steps: int | None = None
-    scaffold: bool | None = None
-    orient: bool = True
-    surface: bool = False
-
-    @property
-    def steps_limit(self) -> int:
-        """Decoding rows allowed: ``max_steps``, else ``2 * max_faces`` (a mesh needs ~1.6 rows per face)."""
-        return self.max_steps if self.max_steps is not None else 2 * self.max_faces
 
 
 class GenerationProgress:

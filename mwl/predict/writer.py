@@ -14,8 +14,8 @@ from lightning.pytorch.callbacks import BasePredictionWriter
 
 from mwl.geometry import dequantize
 from mwl.io import write_json, write_npy
+from mwl.model.generate import SamplingConfig
 from mwl.predict.inputs import PredictBatch, PredictItem, read_input
-from mwl.predict.sampling import SamplingConfig
 
 log = logging.getLogger("mwl.predict")
 
@@ -104,8 +104,6 @@ class MeshPredictionWriter(BasePredictionWriter):
         save_tokens: bool = False,
     ) -> None:
         super().__init__(write_interval="batch")
-        if temperature < 0 or (top_p is not None and not 0 < top_p <= 1) or (top_k is not None and top_k < 1):
-            raise ValueError("need temperature >= 0, 0 < top_p <= 1 and top_k >= 1")
         self.output_dir = Path(output_dir)
         self.sampling = SamplingConfig(
             temperature, top_p, top_k, seed, max_faces, max_steps, scaffold, orient, surface

@@ -7,7 +7,7 @@ import torch
 
 from mwl.batch import MeshBatch
 from mwl.geometry import normalize
-from mwl.model import MeshWeaver, ModelConfig
+from mwl.model import MeshWeaver, ModelConfig, SamplingConfig
 from mwl.model.generate import _advance, _allowed, _Grammar, sample
 
 
@@ -20,10 +20,21 @@ def tiny(**overrides) -> MeshWeaver:
     return model
 
 
-def _run(model, batch, steps, **kwargs):
-    kwargs.setdefault("temperature", 1.0)
+def _run(model, batch, steps, return_logits=False, use_cache=True, use_cross_cache=True, **settings):
+    """``steps`` rows sampled with a fixed seed; ``settings`` of SamplingConfig (temperature 1,
+    no guards unless given)."""
+    settings = {"temperature": 1.0, "orient": False, **settings}
     generator = torch.Generator().manual_seed(7)
-    return sample(model, batch.voxel_coords, batch.points, max_steps=steps, generator=generator, **kwargs)
+    return sample(
+        model,
+        batch.voxel_coords,
+        batch.points,
+        SamplingConfig(max_steps=steps, **settings),
+        generator=generator,
+        return_logits=return_logits,
+        use_cache=use_cache,
+        use_cross_cache=use_cross_cache,
+    )
 
 
 @pytest.mark.parametrize("config", [{}, {"partition": (8, 4, 4), "center_vocab": True}])
@@ -96,11 +107,16 @@ def test_scaffold_puts_every_vertex_in_an_occupied_cell_and_grammar_holds(batch_
 def test_generate_returns_decodable_arrays_and_respects_controls(batch_of):
     model = tiny()
     batch = batch_of(model.config)
-    greedy = [model.generate(batch.voxel_coords, batch.points, max_steps=15, temperature=0) for _ in range(2)]
+    greedy = [
+        model.generate(batch.voxel_coords, batch.points, SamplingConfig(max_steps=15, temperature=0))
+        for _ in range(2)
+    ]
     assert all((a == b).all() for a, b in zip(*greedy, strict=True))
     g = [torch.Generator().manual_seed(3) for _ in range(2)]
     runs = [
-        model.generate(batch.voxel_coords, batch.points, max_steps=15, top_k=5, top_p=0.9, generator=x)
+        model.generate(
+            batch.voxel_coords, batch.points, SamplingConfig(max_steps=15, top_k=5, top_p=0.9), generator=x
+        )
         for x in g
     ]
     assert all((a == b).all() for a, b in zip(*runs, strict=True))
@@ -137,7 +153,7 @@ def test_bf16_autocast_forward_and_cached_generation(batch_of):
         out = model(batch)
         out["loss"].backward()
         model.eval()
-        tokens = model.generate(batch.voxel_coords, batch.points, max_steps=10, top_p=0.9)
+        tokens = model.generate(batch.voxel_coords, batch.points, SamplingConfig(max_steps=10, top_p=0.9))
     assert torch.isfinite(out["loss"]) and len(tokens) == 2
 
 
@@ -178,9 +194,8 @@ def test_grammar_masks_accept_every_tokenized_mesh(center_vocab, shared_meshes):
 def _guarded(model, batch, **guards):
     """120 rows sampled at temperature 1.0 with a fixed seed, with the guards given."""
     generator = torch.Generator().manual_seed(1)
-    return model.generate(
-        batch.voxel_coords, batch.points, max_steps=120, temperature=1.0, generator=generator, **guards
-    )
+    settings = SamplingConfig(max_steps=120, temperature=1.0, **{"orient": False, **guards})
+    return model.generate(batch.voxel_coords, batch.points, settings, generator=generator)
 
 
 def _flipped_share(model, batch, tokens_list) -> float:

@@ -9,7 +9,7 @@ import math
 import pytest
 import torch
 
-from mwl.model import MeshWeaver, ModelConfig
+from mwl.model import MeshWeaver, ModelConfig, SamplingConfig
 
 
 def tiny(**overrides) -> MeshWeaver:
@@ -114,7 +114,7 @@ def test_ablations_forward_backward_generate(batch_of, switch):
     if not model.config.cross_attention and model.config.vertex_repr == "vocab":
         assert model.voxel_encoder is None  # nothing reads voxel features; the scaffold still works
     model.eval()
-    tokens = model.generate(batch.voxel_coords, batch.points, max_steps=12, scaffold=True)
+    tokens = model.generate(batch.voxel_coords, batch.points, SamplingConfig(max_steps=12, scaffold=True))
     assert len(tokens) == 2 and all(t.shape[1] == 2 for t in tokens)
 
 
