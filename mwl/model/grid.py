@@ -11,29 +11,29 @@ from torch import Tensor
 
 from mwl.batch import PAD
 from mwl.sparse import SparseTensor, group_table
+from mwl.tokenizer import MeshTokenizer
 
 __all__ = ["PAD", "Grid", "VoxelLevels"]
 
 
 class Grid:
-    """Level vocabularies and cell coordinates of ``partition`` (docs/tokenizer.md).
+    """Level vocabularies and cell coordinates of a tokenizer's partition, in torch
+    (docs/tokenizer.md). The vocabulary (BOS, EOS, center range, sizes per level) is the
+    tokenizer's own, read from it, so the two cannot disagree.
 
     Level ``l`` has resolution ``r_l = D_0 ... D_l``; a level-``l`` index is
     ``(dx * D + dy) * D + dz`` of the digits inside the parent cell.
     """
 
-    def __init__(self, partition: tuple[int, ...], center_vocab: bool) -> None:
-        self.partition = tuple(partition)
-        self.n_levels = len(partition)
-        self.resolutions = tuple(math.prod(partition[: lv + 1]) for lv in range(self.n_levels))
-        self.resolution = self.resolutions[-1]
-        self.cells0 = partition[0] ** 3
-        self.center_vocab = center_vocab
-        if center_vocab:
-            self.bos, self.eos, self.center_offset = None, 2 * self.cells0, self.cells0
-        else:
-            self.bos, self.eos, self.center_offset = self.cells0, self.cells0 + 1, None
-        self.vocab_sizes = (self.eos + 1,) + tuple(d**3 for d in partition[1:])
+    def __init__(self, tokenizer: MeshTokenizer) -> None:
+        self.partition = tuple(tokenizer.partition)
+        self.n_levels = tokenizer.n_levels
+        self.resolutions = tuple(math.prod(self.partition[: lv + 1]) for lv in range(self.n_levels))
+        self.resolution = tokenizer.resolution
+        self.cells0 = self.partition[0] ** 3
+        self.center_vocab = tokenizer.center_vocab
+        self.bos, self.eos, self.center_offset = tokenizer.bos, tokenizer.eos, tokenizer.center_offset
+        self.vocab_sizes = tuple(tokenizer.vocab_sizes)
 
     @staticmethod
     def digits(index: Tensor, d: int) -> Tensor:

@@ -25,7 +25,7 @@ class MeshWeaver(nn.Module):
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         self.config = config
-        self.grid = Grid(config.partition, config.center_vocab)
+        self.grid = Grid(config.tokenizer())
         # Without VF, CA and the pointer head nothing reads voxel features; the scaffold only needs occupancy.
         needs_feats = config.vertex_repr == "voxel" or config.cross_attention or config.pointer_head
         self.voxel_encoder = SparseVoxelEncoder(config) if needs_feats else None

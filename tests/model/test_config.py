@@ -51,9 +51,9 @@ def test_grid_matches_the_tokenizer(partition, center_vocab):
     from mwl.tokenizer.levels import cells_to_levels
 
     config = ModelConfig.preset("tiny", partition=partition, center_vocab=center_vocab)
-    tokenizer, grid = config.tokenizer(), Grid(config.partition, config.center_vocab)
-    assert grid.vocab_sizes == tuple(tokenizer.vocab_sizes)
-    assert (grid.bos, grid.eos, grid.center_offset) == (tokenizer.bos, tokenizer.eos, tokenizer.center_offset)
+    tokenizer = config.tokenizer()
+    grid = Grid(tokenizer)
+    assert grid.resolutions[-1] == grid.resolution == tokenizer.resolution
     cells = torch.randint(0, 128, (50, 3))
     rows = torch.from_numpy(cells_to_levels(cells.numpy(), partition))
     for level, xyz in enumerate(grid.cells(rows)):

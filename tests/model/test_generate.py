@@ -9,6 +9,7 @@ from mwl.batch import MeshBatch
 from mwl.geometry import normalize
 from mwl.model import MeshWeaver, ModelConfig, SamplingConfig
 from mwl.model.generate import _advance, _allowed, _Grammar, sample
+from mwl.tokenizer import MeshTokenizer
 
 
 def tiny(**overrides) -> MeshWeaver:
@@ -227,7 +228,7 @@ def test_surface_guard_scores_candidates_by_their_distance_from_the_surface():
     from mwl.model.generate import _on_surface, _surface_distance
     from mwl.model.grid import Grid
 
-    grid = Grid((4, 8), center_vocab=False)  # 32^3, coarse cells of 8^3
+    grid = Grid(MeshTokenizer(partition=(4, 8)))  # 32^3, coarse cells of 8^3
     plane = torch.tensor([[0, x, y, 10] for x in range(32) for y in range(32)])  # occupied: z = 10
     distance = _surface_distance(plane, 1, 32)
     center, prev = torch.tensor([[8, 8, 10]]), torch.tensor([[12, 8, 10]])
