@@ -8,6 +8,8 @@ previous levels chose) and ends in a linear layer over that level's vocabulary.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
@@ -177,6 +179,27 @@ class Decoder(nn.Module):
             else:
                 x = block(x, rope, True)
         return x
+
+    def cascade(
+        self,
+        x: Tensor,
+        choose: Callable[[int, Tensor], Tensor],
+        run: Callable[[int, Tensor], Tensor] | None = None,
+    ) -> None:
+        """The level cascade (paper §3.3), the one loop that training and sampling share.
+
+        Level 0 reads ``x`` ``[B, n, D]``; level ``l``'s hidden states ``h_l`` ``[B, n, D]``
+        go to ``choose(l, h_l)``, which returns that level's choices ``[B, n]`` (PAD = none:
+        condition tokens, BOS/EOS rows); level ``l + 1`` reads ``next_input(l, h_l, choices)``.
+        Teacher forcing passes a ``choose`` that scores ``h_l`` and returns the known tokens;
+        sampling one that picks them. ``run(l, x)`` runs a level's stack (default
+        :meth:`run_level` from position 0; sampling passes its cached one)."""
+        run = run or self.run_level
+        for level in range(len(self.levels)):
+            h = run(level, x)
+            choice = choose(level, h)
+            if level + 1 < len(self.levels):
+                x = self.next_input(level, h, choice)
 
     def next_input(self, level: int, h: Tensor, choice: Tensor) -> Tensor:
         """Input of level ``level + 1`` from level-``level`` hidden ``[B, n, D]`` and choices

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 import torch
@@ -143,11 +144,7 @@ def sample(
         return dec.run_level(level, history[level])[:, -x.shape[1] :]
 
     # Prefill the condition tokens through every level (their choices are "none").
-    x = prefix
-    for lv in range(n):
-        h = run(lv, x, 0)
-        if lv < n - 1:
-            x = dec.next_input(lv, h, torch.full(h.shape[:2], PAD, dtype=torch.long, device=device))
+    dec.cascade(prefix, lambda lv, h: torch.full(h.shape[:2], PAD, device=device), partial(run, start=0))
 
     tokens = torch.full((b, max_steps, n), PAD, dtype=torch.long, device=device)
     lengths = torch.zeros(b, dtype=torch.long, device=device)
@@ -162,29 +159,11 @@ def sample(
     x = model.embedding.start(b)  # (B, 1, D)
     for step in range(max_steps):
         anchors = (torch.stack([state.center, state.prev], dim=1), seen)  # what the locality bias reads
-        row = torch.full((b, n), PAD, dtype=torch.long, device=device)
-        special = center_row = torch.zeros(b, dtype=torch.bool, device=device)
-        parent = torch.zeros(b, 3, dtype=torch.long, device=device)  # root for level 0
-        for lv in range(n):
-            if lv > 0:
-                x = dec.next_input(lv - 1, h, row[:, lv - 1 : lv])
-            h = run(lv, x, g + step)  # (B, 1, D)
-            group = voxels.group_of(lv, arange_b, parent if lv > 0 else None)
-            if lv > 0:
-                group = torch.where(special, voxels.feats[lv - 1].coords.shape[0], group)
-            logits = model.head_logits(lv, h[:, 0], group, voxels, kv[lv], anchors=anchors)  # (B, V_l)
-            if logits_out is not None:
-                logits_out[lv].append(logits)
-            allowed = _choices(grid, voxels, lv, parent, state, scaffold, center_row, special, guards)
-            choice = _pick(logits.masked_fill(~allowed, NEG_INF), sampling, generator)
-            if lv == 0:
-                special = ~grid.is_vertex(choice)
-                center_row = grid.is_center(choice)
-                parent = grid.digits(choice % grid.cells0, grid.partition[0])
-            else:
-                choice = torch.where(special, PAD, choice)
-                parent = parent * grid.partition[lv] + grid.digits(choice.clamp(min=0), grid.partition[lv])
-            row[:, lv] = choice
+        pick = _RowPicker(
+            model, voxels, kv, state, anchors, scaffold, guards, sampling, generator, logits_out
+        )
+        dec.cascade(x, pick, partial(run, start=g + step))
+        row, parent = pick.row, pick.parent
         live = ~done
         tokens[live, step] = row[live]
         lengths = torch.where(live, step + 1, lengths)
@@ -223,6 +202,54 @@ class _Guards:
         trees = [cKDTree(p[:, :3].double().cpu().numpy()) for p in points] if orient else None
         distance = _surface_distance(voxel_coords, points.shape[0], resolution) if surface else None
         return cls(points if orient else None, trees, distance)
+
+
+class _RowPicker:
+    """The ``choose`` of one decoding row's level cascade: score level ``l``'s hidden state,
+    mask it (scaffold, grammar, guards), pick; the choice narrows level ``l + 1`` to its cell.
+    After the cascade ``row`` ``[B, n_levels]`` holds the choices and ``parent`` ``[B, 3]``
+    the finest cell."""
+
+    def __init__(self, model, voxels, kv, state, anchors, scaffold, guards, sampling, generator, logits_out):
+        self.model, self.voxels, self.kv, self.state, self.anchors = model, voxels, kv, state, anchors
+        self.scaffold, self.guards, self.sampling, self.generator = scaffold, guards, sampling, generator
+        self.logits_out = logits_out
+        b, device = state.ring.shape[0], state.ring.device
+        self.batch = torch.arange(b, device=device)
+        self.row = torch.full((b, model.grid.n_levels), PAD, dtype=torch.long, device=device)
+        self.special = self.center_row = torch.zeros(b, dtype=torch.bool, device=device)
+        self.parent = torch.zeros(b, 3, dtype=torch.long, device=device)  # root for level 0
+
+    def __call__(self, level: int, h: Tensor) -> Tensor:
+        grid, voxels = self.model.grid, self.voxels
+        group = voxels.group_of(level, self.batch, self.parent if level > 0 else None)
+        if level > 0:
+            group = torch.where(self.special, voxels.feats[level - 1].coords.shape[0], group)
+        logits = self.model.head_logits(level, h[:, 0], group, voxels, self.kv[level], anchors=self.anchors)
+        if self.logits_out is not None:
+            self.logits_out[level].append(logits)  # (B, V_l)
+        allowed = _choices(
+            grid,
+            voxels,
+            level,
+            self.parent,
+            self.state,
+            self.scaffold,
+            self.center_row,
+            self.special,
+            self.guards,
+        )
+        choice = _pick(logits.masked_fill(~allowed, NEG_INF), self.sampling, self.generator)
+        if level == 0:
+            self.special = ~grid.is_vertex(choice)
+            self.center_row = grid.is_center(choice)
+            self.parent = grid.digits(choice % grid.cells0, grid.partition[0])
+        else:
+            choice = torch.where(self.special, PAD, choice)
+            digits = grid.digits(choice.clamp(min=0), grid.partition[level])
+            self.parent = self.parent * grid.partition[level] + digits
+        self.row[:, level] = choice
+        return choice[:, None]  # (B, 1)
 
 
 def _choices(

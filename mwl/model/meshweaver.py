@@ -224,14 +224,13 @@ class MeshWeaver(nn.Module):
         emb = self.embedding(prev_rows, prev_batch, voxels.feats).view(b, t - 1, self.config.dim)
         x = torch.cat([prefix, self.embedding.start(b), emb], dim=1)  # (B, G + T, D)
         valid = torch.arange(t, device=tokens.device)[None] < lengths[:, None]  # (B, T)
-        none = torch.full((b, g), -1, dtype=tokens.dtype, device=tokens.device)
+        none = torch.full((b, g), PAD, dtype=tokens.dtype, device=tokens.device)
         results = []
-        h = None
         anchor_cells, anchor_present = self.anchors(tokens)  # (B, T, 2, 3), (B, T, 2)
-        for lv in range(n):
-            if lv > 0:
-                x = self.decoder.next_input(lv - 1, h, torch.cat([none, tokens[:, :, lv - 1]], dim=1))
-            h = self.decoder.run_level(lv, x)  # (B, G + T, D)
+
+        def score(lv: int, h: Tensor) -> Tensor:
+            """Level ``lv``'s logits of every row it supervises (``h``: ``[B, G + T, D]``); the
+            known tokens feed the next level."""
             rows = (valid & (tokens[:, :, lv] >= 0)).nonzero()  # (N, 2)
             parent = None
             if lv > 0:
@@ -248,6 +247,9 @@ class MeshWeaver(nn.Module):
             else:
                 logits, allowed = self.head_logits(lv, hidden, group, voxels, anchors=anchors), None
             results.append((logits, target, rows, allowed))
+            return torch.cat([none, tokens[:, :, lv]], dim=1)  # (B, G + T)
+
+        self.decoder.cascade(x, score)
         return results
 
     # ------------------------------------------------------------------ inference
