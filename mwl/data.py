@@ -37,6 +37,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from mwl.augment import ROTATIONS
 from mwl.batch import PAD, MeshBatch
+from mwl.model.memory import BatchCost
 from mwl.schema import (
     ARRAY_FIELDS,
     FIELDS,
@@ -187,6 +188,7 @@ class ShardIndex:
     sizes:   (N, 5) int64 payload sizes
     lengths: (N,) int64 token rows L per sample
     keys:    (N,) str ``__key__`` per sample
+    voxels:  (N,) int64 occupied voxels per sample (what the memory model needs besides L)
     """
 
     paths: list[str]
@@ -195,6 +197,7 @@ class ShardIndex:
     sizes: np.ndarray
     lengths: np.ndarray
     keys: np.ndarray
+    voxels: np.ndarray
 
     def __len__(self) -> int:
         return len(self.lengths)
@@ -222,6 +225,7 @@ class ShardIndex:
             sizes=np.concatenate([t.sizes for t in tables] or [np.zeros((0, width), np.int64)]),
             lengths=np.concatenate([t.lengths for t in tables] or [np.zeros(0, np.int64)]),
             keys=np.asarray([k for t in tables for k in t.keys], dtype=str),
+            voxels=np.concatenate([t.voxels for t in tables] or [np.zeros(0, np.int64)]),
         )
         if max_length is not None:
             keep = index.lengths <= max_length
@@ -240,6 +244,7 @@ class ShardIndex:
             self.sizes[rows],
             self.lengths[rows],
             self.keys[rows],
+            self.voxels[rows],
         )
 
 
@@ -288,18 +293,26 @@ def pack_batches(
     shuffle: bool,
     seed: int,
     epoch: int,
+    voxels: np.ndarray | None = None,
+    cost: BatchCost | None = None,
+    max_bytes: float | None = None,
 ) -> list[np.ndarray]:
     """The global batch plan of one epoch: lists of sample rows, identical on every rank.
 
     Within each buffer of ``bucket_size`` samples (after an epoch-seeded shuffle)
     samples are sorted by length and packed greedily while ``B * max(L) <=
-    max_tokens`` and ``B <= max_batch_size``, so long and short meshes end up in
-    different batches and padding stays small. A sample longer than the budget
-    gets a batch of its own.
+    max_tokens`` and ``B <= max_batch_size`` and, with a ``cost`` model and
+    ``max_bytes``, while the batch's predicted training-step bytes (from the rows and
+    ``voxels`` of its samples, :mod:`mwl.model.memory`) stay within ``max_bytes``, so
+    long and short meshes end up in different batches and padding stays small. A
+    sample over a budget gets a batch of its own.
     """
     n = len(lengths)
     rng = np.random.default_rng([seed, epoch])
     order = rng.permutation(n) if shuffle else np.arange(n)
+    budget = cost is not None and max_bytes is not None
+    if budget and voxels is None:
+        raise ValueError("packing under a memory budget needs the samples' voxel counts")
     batches: list[np.ndarray] = []
     for start in range(0, n, bucket_size):
         bucket = order[start : start + bucket_size]
@@ -307,7 +320,13 @@ def pack_batches(
         begin = 0
         for i in range(1, len(bucket) + 1):
             size = i - begin
-            if i == len(bucket) or size + 1 > max_batch_size or (size + 1) * lengths[bucket[i]] > max_tokens:
+            full = (
+                i == len(bucket) or size + 1 > max_batch_size or (size + 1) * lengths[bucket[i]] > max_tokens
+            )
+            if not full and budget:
+                grown = bucket[begin : i + 1]
+                full = cost.bytes(zip(lengths[grown], voxels[grown], strict=True)) > max_bytes
+            if full:
                 batches.append(bucket[begin:i])
                 begin = i
     if shuffle:

@@ -173,6 +173,31 @@ def test_each_output_depends_on_the_seed_and_its_name_only(tmp_path: Path) -> No
     assert run("other", 3, seed=1) != one
 
 
+def test_each_input_is_read_once_with_metrics_and_previews(tmp_path: Path, monkeypatch) -> None:
+    import mwl.predict.inputs as inputs
+
+    meshes = write_inputs(tmp_path / "in")
+    reads: list[str] = []
+    for loader in ("load_mesh", "load_points"):
+        original = getattr(inputs, loader)
+        monkeypatch.setattr(
+            inputs, loader, lambda path, _f=original: reads.append(Path(path).name) or _f(path)
+        )
+    module = EchoModule({name: np.zeros((0, 2), np.int64) for name in meshes})
+    tokenizer = module.tokenizer
+    for name, (vertices, faces) in meshes.items():
+        normalized = (vertices - (vertices.min(0) + vertices.max(0)) / 2) / (
+            vertices.max(0) - vertices.min(0)
+        ).max()
+        module.references[name] = tokenizer.encode(normalized, faces).astype(np.int64)
+    writer = predict(module, tmp_path / "in", tmp_path / "out", temperature=0.0, preview=True)
+    assert len(writer.written) == 3
+    assert all(record["metrics"]["ok"] for record in writer.written if record["faces"] > 0)
+    assert all(Path(record["preview"]).is_file() for record in writer.written)
+    good = ["part0.obj", "part1.obj", "scan.npy"]
+    assert sorted(name for name in reads if name in good) == good  # read once each, not per use
+
+
 def test_generation_progress_reports_rows_faces_and_done(caplog) -> None:
     import torch
 

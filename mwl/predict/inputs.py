@@ -100,7 +100,9 @@ def read_input(path: Path) -> tuple[str, np.ndarray, np.ndarray | None]:
 
 @dataclass
 class PredictItem:
-    """One input, conditioned (or the reason it could not be)."""
+    """One input, conditioned (or the reason it could not be), with the input as read
+    (``source``: vertices or points, ``source_faces``: faces or None), which the writer scores
+    and draws against, so each input is read from disk once."""
 
     index: int
     name: str
@@ -110,6 +112,8 @@ class PredictItem:
     points: np.ndarray | None = None  # (P, 6) float32
     normalization: Normalization | None = None
     error: str | None = None
+    source: np.ndarray | None = None  # (V, 3) vertices, or (N, 3 | 6) points, in the input's frame
+    source_faces: np.ndarray | None = None  # (F, 3) faces of a mesh input
 
 
 @dataclass
@@ -176,6 +180,7 @@ class PredictionInputs(IterableDataset):
         rng = np.random.default_rng(input_seed(self.seed, self.names[position]))
         try:
             item.kind, data, faces = read_input(path)
+            item.source, item.source_faces = data, faces
             if faces is None:
                 condition = condition_from_points(data, self.resolution, self.num_points, rng)
             else:

@@ -15,7 +15,7 @@ from lightning.pytorch.callbacks import BasePredictionWriter
 from mwl.geometry import dequantize
 from mwl.io import write_json, write_npy
 from mwl.model.generate import SamplingConfig
-from mwl.predict.inputs import PredictBatch, PredictItem, read_input
+from mwl.predict.inputs import PredictBatch, PredictItem
 
 log = logging.getLogger("mwl.predict")
 
@@ -34,8 +34,8 @@ def sampling_of(trainer: L.Trainer) -> SamplingConfig:
     return writer.sampling if writer is not None else SamplingConfig()
 
 
-def input_reference(path: Path, preset: str, seed: int):
-    """Reference samples of the input surface for ``mwl.metrics``: the mesh, or the points as given.
+def input_reference(item: PredictItem, preset: str, seed: int):
+    """Reference samples of an input's surface for ``mwl.metrics``: the mesh, or the points as given.
 
     A point cloud has no faces to sample, so its own points (at most the preset's
     count, normals estimated when absent) stand in for the reference samples.
@@ -45,7 +45,7 @@ def input_reference(path: Path, preset: str, seed: int):
     from mwl.metrics import PROTOCOLS, ReferenceSamples, eval_normalization, reference_samples
     from mwl.preprocess import estimate_normals
 
-    kind, data, faces = read_input(path)
+    data, faces = item.source, item.source_faces
     if faces is not None:
         return reference_samples(data, faces, preset, seed)
     rng = np.random.default_rng(seed)
@@ -184,7 +184,7 @@ class MeshPredictionWriter(BasePredictionWriter):
             return failed_result(
                 protocol_name(self.metrics_preset, "each", self.sampling.seed), "prediction has no faces"
             )
-        reference = input_reference(Path(item.path), self.metrics_preset, self.sampling.seed)
+        reference = input_reference(item, self.metrics_preset, self.sampling.seed)
         result = evaluate_meshes(vertices, faces, reference=reference)
         if item.kind == "points":
             result["reference"] = f"input points ({len(reference.points)})"
@@ -193,8 +193,7 @@ class MeshPredictionWriter(BasePredictionWriter):
     def render(self, item: PredictItem, vertices: np.ndarray, faces: np.ndarray) -> Path:
         from mwl.render import render_preview
 
-        kind, data, ref_faces = read_input(Path(item.path))
-        reference = (data, ref_faces) if ref_faces is not None else None
+        reference = (item.source, item.source_faces) if item.source_faces is not None else None
         return render_preview(
             vertices, faces, self.output_dir / f"{item.name}.png", reference=reference, title=item.name
         )

@@ -1,0 +1,112 @@
+"""The memory model of a training step: predicted saved bytes against the bytes autograd really
+saves, on configs and sizes the fit never saw; estimates from record counts; the fast batch cost;
+the command line."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from mwl.data import collate
+from mwl.geometry import normalize
+from mwl.model import ModelConfig, memory
+from mwl.preprocess import prepare_sample
+from mwl.tokenizer import MeshTokenizer
+
+TOLERANCE = 0.15  # the stated accuracy of the saved-bytes prediction on unseen sizes
+
+
+def unseen_batch(partition: tuple[int, ...], count: int, seed: int) -> torch.Tensor:
+    """A batch of meshes none of the calibration batches holds (cones, annuli, uv spheres)."""
+    rng = np.random.default_rng(seed)
+    makers = [
+        lambda: trimesh.creation.uv_sphere(radius=0.5, count=[40, 40]),
+        lambda: trimesh.creation.cone(0.4, 0.9, sections=64),
+        lambda: trimesh.creation.annulus(0.2, 0.5, 0.4, sections=64),
+    ]
+    tokenizer = MeshTokenizer(partition=partition)
+    samples = []
+    for i in range(count):
+        mesh = makers[i % len(makers)]()
+        vertices, _ = normalize(np.asarray(mesh.vertices) * rng.uniform(0.6, 1.0, 3), np.asarray(mesh.faces))
+        s = prepare_sample(vertices, np.asarray(mesh.faces), tokenizer, 384, rng)
+        samples.append({k: s[k] for k in ("tokens", "voxels", "points")})
+    return collate(samples)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("preset", "partition", "count", "precision", "checkpointing"),
+    [
+        ("tiny", (16, 8), 1, "fp32", False),  # the paper's 128^3 grid: 10x the calibration voxels
+        ("tiny", (16, 8), 2, "bf16", True),
+        ("small", (4, 8), 3, "fp32", False),
+        ("small", (8, 8), 2, "bf16", False),  # a partition the fit never saw
+    ],
+)
+def test_predicted_saved_bytes_match_the_measured_ones_on_unseen_sizes(
+    preset, partition, count, precision, checkpointing
+):
+    config = ModelConfig.preset(preset, partition=partition, grad_checkpointing=checkpointing)
+    batch = unseen_batch(partition, count, seed=len(partition) + count)
+    measured = memory.measure(config, batch, precision)
+    predicted = memory.predicted_saved(measured.sizes, config, precision)
+    total = sum(measured.saved.values())
+    assert abs(sum(predicted.values()) / total - 1) < TOLERANCE, (predicted, measured.saved)
+    for group in ("decoder", "heads", "windows"):  # the parts that grow with the batch
+        assert abs(predicted[group] / measured.saved[group] - 1) < TOLERANCE, group
+
+
+def test_the_estimate_from_record_counts_does_not_undercut_the_exact_shapes():
+    config = ModelConfig.preset("tiny", partition=(4, 8))
+    for count in (1, 3):
+        batch = unseen_batch((4, 8), count, seed=count)
+        exact = memory.batch_shape(batch, config).sizes()
+        voxels = torch.bincount(batch.voxel_coords[:, 0], minlength=count).tolist()
+        estimate = memory.estimate_batch_bytes(config, batch.lengths.tolist(), voxels, "fp32", points=384)
+        exact_bytes = memory.estimate_bytes(exact, config, "fp32").total
+        assert exact_bytes <= estimate.total < 2.5 * exact_bytes
+
+
+def test_batch_cost_equals_the_full_estimate_and_grows_with_the_batch():
+    config = ModelConfig.preset("small", grad_checkpointing=True)
+    cost = memory.BatchCost(config, "bf16", points=2048, ddp=True)
+    samples = [(3000, 40000), (12000, 90000), (800, 5000)]
+    full = memory.estimate_batch_bytes(
+        config, [r for r, _ in samples], [v for _, v in samples], "bf16", None, 2048, True
+    )
+    assert cost.bytes(samples) == pytest.approx(full.total, rel=1e-9)
+    assert cost.bytes(samples[:1]) < cost.bytes(samples[:2]) < cost.bytes(samples)
+    assert set(full.parts) >= {"weights", "grads+adamw", "bf16 copies", "backward", *memory.GROUPS}
+
+
+def test_checkpointing_keeps_only_block_inputs():
+    sizes = memory.estimated_sample(20000, 100000, ModelConfig.preset("paper"))
+    batch = memory.combine([sizes] * 2, 8192)
+    config = ModelConfig.preset("paper")
+    plain = memory.predicted_saved(batch, config, "bf16", checkpointing=False)["decoder"]
+    kept = memory.predicted_saved(batch, config, "bf16", checkpointing=True)["decoder"]
+    positions = 2 * (config.cond_tokens + 20000)
+    # level-0 inputs fp32, finer levels bf16 (the level-input projection's output), plus RoPE tables
+    expected = positions * config.dim * (4 * config.layers[0] + 2 * sum(config.layers[1:]))
+    assert kept == pytest.approx(expected, rel=0.02)
+    assert plain > 10 * kept
+
+
+def test_every_coefficient_set_covers_every_column():
+    config = ModelConfig.preset("tiny")
+    names = {
+        name
+        for units in memory.columns(
+            memory.combine([memory.estimated_sample(10, 10, config)], 1), config
+        ).values()
+        for name in units
+    }
+    decoder = set(
+        memory.columns(memory.combine([memory.estimated_sample(10, 10, config)], 1), config)["decoder"]
+    )
+    for precision in memory.PRECISIONS:
+        assert set(memory.COEFFICIENTS[precision]) == names
+        assert set(memory.COEFFICIENTS[f"{precision}+ckpt"]) == decoder
