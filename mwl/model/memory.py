@@ -62,7 +62,6 @@ _GROUP_OF_MODULE: tuple[tuple[str, str], ...] = (  # first matching prefix of th
     ("voxel_encoder.blocks", "windows"),
     ("voxel_encoder", "stages"),
     ("point_encoder", "points"),
-    ("", "heads"),  # MeshWeaver.level_logits / head_logits themselves: gathers, logits, loss
 )
 
 # Per-sample sizes estimated from (token rows, voxels) alone, measured on the 107 shared meshes
@@ -170,10 +169,6 @@ class BatchShape:
 
     samples: tuple[SampleShape, ...]
     points: int = 4096
-
-    @property
-    def batch_size(self) -> int:
-        return len(self.samples)
 
     def sizes(self) -> BatchSizes:
         """The :class:`BatchSizes` of this batch."""
@@ -575,6 +570,7 @@ class BatchCost:
 
 
 def group_of_module(name: str) -> str:
+    """The group of a module name; what MeshWeaver runs itself (gathers, logits, loss) is the heads'."""
     for prefix, group in _GROUP_OF_MODULE:
         if name.startswith(prefix):
             return group
@@ -1011,7 +1007,10 @@ def main(argv: list[str] | None = None) -> int:
         if run.max_length is not None and rows > run.max_length:
             _parser().error(f"{args.faces} faces ~ {rows} rows > data.max_length {run.max_length}: dropped")
         size, estimate = largest_uniform_batch(run, rows, args.voxels)
-        print(f"{size} meshes x {args.faces} faces (~{rows} rows, {args.voxels} voxels each)")
+        print(
+            f"{size} meshes x {args.faces} faces (~{rows} rows, {args.voxels} voxels each) per batch;"
+            f" {size * run.accumulate} per optimizer step and device"
+        )
     else:
         estimate = largest_shard_batch(run, args.shards)
     print(f"{run.precision}, decoder grad_checkpointing {'on' if run.model.grad_checkpointing else 'off'}")
