@@ -1,6 +1,11 @@
 # The paper's run (MeshWeaver §4.1): ~600M parameters (24-layer 1024-wide decoder split 16/8 over the
-# (16, 8) partition, sparse-voxel and point-cloud encoders), 8 GPUs x batch 4, 200K steps, AdamW with
-# cosine decay 1e-4 -> 1e-5, bf16 mixed precision. Point `data.train` at your prepared shards:
+# (16, 8) partition, sparse-voxel and point-cloud encoders), 32 meshes per optimizer step, 200K steps,
+# AdamW with cosine decay 1e-4 -> 1e-5, bf16 mixed precision. The paper's 8 GPUs x 4 meshes do not fit
+# 80 GB cards here: by the memory model (`python -m mwl.model.memory --config configs/paper.yaml
+# --faces 16000`) one 16K-face mesh takes ~60 GiB with decoder checkpointing (~98 GiB without), and
+# even four 4K-face meshes exceed 70 GiB; so each GPU trains one mesh per batch and accumulates 4
+# batches: 8 x 1 x 4 = 32 meshes per step, and no sample is padded (docs/training.md, "Memory").
+# Point `data.train` at your prepared shards:
 #   mwl-data prepare RAW data/shards --augment 4 --workers 32
 #   mwl fit -c configs/paper.yaml --data.train data/shards
 # Many nodes: add --trainer.num_nodes N and launch with torchrun or srun (docs/training.md).
@@ -11,10 +16,11 @@ trainer:
   num_nodes: 1
   strategy: ddp
   precision: bf16-mixed
+  accumulate_grad_batches: 4
   max_steps: 200000
   gradient_clip_val: 1.0
   log_every_n_steps: 50
-  val_check_interval: 5000
+  val_check_interval: 20000  # training batches: every 5000 optimizer steps (4 batches each)
   check_val_every_n_epoch: null
   limit_val_batches: 64
   callbacks:
@@ -34,6 +40,8 @@ trainer:
       name: paper
 preset: paper  # starting values of model.arch; the fields below apply on top
 model:
+  arch:
+    grad_checkpointing: true  # the decoder keeps block inputs only: ~39 GiB less for a 16K-face mesh
   lr: 1.0e-4
   min_lr: 1.0e-5
   warmup_steps: 2000
@@ -41,10 +49,12 @@ model:
   betas: [0.9, 0.95]
 data:
   train: data/shards
-  max_batch_size: 4
-  # 4 meshes of up to 16K faces (~26K token rows each) fit the budget; longer ones are dropped.
-  max_tokens: 131072
-  max_length: 32768
+  max_batch_size: 1
+  max_tokens: 32768
+  # the memory model's budget per GPU (GiB): the start-up log names the costliest batch; a mesh over
+  # it (a 16K-face mesh with more than ~205K voxels at 128^3) trains alone and is warned about
+  max_memory_gb: 70
+  max_length: 32768  # ~19.5K faces; longer meshes are dropped
   num_points: 8192
   bucket_size: 1024
   num_workers: 8

@@ -37,7 +37,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from mwl.augment import ROTATIONS
 from mwl.batch import PAD, MeshBatch
-from mwl.model.memory import BatchCost
+from mwl.model.memory import GIB, BatchCost
 from mwl.schema import (
     ARRAY_FIELDS,
     FIELDS,
@@ -421,6 +421,8 @@ class ShardBatches(IterableDataset):
         world_size: int = 1,
         rank: int = 0,
         augmentation: OnlineAugmentation | None = None,
+        cost: BatchCost | None = None,
+        max_bytes: float | None = None,
     ) -> None:
         if len(index) == 0:
             raise ValueError(f"no samples in {', '.join(index.paths) or 'an empty shard list'}")
@@ -432,6 +434,9 @@ class ShardBatches(IterableDataset):
             bucket_size=bucket_size,
             shuffle=shuffle,
             seed=seed,
+            voxels=index.voxels,
+            cost=cost,
+            max_bytes=max_bytes,
         )
         self.seed = seed
         self.shuffle = shuffle
@@ -528,6 +533,11 @@ class MeshDataModule(L.LightningDataModule):
             ``.txt`` list; read by ``mwl predict`` (see ``mwl.predict``).
         max_tokens: Token budget per batch: ``batch size * longest sequence`` stays within it.
         max_batch_size: At most this many meshes per batch.
+        max_memory_gb: Memory budget per batch (GiB): the model's predicted peak of a training
+            step on the batch (:mod:`mwl.model.memory`: parameters, optimizer, activations of
+            this architecture and precision) stays within it, as well as ``max_tokens``. Needs
+            the model (a Trainer with a ``MeshWeaverModule``). ``None``: tokens only. Either way
+            the predicted cost of the costliest training batch is logged at start-up.
         max_length: Drop samples with more token rows than this (``None``: keep all).
         num_points: Points per sample fed to the point encoder (random subset for training;
             ``None``: all stored points).
@@ -552,6 +562,7 @@ class MeshDataModule(L.LightningDataModule):
         predict: str | list[str] | None = None,
         max_tokens: int = 8192,
         max_batch_size: int = 4,
+        max_memory_gb: float | None = None,
         max_length: int | None = None,
         num_points: int | None = 4096,
         bucket_size: int = 256,
@@ -569,6 +580,8 @@ class MeshDataModule(L.LightningDataModule):
             raise ValueError(f"augment_scale must be (low, high) with 0 < low <= high, got {augment_scale}")
         if max_tokens < 1 or max_batch_size < 1 or bucket_size < 1:
             raise ValueError("max_tokens, max_batch_size and bucket_size must be positive")
+        if max_memory_gb is not None and max_memory_gb <= 0:
+            raise ValueError(f"max_memory_gb must be positive, got {max_memory_gb}")
         self.save_hyperparameters()
         self.train = train
         self.val = val
@@ -576,6 +589,7 @@ class MeshDataModule(L.LightningDataModule):
         self.predict = predict
         self.max_tokens = max_tokens
         self.max_batch_size = max_batch_size
+        self.max_memory_gb = max_memory_gb
         self.max_length = max_length
         self.num_points = num_points
         self.bucket_size = bucket_size
@@ -586,6 +600,7 @@ class MeshDataModule(L.LightningDataModule):
         self.augment_scale = (float(augment_scale[0]), float(augment_scale[1]))
         self.up_axis = up_axis
         self.expected_tokenizer: dict | None = None  # set by hand when used without a Trainer
+        self.memory_model: BatchCost | None = None  # likewise, for max_memory_gb without a Trainer
         # prediction deals inputs to ranks, so a rank may get none (training ranks never do)
         self.allow_zero_length_dataloader_with_multiple_devices = True
         self._indexes: dict[str, ShardIndex] = {}
@@ -658,7 +673,13 @@ class MeshDataModule(L.LightningDataModule):
             augmentation = OnlineAugmentation(
                 tokenizer, self.augment_rotation, self.augment_scale, self.up_axis
             )
-        return ShardBatches(
+        cost = self._memory_model()
+        if self.max_memory_gb is not None and cost is None:
+            raise ValueError(
+                "max_memory_gb needs the model's architecture: train through a Trainer with a "
+                "MeshWeaverModule (or set the DataModule's memory_model to a mwl.model.memory.BatchCost)"
+            )
+        dataset = ShardBatches(
             index,
             max_tokens=self.max_tokens,
             max_batch_size=self.max_batch_size,
@@ -669,7 +690,42 @@ class MeshDataModule(L.LightningDataModule):
             world_size=world_size,
             rank=rank,
             augmentation=augmentation,
+            cost=cost,
+            max_bytes=None if self.max_memory_gb is None else self.max_memory_gb * GIB,
         )
+        if split == "train" and cost is not None:
+            self._report_memory(dataset, cost)
+        return dataset
+
+    def _memory_model(self) -> BatchCost | None:
+        """The memory model of the attached module's architecture, precision and world size."""
+        trainer = self.trainer
+        module = trainer.lightning_module if trainer is not None else None
+        config = getattr(module, "config", None)
+        if config is None:
+            return self.memory_model
+        precision = "bf16" if str(trainer.precision).startswith("bf16") else "fp32"
+        return BatchCost(config, precision, self.num_points or DEFAULT_PREDICT_POINTS, trainer.world_size > 1)
+
+    def _report_memory(self, dataset: ShardBatches, cost: BatchCost) -> None:
+        """Log what the costliest batch of epoch 0 will take (and warn when it exceeds the budget)."""
+        index, plan = dataset.index, dataset.plan(0)
+        costs = [cost.bytes(zip(index.lengths[r], index.voxels[r], strict=True)) for r in plan]
+        worst = int(np.argmax(costs))
+        rows = plan[worst]
+        message = (
+            f"train: the costliest of {len(costs)} batches ({len(rows)} samples, up to "
+            f"{int(index.lengths[rows].max())} rows) is predicted to take {costs[worst] / GIB:.1f} GiB per "
+            f"device ({cost.precision}, decoder grad_checkpointing "
+            f"{'on' if cost.config.grad_checkpointing else 'off'}; mwl.model.memory)"
+        )
+        rank_zero_info(message)
+        if self.max_memory_gb is not None and costs[worst] > self.max_memory_gb * GIB:
+            over = sum(c > self.max_memory_gb * GIB for c in costs)
+            rank_zero_warn(
+                f"{over} single-sample batches exceed max_memory_gb={self.max_memory_gb}: lower "
+                "data.max_length or turn on grad_checkpointing"
+            )
 
     def _loader(self, dataset: ShardBatches, position: Callable[[], tuple[int, int]]) -> DataLoader:
         return _PositionedLoader(dataset, position, num_workers=self.num_workers)

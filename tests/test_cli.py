@@ -59,7 +59,10 @@ def test_every_shipped_config_loads(config: Path, capsys) -> None:
         trainer = printed["trainer"]
         assert 550e6 < n_params < 650e6
         assert (trainer["devices"], trainer["max_steps"], trainer["precision"]) == (8, 200_000, "bf16-mixed")
-        assert printed["data"]["max_batch_size"] == 4
+        # the paper's 32 meshes per optimizer step: 8 GPUs x 1 mesh x 4 accumulated batches
+        data = printed["data"]
+        assert trainer["devices"] * data["max_batch_size"] * trainer["accumulate_grad_batches"] == 32
+        assert model_config.grad_checkpointing and data["max_memory_gb"] == 70
         assert (printed["model"]["lr"], printed["model"]["min_lr"]) == (1e-4, 1e-5)
 
 

@@ -15,6 +15,8 @@ import webdataset as wds
 
 from mwl.batch import PAD, MeshBatch
 from mwl.data import MeshDataModule, ShardBatches, ShardIndex, deal_batches, pack_batches, resolve_shards
+from mwl.model import ModelConfig
+from mwl.model.memory import BatchCost
 from mwl.tokenizer import MeshTokenizer
 
 TOKENIZER = {
@@ -155,6 +157,56 @@ def test_oversized_sample_gets_its_own_batch() -> None:
         lengths, max_tokens=20, max_batch_size=4, bucket_size=4, shuffle=False, seed=0, epoch=0
     )
     assert [sorted(b.tolist()) for b in batches] == [[0, 2, 3], [1]]
+
+
+def test_pack_batches_under_a_memory_budget() -> None:
+    rng = np.random.default_rng(4)
+    lengths, voxels = rng.integers(100, 3000, 300), rng.integers(1000, 40000, 300)
+    cost = BatchCost(ModelConfig.preset("tiny"), "fp32", points=256)
+    budget = cost.bytes([(1500, 20000)] * 3)
+    plan = dict(max_tokens=10**6, max_batch_size=16, bucket_size=64, shuffle=True, seed=1, epoch=0)
+    batches = pack_batches(lengths, voxels=voxels, cost=cost, max_bytes=budget, **plan)
+    assert np.array_equal(np.sort(np.concatenate(batches)), np.arange(300))
+    costs = [cost.bytes(zip(lengths[b], voxels[b], strict=True)) for b in batches]
+    assert all(c <= budget or len(b) == 1 for c, b in zip(costs, batches, strict=True))
+    assert max(len(b) for b in batches) > 1  # the budget packs, it does not just split
+    tokens_only = pack_batches(lengths, **plan)
+    assert len(batches) > len(tokens_only)  # the memory budget is the binding one here
+    again = pack_batches(lengths, voxels=voxels, cost=cost, max_bytes=budget, **plan)
+    assert all(np.array_equal(a, b) for a, b in zip(batches, again, strict=True))  # same on every rank
+    with pytest.raises(ValueError, match="voxel counts"):
+        pack_batches(lengths, cost=cost, max_bytes=budget, **plan)
+
+
+def test_memory_budget_keeps_ranks_equal_and_logs_the_costliest_batch(tmp_path: Path, caplog) -> None:
+    root = write_random_shards(tmp_path / "uneven", {"train": [9, 5], "val": [1]})
+    cost = BatchCost(ModelConfig.preset("tiny"), "fp32", points=64)
+    with pytest.raises(ValueError, match="max_memory_gb needs the model"):
+        data = MeshDataModule(root, max_memory_gb=1.0, num_workers=0)
+        data.setup("fit")
+        data.batches("train")
+    single = max(cost.bytes([(40, 30)]), cost.bytes([(3, 30)]))
+    datasets = []
+    for rank in range(2):
+        data = MeshDataModule(root, max_tokens=400, max_batch_size=8, max_memory_gb=1.2 * single / 2**30)
+        data.num_workers, data.memory_model = 0, cost
+        data.setup("fit")
+        with caplog.at_level("INFO"):
+            dataset = data.batches("train")
+        dataset.world_size, dataset.rank = 2, rank
+        dataset.per_rank = -(-len(dataset.plan(0)) // 2)
+        datasets.append(dataset)
+    assert "is predicted to take" in caplog.text
+    index = datasets[0].index
+    for epoch in range(3):
+        shares = [d.rank_batches(epoch) for d in datasets]
+        assert len(shares[0]) == len(shares[1]) == len(datasets[0])
+        for batch in shares[0] + shares[1]:
+            assert (
+                len(batch) == 1
+                or cost.bytes(zip(index.lengths[batch], index.voxels[batch], strict=True)) <= 1.2 * single
+            )
+    assert max(len(b) for b in datasets[0].plan(0)) < 8  # the token budget alone would allow more
 
 
 @pytest.mark.parametrize("n_batches, world_size", [(7, 2), (1, 2), (10, 3), (4, 4)])

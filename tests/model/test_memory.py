@@ -110,3 +110,10 @@ def test_every_coefficient_set_covers_every_column():
     for precision in memory.PRECISIONS:
         assert set(memory.COEFFICIENTS[precision]) == names
         assert set(memory.COEFFICIENTS[f"{precision}+ckpt"]) == decoder
+
+
+def test_cli_reports_the_paper_config_within_an_80_gb_gpu(capsys):
+    assert memory.main(["--config", "configs/paper.yaml", "--faces", "16000"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[-1].startswith("peak_gib=")
+    assert 10 < float(lines[-1].split("=")[1]) < 80 * 10**9 / 2**30
