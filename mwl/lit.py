@@ -53,6 +53,9 @@ class MeshWeaverModule(L.LightningModule):
             finished run); with ``mwl predict`` it loads exported weights without a Lightning
             checkpoint. Checkpoints of the run hold the resolved architecture and the
             weights, so they never need the source again.
+        compile: Compile every transformer block of the decoder and both encoders with
+            ``torch.compile(dynamic=True)`` (:func:`compile_blocks`); a training switch, not
+            part of the architecture: checkpoints load with it on or off.
     """
 
     def __init__(
@@ -65,6 +68,7 @@ class MeshWeaverModule(L.LightningModule):
         weight_decay: float = 0.1,
         betas: tuple[float, float] = (0.9, 0.95),
         init_weights: str | None = None,
+        compile: bool = False,
     ) -> None:
         super().__init__()
         if not 0 <= min_lr <= lr:
@@ -83,6 +87,8 @@ class MeshWeaverModule(L.LightningModule):
         self.model = MeshWeaver(self.config)
         if start is not None:
             load_state(self.model, start)
+        if compile:
+            compile_blocks(self.model)
 
     @cached_property
     def tokenizer(self):
@@ -205,6 +211,23 @@ class MeshWeaverModule(L.LightningModule):
         self.hparams["arch"] = self.config.to_dict()
         self.__dict__.pop("tokenizer", None)  # the cached property follows the new config
         self.model = MeshWeaver(self.config)
+        if self.hparams.get("compile"):
+            compile_blocks(self.model)
+
+
+def compile_blocks(model: torch.nn.Module) -> int:
+    """Compile the repeated blocks of ``model`` in place (``nn.Module.compile``, so parameter
+    names and checkpoints stay the same) with dynamic shapes, since sequence lengths and voxel
+    counts change every batch; returns how many. Decoder and point-cloud blocks compile whole;
+    a sparse-voxel block's window grouping is data dependent and runs eagerly between its
+    compiled pieces. Every block instance shares one compiled graph per shape class."""
+    from mwl.model.encoder import SparseBlock
+    from mwl.model.layers import Block
+
+    blocks = [m for m in model.modules() if isinstance(m, Block | SparseBlock)]
+    for block in blocks:
+        block.compile(dynamic=True)
+    return len(blocks)
 
 
 def upgrade_hparams(hparams: dict[str, Any], source: str = "checkpoint") -> dict[str, Any]:
