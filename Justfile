@@ -26,6 +26,12 @@ bench: setup
 bench-learning *ARGS: setup
     {{python}} -m benchmarks.bench_learning {{ARGS}}
 
+# The GPU check (one GPU, <= 8 minutes): training step time, tokens/s and peak memory vs the memory
+# model for small and paper at 1K/4K/16K faces, with and without checkpointing and compile, and
+# generation tokens/s per cache mode; writes benchmarks/results/gpu.md and gpu.json.
+gpu-check *ARGS: setup
+    {{python}} -m benchmarks.gpu_check {{ARGS}}
+
 # Ruff lint and format check.
 lint: setup
     {{venv}}/bin/ruff check mwl data_tools tests benchmarks
