@@ -1,9 +1,8 @@
 """Model benchmark: generation speed with and without the KV caches, training-step time and
-memory with and without subvolume pruning, and an estimate of paper-scale training memory.
+memory with and without subvolume pruning (paper-scale memory: ``benchmarks/bench_memory.py``).
 
 ``python -m benchmarks.bench_model [--quick]`` writes ``benchmarks/results/model.md``.
-Conditions come from real meshes in ../shared/meshes (a ~4K-face mesh for generation and
-training, the largest mesh with <= 16K faces for the estimate), else from icospheres.
+Conditions come from a real ~4K-face mesh in ../shared/meshes, else from an icosphere.
 Everything runs on one CPU thread (the runner is shared), fp32, random weights; EOS is
 suppressed during generation benchmarks so every run reaches its step count.
 """
@@ -30,12 +29,10 @@ REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
 TRAIN_MESH = "igl__truck.obj"  # 4,155 faces after 7-bit quantisation
 WINDOWS = ((1, 250), (250, 500), (500, 1000), (1000, 2000))
-DECODER_PROBE = (256, 4096)  # channels, tokens
-ENCODER_PROBE = 64  # channels
 
 
-def load_sample(kind: str) -> tuple[str, dict]:
-    """(description, prepared sample) of the 4K-face training mesh or the largest <= 16K-face mesh."""
+def load_sample() -> tuple[str, dict]:
+    """(description, prepared sample) of the 4K-face training mesh (an icosphere without it)."""
     import trimesh
 
     from mwl.geometry import normalize
@@ -45,20 +42,10 @@ def load_sample(kind: str) -> tuple[str, dict]:
 
     folder = shared_meshes_dir()
     name, mesh = None, None
-    if folder.is_dir():
-        if kind == "4k" and (folder / TRAIN_MESH).exists():
-            name, mesh = TRAIN_MESH, load_mesh(folder / TRAIN_MESH)
-        elif kind == "16k":
-            best = 0
-            for path in sorted(folder.glob("*.obj")):
-                try:
-                    v, f = load_mesh(path)
-                except ValueError:
-                    continue
-                if best < len(f) <= 16000:
-                    best, name, mesh = len(f), path.name, (v, f)
+    if (folder / TRAIN_MESH).exists():
+        name, mesh = TRAIN_MESH, load_mesh(folder / TRAIN_MESH)
     if mesh is None:
-        sphere = trimesh.creation.icosphere(subdivisions=4 if kind == "4k" else 5)
+        sphere = trimesh.creation.icosphere(subdivisions=4)
         name, mesh = f"icosphere ({len(sphere.faces)} faces)", (sphere.vertices, sphere.faces)
     vertices, faces = mesh
     vertices, _ = normalize(vertices, faces)
@@ -192,78 +179,9 @@ def _train_worker(args: tuple[str, int | None, dict, int]) -> dict:
     return {"seconds": statistics.median(times), "peak_bytes": _rss_peak() - base, "saved_bytes": saved}
 
 
-def per_block_bytes(kind: str, sample: dict) -> float:
-    """Activation bytes one block saves for backward per unit (token or voxel) x channel, fp32:
-    decoder blocks on 4096 tokens x 256 channels, sparse window-attention blocks on the
-    sample's voxels x 64 channels."""
-    import torch
-
-    from mwl.model.encoder import SparseBlock
-    from mwl.model.layers import Block, rope_tables
-    from mwl.sparse import SparseTensor
-
-    torch.manual_seed(0)
-    if kind == "decoder":
-        dim, tokens = DECODER_PROBE
-        block = Block(dim, 8, 4 * dim)
-        rope = rope_tables(torch.arange(tokens), dim // 8, 10000.0)
-        x = torch.randn(1, tokens, dim, requires_grad=True)
-        return saved_activation_bytes(block, lambda: block(x, rope, True).sum()) / (tokens * dim)
-    voxels = torch.from_numpy(sample["voxels"].astype(np.int64))
-    coords = torch.cat([torch.zeros(len(voxels), 1, dtype=torch.long), voxels], dim=1)
-    block = SparseBlock(ENCODER_PROBE, 4, 8, False, 4 * ENCODER_PROBE)
-    x = SparseTensor.from_coords(coords, torch.randn(len(coords), ENCODER_PROBE, requires_grad=True), 128, 1)
-    return saved_activation_bytes(block, lambda: block(x).feats.sum()) / (len(coords) * ENCODER_PROBE)
-
-
 def in_subprocess(fn, args):
     with mp.get_context("spawn").Pool(1) as pool:
         return pool.apply(fn, (args,))
-
-
-def paper_estimate(sample16: dict, decoder_bpu: float, encoder_bpu: float) -> dict:
-    """bf16-mixed training memory of the paper preset for one 16K-face sample (an estimate)."""
-    import torch
-
-    from mwl.model import MeshWeaver, ModelConfig
-    from mwl.sparse import SparseTensor
-
-    config = ModelConfig.preset("paper")
-    with torch.device("meta"):
-        params = sum(p.numel() for p in MeshWeaver(config).parameters())
-    faces = len(sample16["faces"])
-    ratio = len(sample16["tokens"]) / (9 * faces)
-    rows = int(round(16000 * 9 * ratio)) + config.cond_tokens
-    voxels = torch.from_numpy(sample16["voxels"].astype(np.int64))
-    x = SparseTensor.from_coords(
-        torch.cat([torch.zeros(len(voxels), 1, dtype=torch.long), voxels], 1),
-        torch.zeros(len(voxels), 0),
-        128,
-        1,
-    )
-    per_stage = []
-    while x.resolution >= config.partition[0]:
-        per_stage.append(x.coords.shape[0])
-        coords, _ = x.coarsen(2)
-        x = SparseTensor(coords, torch.zeros(len(coords), 0), x.resolution // 2, 1)
-    bf16 = 0.5  # activations measured in fp32
-    decoder = decoder_bpu * bf16 * rows * sum(config.layers) * config.dim
-    encoder = encoder_bpu * bf16 * sum(per_stage) * config.encoder_depth * config.encoder_dim
-    logits = rows * (config.partition[0] ** 3 + 2) * (2 + 4 + 4)  # bf16 logits, fp32 copy and its grad
-    static = params * (4 + 4 + 8 + 2)  # fp32 weights, grads, AdamW moments; bf16 weight copies
-    checkpointed = rows * sum(config.layers) * config.dim * 2 + decoder / sum(config.layers)
-    return dict(
-        params=params,
-        rows=rows,
-        ratio=ratio,
-        faces=faces,
-        voxels=per_stage,
-        decoder=decoder,
-        encoder=encoder,
-        logits=logits,
-        static=static,
-        checkpointed=checkpointed,
-    )
 
 
 # ---------------------------------------------------------------- report
@@ -278,8 +196,7 @@ def main(argv: list[str] | None = None) -> int:
     nocache_budget = {"tiny": 300 if args.quick else 1000, "small": 150 if args.quick else 300}
     repeats = {"tiny": 1 if args.quick else 3, "small": 1}
     gen_repeats = {"tiny": 1 if args.quick else 3, "small": 1 if args.quick else 2}
-    name4k, sample4k = load_sample("4k")
-    name16k, sample16k = load_sample("16k")
+    name4k, sample4k = load_sample()
     lines = [
         "## Model (generation caches, subvolume pruning, memory)",
         "",
@@ -350,35 +267,9 @@ def main(argv: list[str] | None = None) -> int:
                 f"{r['saved_bytes'] / 2**20:.0f} | {r['peak_bytes'] / 2**20:.0f} |"
             )
     print("memory components", flush=True)
-    dec = per_block_bytes("decoder", sample4k)
-    enc = per_block_bytes("encoder", sample4k)
-    est = paper_estimate(sample16k, dec, enc)
-    gib = 2**30
-    total = est["decoder"] + est["encoder"] + est["logits"] + est["static"]
-    total_ckpt = est["checkpointed"] + est["encoder"] + est["logits"] + est["static"]
     lines += [
         "",
-        "### Estimate: `paper` preset, training memory per 16K-face sample in bf16 (an ESTIMATE)",
-        "",
-        f"Measured here (fp32, tensors autograd saves for backward): a decoder block keeps {dec:.1f}",
-        f"bytes per token x channel (SwiGLU x4, 4096 tokens), a sparse window-attention block {enc:.1f} bytes",
-        f"per voxel x channel (on the voxels above, windows padded). Scaled to the paper preset ({est['params'] / 1e6:.0f}M parameters) in",
-        "bf16 (activation bytes halved) for a 16K-face mesh with the compression ratio of "
-        f"`{name16k}` ({est['faces']} faces, ratio {est['ratio']:.3f}): {est['rows']} decoder positions",
-        f"(incl. 256 condition tokens) and {', '.join(map(str, est['voxels']))} voxels at 128/64/32/16.",
-        "Not measured on a GPU (none was lent to this task): kernel workspaces and fragmentation add more.",
-        "",
-        "| part | GiB |",
-        "| --- | ---: |",
-        f"| weights fp32 + grads + AdamW moments + bf16 copies (18 B/param) | {est['static'] / gib:.1f} |",
-        f"| decoder activations (24 blocks) | {est['decoder'] / gib:.1f} |",
-        f"| sparse-voxel encoder activations | {est['encoder'] / gib:.1f} |",
-        f"| level-0 logits (bf16 + fp32 copy + grad) | {est['logits'] / gib:.1f} |",
-        f"| **total per 16K-face sample** | **{total / gib:.1f}** |",
-        f"| total with `grad_checkpointing: true` (decoder keeps block inputs only) | {total_ckpt / gib:.1f} |",
-        "",
-        "Batch 4 per GPU (paper) multiplies the activation rows by 4; on 80 GB cards that needs",
-        "`grad_checkpointing` or a token-budget batch sampler for the longest meshes.",
+        "Training memory of larger models and GPUs: the memory model, `benchmarks/results/memory.md`.",
     ]
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / "model.md").write_text("\n".join(lines) + "\n")

@@ -25,7 +25,19 @@ REPO = Path(__file__).resolve().parents[1]
 BENCHMARKS = REPO / "benchmarks"
 RESULTS = BENCHMARKS / "results"
 # Pipeline order: data first, then the model, then what comes out of it; anything else follows by name.
-ORDER = ("tokenizer", "data", "prepare", "sparse", "model", "train", "generat", "predict", "metrics")
+ORDER = (
+    "tokenizer",
+    "data",
+    "prepare",
+    "sparse",
+    "model",
+    "memory",
+    "train",
+    "gpu",
+    "generat",
+    "predict",
+    "metrics",
+)
 IMAGE_SUFFIXES = (".png", ".svg", ".jpg", ".jpeg", ".gif")
 LINK = re.compile(r"(!?\[[^\]]*\]\()([^)\s]+)(\))")
 

@@ -11,7 +11,8 @@ a file system (local disk, NFS, a mounted bucket); brace patterns name them.
 Per epoch, every rank computes the same global plan from ``(seed, epoch)``:
 shuffle, sort by length inside buffers of ``bucket_size`` samples, pack greedily
 into batches whose padded size ``B * max(L)`` stays within ``max_tokens`` (and
-``B <= max_batch_size``), shuffle the batches, cycle or truncate the list to a
+``B <= max_batch_size``, and with ``max_memory_gb`` whose predicted training-step
+memory, :mod:`mwl.model.memory`, stays within it), shuffle the batches, cycle or truncate the list to a
 fixed ``world_size * batches_per_rank`` and deal batch ``i`` to rank
 ``i % world_size``. Worker ``w`` of a rank loads that rank's batches ``w, w +
 num_workers, …``; the DataLoader's round-robin over workers keeps the plan order.
