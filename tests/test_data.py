@@ -209,6 +209,29 @@ def test_memory_budget_keeps_ranks_equal_and_logs_the_costliest_batch(tmp_path: 
     assert max(len(b) for b in datasets[0].plan(0)) < 8  # the token budget alone would allow more
 
 
+def test_memory_cli_reports_the_costliest_batch_of_the_shards(shards: Path, capsys) -> None:
+    from mwl.model import memory
+
+    assert (
+        memory.main([str(shards), "--preset", "tiny", "--precision", "fp32", "--max-memory-gb", "0.2"]) == 0
+    )
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("13 samples in ") and "the costliest" in out[0]
+    index = ShardIndex.build(resolve_shards(shards, "train"))
+    cost = BatchCost(ModelConfig.preset("tiny"), "fp32")
+    plan = pack_batches(
+        index.lengths,
+        **dict(max_tokens=8192, max_batch_size=4, bucket_size=1024, shuffle=False, seed=0, epoch=0),
+        voxels=index.voxels,
+        cost=cost,
+        max_bytes=0.2 * 2**30,
+    )
+    costs = [cost.bytes(zip(index.lengths[b], index.voxels[b], strict=True)) for b in plan]
+    worst = plan[int(np.argmax(costs))]
+    assert out[1].strip().startswith(f"rows {index.lengths[worst].tolist()}")
+    assert float(out[-1].removeprefix("peak_gib=")) == pytest.approx(max(costs) / 2**30, abs=0.01)
+
+
 @pytest.mark.parametrize("n_batches, world_size", [(7, 2), (1, 2), (10, 3), (4, 4)])
 def test_deal_batches_gives_every_rank_the_same_count(n_batches: int, world_size: int) -> None:
     batches = [np.array([i]) for i in range(n_batches)]
