@@ -1,0 +1,309 @@
+"""``MeshDataModule``: the train/val/test batches and the prediction inputs, wired for
+Lightning (setup, the per-epoch plan, the state that resumes the data order)."""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable
+from typing import Literal
+
+import lightning as L
+import numpy as np
+import torch
+from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
+from torch.utils.data import DataLoader
+
+from mwl.augment import ROTATIONS
+from mwl.data.loading import OnlineAugmentation, ShardBatches, _PositionedLoader
+from mwl.data.shards import (
+    ShardIndex,
+    check_tokenizer,
+    resolve_shards,
+    shard_tokenizer_config,
+    sibling_val_spec,
+)
+from mwl.model.memory import GIB, BatchCost
+from mwl.schema import parent_of
+
+DEFAULT_PREDICT_POINTS = 8192  # points per input when --data.num_points is null
+
+
+class MeshDataModule(L.LightningDataModule):
+    """Train/val/test batches from prepared shards, plus prediction inputs for ``mwl predict``.
+
+    Args:
+        train: Train shards: a directory holding ``index.json`` (or ``train-*.tar``), a brace
+            pattern such as ``shards/train-{000000..000009}.tar``, or a list of these.
+        val: Validation shards; default: the ``val-*`` shards beside the train shards.
+        test: Test shards; default: the validation shards.
+        predict: Prediction inputs (meshes or point clouds): files, folders, globs or a
+            ``.txt`` list; read by ``mwl predict`` (see ``mwl.predict``).
+        max_tokens: Token budget per batch: ``batch size * longest sequence`` stays within it.
+        max_batch_size: At most this many meshes per batch.
+        max_memory_gb: Memory budget per batch (GiB): the model's predicted peak of a training
+            step on the batch (:mod:`mwl.model.memory`: parameters, optimizer, activations of
+            this architecture and precision) stays within it, as well as ``max_tokens``. Needs
+            the model (a Trainer with a ``MeshWeaverModule``). ``None``: tokens only. Either way
+            the predicted cost of the costliest training batch is logged at start-up.
+        max_length: Drop samples with more token rows than this (``None``: keep all).
+        num_points: Points per sample fed to the point encoder (random subset for training;
+            ``None``: all stored points).
+        bucket_size: Samples sorted by length together before packing (larger: less padding,
+            less randomness in batch composition).
+        shuffle: Shuffle training samples (seeded by ``seed`` and the epoch).
+        seed: Seed of the data order; with the epoch it fixes every batch.
+        num_workers: DataLoader worker processes per rank.
+        augment_rotation: Online augmentation of the training samples in the workers (``none``:
+            off): ``up`` rotates about ``up_axis`` by a random angle, ``so3`` uniformly; each
+            sample is then re-quantised, re-tokenized, re-voxelized and re-sampled, deterministic
+            per (seed, epoch, record). Needs shards prepared with ``--store-mesh``.
+        augment_scale: Per-axis random scale range of the online augmentation; ``(1, 1)``: none.
+        up_axis: The up axis of ``augment_rotation: up``.
+    """
+
+    def __init__(
+        self,
+        train: str | list[str] | None = None,
+        val: str | list[str] | None = None,
+        test: str | list[str] | None = None,
+        predict: str | list[str] | None = None,
+        max_tokens: int = 8192,
+        max_batch_size: int = 4,
+        max_memory_gb: float | None = None,
+        max_length: int | None = None,
+        num_points: int | None = 4096,
+        bucket_size: int = 256,
+        shuffle: bool = True,
+        seed: int = 0,
+        num_workers: int = 2,
+        augment_rotation: Literal["none", "up", "so3"] = "none",
+        augment_scale: tuple[float, float] = (1.0, 1.0),
+        up_axis: Literal["x", "y", "z"] = "y",
+    ) -> None:
+        super().__init__()
+        if augment_rotation not in ROTATIONS:
+            raise ValueError(f"augment_rotation must be one of {ROTATIONS}, got {augment_rotation!r}")
+        if not 0 < augment_scale[0] <= augment_scale[1]:
+            raise ValueError(f"augment_scale must be (low, high) with 0 < low <= high, got {augment_scale}")
+        if max_tokens < 1 or max_batch_size < 1 or bucket_size < 1:
+            raise ValueError("max_tokens, max_batch_size and bucket_size must be positive")
+        if max_memory_gb is not None and max_memory_gb <= 0:
+            raise ValueError(f"max_memory_gb must be positive, got {max_memory_gb}")
+        self.save_hyperparameters()
+        self.train = train
+        self.val = val
+        self.test = test
+        self.predict = predict
+        self.max_tokens = max_tokens
+        self.max_batch_size = max_batch_size
+        self.max_memory_gb = max_memory_gb
+        self.max_length = max_length
+        self.num_points = num_points
+        self.bucket_size = bucket_size
+        self.shuffle = shuffle
+        self.seed = seed
+        self.num_workers = num_workers
+        self.augment_rotation = augment_rotation
+        self.augment_scale = (float(augment_scale[0]), float(augment_scale[1]))
+        self.up_axis = up_axis
+        self.expected_tokenizer: dict | None = None  # set by hand when used without a Trainer
+        self.memory_model: BatchCost | None = None  # likewise, for max_memory_gb without a Trainer
+        # prediction deals inputs to ranks, so a rank may get none (training ranks never do)
+        self.allow_zero_length_dataloader_with_multiple_devices = True
+        self._indexes: dict[str, ShardIndex] = {}
+        self._resume: dict | None = None
+        self._train_batches: ShardBatches | None = None
+
+    # ---- shards
+
+    def split_spec(self, split: str) -> str | list[str] | None:
+        """What the user named for ``split``, with the defaults (val beside train, test = val)."""
+        if split == "train":
+            return self.train
+        if split == "val":
+            return (
+                self.val if self.val is not None else (sibling_val_spec(self.train) if self.train else None)
+            )
+        return self.test if self.test is not None else self.split_spec("val")
+
+    def _tokenizer_config(self) -> dict | None:
+        trainer = self.trainer
+        module = trainer.lightning_module if trainer is not None else None
+        if module is not None and hasattr(module, "tokenizer"):
+            return module.tokenizer.config()
+        return self.expected_tokenizer
+
+    def index(self, split: str) -> ShardIndex | None:
+        """The (cached) index of ``split``; ``None`` when the split has no shards."""
+        if split not in self._indexes:
+            spec = self.split_spec(split)
+            if spec is None:
+                if split == "train":
+                    raise ValueError("MeshDataModule: no train shards given (--data.train DIR_OR_PATTERN)")
+                return None
+            shards = resolve_shards(spec, "train" if split == "train" else "val")
+            if not shards:
+                if split == "train":
+                    raise ValueError(f"no train shards in {spec}")
+                return None
+            expected = self._tokenizer_config()
+            if expected is not None:
+                check_tokenizer(shards, expected)
+            self._indexes[split] = ShardIndex.build(shards, self.max_length)
+            rank_zero_info(f"{split}: {len(self._indexes[split])} samples in {len(shards)} shards")
+        return self._indexes[split]
+
+    def setup(self, stage: str) -> None:
+        splits = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",)}.get(stage, ())
+        for split in splits:
+            self.index(split)
+
+    # ---- loaders
+
+    def _distributed(self) -> tuple[int, int]:
+        trainer = self.trainer
+        if trainer is not None:
+            return trainer.world_size, trainer.global_rank
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            return torch.distributed.get_world_size(), torch.distributed.get_rank()
+        return 1, 0
+
+    def batches(self, split: str) -> ShardBatches | None:
+        """This rank's batch stream of ``split`` (training shuffles, evaluation does not)."""
+        index = self.index(split)
+        if index is None:
+            return None
+        world_size, rank = self._distributed()
+        augmentation = None
+        if split == "train" and (self.augment_rotation != "none" or self.augment_scale != (1.0, 1.0)):
+            tokenizer = self._tokenizer_config() or shard_tokenizer_config(parent_of(index.paths[0]))
+            augmentation = OnlineAugmentation(
+                tokenizer, self.augment_rotation, self.augment_scale, self.up_axis
+            )
+        cost = self._memory_model()
+        if self.max_memory_gb is not None and cost is None:
+            raise ValueError(
+                "max_memory_gb needs the model's architecture: train through a Trainer with a "
+                "MeshWeaverModule (or set the DataModule's memory_model to a mwl.model.memory.BatchCost)"
+            )
+        dataset = ShardBatches(
+            index,
+            max_tokens=self.max_tokens,
+            max_batch_size=self.max_batch_size,
+            bucket_size=self.bucket_size,
+            shuffle=self.shuffle and split == "train",
+            seed=self.seed,
+            num_points=self.num_points,
+            world_size=world_size,
+            rank=rank,
+            augmentation=augmentation,
+            cost=cost,
+            max_bytes=None if self.max_memory_gb is None else self.max_memory_gb * GIB,
+        )
+        if split == "train" and cost is not None:
+            self._report_memory(dataset, cost)
+        return dataset
+
+    def _memory_model(self) -> BatchCost | None:
+        """The memory model of the attached module's architecture, precision and world size."""
+        trainer = self.trainer
+        module = trainer.lightning_module if trainer is not None else None
+        config = getattr(module, "config", None)
+        if config is None:
+            return self.memory_model
+        precision = "bf16" if str(trainer.precision).startswith("bf16") else "fp32"
+        return BatchCost(config, precision, self.num_points or DEFAULT_PREDICT_POINTS, trainer.world_size > 1)
+
+    def _report_memory(self, dataset: ShardBatches, cost: BatchCost) -> None:
+        """Log what the costliest batch of epoch 0 will take (and warn when it exceeds the budget)."""
+        index, plan = dataset.index, dataset.plan(0)
+        costs = [cost.bytes(zip(index.lengths[r], index.voxels[r], strict=True)) for r in plan]
+        worst = int(np.argmax(costs))
+        rows = plan[worst]
+        message = (
+            f"train: the costliest of {len(costs)} batches ({len(rows)} samples, up to "
+            f"{int(index.lengths[rows].max())} rows) is predicted to take {costs[worst] / GIB:.1f} GiB per "
+            f"device ({cost.precision}, decoder grad_checkpointing "
+            f"{'on' if cost.config.grad_checkpointing else 'off'}; mwl.model.memory)"
+        )
+        rank_zero_info(message)
+        if self.max_memory_gb is not None and costs[worst] > self.max_memory_gb * GIB:
+            over = sum(c > self.max_memory_gb * GIB for c in costs)
+            rank_zero_warn(
+                f"{over} single-sample batches exceed max_memory_gb={self.max_memory_gb}: lower "
+                "data.max_length or turn on grad_checkpointing"
+            )
+
+    def _loader(self, dataset: ShardBatches, position: Callable[[], tuple[int, int]]) -> DataLoader:
+        return _PositionedLoader(dataset, position, num_workers=self.num_workers)
+
+    def train_dataloader(self) -> DataLoader:
+        self._train_batches = self.batches("train")
+        return self._loader(self._train_batches, self._train_position)
+
+    def val_dataloader(self) -> DataLoader | list:
+        dataset = self.batches("val")
+        return [] if dataset is None else self._loader(dataset, lambda: (0, 0))
+
+    def test_dataloader(self) -> DataLoader | list:
+        dataset = self.batches("test")
+        return [] if dataset is None else self._loader(dataset, lambda: (0, 0))
+
+    def predict_dataloader(self) -> DataLoader:
+        from mwl.predict import prediction_loader, prediction_writer
+
+        if self.predict is None:
+            raise ValueError("MeshDataModule: no prediction inputs given (--data.predict FILES_OR_FOLDERS)")
+        trainer = self.trainer
+        if trainer is None or trainer.lightning_module is None:
+            raise ValueError(
+                "MeshDataModule: prediction needs the model attached (it sets the grid resolution)"
+            )
+        writer = prediction_writer(trainer)  # its seed and its finished outputs
+        return prediction_loader(
+            self.predict,
+            resolution=trainer.lightning_module.tokenizer.resolution,
+            num_points=self.num_points or DEFAULT_PREDICT_POINTS,
+            num_workers=self.num_workers,
+            batch_size=self.max_batch_size,
+            seed=writer.sampling.seed if writer is not None else 0,
+            world_size=trainer.world_size,
+            rank=trainer.global_rank,
+            is_done=writer.is_done if writer is not None else None,
+        )
+
+    # ---- resumable data order
+
+    def _train_position(self) -> tuple[int, int]:
+        """(epoch, batches already trained in it) for the epoch about to start."""
+        trainer = self.trainer
+        epoch = trainer.current_epoch if trainer is not None else 0
+        resume, self._resume = self._resume, None
+        if resume is None:
+            return epoch, 0
+        world_size, _ = self._distributed()
+        if resume["world_size"] != world_size or resume["seed"] != self.seed:
+            warnings.warn(
+                f"resuming with world_size={world_size}, seed={self.seed} instead of "
+                f"{resume['world_size']}, {resume['seed']}: the data order differs from the interrupted run",
+                stacklevel=2,
+            )
+        if resume["batches"] >= len(self._train_batches):
+            return resume["epoch"] + 1, 0
+        return resume["epoch"], resume["batches"]
+
+    def state_dict(self) -> dict:
+        """Where the training data order stands: saved in every checkpoint."""
+        trainer = self.trainer
+        if trainer is None or self._train_batches is None:
+            return {}
+        world_size, _ = self._distributed()
+        return {
+            "epoch": trainer.current_epoch,
+            "batches": trainer.fit_loop.epoch_loop.batch_progress.current.processed,
+            "world_size": world_size,
+            "seed": self.seed,
+        }
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        self._resume = dict(state_dict) if state_dict else None
