@@ -3,7 +3,7 @@
 venv := ".venv"
 python := venv + "/bin/python"
 
-# Create .venv and install mwl with every extra and its dev tools (CPU torch first, so no CUDA build is pulled in).
+# Create .venv and install mwl with every extra and its dev tools (torch first, pinned; which build it is depends on the index: docs/training.md, "torch on a GPU machine").
 setup:
     test -x {{python}} || python3 -m venv {{venv}}
     {{python}} -m pip install -q --upgrade pip

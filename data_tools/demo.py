@@ -115,18 +115,11 @@ def predict(
     """``mwl predict`` on ``held_back`` with ``checkpoint`` (``configs/learning.yaml``), or with the
     tiny model trained in ``work`` when ``checkpoint`` is None; ``max_rows`` bounds the decoding."""
     from mwl.cli import cli
-    from mwl.io import write_json
-    from mwl.schema import file_sha256
 
     listing = work / "heldout.txt"
     listing.write_text("".join(f"{p.resolve()}\n" for p in held_back))
-    # finished outputs are skipped, so outputs of another model (a new checkpoint) must go first
-    source = checkpoint if checkpoint is not None else work / "runs" / "checkpoints" / "last.ckpt"
-    made_by = {"checkpoint": str(source), "sha256": file_sha256(source) if source.is_file() else None}
-    stamp = work / "predictions" / ".made_by.json"
-    if stamp.is_file() and json.loads(stamp.read_text()) != made_by:
-        shutil.rmtree(work / "predictions")
-    write_json(stamp, made_by)
+    # predict skips finished outputs; the demo shows what this code and model make, so none are kept
+    shutil.rmtree(work / "predictions", ignore_errors=True)
     if checkpoint is None:
         args = ["-c", str(TINY), "--ckpt_path", "last", *_paths(work)]
     else:
