@@ -228,17 +228,7 @@ class _RowPicker:
         logits = self.model.head_logits(level, h[:, 0], group, voxels, self.kv[level], anchors=self.anchors)
         if self.logits_out is not None:
             self.logits_out[level].append(logits)  # (B, V_l)
-        allowed = _choices(
-            grid,
-            voxels,
-            level,
-            self.parent,
-            self.state,
-            self.scaffold,
-            self.center_row,
-            self.special,
-            self.guards,
-        )
+        allowed = self.choices(level)
         choice = _pick(logits.masked_fill(~allowed, NEG_INF), self.sampling, self.generator)
         if level == 0:
             self.special = ~grid.is_vertex(choice)
@@ -251,33 +241,31 @@ class _RowPicker:
         self.row[:, level] = choice
         return choice[:, None]  # (B, 1)
 
-
-def _choices(
-    grid,
-    voxels: VoxelLevels,
-    level: int,
-    parent: Tensor,
-    state: _Grammar,
-    scaffold: bool,
-    center_row: Tensor,
-    special: Tensor,
-    guards: _Guards,
-) -> Tensor:
-    """Bool ``[B, V_level]``: what the row may choose at ``level``: the scaffold and the grammar
-    (:func:`_allowed`), narrowed by the guards, never empty (EOS at level 0; the finer levels
-    of a BOS / EOS row, ``special``, are free)."""
-    allowed = _allowed(grid, voxels, level, parent, state, scaffold, center_row)  # (B, V_l)
-    if guards.points is not None:  # facing cells; when none is allowed, the row keeps its choices
-        flipped = (~_facing(grid, guards, parent, state, level)).float()  # (B, D^3)
-        allowed = _prefer(allowed, flipped, special, level, tie=0.0)
-    if guards.distance is not None:  # cells on the surface, else the least far off
-        excess = _on_surface(grid, guards.distance, parent, state, level)  # (B, D^3)
-        allowed = _prefer(allowed, excess, special, level, tie=SURFACE_TIE)
-    if level == 0:
-        allowed[~allowed.any(-1), grid.eos] = True
-    else:
-        allowed |= special[:, None]
-    return allowed
+    def choices(self, level: int) -> Tensor:
+        """Bool ``[B, V_level]``: what the row may choose at ``level``: the scaffold and the
+        grammar (:func:`_allowed`), narrowed by the guards, never empty (EOS at level 0; the
+        finer levels of a BOS / EOS row, ``special``, are free)."""
+        grid, guards, parent, state, special = (
+            self.model.grid,
+            self.guards,
+            self.parent,
+            self.state,
+            self.special,
+        )
+        allowed = _allowed(
+            grid, self.voxels, level, parent, state, self.scaffold, self.center_row
+        )  # (B, V_l)
+        if guards.points is not None:  # facing cells; when none is allowed, the row keeps its choices
+            flipped = (~_facing(grid, guards, parent, state, level)).float()  # (B, D^3)
+            allowed = _prefer(allowed, flipped, special, level, tie=0.0)
+        if guards.distance is not None:  # cells on the surface, else the least far off
+            excess = _on_surface(grid, guards.distance, parent, state, level)  # (B, D^3)
+            allowed = _prefer(allowed, excess, special, level, tie=SURFACE_TIE)
+        if level == 0:
+            allowed[~allowed.any(-1), grid.eos] = True
+        else:
+            allowed |= special[:, None]
+        return allowed
 
 
 def _allowed(
