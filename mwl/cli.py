@@ -102,11 +102,11 @@ class MeshWeaverCLI(LightningCLI):
 def _starting_arch(group: jsonargparse.Namespace) -> ModelConfig | None:
     """The architecture ``model.arch`` starts from: ``--model.init_weights``'s, else
     ``--preset``'s (``None``: neither given, the signature's default stays)."""
-    from mwl.pretrained import read_pretrained
+    from mwl.pretrained import read_pretrained_config
 
     if source := group.get("model.init_weights"):
-        try:
-            return ModelConfig.from_dict(read_pretrained(source).model)
+        try:  # the config only: the module reads the weights once, when it is built
+            return ModelConfig.from_dict(read_pretrained_config(source))
         except ValueError as error:
             raise SystemExit(f"error: --model.init_weights: {error}") from error
     if (preset := group.get("preset")) is not None:

@@ -78,16 +78,21 @@ class MeshWeaverModule(L.LightningModule):
         start = read_pretrained(init_weights) if init_weights else None
         if start is not None and arch is TINY:  # not given: the source's architecture
             arch = ModelConfig.from_dict(start.model)
-        self.config = replace(arch)  # a copy: the default is shared
         self.save_hyperparameters()
-        # hyper-parameters hold plain values (checkpoints load with weights_only=True)
-        self.hparams["arch"] = self.config.to_dict()
         self.hparams["init_weights"] = None  # the weights travel in the checkpoint itself
         self.init_weights_steps = start.steps if start is not None else 0
-        self.model = MeshWeaver(self.config)
+        self._build(replace(arch))  # a copy: the default is shared
         if start is not None:
             load_state(self.model, start)
-        if compile:
+
+    def _build(self, config: ModelConfig) -> None:
+        """Make ``config`` this module's architecture: its hyper-parameter (plain values, so
+        checkpoints load with ``weights_only=True``), tokenizer and freshly built model."""
+        self.config = config
+        self.hparams["arch"] = config.to_dict()
+        self.__dict__.pop("tokenizer", None)  # the cached property follows the config
+        self.model = MeshWeaver(config)
+        if self.hparams.get("compile"):
             compile_blocks(self.model)
 
     @cached_property
@@ -200,19 +205,15 @@ class MeshWeaverModule(L.LightningModule):
         if "init_weights_steps" in checkpoint:
             self.init_weights_steps = int(checkpoint["init_weights_steps"])
         saved = checkpoint.get("model_config")
-        if saved is None or ModelConfig.from_dict(saved) == self.config:
+        saved = ModelConfig.from_dict(saved) if saved is not None else self.config
+        if saved == self.config:
             return
         if self._trainer is not None:  # the optimizer already holds this model's parameters
             raise ValueError(
                 "the checkpoint's architecture differs from the configured model.arch; resume with"
                 " --ckpt_path PATH (which restores the checkpoint's model group) or the same config"
             )
-        self.config = ModelConfig.from_dict(saved)
-        self.hparams["arch"] = self.config.to_dict()
-        self.__dict__.pop("tokenizer", None)  # the cached property follows the new config
-        self.model = MeshWeaver(self.config)
-        if self.hparams.get("compile"):
-            compile_blocks(self.model)
+        self._build(saved)
 
 
 def compile_blocks(model: torch.nn.Module) -> int:

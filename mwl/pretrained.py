@@ -43,33 +43,59 @@ class Pretrained:
 
 def read_pretrained(source: str | os.PathLike) -> Pretrained:
     """Read an exported folder, a Lightning checkpoint file or a Hub repo id (``owner/name``)."""
-    path = Path(source)
+    path = _locate(source)
     if path.is_dir():
         return _read_folder(path, str(source))
-    if path.is_file():
-        return _read_checkpoint(path)
+    return _read_checkpoint(path)
+
+
+def read_pretrained_config(source: str | os.PathLike) -> dict[str, Any]:
+    """The resolved model config (``ModelConfig.to_dict()``) of a starting point, without reading
+    its weights: a folder's ``config.json``, a checkpoint memory-mapped (its tensors stay on disk)."""
+    path = _locate(source)
+    if path.is_dir():
+        return _folder_config(path, str(source))["model"]
+    return _checkpoint_model(_load_checkpoint(path, mmap=True), path)
+
+
+def _locate(source: str | os.PathLike) -> Path:
+    """The folder or checkpoint file ``source`` names (a Hub repo id is downloaded first)."""
+    path = Path(source)
+    if path.is_dir() or path.is_file():
+        return path
     if str(source).count("/") == 1 and not str(source).startswith((".", "/")):
-        return _read_folder(_download(str(source)), str(source))
+        return _download(str(source))
     raise ValueError(f"{source}: no such file or folder (nor a Hub repo id like owner/name)")
 
 
-def _read_checkpoint(path: Path) -> Pretrained:
+def _load_checkpoint(path: Path, mmap: bool = False) -> dict:
     try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
     except Exception as error:  # torch raises several types for a file that is no checkpoint
         raise ValueError(f"{path}: cannot read it as a checkpoint ({error})") from error
     if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
         raise ValueError(f"{path}: no 'state_dict' (not a Lightning checkpoint)")
-    model = checkpoint.get("model_config") or checkpoint.get("hyper_parameters", {}).get("arch")
+    return checkpoint
+
+
+def _checkpoint_model(checkpoint: dict, path: Path) -> dict[str, Any]:
+    hparams = checkpoint.get("hyper_parameters", {})
+    model = checkpoint.get("model_config") or hparams.get("arch") or hparams.get("overrides")
     if not model:
         raise ValueError(f"{path}: the checkpoint holds no resolved model config")
+    return dict(model)
+
+
+def _read_checkpoint(path: Path) -> Pretrained:
+    checkpoint = _load_checkpoint(path)
+    model = _checkpoint_model(checkpoint, path)
     state = {
         key[len(LIGHTNING_PREFIX) :]: value
         for key, value in checkpoint["state_dict"].items()
         if key.startswith(LIGHTNING_PREFIX)
     }
     steps = int(checkpoint.get("global_step", 0)) + _steps_before(checkpoint)
-    return Pretrained(dict(model), checkpoint.get("tokenizer"), state, steps, str(path))
+    return Pretrained(model, checkpoint.get("tokenizer"), state, steps, str(path))
 
 
 def _steps_before(checkpoint: dict) -> int:
@@ -80,9 +106,8 @@ def _steps_before(checkpoint: dict) -> int:
     return read_pretrained(start).steps if start and Path(start).exists() else 0
 
 
-def _read_folder(folder: Path, source: str) -> Pretrained:
-    from safetensors.torch import load_file
-
+def _folder_config(folder: Path, source: str) -> dict[str, Any]:
+    """An exported folder's ``config.json``, checked (both files must be there)."""
     config_path, weights_path = folder / CONFIG_NAME, folder / WEIGHTS_NAME
     for required in (config_path, weights_path):
         if not required.is_file():
@@ -96,6 +121,14 @@ def _read_folder(folder: Path, source: str) -> Pretrained:
             f"{config_path}: format {config.get('format')!r} version {config.get('version')!r}, "
             f"expected {FORMAT!r} version {FORMAT_VERSION}"
         )
+    return config
+
+
+def _read_folder(folder: Path, source: str) -> Pretrained:
+    from safetensors.torch import load_file
+
+    config = _folder_config(folder, source)
+    weights_path = folder / WEIGHTS_NAME
     try:
         state = load_file(str(weights_path))
     except Exception as error:  # safetensors raises its own error types

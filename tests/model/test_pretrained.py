@@ -14,7 +14,7 @@ import torch
 from mwl.cli import main as mwl_main
 from mwl.lit import MeshWeaverModule
 from mwl.model import MeshWeaver, ModelConfig
-from mwl.pretrained import read_pretrained
+from mwl.pretrained import read_pretrained, read_pretrained_config
 
 TINY = ModelConfig.preset("tiny", partition=(4, 8), cond_tokens=4)
 
@@ -53,6 +53,8 @@ def test_export_then_from_pretrained_gives_identical_logits(tmp_path: Path, batc
         assert torch.equal(ours, theirs)
     # a Lightning checkpoint loads the same way
     direct = MeshWeaver.from_pretrained(str(ckpt))
+    # the architecture alone, without reading the weights, from either form
+    assert read_pretrained_config(ckpt) == read_pretrained_config(tmp_path / "export") == config["model"]
     assert all(torch.equal(a, b) for a, b in zip(_logits(direct, batch), _logits(loaded, batch), strict=True))
 
 
