@@ -82,6 +82,15 @@ class MeshWeaverCLI(LightningCLI):
             self._parser(subcommand).set_defaults({"model.arch": asdict(start)})
         return super().parse_arguments(parser, args)
 
+    def instantiate_classes(self) -> None:
+        """Build the classes, then wire them: the DataModule learns the architecture it feeds
+        and the prediction writer (``MeshDataModule.attach``); the writer hands the module its
+        sampling settings when prediction starts."""
+        super().instantiate_classes()
+        subcommand = self.config.get("subcommand")
+        init = self.config_init[subcommand] if subcommand else self.config_init
+        self.datamodule.attach(self.model.config, init["writer"])
+
     def _parse_ckpt_path(self) -> None:
         """Restore the ``model`` group from ``--ckpt_path``'s hyper-parameters (as LightningCLI
         does), upgraded first when the checkpoint predates the typed ``model.arch``."""

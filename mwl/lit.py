@@ -27,7 +27,8 @@ import torch
 from mwl.batch import MeshBatch
 from mwl.model import MeshWeaver, ModelConfig
 from mwl.model.config import TINY
-from mwl.predict import GenerationProgress, PredictBatch, SamplingConfig, input_seed, sampling_of
+from mwl.model.generate import DEFAULT_SAMPLING
+from mwl.predict import GenerationProgress, PredictBatch, SamplingConfig, input_seed
 from mwl.pretrained import load_state, read_pretrained
 
 
@@ -81,6 +82,7 @@ class MeshWeaverModule(L.LightningModule):
         self.save_hyperparameters()
         self.hparams["init_weights"] = None  # the weights travel in the checkpoint itself
         self.init_weights_steps = start.steps if start is not None else 0
+        self.sampling: SamplingConfig = DEFAULT_SAMPLING  # predict_step's; the writer hands its own over
         self._build(replace(arch))  # a copy: the default is shared
         if start is not None:
             load_state(self.model, start)
@@ -136,14 +138,15 @@ class MeshWeaverModule(L.LightningModule):
     # ---- prediction
 
     def predict_step(self, batch: PredictBatch, batch_idx: int) -> list[dict[str, Any]]:
-        """Generate token arrays for the valid inputs of ``batch`` with the writer's sampling settings.
+        """Generate token arrays for the valid inputs of ``batch`` with ``self.sampling`` (what the
+        ``MeshPredictionWriter`` hands over when prediction starts; defaults without one).
 
         Returns one dict per valid input: ``tokens`` (int array ``[L, n_levels]``), ``steps``,
         ``seconds`` (the batch's generation time) and ``batch_size``.
         """
         if batch.batch_size == 0:
             return []
-        sampling = sampling_of(self.trainer) if self._trainer is not None else SamplingConfig()
+        sampling = self.sampling
         generators = [
             torch.Generator(device=self.device).manual_seed(input_seed(sampling.seed, item.name))
             for item in batch.items

@@ -188,8 +188,15 @@ def test_memory_budget_keeps_ranks_equal_and_logs_the_costliest_batch(tmp_path: 
     single = max(cost.bytes([(40, 30)]), cost.bytes([(3, 30)]))
     datasets = []
     for rank in range(2):
-        data = MeshDataModule(root, max_tokens=400, max_batch_size=8, max_memory_gb=1.2 * single / 2**30)
-        data.num_workers, data.memory_model = 0, cost
+        data = MeshDataModule(
+            root,
+            max_tokens=400,
+            max_batch_size=8,
+            max_memory_gb=1.2 * single / 2**30,
+            num_points=64,
+            num_workers=0,
+        )
+        data.attach(cost.config)
         data.setup("fit")
         with caplog.at_level("INFO"):
             dataset = data.batches("train")
@@ -439,7 +446,7 @@ def test_refuses_shards_of_another_tokenizer(tmp_path: Path) -> None:
     other = dict(TOKENIZER, partition=[8, 16])
     root = write_random_shards(tmp_path / "other", {"train": [2], "val": [1]}, tokenizer=other)
     data = MeshDataModule(root, num_workers=0)
-    data.expected_tokenizer = TOKENIZER
+    data.attach(ModelConfig.preset("tiny", partition=tuple(TOKENIZER["partition"])))
     with pytest.raises(ValueError) as error:
         data.setup("fit")
     assert "[8, 16]" in str(error.value) and "[16, 8]" in str(error.value)

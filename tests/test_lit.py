@@ -118,6 +118,7 @@ def test_fit_logs_per_level_losses_and_validates(tmp_path: Path) -> None:
         limit_val_batches=1,
         gradient_clip_val=1.0,
     )
+    data.attach(module.config)
     trainer.fit(module, data)
     metrics = trainer.callback_metrics
     for key in (

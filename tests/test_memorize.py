@@ -83,6 +83,7 @@ def test_tiny_memorises_two_meshes_and_regenerates_them(tmp_path: Path, prune: f
         limit_val_batches=0,
         gradient_clip_val=1.0,
     )
+    data.attach(module.config)
     try:
         trainer.fit(module, data)
         assert min(stop.accuracy.values()) >= 0.99, stop.accuracy

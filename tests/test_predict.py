@@ -57,6 +57,7 @@ def predict(module, inputs: Path, out: Path, **writer_args) -> MeshPredictionWri
     writer = MeshPredictionWriter(str(out), metrics_preset="bpt", **writer_args)
     trainer = L.Trainer(accelerator="cpu", callbacks=[writer], logger=False, enable_progress_bar=False)
     data = MeshDataModule(predict=str(inputs), max_batch_size=2, num_points=256, num_workers=0)
+    data.attach(module.config, writer)
     trainer.predict(module, datamodule=data, return_predictions=False)
     return writer
 
@@ -161,6 +162,7 @@ def test_each_output_depends_on_the_seed_and_its_name_only(tmp_path: Path) -> No
         data = MeshDataModule(
             predict=str(tmp_path / "in"), max_batch_size=batch_size, num_points=256, num_workers=0
         )
+        data.attach(module.config, writer)
         trainer.predict(module, datamodule=data, return_predictions=False)
         return {p.name: p.read_bytes() for p in sorted((tmp_path / out).glob("*.tokens.npy"))}
 

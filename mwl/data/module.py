@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Callable
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import lightning as L
 import numpy as np
@@ -22,8 +22,12 @@ from mwl.data.shards import (
     shard_tokenizer_config,
     sibling_val_spec,
 )
+from mwl.model.config import ModelConfig
 from mwl.model.memory import GIB, BatchCost
 from mwl.schema import parent_of
+
+if TYPE_CHECKING:
+    from mwl.predict import MeshPredictionWriter
 
 DEFAULT_PREDICT_POINTS = 8192  # points per input when --data.num_points is null
 
@@ -43,7 +47,7 @@ class MeshDataModule(L.LightningDataModule):
         max_memory_gb: Memory budget per batch (GiB): the model's predicted peak of a training
             step on the batch (:mod:`mwl.model.memory`: parameters, optimizer, activations of
             this architecture and precision) stays within it, as well as ``max_tokens``. Needs
-            the model (a Trainer with a ``MeshWeaverModule``). ``None``: tokens only. Either way
+            the model (:meth:`attach`). ``None``: tokens only. Either way
             the predicted cost of the costliest training batch is logged at start-up.
         max_length: Drop samples with more token rows than this (``None``: keep all).
         num_points: Points per sample fed to the point encoder (random subset for training;
@@ -106,13 +110,24 @@ class MeshDataModule(L.LightningDataModule):
         self.augment_rotation = augment_rotation
         self.augment_scale = (float(augment_scale[0]), float(augment_scale[1]))
         self.up_axis = up_axis
-        self.expected_tokenizer: dict | None = None  # set by hand when used without a Trainer
-        self.memory_model: BatchCost | None = None  # likewise, for max_memory_gb without a Trainer
+        self.model_config: ModelConfig | None = None  # the model fed (attach)
+        self.writer: MeshPredictionWriter | None = None  # the prediction writer (attach)
         # prediction deals inputs to ranks, so a rank may get none (training ranks never do)
         self.allow_zero_length_dataloader_with_multiple_devices = True
         self._indexes: dict[str, ShardIndex] = {}
         self._resume: dict | None = None
         self._train_batches: ShardBatches | None = None
+        self._served = 0  # training batches of the current epoch handed to the model
+
+    def attach(self, config: ModelConfig, writer: MeshPredictionWriter | None = None) -> None:
+        """Name the model this DataModule feeds, and for ``mwl predict`` the writer of its outputs.
+
+        The architecture's tokenizer is checked against the shards' and drives online
+        augmentation and the prediction grid; the architecture prices batches for
+        ``max_memory_gb``; the writer's seed fixes each input's points, and its finished outputs
+        are skipped. ``mwl`` calls this; in Python call it before ``trainer.fit`` / ``predict``.
+        """
+        self.model_config, self.writer = config, writer
 
     # ---- shards
 
@@ -127,11 +142,7 @@ class MeshDataModule(L.LightningDataModule):
         return self.test if self.test is not None else self.split_spec("val")
 
     def _tokenizer_config(self) -> dict | None:
-        trainer = self.trainer
-        module = trainer.lightning_module if trainer is not None else None
-        if module is not None and hasattr(module, "tokenizer"):
-            return module.tokenizer.config()
-        return self.expected_tokenizer
+        return self.model_config.tokenizer().config() if self.model_config is not None else None
 
     def index(self, split: str) -> ShardIndex | None:
         """The (cached) index of ``split``; ``None`` when the split has no shards."""
@@ -155,6 +166,11 @@ class MeshDataModule(L.LightningDataModule):
 
     def setup(self, stage: str) -> None:
         splits = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",)}.get(stage, ())
+        if splits and self.model_config is None and self.trainer is not None:
+            rank_zero_warn(
+                "MeshDataModule.attach(model.config) was not called: the shards' tokenizer is not"
+                " checked against the model's (mwl fit attaches it)"
+            )
         for split in splits:
             self.index(split)
 
@@ -183,8 +199,7 @@ class MeshDataModule(L.LightningDataModule):
         cost = self._memory_model()
         if self.max_memory_gb is not None and cost is None:
             raise ValueError(
-                "max_memory_gb needs the model's architecture: train through a Trainer with a "
-                "MeshWeaverModule (or set the DataModule's memory_model to a mwl.model.memory.BatchCost)"
+                "max_memory_gb needs the model's architecture: call attach(model.config) first (mwl fit does)"
             )
         dataset = ShardBatches(
             index,
@@ -205,14 +220,15 @@ class MeshDataModule(L.LightningDataModule):
         return dataset
 
     def _memory_model(self) -> BatchCost | None:
-        """The memory model of the attached module's architecture, precision and world size."""
+        """The memory model of the attached architecture, at the trainer's precision and world size."""
+        if self.model_config is None:
+            return None
         trainer = self.trainer
-        module = trainer.lightning_module if trainer is not None else None
-        config = getattr(module, "config", None)
-        if config is None:
-            return self.memory_model
-        precision = "bf16" if str(trainer.precision).startswith("bf16") else "fp32"
-        return BatchCost(config, precision, self.num_points or DEFAULT_PREDICT_POINTS, trainer.world_size > 1)
+        precision = "bf16" if trainer is not None and str(trainer.precision).startswith("bf16") else "fp32"
+        world_size, _ = self._distributed()
+        return BatchCost(
+            self.model_config, precision, self.num_points or DEFAULT_PREDICT_POINTS, world_size > 1
+        )
 
     def _report_memory(self, dataset: ShardBatches, cost: BatchCost) -> None:
         """Log what the costliest batch of epoch 0 will take (and warn when it exceeds the budget)."""
@@ -250,25 +266,26 @@ class MeshDataModule(L.LightningDataModule):
         return [] if dataset is None else self._loader(dataset, lambda: (0, 0))
 
     def predict_dataloader(self) -> DataLoader:
-        from mwl.predict import prediction_loader, prediction_writer
+        from mwl.predict import prediction_loader
 
         if self.predict is None:
             raise ValueError("MeshDataModule: no prediction inputs given (--data.predict FILES_OR_FOLDERS)")
-        trainer = self.trainer
-        if trainer is None or trainer.lightning_module is None:
+        if self.model_config is None:
             raise ValueError(
-                "MeshDataModule: prediction needs the model attached (it sets the grid resolution)"
+                "MeshDataModule: prediction needs the model: call attach(model.config, writer) first"
+                " (mwl predict does; the model's grid sets the voxel resolution)"
             )
-        writer = prediction_writer(trainer)  # its seed and its finished outputs
+        world_size, rank = self._distributed()
+        writer = self.writer  # its seed and its finished outputs
         return prediction_loader(
             self.predict,
-            resolution=trainer.lightning_module.tokenizer.resolution,
+            resolution=self.model_config.resolution,
             num_points=self.num_points or DEFAULT_PREDICT_POINTS,
             num_workers=self.num_workers,
             batch_size=self.max_batch_size,
             seed=writer.sampling.seed if writer is not None else 0,
-            world_size=trainer.world_size,
-            rank=trainer.global_rank,
+            world_size=world_size,
+            rank=rank,
             is_done=writer.is_done if writer is not None else None,
         )
 
@@ -279,8 +296,12 @@ class MeshDataModule(L.LightningDataModule):
         trainer = self.trainer
         epoch = trainer.current_epoch if trainer is not None else 0
         resume, self._resume = self._resume, None
-        if resume is None:
-            return epoch, 0
+        position = self._resumed_position(resume) if resume is not None else (epoch, 0)
+        self._served = position[1]
+        return position
+
+    def _resumed_position(self, resume: dict) -> tuple[int, int]:
+        """Where the interrupted run's saved position ``resume`` (``state_dict``) continues."""
         world_size, _ = self._distributed()
         if resume["world_size"] != world_size or resume["seed"] != self.seed:
             warnings.warn(
@@ -300,10 +321,16 @@ class MeshDataModule(L.LightningDataModule):
         world_size, _ = self._distributed()
         return {
             "epoch": trainer.current_epoch,
-            "batches": trainer.fit_loop.epoch_loop.batch_progress.current.processed,
+            "batches": self._served,
             "world_size": world_size,
             "seed": self.seed,
         }
+
+    def on_before_batch_transfer(self, batch, dataloader_idx: int):
+        """Count the training batches the model receives (the resume position of ``state_dict``)."""
+        if self.trainer is not None and self.trainer.training:
+            self._served += 1
+        return batch
 
     def load_state_dict(self, state_dict: dict) -> None:
         self._resume = dict(state_dict) if state_dict else None

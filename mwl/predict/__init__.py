@@ -30,7 +30,7 @@ from mwl.predict.inputs import (
     read_input,
 )
 from mwl.predict.sampling import GenerationProgress, input_seed
-from mwl.predict.writer import MeshPredictionWriter, input_reference, prediction_writer, sampling_of
+from mwl.predict.writer import MeshPredictionWriter, input_reference
 
 __all__ = [
     "INPUT_SUFFIXES",
@@ -47,7 +47,5 @@ __all__ = [
     "input_seed",
     "is_point_cloud",
     "prediction_loader",
-    "prediction_writer",
     "read_input",
-    "sampling_of",
 ]

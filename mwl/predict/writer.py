@@ -20,20 +20,6 @@ from mwl.predict.inputs import PredictBatch, PredictItem
 log = logging.getLogger("mwl.predict")
 
 
-def prediction_writer(trainer: L.Trainer | None) -> MeshPredictionWriter | None:
-    """The trainer's ``MeshPredictionWriter`` (the one ``mwl predict`` configures), if any."""
-    writers = (
-        [c for c in trainer.callbacks if isinstance(c, MeshPredictionWriter)] if trainer is not None else []
-    )
-    return writers[0] if writers else None
-
-
-def sampling_of(trainer: L.Trainer) -> SamplingConfig:
-    """The sampling settings of the trainer's ``MeshPredictionWriter`` (defaults when it has none)."""
-    writer = prediction_writer(trainer)
-    return writer.sampling if writer is not None else SamplingConfig()
-
-
 def input_reference(item: PredictItem, preset: str, seed: int):
     """Reference samples of an input's surface for ``mwl.metrics``: the mesh, or the points as given.
 
@@ -77,6 +63,9 @@ class MeshPredictionWriter(BasePredictionWriter):
         surface: Surface guard: at the finest level, mask cells that would close a face whose
             centroid or new edges' midpoints lie off the input's occupied voxels (dilated by one
             cell). See docs/model.md.
+        coverage: Coverage guard: while the output's faces come within a cell of less than this
+            share of the input's occupied voxels, an EOS the model asks for opens a new patch at
+            an uncovered voxel instead (``None``: off). See docs/model.md.
         metrics: Score each output against its input surface with ``mwl.metrics``.
         metrics_preset: ``mwl.metrics`` preset (``default`` = 100K samples, ``10k``, ``bpt``).
         preview: Also write ``OUT/<name>.png`` (input and output, several views).
@@ -97,6 +86,7 @@ class MeshPredictionWriter(BasePredictionWriter):
         scaffold: bool | None = None,
         orient: bool = True,
         surface: bool = False,
+        coverage: float | None = None,
         metrics: bool = True,
         metrics_preset: str = "default",
         preview: bool = False,
@@ -106,7 +96,7 @@ class MeshPredictionWriter(BasePredictionWriter):
         super().__init__(write_interval="batch")
         self.output_dir = Path(output_dir)
         self.sampling = SamplingConfig(
-            temperature, top_p, top_k, seed, max_faces, max_steps, scaffold, orient, surface
+            temperature, top_p, top_k, seed, max_faces, max_steps, scaffold, orient, surface, coverage
         )
         self.metrics, self.metrics_preset, self.preview = metrics, metrics_preset, preview
         self.suffix = suffix.lstrip(".").lower()
@@ -121,6 +111,8 @@ class MeshPredictionWriter(BasePredictionWriter):
         return all(p.is_file() for p in self.outputs(name))
 
     def on_predict_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        """Hand the module its sampling settings (``MeshWeaverModule.sampling``) and start the outputs."""
+        pl_module.sampling = self.sampling
         self.output_dir.mkdir(parents=True, exist_ok=True)
         self.written, self.failed = [], []
 
