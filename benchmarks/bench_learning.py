@@ -40,7 +40,7 @@ CONFIG = REPO / "configs" / "learning.yaml"
 PARTITION = "4,8"  # must match model.arch.partition in configs/learning.yaml
 RESOLUTION = 32
 HELDOUT_SEED = 99
-SHOWN_SAMPLING = ("temperature", "top_p", "top_k", "scaffold", "orient", "surface")
+SHOWN_SAMPLING = ("temperature", "top_p", "top_k", "scaffold", "orient", "surface", "coverage")
 
 
 def _shown(path: Path) -> str:
@@ -308,7 +308,7 @@ def report_markdown(summary: dict, command: str) -> str:
         f" generation {out['generation_seconds']:.0f} s in all.",
         "Sampling: "
         + ", ".join(f"{k} {v}" for k, v in (out.get("sampling") or {}).items() if k in SHOWN_SAMPLING)
-        + " (orient, surface: the guards of docs/model.md).",
+        + " (orient, surface, coverage: the guards of docs/model.md).",
         "",
         "![inputs (grey) beside outputs (blue)](learning_sheet.png)",
         "",

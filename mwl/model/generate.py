@@ -41,7 +41,8 @@ class SamplingConfig:
     before sampling. ``seed``: each input's stream is ``input_seed(seed, name)`` in
     ``mwl predict``. Rows per mesh: ``max_steps``, else ``2 * max_faces``. ``scaffold``:
     mask empty voxels (``None``: the model config's default). ``orient`` and ``surface``:
-    the orientation and surface guards (docs/model.md; ours, not the paper's)."""
+    the orientation and surface guards; ``coverage``: the coverage guard, the share of occupied
+    voxels the faces must reach before EOS (docs/model.md; all three ours, not the paper's)."""
 
     temperature: float = 0.5
     top_p: float | None = None
@@ -52,8 +53,11 @@ class SamplingConfig:
     scaffold: bool | None = None
     orient: bool = True
     surface: bool = False
+    coverage: float | None = None
 
     def __post_init__(self) -> None:
+        if self.coverage is not None and not 0 < self.coverage <= 1:
+            raise ValueError(f"coverage must be in (0, 1], got {self.coverage}")
         if self.temperature < 0:
             raise ValueError(f"temperature must be >= 0, got {self.temperature}")
         if self.top_p is not None and not 0 < self.top_p <= 1:
@@ -155,7 +159,7 @@ def sample(
         torch.full((b,), -2, dtype=torch.long, device=device), torch.zeros_like(done), fine_zero, fine_zero
     )
     seen = torch.zeros(b, 2, dtype=torch.bool, device=device)  # a center / a vertex was emitted
-    guards = _Guards.build(voxel_coords, points, grid.resolution, sampling.orient, sampling.surface)
+    guards = _Guards.build(voxel_coords, points, grid.resolution, sampling)
     x = model.embedding.start(b)  # (B, 1, D)
     for step in range(max_steps):
         anchors = (torch.stack([state.center, state.prev], dim=1), seen)  # what the locality bias reads
@@ -171,6 +175,8 @@ def sample(
         vertex = grid.is_vertex(row[:, 0])
         opened = grid.is_center(row[:, 0]) if grid.center_vocab else vertex & (state.ring == -1)
         seen = seen | torch.stack([opened, vertex], dim=1)
+        if guards.coverage is not None:
+            guards.coverage.add(grid, state, row, parent, opened)
         state = _advance(grid, state, row, parent)
         if progress is not None:
             progress(step, tokens[:, : step + 1], done)
@@ -187,21 +193,96 @@ def sample(
 class _Guards:
     """What the sampling guards read: the condition points ``[B, P, 6]`` and a k-d tree of each
     condition's points (orientation guard; ``None``: off), and the distance field
-    ``[B, R, R, R]`` (surface guard; ``None``: off)."""
+    ``[B, R, R, R]`` (surface guard; ``None``: off), and what the faces cover so far (coverage
+    guard; ``None``: off)."""
 
     points: Tensor | None
     trees: list | None
     distance: Tensor | None
+    coverage: _Coverage | None
 
     @classmethod
     def build(
-        cls, voxel_coords: Tensor, points: Tensor, resolution: int, orient: bool, surface: bool
+        cls, voxel_coords: Tensor, points: Tensor, resolution: int, sampling: SamplingConfig
     ) -> _Guards:
         from scipy.spatial import cKDTree
 
+        b = points.shape[0]
+        orient = sampling.orient
         trees = [cKDTree(p[:, :3].double().cpu().numpy()) for p in points] if orient else None
-        distance = _surface_distance(voxel_coords, points.shape[0], resolution) if surface else None
-        return cls(points if orient else None, trees, distance)
+        distance = _surface_distance(voxel_coords, b, resolution) if sampling.surface else None
+        coverage = None
+        if sampling.coverage is not None:
+            coverage = _Coverage.build(voxel_coords, b, resolution, sampling.coverage)
+        return cls(points if orient else None, trees, distance, coverage)
+
+
+COVER_REACH = 1  # cells: a face covers the voxels within this Chebyshev distance of its points
+
+
+@dataclass
+class _Coverage:
+    """The coverage guard's state: the occupied voxels ``[B, R, R, R]``, those a generated face
+    has come within ``COVER_REACH`` cells of, the share ``target`` of occupied voxels to reach
+    before EOS, and ``seeking`` ``[B]``: the row asked for EOS too early, so the patch it opens
+    instead must start at an uncovered voxel. When the model asks to stop while holes remain,
+    it opens a new patch in one of them; the model itself chooses which and weaves it."""
+
+    occupied: Tensor
+    covered: Tensor
+    target: float
+    seeking: Tensor
+
+    @classmethod
+    def build(cls, voxel_coords: Tensor, b: int, resolution: int, target: float) -> _Coverage:
+        occupied = torch.zeros(
+            b, resolution, resolution, resolution, dtype=torch.bool, device=voxel_coords.device
+        )
+        c = voxel_coords.long()
+        occupied[c[:, 0], c[:, 1], c[:, 2], c[:, 3]] = True
+        seeking = torch.zeros(b, dtype=torch.bool, device=voxel_coords.device)
+        return cls(occupied, torch.zeros_like(occupied), target, seeking)
+
+    def short(self) -> Tensor:
+        """Bool ``[B]``: inputs whose faces cover less than ``target`` of the occupied voxels."""
+        reached = (self.occupied & self.covered).sum((1, 2, 3))
+        return reached < self.target * self.occupied.sum((1, 2, 3))
+
+    def holes(self, grid, parent: Tensor, level: int) -> Tensor:
+        """Bool ``[B, D^3]``: level-``level`` candidate cells holding an uncovered occupied voxel."""
+        scale = grid.resolution // grid.resolutions[level]
+        r = grid.resolutions[level]
+        b = parent.shape[0]
+        open_ = (self.occupied & ~self.covered).view(b, r, scale, r, scale, r, scale).any(6).any(4).any(2)
+        cells = grid.children(parent, level)  # (B, D^3, 3)
+        batch = torch.arange(b, device=parent.device)[:, None].expand(cells.shape[:2])
+        return open_[batch, cells[..., 0], cells[..., 1], cells[..., 2]]
+
+    def add(self, grid, state: _Grammar, row: Tensor, fine: Tensor, opened: Tensor) -> None:
+        """Mark what the face closed by ``row`` (finest cell ``fine`` ``[B, 3]``) covers, and end
+        the search for a hole where ``opened`` ``[B]`` says the row started a patch."""
+        vertex = grid.is_vertex(row[:, 0]) & ~opened
+        formed = vertex & (state.ring >= 1) & ~(fine == state.center).all(-1)
+        self.seeking &= ~opened
+        for i in torch.nonzero(formed)[:, 0].tolist():
+            corners = torch.stack([state.center[i], state.prev[i], fine[i]]).float()  # (3, 3)
+            cells = _raster(corners, self.covered.shape[1])
+            self.covered[i, cells[:, 0], cells[:, 1], cells[:, 2]] = True
+
+
+def _raster(corners: Tensor, resolution: int) -> Tensor:
+    """Long ``[N, 3]``: the cells within ``COVER_REACH`` of points spaced at most half a cell
+    apart over the triangle ``corners`` ``[3, 3]`` (cell coordinates)."""
+    a, b, c = corners
+    steps = int(torch.stack([(b - a).norm(), (c - a).norm(), (c - b).norm()]).max().item() * 2) + 1
+    t = torch.linspace(0, 1, steps + 1, device=corners.device)
+    u, v = torch.meshgrid(t, t, indexing="ij")
+    keep = u + v <= 1 + 1e-6
+    points = a + u[keep, None] * (b - a) + v[keep, None] * (c - a)  # (N, 3)
+    reach = torch.arange(-COVER_REACH, COVER_REACH + 1, device=corners.device)
+    offsets = torch.cartesian_prod(reach, reach, reach)  # (K, 3)
+    cells = (points.round().long()[:, None] + offsets).reshape(-1, 3)
+    return cells.clamp(0, resolution - 1).unique(dim=0)
 
 
 class _RowPicker:
@@ -230,6 +311,8 @@ class _RowPicker:
             self.logits_out[level].append(logits)  # (B, V_l)
         allowed = self.choices(level)
         choice = _pick(logits.masked_fill(~allowed, NEG_INF), self.sampling, self.generator)
+        if level == 0 and self.guards.coverage is not None:
+            choice = self.instead_of_eos(logits, choice)
         if level == 0:
             self.special = ~grid.is_vertex(choice)
             self.center_row = grid.is_center(choice)
@@ -261,11 +344,60 @@ class _RowPicker:
         if guards.distance is not None:  # cells on the surface, else the least far off
             excess = _on_surface(grid, guards.distance, parent, state, level)  # (B, D^3)
             allowed = _prefer(allowed, excess, special, level, tie=SURFACE_TIE)
+        if guards.coverage is not None and bool(guards.coverage.seeking.any()):
+            allowed = self.seek(allowed, level)
         if level == 0:
             allowed[~allowed.any(-1), grid.eos] = True
         else:
             allowed |= special[:, None]
         return allowed
+
+    def instead_of_eos(self, logits: Tensor, choice: Tensor) -> Tensor:
+        """The coverage guard at level 0: rows that chose EOS ``[B]`` while their faces cover too
+        little choose again, the start of a new patch (BOS, or a center with center_vocab) at an
+        uncovered voxel; where the grammar allows no patch start, EOS stands. Only those rows
+        draw again, so every other row's random stream is untouched."""
+        grid, coverage = self.model.grid, self.guards.coverage
+        early = (choice == grid.eos) & coverage.short()
+        if not bool(early.any()):
+            return choice
+        coverage.seeking |= early
+        again = self.choices(0)  # (B, V_0), now preferring uncovered centers
+        starts = torch.zeros_like(again)
+        if grid.center_vocab:
+            starts[:, grid.cells0 : 2 * grid.cells0] = True
+        else:
+            starts[:, grid.bos] = True
+        again &= starts
+        redo = early & again.any(-1)
+        coverage.seeking &= ~early | redo
+        rows = torch.nonzero(redo)[:, 0]
+        if rows.numel() == 0:
+            return choice
+        gen = self.generator
+        if gen is not None and not isinstance(gen, torch.Generator):
+            gen = [gen[i] for i in rows.tolist()]
+        picked = _pick(logits[rows].masked_fill(~again[rows], NEG_INF), self.sampling, gen)
+        return choice.index_put((rows,), picked)
+
+    def seek(self, allowed: Tensor, level: int) -> Tensor:
+        """Narrow the patch-start choices of the rows the coverage guard sent looking for a hole
+        to the cells that hold an uncovered occupied voxel (where any is allowed)."""
+        grid, coverage, state = self.model.grid, self.guards.coverage, self.state
+        if grid.center_vocab:
+            rows = coverage.seeking & (self.center_row if level > 0 else torch.ones_like(coverage.seeking))
+        else:
+            rows = coverage.seeking & (state.ring == -1)
+        if not bool(rows.any()):
+            return allowed
+        miss = (~coverage.holes(grid, self.parent, level) & rows[:, None]).float()  # (B, D^3)
+        penalty = miss
+        if level == 0:
+            penalty = allowed.new_zeros(allowed.shape, dtype=torch.float32)
+            start = grid.cells0 if grid.center_vocab else 0
+            penalty[:, start : start + grid.cells0] = miss
+        best = penalty.masked_fill(~allowed, float("inf")).amin(-1, keepdim=True)  # (B, 1)
+        return allowed & (penalty <= best)
 
 
 def _allowed(

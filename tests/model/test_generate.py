@@ -267,3 +267,58 @@ def test_surface_guard_keeps_faces_on_the_occupied_voxels(batch_of):
     # an untrained model jumps between random coarse cells, so many faces cannot be on the surface;
     # the guard still picks the nearest fine cells
     assert unguarded > 0.3 and guarded < unguarded - 0.05
+
+
+def _covered_share(tokenizer, tokens, voxel_coords, b: int) -> float:
+    """Share of input ``b``'s occupied voxels within one cell (Chebyshev) of a point of a decoded face,
+    from points every tenth of a cell over each face."""
+    cells, faces = tokenizer.decode(tokens)
+    r = tokenizer.resolution
+    occupied = torch.zeros(r, r, r, dtype=torch.bool)
+    mine = voxel_coords[voxel_coords[:, 0] == b, 1:]
+    occupied[mine[:, 0], mine[:, 1], mine[:, 2]] = True
+    near = torch.zeros_like(occupied)
+    corners = torch.as_tensor(cells, dtype=torch.float32)[
+        torch.as_tensor(faces, dtype=torch.long)
+    ]  # (F, 3, 3)
+    t = torch.linspace(0, 1, 11 * r)
+    for a, p, q in corners:
+        n = int(max((p - a).norm(), (q - a).norm(), (q - p).norm()) * 10) + 2
+        u, v = torch.meshgrid(t[:: max(1, len(t) // n)], t[:: max(1, len(t) // n)], indexing="ij")
+        keep = u + v <= 1
+        points = (a + u[keep, None] * (p - a) + v[keep, None] * (q - a)).round().long()
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                for dz in (-1, 0, 1):
+                    c = (points + torch.tensor([dx, dy, dz])).clamp(0, r - 1)
+                    near[c[:, 0], c[:, 1], c[:, 2]] = True
+    return float((occupied & near).sum() / occupied.sum())
+
+
+def test_coverage_guard_holds_eos_until_the_faces_reach_the_occupied_voxels(batch_of, monkeypatch):
+    model = tiny()
+    batch = batch_of(model.config)
+    tokenizer = model.config.tokenizer()
+    head_logits = model.head_logits
+
+    def eager_to_stop(level, *args, **kwargs):  # a model that asks for EOS at every chance
+        logits = head_logits(level, *args, **kwargs)
+        if level == 0:
+            logits[:, model.grid.eos] += 8.0
+        return logits
+
+    monkeypatch.setattr(model, "head_logits", eager_to_stop)
+    generator = torch.Generator().manual_seed(3)
+    target, limit = 0.6, 400
+    for coverage in (None, target):
+        settings = SamplingConfig(max_steps=limit, temperature=1.0, orient=False, coverage=coverage)
+        out = sample(model, batch.voxel_coords, batch.points, settings, generator=generator)
+        shares = []
+        for b in range(2):
+            rows = out.tokens[b, : out.lengths[b]]
+            assert rows[-1, 0] == model.grid.eos or out.lengths[b] == limit
+            shares.append(_covered_share(tokenizer, rows.numpy(), batch.voxel_coords, b))
+        if coverage is None:
+            assert max(shares) < target, shares  # it stops with most of the surface bare
+        else:
+            assert min(shares) >= target, shares
