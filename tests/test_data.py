@@ -17,6 +17,7 @@ from mwl.batch import PAD, MeshBatch
 from mwl.data import MeshDataModule, ShardBatches, ShardIndex, deal_batches, pack_batches, resolve_shards
 from mwl.model import ModelConfig
 from mwl.model.memory import BatchCost
+from mwl.schema import FIELDS
 from mwl.tokenizer import MeshTokenizer
 
 TOKENIZER = {
@@ -551,3 +552,95 @@ def test_online_augmentation_needs_stored_meshes_and_plain_shards_have_none(tmp_
         online.batches("train")
     with pytest.raises(ValueError, match="augment_rotation"):
         MeshDataModule(train=str(shards), augment_rotation="sideways")
+
+
+def _stream(shards, rank: int = 0, world_size: int = 2, **overrides):
+    from mwl.data.streaming import StreamBatches
+
+    args = dict(
+        batches=7, max_tokens=100, max_batch_size=3, bucket_size=8, shuffle=True, seed=0, num_points=32
+    )
+    return StreamBatches(shards, world_size=world_size, rank=rank, **{**args, **overrides})
+
+
+def _stored_tokens(root: Path) -> set[bytes]:
+    index = ShardIndex.build(resolve_shards(root, "train"))
+    dataset = ShardBatches(
+        index, max_tokens=10**6, max_batch_size=1, bucket_size=1, shuffle=False, seed=0, num_points=None
+    )
+    return {dataset.load(row, 0)["tokens"].astype(np.int64).tobytes() for row in range(len(index))}
+
+
+def _samples_of(batch: MeshBatch) -> list[bytes]:
+    return [batch.tokens[i, : batch.lengths[i]].numpy().tobytes() for i in range(batch.batch_size)]
+
+
+def test_streaming_gives_every_rank_the_same_batch_count_within_the_budget(tmp_path: Path) -> None:
+    from mwl.data.streaming import stream_locations
+
+    root = write_random_shards(tmp_path / "s", {"train": [9, 2, 5]})
+    piped = stream_locations(f"pipe:cat {root}/train-{{000000..000002}}.tar")
+    assert piped == [f"pipe:cat {root}/train-00000{i}.tar" for i in range(3)]
+    stored = _stored_tokens(root)
+    seen: set[bytes] = set()
+    for rank in range(2):
+        batches = list(_stream(piped, rank))
+        assert len(batches) == 7  # uneven shards, the same count on each rank
+        for batch in batches:
+            assert batch.batch_size <= 3 and (batch.batch_size == 1 or batch.num_tokens() <= 100)
+            assert set(_samples_of(batch)) <= stored
+            seen |= set(_samples_of(batch))
+        local = list(_stream(stream_locations(str(root)), rank))  # the same stream from the paths
+        assert [b.tokens.tolist() for b in local] == [b.tokens.tolist() for b in batches]
+    assert len(seen) == len(stored)  # 7 batches of up to 3 per rank: every record is reached
+    resumed = _stream(piped, 0)
+    resumed.skip = 4
+    assert [b.tokens.tolist() for b in resumed] == [b.tokens.tolist() for b in list(_stream(piped, 0))[4:]]
+    # more readers than shards: each reader takes every 4th record of every shard
+    assert all(len(list(_stream(piped, rank, world_size=4))) == 7 for rank in range(4))
+
+
+def test_streaming_over_http_and_through_the_datamodule(tmp_path: Path) -> None:
+    import http.server
+    import threading
+
+    root = write_random_shards(tmp_path / "s", {"train": [6, 4], "val": [3]})
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _RangeHandler.make(root))
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    url = f"http://127.0.0.1:{server.server_address[1]}"
+    try:
+        remote = list(_stream([f"{url}/train-00000{i}.tar" for i in range(2)], 1))
+    finally:
+        server.shutdown()
+    local = list(_stream([str(root / f"train-00000{i}.tar") for i in range(2)], 1))
+    assert len(remote) == 7 and [b.tokens.tolist() for b in remote] == [b.tokens.tolist() for b in local]
+
+    spec = f"pipe:cat {root}/train-{{000000..000001}}.tar"
+    data = MeshDataModule(spec, stream=True, stream_batches=5, max_tokens=100, num_points=32, num_workers=2)
+    data.attach(ModelConfig.preset("tiny", partition=tuple(TOKENIZER["partition"])))
+    data.setup("fit")  # no index of the stream; a command names no folder, so no default validation
+    loader = data.train_dataloader()
+    assert len(loader) == 5 and len(list(loader)) == 5 and data.val_dataloader() == []
+    with pytest.raises(ValueError, match="stream_batches"):
+        MeshDataModule(spec, stream=True, num_workers=0).train_dataloader()
+    other = MeshDataModule(spec, stream=True, stream_batches=2, num_workers=0)
+    other.attach(ModelConfig.preset("tiny", partition=(8, 16)))
+    with pytest.raises(ValueError, match="tokenized with"):
+        list(other.train_dataloader())
+
+
+def test_streaming_reads_compressed_shards_and_warns_at_a_cut(tmp_path: Path) -> None:
+    import gzip
+
+    from mwl.data.streaming import stream_records
+
+    root = write_random_shards(tmp_path / "s", {"train": [6]})
+    shard = root / "train-000000.tar"
+    whole = [key for key, _ in stream_records(str(shard), FIELDS)]
+    packed = tmp_path / "train-000000.tar.gz"
+    packed.write_bytes(gzip.compress(shard.read_bytes()))
+    assert [key for key, _ in stream_records(str(packed), FIELDS)] == whole
+    cut = int(ShardIndex.build([shard]).offsets[3, 1]) + 10  # inside record 3's voxels
+    shard.write_bytes(shard.read_bytes()[:cut])
+    with pytest.warns(UserWarning, match="train-000000.tar"):
+        assert [key for key, _ in stream_records(str(shard), FIELDS)] == whole[:3]

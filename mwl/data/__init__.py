@@ -1,12 +1,15 @@
 """`MeshDataModule`: token-budget batches of prepared samples from webdataset shards (docs/data.md).
 
-Why random access instead of streaming: every rank must see the same number of
+Why random access by default: every rank must see the same number of
 batches per epoch (or DDP deadlocks in the gradient all-reduce), batches are
 bounded by a token budget, and ``--ckpt_path last`` must resume the data order
 exactly. All three need the per-sample sequence lengths before the epoch starts,
 so the shards are indexed once (tar headers + the 128-byte ``tokens.npy`` header
-of every sample, no payload is read) and then read by offset. Shards must lie on
-a file system (local disk, NFS, a mounted bucket); brace patterns name them.
+of every sample, no payload is read; or their record tables) and then read by
+offset, from a file system or an fsspec URL. Sources that can only be read front to
+back (``pipe:``, ``.tar.gz``) take the streaming mode (:mod:`mwl.data.streaming`:
+``stream=True``), which keeps the budgets and the equal batch counts but packs within
+buffers.
 
 Per epoch, every rank computes the same global plan from ``(seed, epoch)``:
 shuffle, sort by length inside buffers of ``bucket_size`` samples, pack greedily
@@ -28,6 +31,7 @@ from mwl.data.shards import (
     shard_tokenizer_config,
     sibling_val_spec,
 )
+from mwl.data.streaming import StreamBatches, stream_locations
 
 __all__ = [
     "resolve_shards",
@@ -40,5 +44,7 @@ __all__ = [
     "collate",
     "OnlineAugmentation",
     "ShardBatches",
+    "StreamBatches",
+    "stream_locations",
     "MeshDataModule",
 ]

@@ -22,6 +22,7 @@ from mwl.data.shards import (
     shard_tokenizer_config,
     sibling_val_spec,
 )
+from mwl.data.streaming import StreamBatches, stream_locations
 from mwl.model.config import ModelConfig
 from mwl.model.memory import GIB, BatchCost
 from mwl.schema import parent_of
@@ -63,6 +64,12 @@ class MeshDataModule(L.LightningDataModule):
             per (seed, epoch, record). Needs shards prepared with ``--store-mesh``.
         augment_scale: Per-axis random scale range of the online augmentation; ``(1, 1)``: none.
         up_axis: The up axis of ``augment_rotation: up``.
+        stream: Read the train shards front to back instead of by byte offset
+            (:mod:`mwl.data.streaming`): for ``pipe:`` commands (``pipe:aws s3 cp s3://b/train-000000.tar
+            -``, brace patterns expand), stores without range reads and ``.tar.gz`` shards. Same
+            budgets; no start-up index; batches packed within buffers of ``bucket_size``.
+        stream_batches: Batches per rank and epoch in the streaming mode (required there): every
+            rank trains on exactly this many, cycling through its shards, so DDP never waits.
     """
 
     def __init__(
@@ -83,6 +90,8 @@ class MeshDataModule(L.LightningDataModule):
         augment_rotation: Literal["none", "up", "so3"] = "none",
         augment_scale: tuple[float, float] = (1.0, 1.0),
         up_axis: Literal["x", "y", "z"] = "y",
+        stream: bool = False,
+        stream_batches: int | None = None,
     ) -> None:
         super().__init__()
         if augment_rotation not in ROTATIONS:
@@ -110,6 +119,7 @@ class MeshDataModule(L.LightningDataModule):
         self.augment_rotation = augment_rotation
         self.augment_scale = (float(augment_scale[0]), float(augment_scale[1]))
         self.up_axis = up_axis
+        self.stream, self.stream_batches = stream, stream_batches
         self.model_config: ModelConfig | None = None  # the model fed (attach)
         self.writer: MeshPredictionWriter | None = None  # the prediction writer (attach)
         # prediction deals inputs to ranks, so a rank may get none (training ranks never do)
@@ -166,6 +176,8 @@ class MeshDataModule(L.LightningDataModule):
 
     def setup(self, stage: str) -> None:
         splits = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",)}.get(stage, ())
+        if self.stream:
+            splits = tuple(s for s in splits if s != "train")  # the stream needs no index
         if splits and self.model_config is None and self.trainer is not None:
             rank_zero_warn(
                 "MeshDataModule.attach(model.config) was not called: the shards' tokenizer is not"
@@ -186,21 +198,14 @@ class MeshDataModule(L.LightningDataModule):
 
     def batches(self, split: str) -> ShardBatches | None:
         """This rank's batch stream of ``split`` (training shuffles, evaluation does not)."""
+        if split == "train" and self.stream:
+            return self._stream()
         index = self.index(split)
         if index is None:
             return None
         world_size, rank = self._distributed()
-        augmentation = None
-        if split == "train" and (self.augment_rotation != "none" or self.augment_scale != (1.0, 1.0)):
-            tokenizer = self._tokenizer_config() or shard_tokenizer_config(parent_of(index.paths[0]))
-            augmentation = OnlineAugmentation(
-                tokenizer, self.augment_rotation, self.augment_scale, self.up_axis
-            )
-        cost = self._memory_model()
-        if self.max_memory_gb is not None and cost is None:
-            raise ValueError(
-                "max_memory_gb needs the model's architecture: call attach(model.config) first (mwl fit does)"
-            )
+        augmentation = self._augmentation(index.paths[0]) if split == "train" else None
+        cost = self._budget()
         dataset = ShardBatches(
             index,
             max_tokens=self.max_tokens,
@@ -218,6 +223,59 @@ class MeshDataModule(L.LightningDataModule):
         if split == "train" and cost is not None:
             self._report_memory(dataset, cost)
         return dataset
+
+    def _stream(self) -> StreamBatches:
+        """The streaming mode's training batches (:mod:`mwl.data.streaming`)."""
+        if self.stream_batches is None:
+            raise ValueError(
+                "streaming needs --data.stream_batches: the batches every rank trains on per epoch"
+                " (about samples / (world size x samples per batch))"
+            )
+        shards = stream_locations(self.split_spec("train"))
+        world_size, rank = self._distributed()
+        rank_zero_info(
+            f"train: streaming {len(shards)} shards, {self.stream_batches} batches per rank and epoch"
+        )
+        return StreamBatches(
+            shards,
+            batches=self.stream_batches,
+            max_tokens=self.max_tokens,
+            max_batch_size=self.max_batch_size,
+            bucket_size=self.bucket_size,
+            shuffle=self.shuffle,
+            seed=self.seed,
+            num_points=self.num_points,
+            max_length=self.max_length,
+            world_size=world_size,
+            rank=rank,
+            augmentation=self._augmentation(None),
+            cost=self._budget(),
+            max_bytes=None if self.max_memory_gb is None else self.max_memory_gb * GIB,
+            expected_tokenizer=self._tokenizer_config(),
+        )
+
+    def _augmentation(self, first_shard: str | None) -> OnlineAugmentation | None:
+        """The online augmentation of training samples (``None``: off); its tokenizer is the
+        model's, else that of the shards beside ``first_shard``."""
+        if self.augment_rotation == "none" and self.augment_scale == (1.0, 1.0):
+            return None
+        tokenizer = self._tokenizer_config()
+        if tokenizer is None and first_shard is not None:
+            tokenizer = shard_tokenizer_config(parent_of(first_shard))
+        if tokenizer is None:
+            raise ValueError(
+                "online augmentation needs the model's tokenizer: call attach(model.config) first"
+            )
+        return OnlineAugmentation(tokenizer, self.augment_rotation, self.augment_scale, self.up_axis)
+
+    def _budget(self) -> BatchCost | None:
+        """The memory model that prices batches, when ``max_memory_gb`` is set or the model is known."""
+        cost = self._memory_model()
+        if self.max_memory_gb is not None and cost is None:
+            raise ValueError(
+                "max_memory_gb needs the model's architecture: call attach(model.config) first (mwl fit does)"
+            )
+        return cost
 
     def _memory_model(self) -> BatchCost | None:
         """The memory model of the attached architecture, at the trainer's precision and world size."""

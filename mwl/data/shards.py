@@ -95,6 +95,8 @@ def sibling_val_spec(train: str | Sequence[str]) -> list[str]:
     """The ``val-*`` shards beside the train shards: what validation reads by default."""
     directories = set()
     for item in _as_list(train):
+        if str(item).startswith("pipe:"):  # a command names no folder: no default validation
+            continue
         if is_url(item):  # a remote folder, or the folder of a remote shard pattern
             directories.add(str(parent_of(item)) if _names_shards(str(item)) else str(item))
         else:
