@@ -100,3 +100,34 @@ def test_ddp_fit_and_predict_on_two_cpu_processes(tmp_path: Path) -> None:
     counts = [int(n) for n in re.findall(r"rank \d: wrote (\d+) meshes", predict.stderr)]
     assert len(counts) == 2 and sum(counts) == 3  # two meshes + one point cloud, each on one rank only
     assert sorted(p.stem for p in (tmp_path / "out").glob("*.json")) == ["part0", "part1", "scan"]
+
+
+@pytest.mark.slow
+def test_ddp_streams_pipe_shards_with_equal_batches_per_rank(tmp_path: Path) -> None:
+    meshes = small_meshes(8)
+    shards = write_mesh_shards(tmp_path / "shards", {"train": [meshes[:5], meshes[5:7]], "val": [meshes[7:]]})
+    fit = mwl(
+        "fit",
+        "-c",
+        str(REPO / "configs" / "tiny.yaml"),
+        "--trainer.accelerator=cpu",
+        "--trainer.devices=2",
+        "--trainer.strategy=ddp",
+        "--trainer.enable_progress_bar=false",
+        "--trainer.max_epochs=2",
+        f"--data.train=pipe:cat {shards}/train-{{000000..000001}}.tar",  # 5 and 2 samples
+        f"--data.val={shards}",
+        "--data.stream=true",
+        "--data.stream_batches=3",
+        "--data.num_workers=0",
+        "--data.num_points=64",
+        "--data.max_batch_size=1",
+        f"--model.arch={OVERRIDES}",
+        f"--trainer.logger.init_args.save_dir={tmp_path / 'runs'}",
+        f"--checkpoint.dirpath={tmp_path / 'ckpt'}",
+        "--trainer.callbacks+=test_ddp.ReportEnd",
+        f"--trainer.callbacks.folder={tmp_path}",
+    )
+    assert fit.returncode == 0, fit.stderr[-3000:]
+    reports = [json.loads((tmp_path / f"rank{r}.json").read_text()) for r in range(2)]
+    assert [(r["step"], r["batches"]) for r in reports] == [(6, 6), (6, 6)]
