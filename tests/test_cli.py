@@ -17,7 +17,8 @@ from mwl.cli import cli
 from mwl.model import MeshWeaver, ModelConfig
 
 REPO = Path(__file__).resolve().parents[1]
-CONFIGS = sorted((REPO / "configs").glob("*.yaml"))
+OVERLAYS = {"fsdp.yaml"}  # applied on top of another config
+CONFIGS = sorted(p for p in (REPO / "configs").glob("*.yaml") if p.name not in OVERLAYS)
 OVERRIDES = json.dumps({"partition": [4, 8], "cond_tokens": 4})
 
 
@@ -39,6 +40,32 @@ def printed_config(capsys, *args: str) -> dict:
 
 def test_shipped_configs_exist() -> None:
     assert {"tiny.yaml", "paper.yaml"} <= {p.name for p in CONFIGS}
+
+
+def test_fsdp_overlay_wraps_every_block_of_the_paper_config(capsys) -> None:
+    """Lightning runs FSDP on GPUs only, so on CPU: the overlay parses on top of paper.yaml and its
+    wrap policy makes every decoder / encoder block an FSDP unit (and nothing it should not)."""
+    from lightning.pytorch.strategies import FSDPStrategy
+    from torch.distributed.fsdp.wrap import ModuleWrapPolicy
+
+    from mwl.model.encoder import SparseBlock
+    from mwl.model.layers import Block
+
+    printed = printed_config(
+        capsys, "-c", str(REPO / "configs" / "paper.yaml"), "-c", str(REPO / "configs" / "fsdp.yaml")
+    )
+    strategy = printed["trainer"]["strategy"]
+    assert strategy["class_path"] == "lightning.pytorch.strategies.FSDPStrategy"
+    names = strategy["init_args"]["auto_wrap_policy"]
+    assert sorted(names) == ["mwl.model.encoder.SparseBlock", "mwl.model.layers.Block"]
+    assert strategy["init_args"]["state_dict_type"] == "full"
+    assert all("GenerationEval" not in c["class_path"] for c in printed["trainer"]["callbacks"])
+    policy = FSDPStrategy(auto_wrap_policy={Block, SparseBlock}).kwargs["auto_wrap_policy"]
+    assert isinstance(policy, ModuleWrapPolicy)
+    model = MeshWeaver(ModelConfig.preset("tiny"))
+    units = [m for m in model.modules() if isinstance(m, tuple(policy._module_classes))]
+    decoder_blocks = sum(len(level) for level in model.decoder.levels)
+    assert len(units) > decoder_blocks >= sum(ModelConfig.preset("tiny").layers)
 
 
 @pytest.mark.parametrize("config", CONFIGS, ids=lambda p: p.name)
