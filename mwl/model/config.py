@@ -66,6 +66,10 @@ class ModelConfig:
     null = every row (the measured default, see the learning benchmark)."""
     grad_checkpointing: bool = False
     """Recompute decoder blocks in the backward pass (less activation memory, ~30 % more time)."""
+    encoder_checkpointing: bool = False
+    """Training: recompute the blocks of both encoders (sparse window attention, point-cloud
+    self-attention) in the backward pass; each keeps only its input. The window tables of the
+    sparse encoder are the largest saved tensors of long meshes (docs/training.md, "Memory")."""
 
     def __post_init__(self) -> None:
         self.partition = tuple(int(d) for d in self.partition)

@@ -13,6 +13,7 @@ import math
 
 import torch
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from mwl.model.config import ModelConfig
 from mwl.model.layers import Block, CrossAttention, SwiGLU, fourier_features
@@ -32,6 +33,21 @@ class SparseBlock(nn.Module):
     def forward(self, x: SparseTensor) -> SparseTensor:
         h = x.feats + self.attn(x.replace(self.norm1(x.feats)))
         return x.replace(h + self.mlp(self.norm2(h)))
+
+
+def recomputed(module: nn.Module, enabled: bool) -> bool:
+    """Whether ``module``'s blocks run under activation checkpointing: ``enabled``
+    (``encoder_checkpointing``), in training mode and with autograd recording."""
+    return enabled and module.training and torch.is_grad_enabled()
+
+
+def run_sparse_block(block: SparseBlock, x: SparseTensor, checkpointed: bool) -> SparseTensor:
+    """``block(x)``; ``checkpointed``: autograd keeps only ``x.feats`` ``[M, C]`` and recomputes
+    the block in the backward pass (the cells ``x.coords`` stay the same, so the window grouping
+    comes out the same)."""
+    if not checkpointed:
+        return block(x)
+    return x.replace(checkpoint(lambda feats: block(x.replace(feats)).feats, x.feats, use_reentrant=False))
 
 
 class VoxelPointNet(nn.Module):
@@ -120,6 +136,7 @@ class SparseVoxelEncoder(nn.Module):
             for _ in stages
         )
         self.norms = nn.ModuleList(nn.RMSNorm(c) for _ in self.level_res)
+        self.checkpointing = config.encoder_checkpointing
 
     def forward(self, voxel_coords: Tensor, points: Tensor) -> list[SparseTensor]:
         b = points.shape[0]
@@ -127,13 +144,14 @@ class SparseVoxelEncoder(nn.Module):
         x = SparseTensor.from_coords(voxel_coords, empty, self.resolution, b)
         x = x.replace(self.pointnet(x, points))  # (M, C)
         out = []
+        checkpointed = recomputed(self, self.checkpointing)
         for i, r in enumerate(self.stage_res):
             if i > 0:
                 x = self.down[i - 1](x)
             u = (x.coords[:, 1:].to(x.feats.dtype) + 0.5) / r  # (M, 3) in (0, 1)
             x = x.replace(x.feats + self.pos[i](fourier_features(u, self.freqs)))
             for block in self.blocks[i]:
-                x = block(x)
+                x = run_sparse_block(block, x, checkpointed)
             if r in self.level_res:
                 out.append((self.level_res.index(r), x))
         out.sort(key=lambda item: item[0])
@@ -156,6 +174,7 @@ class PointCloudEncoder(nn.Module):
             Block(d, config.heads, config.mlp_hidden(d)) for _ in range(config.cond_layers)
         )
         self.norm = nn.RMSNorm(d)
+        self.checkpointing = config.encoder_checkpointing
 
     def forward(self, points: Tensor) -> Tensor:
         b = points.shape[0]
@@ -164,6 +183,7 @@ class PointCloudEncoder(nn.Module):
         mask = torch.ones(kv.shape[:2], dtype=torch.bool, device=points.device)
         x = self.latents.expand(b, -1, -1)  # (B, G, D)
         x = x + self.cross(self.norm_q(x), kv, mask)
+        checkpointed = recomputed(self, self.checkpointing)
         for block in self.blocks:
-            x = block(x)
+            x = checkpoint(block, x, use_reentrant=False) if checkpointed else block(x)  # (B, G, D)
         return self.norm(x)
