@@ -130,15 +130,15 @@ def paper_budget() -> list[str]:
 
     run = memory.RunConfig.from_yaml(str(REPO / "configs" / "paper.yaml"))
     lines = [
-        "| faces | rows | voxels | ckpt off GiB | ckpt on GiB | fits 70 GiB (config) |",
-        "| ---: | ---: | ---: | ---: | ---: | --- |",
+        "| faces | rows | voxels | ckpt off GiB | decoder ckpt GiB | + encoder ckpt GiB | fits 70 GiB (config) |",
+        "| ---: | ---: | ---: | ---: | ---: | ---: | --- |",
     ]
     for faces in (1000, 4000, 16000):
         rows = int(np.ceil(memory.ROWS_PER_FACE * faces))
         for voxels in (50_000, 160_000, 225_000):
             costs = []
-            for ckpt in (False, True):
-                config = replace(run.model, grad_checkpointing=ckpt)
+            for ckpt, encoder in ((False, False), (True, False), (True, True)):
+                config = replace(run.model, grad_checkpointing=ckpt, encoder_checkpointing=encoder)
                 costs.append(
                     memory.estimate_batch_bytes(
                         config, [rows], [voxels], run.precision, None, run.num_points, run.ddp
@@ -146,7 +146,8 @@ def paper_budget() -> list[str]:
                     / 2**30
                 )
             lines.append(
-                f"| {faces} | {rows} | {voxels:,} | {costs[0]:.1f} | {costs[1]:.1f} | {'yes' if costs[1] <= 70 else 'no'} |"
+                f"| {faces} | {rows} | {voxels:,} | {costs[0]:.1f} | {costs[1]:.1f} | {costs[2]:.1f} |"
+                f" {'yes' if costs[2] <= 70 else 'no'} |"
             )
     cost = memory.BatchCost(run.model, run.precision, run.num_points, run.ddp)
     rng = np.random.default_rng(0)
@@ -158,12 +159,23 @@ def paper_budget() -> list[str]:
     for batch in batches:
         cost.bytes(batch)
     per_batch = (time.perf_counter() - start) / len(batches)
-    two = memory.estimate_batch_bytes(
-        run.model, [6720] * 4, [50_000] * 4, run.precision, None, run.num_points, run.ddp
-    )
+    four = [
+        memory.estimate_batch_bytes(
+            replace(run.model, encoder_checkpointing=encoder),
+            [6720] * 4,
+            [50_000] * 4,
+            run.precision,
+            None,
+            run.num_points,
+            run.ddp,
+        ).total
+        / 2**30
+        for encoder in (False, True)
+    ]
     lines += [
         "",
-        f"Four 4K-face meshes of 50K voxels would take {two.total / 2**30:.1f} GiB (checkpointing on), so the config",
+        f"Four 4K-face meshes of 50K voxels would take {four[0]:.1f} GiB with decoder checkpointing and"
+        f" {four[1]:.1f} GiB with both; the config",
         "trains one mesh per batch and accumulates 4. The packing cost of the budget: "
         f"{1e6 * per_batch:.0f} µs per candidate batch of 4 (`BatchCost.bytes`, paper preset).",
     ]

@@ -1,9 +1,11 @@
 # The paper's run (MeshWeaver §4.1): ~600M parameters (24-layer 1024-wide decoder split 16/8 over the
 # (16, 8) partition, sparse-voxel and point-cloud encoders), 32 meshes per optimizer step, 200K steps,
-# AdamW with cosine decay 1e-4 -> 1e-5, bf16 mixed precision. The paper's 8 GPUs x 4 meshes do not fit
+# AdamW with cosine decay 1e-4 -> 1e-5, bf16 mixed precision. The paper's 8 GPUs x 4 long meshes do not fit
 # 80 GB cards here: by the memory model (`python -m mwl.model.memory --config configs/paper.yaml
-# --faces 16000`) one 16K-face mesh takes ~60 GiB with decoder checkpointing (~98 GiB without), and
-# even four 4K-face meshes exceed 70 GiB; so each GPU trains one mesh per batch and accumulates 4
+# --faces 16000`) one 16K-face mesh takes ~60 GiB with decoder checkpointing (~98 GiB without), ~33 GiB
+# with encoder checkpointing too, which the largest shared mesh (225K voxels: 74 GiB without it, 41 GiB
+# with it) needs to fit 70 GiB; four 4K-face meshes of 50K voxels take ~72 GiB with decoder checkpointing
+# alone (~38 GiB with both), and each GPU trains one mesh per batch and accumulates 4
 # batches: 8 x 1 x 4 = 32 meshes per step, and no sample is padded (docs/training.md, "Memory").
 # Point `data.train` at your prepared shards:
 #   mwl-data prepare RAW data/shards --augment 4 --workers 32
@@ -42,6 +44,7 @@ preset: paper  # starting values of model.arch; the fields below apply on top
 model:
   arch:
     grad_checkpointing: true  # the decoder keeps block inputs only: ~39 GiB less for a 16K-face mesh
+    encoder_checkpointing: true  # so do both encoders: ~27 GiB less for a 16K-face mesh of 160K voxels
   lr: 1.0e-4
   min_lr: 1.0e-5
   warmup_steps: 2000

@@ -38,18 +38,22 @@ def unseen_batch(partition: tuple[int, ...], count: int, seed: int) -> torch.Ten
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    ("preset", "partition", "count", "precision", "checkpointing"),
+    ("preset", "partition", "count", "precision", "checkpointing", "encoder"),
     [
-        ("tiny", (16, 8), 1, "fp32", False),  # the paper's 128^3 grid: 10x the calibration voxels
-        ("tiny", (16, 8), 2, "bf16", True),
-        ("small", (4, 8), 3, "fp32", False),
-        ("small", (8, 8), 2, "bf16", False),  # a partition the fit never saw
+        ("tiny", (16, 8), 1, "fp32", False, False),  # the paper's 128^3 grid: 10x the calibration voxels
+        ("tiny", (16, 8), 2, "bf16", True, False),
+        ("small", (4, 8), 3, "fp32", False, False),
+        ("small", (8, 8), 2, "bf16", False, False),  # a partition the fit never saw
+        ("tiny", (16, 8), 2, "bf16", True, True),  # both encoders' blocks recomputed
+        ("small", (8, 8), 1, "fp32", False, True),
     ],
 )
 def test_predicted_saved_bytes_match_the_measured_ones_on_unseen_sizes(
-    preset, partition, count, precision, checkpointing
+    preset, partition, count, precision, checkpointing, encoder
 ):
-    config = ModelConfig.preset(preset, partition=partition, grad_checkpointing=checkpointing)
+    config = ModelConfig.preset(
+        preset, partition=partition, grad_checkpointing=checkpointing, encoder_checkpointing=encoder
+    )
     batch = unseen_batch(partition, count, seed=len(partition) + count)
     measured = memory.measure(config, batch, precision)
     predicted = memory.predicted_saved(measured.sizes, config, precision)
@@ -70,8 +74,9 @@ def test_the_estimate_from_record_counts_does_not_undercut_the_exact_shapes():
         assert exact_bytes <= estimate.total < 2.5 * exact_bytes
 
 
-def test_batch_cost_equals_the_full_estimate_and_grows_with_the_batch():
-    config = ModelConfig.preset("small", grad_checkpointing=True)
+@pytest.mark.parametrize("encoder", [False, True])
+def test_batch_cost_equals_the_full_estimate_and_grows_with_the_batch(encoder):
+    config = ModelConfig.preset("small", grad_checkpointing=True, encoder_checkpointing=encoder)
     cost = memory.BatchCost(config, "bf16", points=2048, ddp=True)
     samples = [(3000, 40000), (12000, 90000), (800, 5000)]
     full = memory.estimate_batch_bytes(
@@ -104,12 +109,26 @@ def test_every_coefficient_set_covers_every_column():
         ).values()
         for name in units
     }
-    decoder = set(
-        memory.columns(memory.combine([memory.estimated_sample(10, 10, config)], 1), config)["decoder"]
-    )
+    units = memory.columns(memory.combine([memory.estimated_sample(10, 10, config)], 1), config)
+    decoder = set(units["decoder"])
+    encoders = {name for group in ("windows", "points") for name in units[group]}
     for precision in memory.PRECISIONS:
         assert set(memory.COEFFICIENTS[precision]) == names
         assert set(memory.COEFFICIENTS[f"{precision}+ckpt"]) == decoder
+        assert set(memory.COEFFICIENTS[f"{precision}+enc"]) == encoders
+
+
+def test_encoder_checkpointing_keeps_block_inputs_and_bounds_the_recompute():
+    config = ModelConfig.preset("paper", grad_checkpointing=True)
+    on = ModelConfig.preset("paper", grad_checkpointing=True, encoder_checkpointing=True)
+    sizes = memory.combine([memory.estimated_sample(1680, 225000, config)], 8192)
+    plain, kept = memory.predicted_saved(sizes, config), memory.predicted_saved(sizes, on)
+    # every sparse block keeps its bf16 input rows
+    assert kept["windows"] == pytest.approx(2 * sum(sizes.voxels) * on.encoder_depth * on.encoder_dim)
+    assert plain["windows"] > 30 * kept["windows"]
+    recompute = memory.backward_bytes(sizes, on, "bf16", True)[2]
+    assert plain["windows"] / (len(sizes.voxels) * on.encoder_depth) < recompute < plain["windows"]
+    assert memory.estimate_bytes(sizes, on).total < memory.estimate_bytes(sizes, config).total
 
 
 def test_cli_reports_the_paper_config_within_an_80_gb_gpu(capsys):

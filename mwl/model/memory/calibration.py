@@ -12,7 +12,7 @@ import torch
 
 from mwl.batch import MeshBatch
 from mwl.model.config import ModelConfig
-from mwl.model.memory.estimate import GROUPS, PRECISIONS, Precision, coefficient_key, columns
+from mwl.model.memory.estimate import CHECKPOINTED_GROUPS, GROUPS, PRECISIONS, Precision, columns
 from mwl.model.memory.shapes import BatchSizes, batch_shape
 
 _GROUP_OF_MODULE: tuple[tuple[str, str], ...] = (  # first matching prefix of the innermost module's name
@@ -42,11 +42,19 @@ def measure_saved(
     """One training forward + backward of ``model`` (a ``MeshWeaver``) on ``batch``: bytes of the
     distinct storages autograd saved for backward, per group of the module that saved them
     (parameters excluded), and the bytes of autocast's weight copies among them. The inputs of
-    decoder blocks count as the decoder's: with ``grad_checkpointing`` autograd saves nothing
-    inside a block, but the checkpoint saves its input (before the block runs) to recompute it."""
+    decoder blocks count as the decoder's, and with ``encoder_checkpointing`` those of the
+    encoders' blocks as their encoder's: under checkpointing autograd saves nothing inside a
+    block, but the checkpoint keeps its input (before the block runs) to recompute it. (Without
+    it an encoder block's input need not be saved: under autocast its norm keeps an fp32 copy.)"""
+    from mwl.model.encoder import SparseBlock
+    from mwl.model.layers import Block
+
     names = {module: name for name, module in model.named_modules()}
+    encoder = model.config.encoder_checkpointing  # without it the encoders' norms save what they save
     blocks = {
-        f"decoder.levels.{lv}.{i}" for lv, level in enumerate(model.decoder.levels) for i in range(len(level))
+        name
+        for name, module in model.named_modules()
+        if (name.startswith("decoder.levels.") or encoder) and isinstance(module, (Block, SparseBlock))
     }
     params = {p.untyped_storage().data_ptr() for p in model.parameters()}
     stack = [""]
@@ -56,8 +64,8 @@ def measure_saved(
         name = names.get(module, stack[-1])
         stack.append(name)
         if name in blocks and torch.is_grad_enabled():  # a block's input, saved by its norm or its checkpoint
-            for t in (args[0], *args[1]):  # hidden rows, RoPE cos/sin tables
-                remember(t, "decoder", claim=True)
+            for t in _block_inputs(args):
+                remember(t, group_of_module(name), claim=True)
 
     def leave(module: torch.nn.Module, args: object, output: object) -> None:
         stack.pop()
@@ -94,6 +102,22 @@ def measure_saved(
     return out, copies
 
 
+def _block_inputs(args: tuple) -> list[torch.Tensor]:
+    """The tensors a block call's arguments hold: hidden rows (a decoder block's RoPE cos/sin
+    tables with them) or a sparse tensor's feature rows (its cells are the encoder's anyway)."""
+    from mwl.sparse import SparseTensor
+
+    out = []
+    for arg in args:
+        if isinstance(arg, torch.Tensor):
+            out.append(arg)
+        elif isinstance(arg, SparseTensor):
+            out.append(arg.feats)
+        elif isinstance(arg, tuple):
+            out += _block_inputs(arg)
+    return out
+
+
 def _is_weight_copy(t: torch.Tensor, depth: int = 4) -> bool:
     """A tensor autocast cast from a parameter, or a view of one (a linear layer saves the
     transposed copy): through view nodes its grad_fn reaches a cast of a leaf."""
@@ -115,13 +139,15 @@ _VIEWS = ("TBackward", "ViewBackward", "TransposeBackward", "PermuteBackward", "
 
 @dataclass
 class Measurement:
-    """Saved bytes per group measured for one (config, batch, precision, checkpointing)."""
+    """Saved bytes per group measured for one (config, batch, precision, checkpointing of the
+    decoder blocks, of the encoder blocks)."""
 
     config: ModelConfig
     sizes: BatchSizes
     precision: str
     checkpointing: bool
     saved: dict[str, int]
+    encoder_checkpointing: bool = False
 
 
 def measure(config: ModelConfig, batch: MeshBatch, precision: Precision, seed: int = 0) -> Measurement:
@@ -131,30 +157,43 @@ def measure(config: ModelConfig, batch: MeshBatch, precision: Precision, seed: i
     torch.manual_seed(seed)
     model = MeshWeaver(config).train()
     saved, _ = measure_saved(model, batch, precision)
+    sizes = batch_shape(batch, config).sizes()
     return Measurement(
-        config, batch_shape(batch, config).sizes(), precision, config.grad_checkpointing, saved
+        config, sizes, precision, config.grad_checkpointing, saved, config.encoder_checkpointing
     )
 
 
 def fit(measurements: Sequence[Measurement]) -> dict[str, dict[str, float]]:
     """Bytes per unit of every column: one non-negative least-squares fit of the relative error
-    per group and precision, and of the decoder blocks with checkpointing."""
+    per group and precision on the measurements without checkpointing, and per checkpointing
+    switch of the groups it changes (:data:`CHECKPOINTED_GROUPS`) on those with it."""
+    table: dict[str, dict[str, float]] = {}
+    for precision in sorted({m.precision for m in measurements}):
+        mine = [m for m in measurements if m.precision == precision]
+        plain = [m for m in mine if not (m.checkpointing or m.encoder_checkpointing)]
+        if plain:
+            table[precision] = _fit_groups(plain, GROUPS)
+        for suffix, on in (("+ckpt", lambda m: m.checkpointing), ("+enc", lambda m: m.encoder_checkpointing)):
+            subset = [m for m in mine if on(m)]
+            if subset:
+                table[precision + suffix] = _fit_groups(subset, CHECKPOINTED_GROUPS[suffix])
+    return table
+
+
+def _fit_groups(subset: Sequence[Measurement], groups: Sequence[str]) -> dict[str, float]:
+    """The bytes per unit of the columns of ``groups`` fitted on ``subset``."""
     import numpy as np
     from scipy.optimize import nnls
 
-    table: dict[str, dict[str, float]] = {}
-    keys = sorted({(m.precision, m.checkpointing) for m in measurements})
-    for precision, ckpt in keys:
-        subset = [m for m in measurements if m.precision == precision and m.checkpointing == ckpt]
-        target = table.setdefault(coefficient_key(precision, ckpt), {})
-        for group in ("decoder",) if ckpt else GROUPS:  # checkpointing changes the decoder blocks only
-            names = list(columns(subset[0].sizes, subset[0].config)[group])
-            a = np.array([[columns(m.sizes, m.config)[group][n] for n in names] for m in subset], dtype=float)
-            y = np.array([m.saved[group] for m in subset], dtype=float)
-            scale = np.maximum(np.abs(a).max(axis=0), 1.0)  # condition the columns
-            solution, _ = nnls(a / scale / y[:, None].clip(1.0), np.ones_like(y) * (y > 0))
-            target.update({n: round(float(v), 3) for n, v in zip(names, solution / scale, strict=True)})
-    return table
+    out: dict[str, float] = {}
+    for group in groups:
+        names = list(columns(subset[0].sizes, subset[0].config)[group])
+        a = np.array([[columns(m.sizes, m.config)[group][n] for n in names] for m in subset], dtype=float)
+        y = np.array([m.saved[group] for m in subset], dtype=float)
+        scale = np.maximum(np.abs(a).max(axis=0), 1.0)  # condition the columns
+        solution, _ = nnls(a / scale / y[:, None].clip(1.0), np.ones_like(y) * (y > 0))
+        out.update({n: round(float(v), 3) for n, v in zip(names, solution / scale, strict=True)})
+    return out
 
 
 CALIBRATION_CONFIGS: tuple[tuple[str, dict], ...] = (
@@ -166,13 +205,15 @@ CALIBRATION_CONFIGS: tuple[tuple[str, dict], ...] = (
     ("tiny", {"encoder_dim": 48, "encoder_heads": 4, "encoder_depth": 2, "pointnet_dim": 16}),
     ("tiny", {"encoder_dim": 24, "encoder_heads": 1, "voxel_neighbours": 4, "fourier_freqs": 6}),
     ("tiny", {"cond_tokens": 24, "cond_layers": 2, "pointnet_dim": 48, "window": 4}),
+    ("tiny", {"cond_layers": 3}),
     ("small", {}),
 )
 """Configs :func:`calibrate` measures: the presets, and ``tiny`` with the widths of one part varied
 at a time (every column must vary on its own for the fit to separate them), each on the
 partitions (4, 8) and (8, 4) so that both level vocabularies vary."""
 CHECKPOINTED_BATCHES = 3
-"""Batches measured again with ``grad_checkpointing`` (it changes only the decoder blocks)."""
+"""Batches measured again with ``grad_checkpointing`` and ``encoder_checkpointing`` (they change
+only the blocks' groups, :data:`CHECKPOINTED_GROUPS`, which are disjoint)."""
 
 
 def calibration_batches(partition: tuple[int, ...], seed: int = 0) -> list[MeshBatch]:
@@ -220,7 +261,8 @@ def calibrate(
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, dict[str, float]]:
     """Measure every calibration config on every calibration batch (CPU), the first
-    :data:`CHECKPOINTED_BATCHES` again with decoder checkpointing, and fit :data:`COEFFICIENTS`."""
+    :data:`CHECKPOINTED_BATCHES` again with decoder and encoder checkpointing, and fit
+    :data:`COEFFICIENTS`."""
     measurements = []
     for partition in ((4, 8), (8, 4)):
         batches = calibration_batches(partition)
@@ -228,7 +270,11 @@ def calibrate(
             for precision in precisions:
                 for ckpt, chosen in ((False, batches), (True, batches[:CHECKPOINTED_BATCHES])):
                     config = ModelConfig.preset(
-                        preset, partition=partition, grad_checkpointing=ckpt, **overrides
+                        preset,
+                        partition=partition,
+                        grad_checkpointing=ckpt,
+                        encoder_checkpointing=ckpt,
+                        **overrides,
                     )
                     measurements += [measure(config, batch, precision) for batch in chosen]
                 if progress is not None:

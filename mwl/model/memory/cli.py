@@ -95,6 +95,9 @@ def _parser():
     parser.add_argument("--voxels", type=int, default=DEFAULT_VOXELS, help="voxels per mesh with --faces")
     parser.add_argument("--precision", choices=PRECISIONS, help="override the config's precision")
     parser.add_argument("--checkpointing", choices=("on", "off"), help="override decoder grad_checkpointing")
+    parser.add_argument(
+        "--encoder-checkpointing", choices=("on", "off"), help="override encoder_checkpointing"
+    )
     parser.add_argument("--max-memory-gb", type=float, help="override data.max_memory_gb")
     return parser
 
@@ -117,6 +120,8 @@ def main(argv: list[str] | None = None) -> int:
         run.precision = args.precision
     if args.checkpointing:
         run.model = replace(run.model, grad_checkpointing=args.checkpointing == "on")
+    if args.encoder_checkpointing:
+        run.model = replace(run.model, encoder_checkpointing=args.encoder_checkpointing == "on")
     if args.max_memory_gb is not None:
         run.max_memory_gb = args.max_memory_gb
     if bool(args.shards) == (args.faces is not None):
@@ -132,7 +137,11 @@ def main(argv: list[str] | None = None) -> int:
         )
     else:
         estimate = largest_shard_batch(run, args.shards)
-    print(f"{run.precision}, decoder grad_checkpointing {'on' if run.model.grad_checkpointing else 'off'}")
+    switch = {True: "on", False: "off"}
+    print(
+        f"{run.precision}, decoder grad_checkpointing {switch[run.model.grad_checkpointing]},"
+        f" encoder_checkpointing {switch[run.model.encoder_checkpointing]}"
+    )
     print(estimate.table())
     print(f"peak_gib={estimate.total / GIB:.2f}")
     return 0

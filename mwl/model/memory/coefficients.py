@@ -1,5 +1,6 @@
 """The stored fit of the memory model: bytes per unit of every column
-(:func:`mwl.model.memory.estimate.columns`), as ``python -m mwl.model.memory calibrate`` prints it."""
+(:func:`mwl.model.memory.estimate.columns`), as ``python -m mwl.model.memory calibrate`` prints it
+(the literal below, pasted)."""
 
 COEFFICIENTS: dict[str, dict[str, float]] = {
     "bf16": {
@@ -52,6 +53,20 @@ COEFFICIENTS: dict[str, dict[str, float]] = {
         "d0.D": 2.0,
         "rope": 4.0,
     },
+    "bf16+enc": {
+        "w.MC": 2.0,
+        "w.MH": 0.0,
+        "w.M": 0.0,
+        "w.SC": 0.0,
+        "w.Sh": 0.0,
+        "w.S": 0.0,
+        "pt.D": 13.997,
+        "pt.F": 12.026,
+        "pt.1": 12.036,
+        "pt.bD": 3.936,
+        "pt.bH": 0.045,
+        "pt.GD": 18.336,
+    },
     "fp32": {
         "blk.D": 52.0,
         "blk.H": 16.0,
@@ -102,6 +117,24 @@ COEFFICIENTS: dict[str, dict[str, float]] = {
         "d0.D": 0.0,
         "rope": 4.0,
     },
+    "fp32+enc": {
+        "w.MC": 4.0,
+        "w.MH": 0.0,
+        "w.M": 0.0,
+        "w.SC": 0.0,
+        "w.Sh": 0.0,
+        "w.S": 0.0,
+        "pt.D": 19.997,
+        "pt.F": 24.026,
+        "pt.1": 20.04,
+        "pt.bD": 3.936,
+        "pt.bH": 0.045,
+        "pt.GD": 24.336,
+    },
 }
-"""Bytes per unit of every column (see :func:`columns`), per ``precision`` and
-``precision+ckpt`` (decoder blocks with ``grad_checkpointing``); made by :func:`calibrate`."""
+"""Bytes per unit of every column (see :func:`columns`), per ``precision``, ``precision+ckpt``
+(decoder blocks with ``grad_checkpointing``) and ``precision+enc`` (window attention and the
+point-cloud encoder with ``encoder_checkpointing``); made by :func:`calibrate`. The ``+enc`` sets
+come from a fit of the checkpointed measurements of the ``tiny`` calibration configs alone
+(108 measurements); the others from the full calibration, made before ``encoder_checkpointing``
+existed (the switch off, no measurement changes)."""

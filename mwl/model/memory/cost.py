@@ -18,9 +18,9 @@ from mwl.model.memory.shapes import BatchSizes, SampleShape, combine, estimated_
 
 class BatchCost:
     """The predicted bytes of batches of estimated samples, fast enough to pack every epoch's
-    batches under a budget (~10 µs a batch): the saved bytes and both backward candidates are
+    batches under a budget (~10 µs a batch): the saved bytes and every backward candidate are
     affine in :meth:`BatchSizes.vector`, so their weights are read off :func:`columns` once, on
-    unit records, and each batch costs three dot products."""
+    unit records, and each batch costs a dot product per form."""
 
     def __init__(
         self,
@@ -35,10 +35,13 @@ class BatchCost:
         self._samples: dict[tuple[int, int], SampleShape] = {}
         like = combine([estimated_sample(1, 1, config)], points)
         forms = []
+        candidates = len(backward_bytes(like, config, precision, config.grad_checkpointing))
         for part in (
             lambda z: sum(predicted_saved(z, config, precision).values()),
-            lambda z: backward_bytes(z, config, precision, config.grad_checkpointing)[0],
-            lambda z: backward_bytes(z, config, precision, config.grad_checkpointing)[1],
+            *(
+                lambda z, k=k: backward_bytes(z, config, precision, config.grad_checkpointing)[k]
+                for k in range(candidates)
+            ),
         ):
             base = part(BatchSizes.unit(like, None))
             weights = [part(BatchSizes.unit(like, i)) - base for i in range(len(like.vector()))]
@@ -55,7 +58,7 @@ class BatchCost:
     def bytes(self, samples: Iterable[tuple[int, int]]) -> float:
         """Predicted peak bytes of one training step on a batch of (rows, voxels) samples."""
         vector = combine([self.sample(r, v) for r, v in samples], self.points).vector()
-        saved, logits, block = (
+        saved, *backward = (
             base + sum(w * x for w, x in zip(weights, vector, strict=True)) for base, weights in self._forms
         )
-        return self.static + saved + max(logits, block)
+        return self.static + saved + max(backward)

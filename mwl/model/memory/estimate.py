@@ -5,7 +5,7 @@ state, and the transient at the start of the backward pass."""
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import torch
@@ -117,9 +117,10 @@ def _vocab_sizes(config: ModelConfig) -> list[int]:
     return list(config.tokenizer().vocab_sizes)
 
 
-def coefficient_key(precision: str, checkpointing: bool) -> str:
-    """The key of :data:`COEFFICIENTS` for ``precision`` with or without checkpointing."""
-    return precision + ("+ckpt" if checkpointing else "")
+CHECKPOINTED_GROUPS: dict[str, tuple[str, ...]] = {"+ckpt": ("decoder",), "+enc": ("windows", "points")}
+"""The groups each checkpointing switch changes, by the suffix of its :data:`COEFFICIENTS` keys
+(``precision + suffix``): ``grad_checkpointing`` the decoder blocks, ``encoder_checkpointing``
+the sparse window-attention blocks and the point-cloud encoder (its blocks are a part of it)."""
 
 
 def predicted_saved(
@@ -128,18 +129,23 @@ def predicted_saved(
     precision: Precision = "bf16",
     checkpointing: bool | None = None,
     coefficients: dict[str, dict[str, float]] | None = None,
+    encoder_checkpointing: bool | None = None,
 ) -> dict[str, float]:
-    """Bytes each group saves for the backward pass (``checkpointing`` None: the config's)."""
+    """Bytes each group saves for the backward pass (``checkpointing``: of the decoder blocks,
+    ``encoder_checkpointing``: of the encoder blocks; None: the config's)."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     ckpt = config.grad_checkpointing if checkpointing is None else checkpointing
+    encoder = config.encoder_checkpointing if encoder_checkpointing is None else encoder_checkpointing
     table = coefficients or COEFFICIENTS
-    plain, decoder = table[precision], table[coefficient_key(precision, ckpt)]
-    out = {}
-    for group, units in columns(sizes, config).items():
-        coef = decoder if group == "decoder" else plain
-        out[group] = sum(count * coef[name] for name, count in units.items())
-    return out
+    units = columns(sizes, config)
+    coef = dict.fromkeys(units, table[precision])
+    for suffix, on in (("+ckpt", ckpt), ("+enc", encoder)):
+        if on:
+            coef.update(dict.fromkeys(CHECKPOINTED_GROUPS[suffix], table[precision + suffix]))
+    return {
+        group: sum(n * coef[group][name] for name, n in counts.items()) for group, counts in units.items()
+    }
 
 
 @dataclass
@@ -199,18 +205,45 @@ def estimate_bytes(
     return MemoryEstimate(parts)
 
 
-def backward_bytes(sizes: BatchSizes, config: ModelConfig, precision: str, ckpt: bool) -> tuple[float, float]:
-    """The two candidates of the transient peak at the start of the backward pass: the fp32
-    gradient of the level-0 logits (and of their fp32 copy), and the gradients flowing through
-    one decoder block (input, output, the SwiGLU hidden), with checkpointing plus that block's
-    recomputed activations. Each is affine in ``sizes``; the estimate takes the larger."""
+def backward_bytes(
+    sizes: BatchSizes, config: ModelConfig, precision: str, ckpt: bool
+) -> tuple[float, float, float]:
+    """The candidates of the transient peak of the backward pass: the fp32 gradient of the
+    level-0 logits (and of their fp32 copy); the gradients flowing through one decoder block
+    (input, output, the SwiGLU hidden), with ``ckpt`` plus that block's recomputed activations;
+    with ``encoder_checkpointing``, the same for a sparse block at resolution R
+    (:func:`_sparse_block_backward`, else 0). Each is affine in ``sizes``; the estimate takes
+    the largest."""
     logits = 2 * 4.0 * sizes.rows[0] * _vocab_sizes(config)[0]
     positions = sizes.samples * config.cond_tokens + sizes.batch_rows
     element = 2.0 if precision == "bf16" else 4.0
     block = positions * (2 * 4.0 * config.dim + 3 * element * config.mlp_hidden(config.dim))
     if ckpt:
         block += predicted_saved(sizes, config, precision, False)["decoder"] / sum(config.layers)
-    return logits, block
+    encoder = _sparse_block_backward(sizes, config, precision, ckpt) if config.encoder_checkpointing else 0.0
+    return logits, block, encoder
+
+
+def _sparse_block_backward(sizes: BatchSizes, config: ModelConfig, precision: str, ckpt: bool) -> float:
+    """What the backward pass of a recomputed sparse block at resolution R (the largest; it runs
+    last, the encoder being the first part of the forward) adds to the saved bytes: its
+    activations (the average block of that stage), the gradients of its input, output, SwiGLU
+    hidden and padded q, k, v; minus what the parts downstream of the encoder (decoder, level
+    inputs, vertex embedding, heads) saved, which autograd has freed by then. The point-cloud
+    encoder's recomputed blocks (under 20 MB per sample at the paper's size) are left out."""
+    depth, c = config.encoder_depth, config.encoder_dim
+    stage0 = replace(
+        sizes,
+        voxels=sizes.voxels[:1] + (0,) * (len(sizes.voxels) - 1),
+        window_slots=sizes.window_slots[:depth] + (0,) * (len(sizes.window_slots) - depth),
+    )
+    recomputed = predicted_saved(stage0, config, precision, encoder_checkpointing=False)["windows"] / depth
+    element = 2.0 if precision == "bf16" else 4.0
+    slots = sum(sizes.window_slots[:depth]) / depth
+    grads = sizes.voxels[0] * (2 * 4.0 * c + 3 * element * config.mlp_hidden(c)) + slots * 3 * element * c
+    saved = predicted_saved(sizes, config, precision, ckpt)
+    freed = sum(saved[group] for group in ("decoder", "levels", "embedding", "heads"))
+    return recomputed + grads - freed
 
 
 def estimate_batch_bytes(
