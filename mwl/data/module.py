@@ -297,15 +297,15 @@ class MeshDataModule(L.LightningDataModule):
         message = (
             f"train: the costliest of {len(costs)} batches ({len(rows)} samples, up to "
             f"{int(index.lengths[rows].max())} rows) is predicted to take {costs[worst] / GIB:.1f} GiB per "
-            f"device ({cost.precision}, decoder grad_checkpointing "
-            f"{'on' if cost.config.grad_checkpointing else 'off'}; mwl.model.memory)"
+            f"device ({cost.precision}, grad_checkpointing {_on(cost.config.grad_checkpointing)}, "
+            f"encoder_checkpointing {_on(cost.config.encoder_checkpointing)}; mwl.model.memory)"
         )
         rank_zero_info(message)
         if self.max_memory_gb is not None and costs[worst] > self.max_memory_gb * GIB:
             over = sum(c > self.max_memory_gb * GIB for c in costs)
             rank_zero_warn(
                 f"{over} single-sample batches exceed max_memory_gb={self.max_memory_gb}: lower "
-                "data.max_length or turn on grad_checkpointing"
+                "data.max_length or turn on model.arch.grad_checkpointing / encoder_checkpointing"
             )
 
     def _loader(self, dataset: ShardBatches, position: Callable[[], tuple[int, int]]) -> DataLoader:
@@ -392,3 +392,7 @@ class MeshDataModule(L.LightningDataModule):
 
     def load_state_dict(self, state_dict: dict) -> None:
         self._resume = dict(state_dict) if state_dict else None
+
+
+def _on(switch: bool) -> str:
+    return "on" if switch else "off"
