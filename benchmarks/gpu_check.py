@@ -1,6 +1,7 @@
 """One prepared GPU check (``just gpu-check``): training-step time, tokens/s and peak memory
 against the memory model's prediction, with and without decoder checkpointing and
-``torch.compile``, and generation tokens/s without cache, with the self-attention cache and
+``torch.compile``, the padded attention layout against the packed one (the CUDA default), and
+generation tokens/s without cache, with the self-attention cache and
 with both caches.
 
 ``python -m benchmarks.gpu_check [--device cuda|cpu] [--preset small,paper] [--faces 1000,4000,16000]
@@ -11,8 +12,9 @@ with both caches.
 - CUDA (the default when one is present): bf16 autocast, AdamW (fused), batch 1 of a real
   shared mesh near each face count (sizes with no mesh within 30 % are skipped). ``peak_bytes``
   is ``torch.cuda.max_memory_allocated`` over the timed steps, ``predicted_bytes`` the memory
-  model's peak (``mwl.model.memory``) for that batch's exact sizes. Variants per preset: eager,
-  decoder ``grad_checkpointing``, compiled blocks, both. Then ``paper`` generation (random
+  model's peak (``mwl.model.memory``, which counts the padded attention layout) for that batch's
+  exact sizes. Variants per preset: eager (packed attention rows), eager with padded attention
+  (``ModelConfig.attention``), decoder ``grad_checkpointing``, compiled blocks, both. Then ``paper`` generation (random
   weights, EOS suppressed so every run decodes its steps). Budget: 8 minutes on one H100, kept
   by a deadline (``--budget``): each part is skipped, and says so, once its share has run out.
 - CPU (``--device cpu``, the interface other tools call): fp32, eager, the ``tiny`` preset on
@@ -92,13 +94,15 @@ def as_batch(sample: dict, device: str):
     return collate([{k: sample[k] for k in ("tokens", "voxels", "points")}]).to(device)
 
 
-def build(preset: str, device: str, checkpointing: bool, compiled: bool):
-    """A ``MeshWeaver`` of ``preset`` on ``device`` with random weights (blocks compiled or not)."""
+def build(preset: str, device: str, checkpointing: bool, compiled: bool, attention: str = "auto"):
+    """A ``MeshWeaver`` of ``preset`` on ``device`` with random weights (blocks compiled or not,
+    attention layout ``attention``)."""
     from mwl.lit import compile_blocks
     from mwl.model import MeshWeaver, ModelConfig
 
     torch.manual_seed(0)
-    model = MeshWeaver(ModelConfig.preset(preset, grad_checkpointing=checkpointing)).to(device).train()
+    config = ModelConfig.preset(preset, grad_checkpointing=checkpointing, attention=attention)
+    model = MeshWeaver(config).to(device).train()
     if compiled:
         compile_blocks(model)
     return model
@@ -163,17 +167,22 @@ MEASURED = ("step_seconds", "tokens_per_second", "peak_bytes", "predicted_bytes"
 
 def training(presets, meshes, device: str, deadline: Deadline, steps: int, variants) -> list[dict]:
     """Every (preset, variant, size) that fits the deadline, which the presets share equally (the
-    last first, so ``paper`` is never starved by ``small``). Rows that ran out of memory or time
-    are rows too, their measured fields None."""
+    last first, so ``paper`` is never starved by ``small``). A variant is ``(checkpointing,
+    compiled)`` or ``(checkpointing, compiled, attention layout)``. Rows that ran out of memory or
+    time are rows too, their measured fields None."""
+    from mwl.sparse import use_packed
+
     rows = []
     for done, preset in enumerate(reversed(presets)):
         share = Deadline(time.perf_counter() + deadline.left() / (len(presets) - done))
-        for checkpointing, compiled in variants:
-            model = build(preset, device, checkpointing, compiled)
+        for checkpointing, compiled, *layout in variants:
+            attention = layout[0] if layout else "auto"
+            model = build(preset, device, checkpointing, compiled, attention)
             warm = not compiled
             for faces, (name, sample) in meshes.items():
                 base = {"kind": "train", "preset": preset, "faces": faces, "mesh": name}
                 base |= {"checkpointing": checkpointing, "compile": compiled} | dict.fromkeys(MEASURED)
+                base["attention"] = "packed" if use_packed(attention, torch.device(device)) else "padded"
                 if share.left() < (ROW_SECONDS if warm else COMPILE_SECONDS):
                     rows.append(base | {"skipped": "out of time"})
                     continue
@@ -272,13 +281,14 @@ def report(rows: list[dict], generated: list[dict], device: str, command: str, s
         "for the batch's exact sizes; first step = warm-up (compilation included); MFU counts",
         "6 x parameters x decoder positions per step against 989 TFLOP/s (H100 bf16 dense).",
         "",
-        "| preset | faces | mesh | rows | voxels | ckpt | compile | first step s | s/step | tokens/s"
-        " | peak GiB | predicted GiB | peak / predicted | MFU |",
-        "| --- | ---: | --- | ---: | ---: | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| preset | faces | mesh | rows | voxels | ckpt | compile | attention | first step s | s/step"
+        " | tokens/s | peak GiB | predicted GiB | peak / predicted | MFU |",
+        "| --- | ---: | --- | ---: | ---: | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for r in rows:
         head = f"| {r['preset']} | {r['faces']} | {r['mesh']} |"
         flags = f" {'on' if r['checkpointing'] else 'off'} | {'on' if r['compile'] else 'off'} |"
+        flags += f" {r.get('attention', '')} |"
         if "skipped" in r:
             lines.append(head + " | |" + flags + f" {r['skipped']} | | | | | | |")
             continue
@@ -341,7 +351,8 @@ def main(argv: list[str] | None = None) -> int:
     if not cuda:
         torch.set_num_threads(1)
     meshes = pick_meshes(sizes)
-    variants = [(False, False), (True, False), (False, True), (True, True)] if cuda else [(False, False)]
+    variants = [(False, False), (False, False, "padded"), (True, False), (False, True), (True, True)]
+    variants = variants if cuda else [(False, False)]
     generation_share = 90 if cuda else 0  # seconds kept back for generation
     train_deadline = Deadline(deadline.end - generation_share)
     rows = training(presets, meshes, args.device, train_deadline, args.steps, variants)

@@ -66,6 +66,11 @@ class ModelConfig:
     null = every row (the measured default, see the learning benchmark)."""
     grad_checkpointing: bool = False
     """Recompute decoder blocks in the backward pass (less activation memory, ~30 % more time)."""
+    attention: Literal["auto", "padded", "packed"] = "auto"
+    """Layout of the window attention and the level heads' grouped cross-attention: ``padded``
+    (every group padded to the largest, with a mask), ``packed`` (rows back to back as nested
+    jagged tensors: no padded slots, fused SDPA kernels on CUDA) or ``auto`` (packed on CUDA,
+    padded on CPU). Both compute the same attention (docs/model.md, "Packed attention")."""
     encoder_checkpointing: bool = False
     """Training: recompute the blocks of both encoders (sparse window attention, point-cloud
     self-attention) in the backward pass; each keeps only its input. The window tables of the
@@ -95,6 +100,8 @@ class ModelConfig:
             raise ValueError(
                 f"prune_subvolumes must be a share in (0, 1), a whole count >= 1 or null, got {self.prune_subvolumes}"
             )
+        if self.attention not in ("auto", "padded", "packed"):
+            raise ValueError(f"attention must be 'auto', 'padded' or 'packed', got {self.attention!r}")
         if self.voxel_neighbours < 0:
             raise ValueError(f"voxel_neighbours must be >= 0, got {self.voxel_neighbours}")
         if self.cond_tokens < 1:

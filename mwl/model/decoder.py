@@ -17,7 +17,7 @@ from torch.utils.checkpoint import checkpoint
 from mwl.model.config import ModelConfig
 from mwl.model.grid import Grid
 from mwl.model.layers import Block, CrossAttention, KVCache, rope_tables
-from mwl.sparse import SparseTensor
+from mwl.sparse import PackedGroups, SparseTensor
 
 START, BOS_ROW, END_ROW = 0, 1, 2  # rows of VertexEmbedding.special
 
@@ -110,6 +110,11 @@ class LevelHead(nn.Module):
         """Cross-attention context of grouped queries ``[G, Q, dim]`` (``kv`` ``[G, S, 2, H, hd]``,
         ``mask`` ``[G, S]``) -> ``[G, Q, dim]``."""
         return self.cross(self.norm_q(h), kv, mask)
+
+    def attend_packed(self, h: Tensor, kv: Tensor, queries: PackedGroups, slots: PackedGroups) -> Tensor:
+        """:meth:`attend` on packed rows: queries ``[N, dim]`` packed by ``queries``, ``kv``
+        ``[T, 2, H, hd]`` packed by ``slots`` -> ``[N, dim]``."""
+        return self.cross.forward_packed(self.norm_q(h), kv, queries, slots)
 
     def forward(self, h: Tensor, context: Tensor | None = None) -> Tensor:
         """Logits ``[..., V]`` of hidden rows ``[..., dim]`` plus their cross-attention context."""

@@ -17,16 +17,24 @@ from torch.utils.checkpoint import checkpoint
 
 from mwl.model.config import ModelConfig
 from mwl.model.layers import Block, CrossAttention, SwiGLU, fourier_features
-from mwl.sparse import SparseDownsample, SparseTensor, SparseWindowAttention
+from mwl.sparse import AttentionLayout, SparseDownsample, SparseTensor, SparseWindowAttention
 
 
 class SparseBlock(nn.Module):
     """Pre-norm block on a sparse tensor: window attention then SwiGLU, both residual."""
 
-    def __init__(self, dim: int, heads: int, window: int, shifted: bool, mlp_hidden: int) -> None:
+    def __init__(
+        self,
+        dim: int,
+        heads: int,
+        window: int,
+        shifted: bool,
+        mlp_hidden: int,
+        layout: AttentionLayout = "auto",
+    ) -> None:
         super().__init__()
         self.norm1 = nn.RMSNorm(dim)
-        self.attn = SparseWindowAttention(dim, heads, window, shifted)
+        self.attn = SparseWindowAttention(dim, heads, window, shifted, layout)
         self.norm2 = nn.RMSNorm(dim)
         self.mlp = SwiGLU(dim, mlp_hidden)
 
@@ -130,7 +138,7 @@ class SparseVoxelEncoder(nn.Module):
         self.down = nn.ModuleList(SparseDownsample(c, c) for _ in stages[1:])
         self.blocks = nn.ModuleList(
             nn.ModuleList(
-                SparseBlock(c, config.encoder_heads, config.window, i % 2 == 1, hidden)
+                SparseBlock(c, config.encoder_heads, config.window, i % 2 == 1, hidden, config.attention)
                 for i in range(config.encoder_depth)
             )
             for _ in stages

@@ -1,6 +1,6 @@
 """Transformer building blocks shared by the encoders and the decoder (LLaMA style):
 RMSNorm, rotary position embedding, SwiGLU MLP, self-attention with a KV cache,
-cross-attention over padded feature groups, Fourier features of coordinates."""
+cross-attention over padded or packed feature groups, Fourier features of coordinates."""
 
 from __future__ import annotations
 
@@ -9,6 +9,8 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from mwl.sparse.packed import PackedGroups, packed_attention
 
 
 def fourier_features(u: Tensor, n_freqs: int) -> Tensor:
@@ -124,7 +126,8 @@ class Block(nn.Module):
 
 
 class CrossAttention(nn.Module):
-    """Queries attend to padded groups of feature rows (one group per query set).
+    """Queries attend to groups of feature rows (one group per query set), padded
+    (:meth:`forward`) or packed (:meth:`forward_packed`, :mod:`mwl.sparse.packed`).
 
     Keys/values are projected once per feature row (:meth:`project`). With ``null_slot``
     every group also holds a learned null row (:meth:`with_null`), so a query whose
@@ -157,3 +160,12 @@ class CrossAttention(nn.Module):
         k, v = kv.permute(2, 0, 3, 1, 4)  # (G, H, S, hd) each
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None, None, :])  # (G, H, Q, hd)
         return self.proj(out.transpose(1, 2).reshape(g, nq, d))
+
+    def forward_packed(self, x: Tensor, kv: Tensor, queries: PackedGroups, slots: PackedGroups) -> Tensor:
+        """``x`` ``[N, D]`` queries packed by ``queries``, ``kv`` ``[T, 2, H, hd]`` packed by ``slots``
+        (same groups, in the same order) -> ``[N, D]``: :meth:`forward` without padding or mask."""
+        n, d = x.shape
+        q = self.q(x).view(n, self.heads, -1)  # (N, H, hd)
+        k, v = kv.unbind(1)  # (T, H, hd) each
+        out = packed_attention(q, k, v, queries, slots)  # (N, H, hd)
+        return self.proj(out.reshape(n, d))

@@ -12,11 +12,11 @@ from torch import Tensor, nn
 
 from mwl.batch import MeshBatch
 from mwl.model.config import ModelConfig
-from mwl.model.decoder import Decoder, VertexEmbedding
+from mwl.model.decoder import Decoder, LevelHead, VertexEmbedding
 from mwl.model.encoder import PointCloudEncoder, SparseVoxelEncoder
 from mwl.model.generate import DEFAULT_SAMPLING, SamplingConfig
 from mwl.model.grid import PAD, Grid, VoxelLevels
-from mwl.sparse import SparseTensor, group_table
+from mwl.sparse import PackedGroups, SparseTensor, group_table, use_packed
 
 
 class MeshWeaver(nn.Module):
@@ -87,13 +87,7 @@ class MeshWeaver(nn.Module):
         feats = voxels.feats[level].feats  # (M, C)
         context = None
         if head.cross is not None:
-            if kv_cache is None:
-                kv = head.cross.project(head.cross.with_null(feats)[table])  # (U, S, 2, H, hd)
-            else:
-                kv = kv_cache[table]
-            grouped = head.attend(h[queries.clamp(min=0)], kv, mask)  # (U, Q, D)
-            context = grouped.new_empty(h.shape)  # (N, D)
-            context[queries[filled]] = grouped[filled]
+            context = self.cross_context(head, h, queries, table, mask, feats, kv_cache)
         logits = head(h, context)  # (N, V)
         if head.pointer is None and not candidates:
             return logits
@@ -139,6 +133,42 @@ class MeshWeaver(nn.Module):
             if self.grid.bos is not None:
                 allowed[:, self.grid.bos] = True
         return logits, allowed
+
+    def cross_context(
+        self,
+        head: LevelHead,
+        h: Tensor,
+        queries: Tensor,
+        table: Tensor,
+        mask: Tensor,
+        feats: Tensor,
+        kv_cache: Tensor | None,
+    ) -> Tensor:
+        """Cross-attention context ``[N, D]`` of hidden rows ``h`` ``[N, D]`` grouped by ``queries``
+        ``[U, Q]`` (row indices, ``-1`` padding) to their groups' feature rows ``table`` ``[U, S]``
+        (valid where ``mask``; column 0 the null slot) of ``feats`` ``[M, C]``, or of the projected
+        ``kv_cache`` ``[M + 1, 2, H, hd]``. Padded or packed as ``config.attention`` says."""
+        filled = queries >= 0  # (U, Q)
+        if use_packed(self.config.attention, h.device):
+            rows = PackedGroups.from_counts(queries[filled], filled.sum(1))  # (N,) query rows by group
+            # (T,) slots by group: the null slot, then the group's feature rows
+            slots = PackedGroups.from_counts(table[mask], mask.sum(1))
+            if kv_cache is None:
+                kv = head.cross.project(head.cross.with_null(feats)[slots.order])  # (T, 2, H, hd)
+            else:
+                kv = kv_cache[slots.order]
+            packed = head.attend_packed(h[rows.order], kv, rows, slots)  # (N, D) in group order
+            context = packed.new_empty(h.shape)  # (N, D)
+            context[rows.order] = packed
+            return context
+        if kv_cache is None:
+            kv = head.cross.project(head.cross.with_null(feats)[table])  # (U, S, 2, H, hd)
+        else:
+            kv = kv_cache[table]
+        grouped = head.attend(h[queries.clamp(min=0)], kv, mask)  # (U, Q, D)
+        context = grouped.new_empty(h.shape)  # (N, D)
+        context[queries[filled]] = grouped[filled]
+        return context
 
     def anchors(self, tokens: Tensor) -> tuple[Tensor, Tensor]:
         """What the input of each row ``t`` of ``tokens`` ``[B, T, n]`` knows of the current patch:

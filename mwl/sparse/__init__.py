@@ -1,8 +1,21 @@
 """Sparse voxel tensors in plain PyTorch (docs/model.md): linearised-key lookup, stride-2
-down-sampling and shifted-window self-attention. CPU and GPU, autograd everywhere."""
+down-sampling and shifted-window self-attention, padded or on packed rows. CPU and GPU,
+autograd everywhere."""
 
 from mwl.sparse.attention import SparseWindowAttention, window_groups
 from mwl.sparse.downsample import SparseDownsample
+from mwl.sparse.packed import AttentionLayout, PackedGroups, pack_groups, packed_attention, use_packed
 from mwl.sparse.tensor import SparseTensor, group_table
 
-__all__ = ["SparseDownsample", "SparseTensor", "SparseWindowAttention", "group_table", "window_groups"]
+__all__ = [
+    "AttentionLayout",
+    "PackedGroups",
+    "SparseDownsample",
+    "SparseTensor",
+    "SparseWindowAttention",
+    "group_table",
+    "pack_groups",
+    "packed_attention",
+    "use_packed",
+    "window_groups",
+]

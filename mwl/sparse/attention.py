@@ -2,8 +2,10 @@
 
 Cells are grouped into cubic windows of ``window`` cells per axis (offset by
 ``window // 2`` in shifted layers so information crosses window borders), each
-window's cells are padded to the largest window and attended with
-``scaled_dot_product_attention`` under a key-padding mask.
+window's cells are attended with ``scaled_dot_product_attention``, in one of two layouts
+(:mod:`mwl.sparse.packed`): padded to the largest window under a key-padding mask (the CPU
+path), or packed back to back as nested jagged tensors (the CUDA path: no padded slots, no
+mask, so SDPA's fused kernels run).
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mwl.sparse.packed import AttentionLayout, pack_groups, packed_attention, use_packed
 from mwl.sparse.tensor import SparseTensor, group_table
 
 
@@ -25,22 +28,34 @@ def window_groups(x: SparseTensor, window: int, shift: int) -> tuple[Tensor, int
 
 
 class SparseWindowAttention(nn.Module):
-    """Multi-head self-attention among the occupied cells of each (optionally shifted) window."""
+    """Multi-head self-attention among the occupied cells of each (optionally shifted) window.
 
-    def __init__(self, dim: int, heads: int, window: int, shifted: bool) -> None:
+    ``layout``: ``"padded"``, ``"packed"`` or ``"auto"`` (packed on CUDA, padded elsewhere);
+    both compute the same attention (tests/sparse/test_packed_attention.py).
+    """
+
+    def __init__(
+        self, dim: int, heads: int, window: int, shifted: bool, layout: AttentionLayout = "auto"
+    ) -> None:
         super().__init__()
         if dim % heads:
             raise ValueError(f"dim {dim} is not divisible by heads {heads}")
+        use_packed(layout, torch.device("cpu"))  # validates the name
         self.heads = heads
         self.window = window
         self.shift = window // 2 if shifted else 0
+        self.layout = layout
         self.qkv = nn.Linear(dim, 3 * dim, bias=False)
         self.proj = nn.Linear(dim, dim, bias=False)
 
     def forward(self, x: SparseTensor) -> Tensor:
         """``x.feats`` ``[M, C]`` -> attended features ``[M, C]``."""
         m, c = x.feats.shape
+        if m == 0:  # no cells, no windows
+            return self.proj(x.feats)
         group, n_groups = window_groups(x, self.window, self.shift)
+        if use_packed(self.layout, x.feats.device):
+            return self.proj(self._packed(x.feats, group, n_groups))
         table = group_table(group, n_groups)  # (G, n)
         valid = table >= 0  # (G, n)
         qkv = self.qkv(x.feats).view(m, 3, self.heads, c // self.heads)  # (M, 3, H, hd)
@@ -51,3 +66,14 @@ class SparseWindowAttention(nn.Module):
         rows = out.new_empty(m, c)
         rows[table[valid]] = out[valid]
         return self.proj(rows)
+
+    def _packed(self, feats: Tensor, group: Tensor, n_groups: int) -> Tensor:
+        """Attended rows ``[M, C]`` of ``feats`` ``[M, C]`` in windows ``group`` ``[M]``, packed."""
+        m, c = feats.shape
+        windows = pack_groups(group, n_groups)
+        qkv = self.qkv(feats).view(m, 3, self.heads, c // self.heads)  # (M, 3, H, hd)
+        q, k, v = qkv[windows.order].unbind(1)  # (M, H, hd) each, sorted by window
+        out = packed_attention(q, k, v, windows, windows)  # (M, H, hd)
+        rows = out.new_empty(m, self.heads, c // self.heads)
+        rows[windows.order] = out
+        return rows.view(m, c)
