@@ -50,27 +50,36 @@ def mwl(*args: str, timeout: int = 420) -> subprocess.CompletedProcess:
     )
 
 
-@pytest.mark.slow
-def test_ddp_fit_and_predict_on_two_cpu_processes(tmp_path: Path) -> None:
+def uneven_shards(tmp_path: Path) -> Path:
+    """Train shards of 5 and 2 small meshes and one validation mesh."""
     meshes = small_meshes(8)
-    # uneven shards: 5 + 2 samples, one per batch -> 7 batches, 4 per rank after padding
-    shards = write_mesh_shards(tmp_path / "shards", {"train": [meshes[:5], meshes[5:7]], "val": [meshes[7:]]})
-    common = [
+    return write_mesh_shards(tmp_path / "shards", {"train": [meshes[:5], meshes[5:7]], "val": [meshes[7:]]})
+
+
+def ddp_args(tmp_path: Path, train: str) -> list[str]:
+    """The tiny config on 2 gloo processes, one mesh per batch, logs and checkpoints in ``tmp_path``."""
+    return [
         "-c",
         str(REPO / "configs" / "tiny.yaml"),
         "--trainer.accelerator=cpu",
         "--trainer.devices=2",
         "--trainer.strategy=ddp",
         "--trainer.enable_progress_bar=false",
-        f"--data.train={shards}",
+        f"--data.train={train}",
         "--data.num_workers=0",
         "--data.num_points=64",
         "--data.max_batch_size=1",
         f"--model.arch={OVERRIDES}",
         f"--trainer.logger.init_args.save_dir={tmp_path / 'runs'}",
         f"--checkpoint.dirpath={tmp_path / 'ckpt'}",
-        f"--writer.output_dir={tmp_path / 'out'}",
     ]
+
+
+@pytest.mark.slow
+def test_ddp_fit_and_predict_on_two_cpu_processes(tmp_path: Path) -> None:
+    # uneven shards: 5 + 2 samples, one per batch -> 7 batches, 4 per rank after padding
+    shards = uneven_shards(tmp_path)
+    common = [*ddp_args(tmp_path, str(shards)), f"--writer.output_dir={tmp_path / 'out'}"]
     fit = mwl(
         "fit",
         *common,
@@ -104,27 +113,14 @@ def test_ddp_fit_and_predict_on_two_cpu_processes(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_ddp_streams_pipe_shards_with_equal_batches_per_rank(tmp_path: Path) -> None:
-    meshes = small_meshes(8)
-    shards = write_mesh_shards(tmp_path / "shards", {"train": [meshes[:5], meshes[5:7]], "val": [meshes[7:]]})
+    shards = uneven_shards(tmp_path)
     fit = mwl(
         "fit",
-        "-c",
-        str(REPO / "configs" / "tiny.yaml"),
-        "--trainer.accelerator=cpu",
-        "--trainer.devices=2",
-        "--trainer.strategy=ddp",
-        "--trainer.enable_progress_bar=false",
+        *ddp_args(tmp_path, f"pipe:cat {shards}/train-{{000000..000001}}.tar"),  # 5 and 2 samples
         "--trainer.max_epochs=2",
-        f"--data.train=pipe:cat {shards}/train-{{000000..000001}}.tar",  # 5 and 2 samples
         f"--data.val={shards}",
         "--data.stream=true",
         "--data.stream_batches=3",
-        "--data.num_workers=0",
-        "--data.num_points=64",
-        "--data.max_batch_size=1",
-        f"--model.arch={OVERRIDES}",
-        f"--trainer.logger.init_args.save_dir={tmp_path / 'runs'}",
-        f"--checkpoint.dirpath={tmp_path / 'ckpt'}",
         "--trainer.callbacks+=test_ddp.ReportEnd",
         f"--trainer.callbacks.folder={tmp_path}",
     )

@@ -56,6 +56,13 @@ class OnlineAugmentation:
         return {key: sample[key] for key in ("tokens", "voxels", "points")}
 
 
+def draw_points(points: np.ndarray, count: int, shuffle: bool, rng: np.random.Generator) -> np.ndarray:
+    """``count`` of a sample's stored points ``[P, 6]``: a random subset in stored order (with
+    repeats when ``P < count``) for training, else the first ``count``."""
+    pick = rng.choice(len(points), count, replace=len(points) < count)
+    return points[np.sort(pick)] if shuffle else points[:count]
+
+
 class ShardBatches(IterableDataset):
     """Yields this rank's ``MeshBatch``es of one epoch; ``epoch`` and ``skip`` are set before each iteration.
 
@@ -132,10 +139,8 @@ class ShardBatches(IterableDataset):
             return self._read(row, FIELDS)
         arrays = self._read(row, FIELDS)
         if self.num_points is not None:
-            points = arrays["points"]
             rng = np.random.default_rng([self.seed, epoch, row])
-            pick = rng.choice(len(points), self.num_points, replace=len(points) < self.num_points)
-            arrays["points"] = points[np.sort(pick)] if self.shuffle else points[: self.num_points]
+            arrays["points"] = draw_points(arrays["points"], self.num_points, self.shuffle, rng)
         return arrays
 
     def _read(self, row: int, fields: Sequence[str]) -> dict[str, np.ndarray]:

@@ -203,22 +203,10 @@ class MeshDataModule(L.LightningDataModule):
         index = self.index(split)
         if index is None:
             return None
-        world_size, rank = self._distributed()
         augmentation = self._augmentation(index.paths[0]) if split == "train" else None
         cost = self._budget()
         dataset = ShardBatches(
-            index,
-            max_tokens=self.max_tokens,
-            max_batch_size=self.max_batch_size,
-            bucket_size=self.bucket_size,
-            shuffle=self.shuffle and split == "train",
-            seed=self.seed,
-            num_points=self.num_points,
-            world_size=world_size,
-            rank=rank,
-            augmentation=augmentation,
-            cost=cost,
-            max_bytes=None if self.max_memory_gb is None else self.max_memory_gb * GIB,
+            index, shuffle=self.shuffle and split == "train", **self._loading_args(augmentation, cost)
         )
         if split == "train" and cost is not None:
             self._report_memory(dataset, cost)
@@ -232,26 +220,33 @@ class MeshDataModule(L.LightningDataModule):
                 " (about samples / (world size x samples per batch))"
             )
         shards = stream_locations(self.split_spec("train"))
-        world_size, rank = self._distributed()
         rank_zero_info(
             f"train: streaming {len(shards)} shards, {self.stream_batches} batches per rank and epoch"
         )
         return StreamBatches(
             shards,
             batches=self.stream_batches,
+            shuffle=self.shuffle,
+            max_length=self.max_length,
+            expected_tokenizer=self._tokenizer_config(),
+            **self._loading_args(self._augmentation(None), self._budget()),
+        )
+
+    def _loading_args(self, augmentation: OnlineAugmentation | None, cost: BatchCost | None) -> dict:
+        """What both training batch streams take alike: the budgets, the points, the seed, this
+        rank's place, the augmentation and the memory model."""
+        world_size, rank = self._distributed()
+        return dict(
             max_tokens=self.max_tokens,
             max_batch_size=self.max_batch_size,
             bucket_size=self.bucket_size,
-            shuffle=self.shuffle,
             seed=self.seed,
             num_points=self.num_points,
-            max_length=self.max_length,
             world_size=world_size,
             rank=rank,
-            augmentation=self._augmentation(None),
-            cost=self._budget(),
+            augmentation=augmentation,
+            cost=cost,
             max_bytes=None if self.max_memory_gb is None else self.max_memory_gb * GIB,
-            expected_tokenizer=self._tokenizer_config(),
         )
 
     def _augmentation(self, first_shard: str | None) -> OnlineAugmentation | None:

@@ -24,7 +24,7 @@ from torch.utils.data import IterableDataset, get_worker_info
 
 from mwl.batch import MeshBatch
 from mwl.data.batching import collate, pack_batches
-from mwl.data.loading import OnlineAugmentation
+from mwl.data.loading import OnlineAugmentation, draw_points
 from mwl.data.shards import _canonical, _load_npy, resolve_shards
 from mwl.model.memory import BatchCost
 from mwl.schema import FIELDS, MESH_FIELDS, META_FIELD, open_binary, split_member
@@ -212,7 +212,5 @@ class StreamBatches(IterableDataset):
                 return sample
         arrays = {key: record[key] for key in ("tokens", "voxels", "points")}
         if self.num_points is not None:
-            points = arrays["points"]
-            pick = rng.choice(len(points), self.num_points, replace=len(points) < self.num_points)
-            arrays["points"] = points[np.sort(pick)] if self.shuffle else points[: self.num_points]
+            arrays["points"] = draw_points(arrays["points"], self.num_points, self.shuffle, rng)
         return arrays

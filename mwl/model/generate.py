@@ -384,8 +384,8 @@ class _RowPicker:
         """Narrow the patch-start choices of the rows the coverage guard sent looking for a hole
         to the cells that hold an uncovered occupied voxel (where any is allowed)."""
         grid, coverage, state = self.model.grid, self.guards.coverage, self.state
-        if grid.center_vocab:
-            rows = coverage.seeking & (self.center_row if level > 0 else torch.ones_like(coverage.seeking))
+        if grid.center_vocab:  # the EOS row's re-draw picks the center itself at level 0
+            rows = coverage.seeking & self.center_row if level > 0 else coverage.seeking
         else:
             rows = coverage.seeking & (state.ring == -1)
         if not bool(rows.any()):
