@@ -219,6 +219,10 @@ def output_stats(predictions: Path, report: dict) -> dict:
         "steps_median": sorted(r["steps"] for r in records)[len(records) // 2] if records else 0,
         "generation_seconds": sum(r["seconds"] / max(r["batch_size"], 1) for r in records),
         "sampling": records[0]["sampling"] if records else None,
+        "after_decoding": {key: records[0].get(key) for key in ("rewind", "refine")} if records else None,
+        "rewound_median": sorted(r.get("rewound", 0) / max(r["faces"], 1) for r in records)[n // 2]
+        if records
+        else 0,
     }
 
 
@@ -308,7 +312,9 @@ def report_markdown(summary: dict, command: str) -> str:
         f" generation {out['generation_seconds']:.0f} s in all.",
         "Sampling: "
         + ", ".join(f"{k} {v}" for k, v in (out.get("sampling") or {}).items() if k in SHOWN_SAMPLING)
-        + " (orient, surface, coverage: the guards of docs/model.md).",
+        + " (orient, surface, coverage: the guards of docs/model.md); after decoding: "
+        + ", ".join(f"{k} {v}" for k, v in (out.get("after_decoding") or {}).items())
+        + f" (median share of faces rewound {fmt(out.get('rewound_median', 0), 3)}).",
         "",
         "![inputs (grey) beside outputs (blue)](learning_sheet.png)",
         "",

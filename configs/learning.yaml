@@ -45,4 +45,5 @@ writer:
   output_dir: work/learning/predictions
   temperature: 0.85  # best of 0.7, 0.85, 1.0 for the shipped model (benchmarks/results/learning_sampling.md)
   surface: true  # the surface guard (docs/model.md); the orientation guard is on by default
+  refine: true  # vertex refinement onto the input surface (docs/model.md); the winding repair is on by default
   max_faces: 1000

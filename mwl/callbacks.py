@@ -22,7 +22,7 @@ import torch
 from lightning.pytorch.trainer.states import TrainerFn
 
 from mwl.batch import MeshBatch
-from mwl.geometry import dequantize
+from mwl.geometry import dequantize, rewind_faces
 from mwl.metrics import ReferenceCache, evaluate_meshes
 from mwl.model.generate import SamplingConfig
 
@@ -48,6 +48,8 @@ class GenerationEval(pl.Callback):
         temperature, top_k, top_p, orient, surface: sampling settings, as ``mwl predict``'s
             (one :class:`mwl.model.generate.SamplingConfig`; temperature 0 = greedy; the
             orientation guard on, the surface guard off by default).
+        rewind: flip each generated face whose normal opposes the condition's surface normal at
+            its centroid, as ``mwl predict`` does by default (:func:`mwl.geometry.rewind_faces`).
         seed: generation and sampling seed (rank added), so runs are comparable.
         prefix: metric name prefix.
         preview: how many of rank 0's generated meshes to draw beside their references each time
@@ -68,6 +70,7 @@ class GenerationEval(pl.Callback):
         top_p: float | None = None,
         orient: bool = True,
         surface: bool = False,
+        rewind: bool = True,
         seed: int = 0,
         prefix: str = "val_gen",
         preview: int = 0,
@@ -79,6 +82,7 @@ class GenerationEval(pl.Callback):
         self.sampling = SamplingConfig(
             temperature, top_p, top_k, seed, max_steps=max_steps, orient=orient, surface=surface
         )
+        self.rewind = rewind
         self.seed, self.prefix, self.preview = seed, prefix, preview
         self.previews: list[tuple] = []  # (reference, prediction) as (vertices, faces) pairs
         self.cache = ReferenceCache(preset=preset, seed=seed)
@@ -122,20 +126,25 @@ class GenerationEval(pl.Callback):
         for i, tokens in enumerate(generated):
             reference = batch.tokens[i, : lengths[i]].cpu().numpy()
             tokens = tokens.cpu().numpy() if isinstance(tokens, torch.Tensor) else np.asarray(tokens)
-            self.results.append(self.score(tokenizer, tokens, reference))
+            points = batch.points[i].cpu().numpy() if self.rewind else None  # (P, 6)
+            prediction = _mesh(tokenizer, tokens, points)
+            self.results.append(self.score(tokenizer, prediction, reference, len(tokens)))
             if trainer.is_global_zero and len(self.previews) < self.preview:
-                self.previews.append((_mesh(tokenizer, reference), _mesh(tokenizer, tokens)))
+                self.previews.append((_mesh(tokenizer, reference), prediction))
 
-    def score(self, tokenizer, tokens: np.ndarray, reference_tokens: np.ndarray) -> dict:
-        """Metrics of one generated token array against the mesh of the reference tokens."""
+    def score(
+        self, tokenizer, prediction: tuple[np.ndarray, np.ndarray], reference_tokens: np.ndarray, tokens: int
+    ) -> dict:
+        """Metrics of one generated mesh (vertices in [-0.5, 0.5], faces; decoded from ``tokens``
+        rows) against the mesh of the reference tokens."""
         ref_cells, ref_faces = tokenizer.decode(reference_tokens)
-        pred_cells, pred_faces = tokenizer.decode(tokens)
-        row = {"faces": len(pred_faces), "ref_faces": len(ref_faces), "tokens": len(tokens)}
+        pred_vertices, pred_faces = prediction
+        row = {"faces": len(pred_faces), "ref_faces": len(ref_faces), "tokens": tokens}
         if len(ref_faces) == 0:  # a sample whose own tokens hold no face cannot be a reference
             return {**row, "ok": False, "reference_ok": False}
         reference = self.cache.get(dequantize(ref_cells, tokenizer.resolution), ref_faces)
         result = evaluate_meshes(
-            dequantize(pred_cells, tokenizer.resolution),
+            pred_vertices,
             pred_faces,
             reference=reference,
             normalize=self.normalize,
@@ -193,7 +202,11 @@ class GenerationEval(pl.Callback):
         return path
 
 
-def _mesh(tokenizer, tokens: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices in [-0.5, 0.5] and faces of a token array (possibly empty)."""
+def _mesh(tokenizer, tokens: np.ndarray, points: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices in [-0.5, 0.5] and faces of a token array (possibly empty); with the condition's
+    ``points`` ``[P, 6]``, faces wound against their surface normals flipped (``rewind_faces``)."""
     cells, faces = tokenizer.decode(tokens)
-    return dequantize(cells, tokenizer.resolution), faces
+    vertices = dequantize(cells, tokenizer.resolution)
+    if points is not None:
+        faces = rewind_faces(vertices, faces, points)[0]
+    return vertices, faces

@@ -226,3 +226,62 @@ def quantize_mesh(
             vertices, _ = normalize(vertices, faces)
         cells = quantize(vertices, resolution)
     return canonical_order(*clean(cells, faces))
+
+
+ORIENT_NEIGHBOURS = 8  # condition points whose mean normal is the surface normal at a point
+
+
+def surface_normals(tree, normals: np.ndarray, query: np.ndarray, k: int = ORIENT_NEIGHBOURS) -> np.ndarray:
+    """The input surface's normal ``[N, 3]`` at each query point ``[N, 3]``: the mean of the unit
+    normals ``[P, 3]`` of the ``k`` condition points nearest to it (``tree``: a scipy
+    ``cKDTree`` of those points). Not renormalised: only its direction's sign is used, and
+    the mean of opposed normals (a thin part's two sides) rightly comes out short."""
+    k = min(k, len(normals))
+    nearest = tree.query(np.asarray(query, dtype=np.float64), k=k)[1].reshape(len(query), k)  # (N, k)
+    return np.asarray(normals)[nearest].mean(axis=1)
+
+
+def rewind_faces(
+    vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, tree=None
+) -> tuple[np.ndarray, int]:
+    """``faces`` with each face whose normal opposes the input surface's normal at its centroid
+    flipped (two of its corners swapped), and how many were flipped.
+
+    ``vertices`` ``[V, 3]`` and ``points`` ``[P, 6]`` (xyz and unit normals, the condition's
+    points) in one frame; a face ``(a, b, c)`` faces along ``(b - a) x (c - a)``. Degenerate
+    faces, and faces where the surface normal vanishes, are kept as they are. The winding a
+    model chooses is only as good as its last row: faces closed implicitly or where no allowed
+    cell faced right come out flipped, and a renderer culls or shades them as holes."""
+    from scipy.spatial import cKDTree
+
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if len(faces) == 0 or len(points) == 0:
+        return faces, 0
+    corners = np.asarray(vertices, dtype=np.float64)[faces]  # (F, 3, 3)
+    normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])  # (F, 3)
+    tree = cKDTree(points[:, :3]) if tree is None else tree
+    surface = surface_normals(tree, points[:, 3:], corners.mean(axis=1))  # (F, 3)
+    flip = (normal * surface).sum(axis=1) < 0
+    rewound = faces.copy()
+    rewound[flip] = faces[flip][:, [0, 2, 1]]
+    return rewound, int(flip.sum())
+
+
+def snap_to_surface(vertices: np.ndarray, surface: np.ndarray, reach: float) -> tuple[np.ndarray, int]:
+    """``vertices`` ``[V, 3]`` with each one that lies within ``reach`` of a surface sample moved
+    onto the nearest one (``surface``: ``[N, 3]`` dense samples of the input surface, or a point
+    cloud's own points, in the vertices' frame), and how many moved.
+
+    A generated vertex is a grid cell's center, up to half a cell's diagonal off the surface it
+    stands for, which tilts the faces around it; moving it onto the input surface removes that
+    quantisation error while keeping the connectivity the model chose."""
+    from scipy.spatial import cKDTree
+
+    vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    if len(vertices) == 0 or len(surface) == 0:
+        return vertices, 0
+    distance, nearest = cKDTree(surface).query(vertices, k=1)  # (V,), (V,)
+    move = distance <= reach
+    snapped = vertices.copy()
+    snapped[move] = np.asarray(surface, dtype=np.float64)[nearest[move]]
+    return snapped, int(move.sum())

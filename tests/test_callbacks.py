@@ -24,7 +24,7 @@ def sample_tokens() -> list[np.ndarray]:
     return [TOKENIZER.encode(sphere.vertices * 0.45, sphere.faces), TOKENIZER.encode(box.vertices, box.faces)]
 
 
-def make_batch(tokens: list[np.ndarray]) -> MeshBatch:
+def make_batch(tokens: list[np.ndarray], points: torch.Tensor | None = None) -> MeshBatch:
     lengths = [len(t) for t in tokens]
     grid = torch.full(
         (len(tokens), max(lengths), TOKENIZER.n_levels), -1, dtype=torch.int64
@@ -38,7 +38,7 @@ def make_batch(tokens: list[np.ndarray]) -> MeshBatch:
         tokens=grid,
         lengths=torch.tensor(lengths),
         voxel_coords=torch.from_numpy(np.concatenate(coords)),  # (M, 4)
-        points=torch.zeros(len(tokens), 8, 6),  # (B, P, 6)
+        points=torch.zeros(len(tokens), 8, 6) if points is None else points,  # (B, P, 6)
     )
 
 
@@ -79,12 +79,18 @@ class StandIn(pl.LightningModule):
         return torch.optim.SGD(self.parameters(), lr=0.1)
 
 
-def loader(tokens: list[np.ndarray]) -> torch.utils.data.DataLoader:
-    return torch.utils.data.DataLoader([make_batch(tokens)], batch_size=None)
+def loader(tokens: list[np.ndarray], points: torch.Tensor | None = None) -> torch.utils.data.DataLoader:
+    return torch.utils.data.DataLoader([make_batch(tokens, points)], batch_size=None)
 
 
-def fit(callback: GenerationEval, tokens: list[np.ndarray], **trainer_kwargs) -> tuple[pl.Trainer, StandIn]:
-    module = StandIn(tokens)
+def fit(
+    callback: GenerationEval,
+    tokens: list[np.ndarray],
+    references: list[np.ndarray] | None = None,
+    points: torch.Tensor | None = None,
+    **trainer_kwargs,
+) -> tuple[pl.Trainer, StandIn]:
+    module = StandIn(tokens if references is None else references)
     settings = dict(max_epochs=2, logger=False, num_sanity_val_steps=1) | trainer_kwargs
     trainer = pl.Trainer(
         callbacks=[callback],
@@ -93,7 +99,7 @@ def fit(callback: GenerationEval, tokens: list[np.ndarray], **trainer_kwargs) ->
         enable_model_summary=False,
         **settings,
     )
-    trainer.fit(module, loader(tokens), loader(tokens))
+    trainer.fit(module, loader(tokens, points), loader(tokens, points))
     return trainer, module
 
 
@@ -129,6 +135,24 @@ def test_num_samples_limits_the_generated_items():
     assert [c["items"] for c in module.model.calls] == [1, 1]
     assert module.model.calls[0]["max_steps"] == 7
     assert float(trainer.callback_metrics["val_gen/success"]) == 1.0
+
+
+def test_generated_faces_are_rewound_against_the_condition_normals():
+    """An echo model that winds the sphere inward: with ``rewind`` (the default) the scored mesh
+    faces outward again (NC near 1), without it NC is negative; the surface, so CD, stays."""
+    sphere = trimesh.creation.icosphere(subdivisions=1)
+    tokens = sample_tokens()
+    inward = [TOKENIZER.encode(sphere.vertices * 0.45, sphere.faces[:, ::-1])]
+    surface, index = trimesh.sample.sample_surface(sphere, 512, seed=0)
+    points = torch.zeros(2, 512, 6)  # (B, P, 6): the sphere's condition points with outward normals
+    points[0] = torch.from_numpy(np.hstack([surface * 0.45, sphere.face_normals[index]]))
+    results = {}
+    for rewind in (True, False):
+        callback = GenerationEval(num_samples=1, preset="bpt", rewind=rewind)
+        fit(callback, tokens, inward, points, accelerator="cpu", devices=1, max_epochs=1)
+        results[rewind] = callback.results[0]
+    assert results[True]["nc"] > 0.9 and results[False]["nc"] < -0.5
+    assert results[True]["cd"] == pytest.approx(results[False]["cd"], rel=0.05)  # same surface, new samples
 
 
 @pytest.mark.slow

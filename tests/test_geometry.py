@@ -13,6 +13,8 @@ from mwl.geometry import (
     normalize,
     quantize,
     quantize_mesh,
+    rewind_faces,
+    snap_to_surface,
     validate_mesh,
 )
 
@@ -121,3 +123,39 @@ def test_validate_mesh_names_the_problem(vertices, faces, match):
     with pytest.raises(ValueError, match=match) as error:
         validate_mesh(vertices, faces, name="thing.obj")
     assert "thing.obj" in str(error.value)
+
+
+def test_rewind_faces_flips_exactly_the_faces_wound_against_the_surface(rng):
+    import trimesh
+
+    box = trimesh.creation.box(extents=(0.8, 0.5, 0.3))
+    points, index = trimesh.sample.sample_surface(box, 2000, seed=0)
+    condition = np.hstack([points, box.face_normals[index]])  # (P, 6) xyz + outward normals
+    faces = box.faces.copy()
+    wrong = rng.random(len(faces)) < 0.5
+    faces[wrong] = faces[wrong][:, ::-1]
+    degenerate = np.array([[0, 0, 1]])  # a collapsed face has no winding to repair
+    rewound, flipped = rewind_faces(box.vertices, np.vstack([faces, degenerate]), condition)
+    assert flipped == wrong.sum() > 0
+    assert np.array_equal(rewound[:-1][~wrong], faces[~wrong])  # right faces untouched
+    assert np.array_equal(rewound[-1], degenerate[0])
+    repaired = trimesh.Trimesh(box.vertices, rewound[:-1], process=False)
+    assert np.allclose(repaired.face_normals, box.face_normals)  # every face outward again
+    assert sorted(map(sorted, rewound[:-1].tolist())) == sorted(map(sorted, box.faces.tolist()))
+    # a surface pointing the other way flips the rest instead
+    inward = np.hstack([points, -box.face_normals[index]])
+    assert rewind_faces(box.vertices, faces, inward)[1] == (~wrong).sum()
+    assert rewind_faces(box.vertices, np.zeros((0, 3), np.int64), condition)[1] == 0
+
+
+def test_snap_to_surface_moves_only_vertices_within_reach_onto_their_nearest_sample(rng):
+    surface = np.column_stack([rng.uniform(-0.5, 0.5, (500, 2)), np.zeros(500)])  # the plane z = 0
+    vertices = np.column_stack([rng.uniform(-0.4, 0.4, (20, 2)), rng.uniform(-0.1, 0.1, 20)])
+    vertices[0, 2] = 0.5  # too far to move
+    snapped, moved = snap_to_surface(vertices, surface, reach=0.12)
+    assert moved == 19
+    np.testing.assert_array_equal(snapped[0], vertices[0])
+    np.testing.assert_allclose(snapped[1:, 2], 0.0)  # on the surface now
+    for before, after in zip(vertices[1:], snapped[1:], strict=True):  # the nearest sample, no other
+        assert np.linalg.norm(surface - before, axis=1).min() == pytest.approx(np.linalg.norm(after - before))
+    assert snap_to_surface(np.zeros((0, 3)), surface, 1.0)[1] == 0

@@ -213,3 +213,59 @@ def test_generation_progress_reports_rows_faces_and_done(caplog) -> None:
     assert (
         "generating a, b: 9 rows each" in message and "about 5 faces" in message and "1 of 2 done" in message
     )
+
+
+def test_writer_rewinds_faces_against_the_input_surface_unless_told_not_to(tmp_path: Path) -> None:
+    """An echo model that winds every face inward: the writer's winding repair turns the faces
+    outward (NC from negative to near 1), records how many it flipped, and ``rewind=False``
+    writes the faces as generated."""
+    import trimesh
+
+    vertices, faces = small_meshes(1)[0]
+    save_mesh(tmp_path / "in" / "part.obj", vertices, faces)
+    module = EchoModule({})
+    mesh = trimesh.Trimesh(vertices, faces)
+    inward = (mesh.vertices - mesh.bounds.mean(0)) / mesh.extents.max(), mesh.faces[:, ::-1]
+    module.references = {"part": module.tokenizer.encode(*inward).astype(np.int64)}
+    records = {}
+    for rewind in (True, False):
+        out = tmp_path / f"out-{rewind}"
+        predict(module, tmp_path / "in", out, rewind=rewind)
+        records[rewind] = json.loads((out / "part.json").read_text())
+        records[rewind]["mesh"] = load_mesh(out / "part.obj")
+    kept, repaired = records[False], records[True]
+    assert kept["rewound"] == 0 and not kept["rewind"] and kept["metrics"]["nc"] < -0.5
+    assert repaired["rewind"] and repaired["rewound"] >= 0.9 * repaired["faces"]
+    assert repaired["metrics"]["nc"] > 0.9 and repaired["faces"] == kept["faces"]
+    changed = (repaired["mesh"][1] != kept["mesh"][1]).any(axis=1).sum()
+    assert changed == repaired["rewound"]
+
+
+def test_writer_refines_vertices_onto_the_input_surface(tmp_path: Path) -> None:
+    """``refine`` moves the echoed mesh's grid-cell vertices onto the input surface (a subdivided
+    box, so the distance is exact): off it by part of a cell before, on it after, same faces."""
+    import trimesh
+
+    half = np.array([1.0, 1.5, 2.0])
+    box = trimesh.creation.box(extents=2 * half).subdivide().subdivide()
+
+    def off_surface(vertices: np.ndarray) -> np.ndarray:
+        q = np.abs(vertices - 5.0) - half  # the box's exact signed distance, absolute
+        return np.abs(np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(axis=1), 0))
+
+    save_mesh(tmp_path / "in" / "box.obj", box.vertices + 5.0, box.faces)
+    module = EchoModule({})
+    module.references = {"box": module.tokenizer.encode(box.vertices / 4.0, box.faces).astype(np.int64)}
+    meshes, records = {}, {}
+    for refine in (False, True):
+        out = tmp_path / f"out-{refine}"
+        predict(module, tmp_path / "in", out, refine=refine)
+        records[refine] = json.loads((out / "box.json").read_text())
+        vertices, faces = load_mesh(out / "box.obj")
+        meshes[refine] = off_surface(vertices), faces
+    cell = 4.0 / module.tokenizer.resolution
+    assert records[False]["snapped"] == 0 and meshes[False][0].max() > 0.1 * cell
+    assert records[True]["refine"] and records[True]["snapped"] == records[True]["vertices"]
+    assert meshes[True][0].max() < 1e-9 < 0.01 * cell < meshes[False][0].mean()
+    assert np.array_equal(meshes[True][1], meshes[False][1])
+    assert records[True]["metrics"]["cd"] < records[False]["metrics"]["cd"]

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from mwl.geometry import surface_normals
 from mwl.model.grid import PAD, VoxelLevels
 
 NEG_INF = float("-inf")
@@ -459,19 +460,17 @@ def _prefer(allowed: Tensor, penalty: Tensor, special: Tensor, level: int, tie: 
     return allowed & (penalty <= best + tie)
 
 
-ORIENT_NEIGHBOURS = 8  # condition points whose mean normal is the surface normal at a face
-
-
 def _facing(grid, guards: _Guards, parent: Tensor, state: _Grammar, level: int) -> Tensor:
     """Bool ``[B, D^3]``: level-``level`` candidate cells in which the face ``(center, prev, q)``
     can face the way the surface does, for some finest cell ``q`` of the candidate. True
     everywhere when the ring has no previous vertex (no face is formed); degenerate faces are
     never masked, so only flips are removed.
 
-    The surface normal is the mean normal of the ``ORIENT_NEIGHBOURS`` condition points nearest
-    to an anchor. At the finest level the anchor is each candidate face's own centroid (where
-    the face lies, so edges and thin parts are judged right: the learning benchmark measured
-    about 4 % of the on-surface face area wound wrong with one anchor per row). At coarser
+    The surface normal is :func:`mwl.geometry.surface_normals` at an anchor (the mean normal of
+    the condition points nearest to it; :func:`mwl.geometry.rewind_faces` applies the same rule
+    to the decoded faces). At the finest level the anchor is each candidate face's own centroid
+    (where the face lies, so edges and thin parts are judged right: the learning benchmark
+    measured about 4 % of the on-surface face area wound wrong with one anchor per row). At coarser
     levels, where a candidate is a block of cells, it is the edge ``(center, prev)``, and a
     block's corners are tested, so a block that straddles the boundary stays allowed.
 
@@ -491,16 +490,11 @@ def _facing(grid, guards: _Guards, parent: Tensor, state: _Grammar, level: int) 
     else:
         anchor = ((center + prev) / 2)[:, None]  # (B, 1, 3) the edge's midpoint
     anchor = ((anchor + 0.5) / grid.resolution - 0.5).double().cpu().numpy()  # normalised cube
-    k = min(ORIENT_NEIGHBOURS, guards.points.shape[1])
-    nearest = np.stack(
-        [tree.query(a, k=k)[1].reshape(len(a), k) for tree, a in zip(guards.trees, anchor, strict=True)]
+    normals = guards.points[:, :, 3:].double().cpu().numpy()  # (B, P, 3)
+    surface = np.stack(
+        [surface_normals(tree, n, a) for tree, n, a in zip(guards.trees, normals, anchor, strict=True)]
     )
-    nearest = torch.as_tensor(nearest, device=cells.device)  # (B, A, k), A = D^3 or 1
-    b, a = nearest.shape[:2]
-    found = torch.gather(
-        guards.points[:, None, :, 3:].float().expand(b, a, -1, 3), 2, nearest[..., None].expand(-1, -1, -1, 3)
-    )  # (B, A, k, 3)
-    surface = found.mean(2)  # (B, A, 3)
+    surface = torch.as_tensor(surface, dtype=torch.float32, device=cells.device)  # (B, A, 3), A = D^3 or 1
     facing = ((normal * surface[:, :, None]).sum(-1) >= 0).any(-1)  # (B, D^3)
     return facing | (state.ring < 1)[:, None]
 

@@ -12,12 +12,14 @@ import lightning as L
 import numpy as np
 from lightning.pytorch.callbacks import BasePredictionWriter
 
-from mwl.geometry import dequantize
+from mwl.geometry import dequantize, rewind_faces, snap_to_surface
 from mwl.io import write_json, write_npy
 from mwl.model.generate import SamplingConfig
 from mwl.predict.inputs import PredictBatch, PredictItem
 
 log = logging.getLogger("mwl.predict")
+
+REFINE_SAMPLES = 100_000  # dense samples of a mesh input's surface that output vertices snap to
 
 
 def input_reference(item: PredictItem, preset: str, seed: int):
@@ -66,6 +68,15 @@ class MeshPredictionWriter(BasePredictionWriter):
         coverage: Coverage guard: while the output's faces come within a cell of less than this
             share of the input's occupied voxels, an EOS the model asks for opens a new patch at
             an uncovered voxel instead (``None``: off). See docs/model.md.
+        rewind: Winding repair: after decoding, flip each face whose normal opposes the input's
+            surface normal at its centroid (:func:`mwl.geometry.rewind_faces`; the orientation
+            guard's rule, applied to the faces no row decides, such as implicitly closed ones).
+            On by default because the learning benchmark measured it better; ``false`` writes the
+            faces as the model wound them. See docs/model.md.
+        refine: Vertex refinement: move each output vertex that lies within one grid cell of
+            the input surface onto it (the nearest of ``REFINE_SAMPLES`` samples of a mesh
+            input, or of a point cloud's own points; :func:`mwl.geometry.snap_to_surface`).
+            The connectivity stays the model's; the vertices leave the grid. Off by default.
         metrics: Score each output against its input surface with ``mwl.metrics``.
         metrics_preset: ``mwl.metrics`` preset (``default`` = 100K samples, ``10k``, ``bpt``).
         preview: Also write ``OUT/<name>.png`` (input and output, several views).
@@ -87,6 +98,8 @@ class MeshPredictionWriter(BasePredictionWriter):
         orient: bool = True,
         surface: bool = False,
         coverage: float | None = None,
+        rewind: bool = True,
+        refine: bool = False,
         metrics: bool = True,
         metrics_preset: str = "default",
         preview: bool = False,
@@ -98,6 +111,7 @@ class MeshPredictionWriter(BasePredictionWriter):
         self.sampling = SamplingConfig(
             temperature, top_p, top_k, seed, max_faces, max_steps, scaffold, orient, surface, coverage
         )
+        self.rewind, self.refine = rewind, refine
         self.metrics, self.metrics_preset, self.preview = metrics, metrics_preset, preview
         self.suffix = suffix.lstrip(".").lower()
         self.save_tokens = save_tokens
@@ -141,7 +155,14 @@ class MeshPredictionWriter(BasePredictionWriter):
         tokenizer = pl_module.tokenizer
         tokens = np.asarray(result["tokens"])
         cells, faces = tokenizer.decode(tokens)
-        vertices = item.normalization.invert(dequantize(cells, tokenizer.resolution))  # (V, 3) input frame
+        normalized = dequantize(cells, tokenizer.resolution)  # (V, 3) the condition's frame
+        rewound = 0
+        if self.rewind:
+            faces, rewound = rewind_faces(normalized, faces, item.points)
+        vertices = item.normalization.invert(normalized)  # (V, 3) input frame
+        snapped = 0
+        if self.refine:
+            vertices, snapped = self.snap(item, vertices, tokenizer.resolution)
         mesh_path, json_path = self.outputs(item.name)
         save_mesh(mesh_path, vertices, faces)
         if self.save_tokens:
@@ -153,11 +174,15 @@ class MeshPredictionWriter(BasePredictionWriter):
             "output": str(mesh_path),
             "faces": int(len(faces)),
             "vertices": int(len(vertices)),
+            "rewound": rewound,
+            "snapped": snapped,
             "steps": int(result["steps"]),
             "eos": bool(len(tokens) and tokens[-1, 0] == tokenizer.eos),
             "seconds": float(result["seconds"]),
             "batch_size": int(result["batch_size"]),
             "sampling": asdict(self.sampling),
+            "rewind": self.rewind,
+            "refine": self.refine,
             "tokenizer": tokenizer.config(),
             "frame": "input",
             "normalization": {"center": list(item.normalization.center), "scale": item.normalization.scale},
@@ -167,6 +192,18 @@ class MeshPredictionWriter(BasePredictionWriter):
             record["preview"] = str(self.render(item, vertices, faces))
         write_json(json_path, record)
         return record
+
+    def snap(self, item: PredictItem, vertices: np.ndarray, resolution: int) -> tuple[np.ndarray, int]:
+        """The vertex refinement (``refine``) of one output in the input's frame."""
+        from mwl.predict.sampling import input_seed
+        from mwl.voxels import sample_surface
+
+        if item.source_faces is None:
+            surface = item.source[:, :3]  # a point cloud: its own points
+        else:
+            rng = np.random.default_rng(input_seed(self.sampling.seed + 1, item.name))
+            surface = sample_surface(item.source, item.source_faces, REFINE_SAMPLES, rng)[:, :3]
+        return snap_to_surface(vertices, surface, reach=item.normalization.scale / resolution)
 
     def score(self, item: PredictItem, vertices: np.ndarray, faces: np.ndarray) -> dict[str, Any]:
         """``mwl.metrics`` of the output against the input surface (NaN with ``ok: false`` on failure)."""
