@@ -28,7 +28,7 @@ from mwl.batch import MeshBatch
 from mwl.model import MeshWeaver, ModelConfig
 from mwl.model.config import TINY
 from mwl.model.generate import DEFAULT_SAMPLING
-from mwl.predict import GenerationProgress, PredictBatch, SamplingConfig, input_seed
+from mwl.predict import GenerationProgress, PredictBatch, SamplingConfig, candidate_name, input_seed
 from mwl.pretrained import load_state, read_pretrained
 
 
@@ -141,27 +141,41 @@ class MeshWeaverModule(L.LightningModule):
         """Generate token arrays for the valid inputs of ``batch`` with ``self.sampling`` (what the
         ``MeshPredictionWriter`` hands over when prediction starts; defaults without one).
 
-        Returns one dict per valid input: ``tokens`` (int array ``[L, n_levels]``), ``steps``,
+        Returns one dict per valid input: ``tokens`` (int array ``[L, n_levels]``), ``candidates``
+        (the ``sampling.candidates`` arrays sampled for it, ``tokens`` the first), ``steps``,
         ``seconds`` (the batch's generation time) and ``batch_size``.
         """
         if batch.batch_size == 0:
             return []
-        sampling = self.sampling
+        sampling, n = self.sampling, self.sampling.candidates
+        names = [candidate_name(item.name, j) for item in batch.items for j in range(n)]
         generators = [
-            torch.Generator(device=self.device).manual_seed(input_seed(sampling.seed, item.name))
-            for item in batch.items
+            torch.Generator(device=self.device).manual_seed(input_seed(sampling.seed, name)) for name in names
         ]
+        voxel_coords, points = batch.voxel_coords, batch.points  # (M, 4), (B, P, 6)
+        if n > 1:  # each input n times: item b becomes rows b * n .. b * n + n - 1
+            copies = [torch.cat([voxel_coords[:, :1] * n + j, voxel_coords[:, 1:]], 1) for j in range(n)]
+            voxel_coords = torch.cat(copies)
+            voxel_coords = voxel_coords[torch.argsort(voxel_coords[:, 0], stable=True)]  # (n M, 4)
+            points = points.repeat_interleave(n, 0)  # (n B, P, 6)
         start = time.perf_counter()
         tokens = self.model.generate(
-            batch.voxel_coords,  # (M, 4)
-            batch.points,  # (B, P, 6)
+            voxel_coords,
+            points,
             sampling,
             generator=generators,
-            progress=GenerationProgress([item.name for item in batch.items], self.tokenizer.bos),
+            progress=GenerationProgress(names, self.tokenizer.bos),
         )
         seconds = time.perf_counter() - start
         return [
-            {"tokens": t, "steps": len(t), "seconds": seconds, "batch_size": batch.batch_size} for t in tokens
+            {
+                "tokens": tokens[i * n],
+                "candidates": tokens[i * n : (i + 1) * n],
+                "steps": len(tokens[i * n]),
+                "seconds": seconds,
+                "batch_size": batch.batch_size,
+            }
+            for i in range(batch.batch_size)
         ]
 
     # ---- optimisation

@@ -269,3 +269,56 @@ def test_writer_refines_vertices_onto_the_input_surface(tmp_path: Path) -> None:
     assert meshes[True][0].max() < 1e-9 < 0.01 * cell < meshes[False][0].mean()
     assert np.array_equal(meshes[True][1], meshes[False][1])
     assert records[True]["metrics"]["cd"] < records[False]["metrics"]["cd"]
+
+
+def test_best_of_n_samples_each_input_n_times_and_keeps_the_candidate_nearest_its_condition(
+    tmp_path: Path,
+) -> None:
+    """``candidates=3``: the model sees every input three times (same voxels and points, its own
+    stream each, the first the input's plain stream) and the writer keeps the candidate whose
+    surface lies nearest the condition: here the only one that echoes the input."""
+    import torch
+
+    from mwl.predict import candidate_name, input_seed
+
+    meshes = write_inputs(tmp_path / "in")
+    module = EchoModule({})
+    tokenizer = module.tokenizer
+    good = {}
+    for name, (vertices, faces) in meshes.items():
+        normalized = (vertices - (vertices.min(0) + vertices.max(0)) / 2) / (
+            vertices.max(0) - vertices.min(0)
+        ).max()
+        good[name] = tokenizer.encode(normalized, faces).astype(np.int64)
+    far = tokenizer.encode(*small_meshes(3)[2]).astype(np.int64)  # another shape
+    seen = []
+
+    def generate(voxel_coords, points, sampling, generator=None, **kwargs):
+        seen.append((voxel_coords.clone(), points.clone(), [g.initial_seed() for g in generator]))
+        names = [item.name for item in module._batch.items for _ in range(sampling.candidates)]
+        return [good.get(n, far) if r % sampling.candidates == 1 else far for r, n in enumerate(names)]
+
+    class BestOf(EchoModule):
+        def predict_step(self, batch, batch_idx):
+            self._batch = batch
+            self.model.generate = generate
+            return MeshWeaverModule.predict_step(self, batch, batch_idx)
+
+    module.__class__ = BestOf
+    out = tmp_path / "out"
+    predict(module, tmp_path / "in", out, candidates=3)
+    coords, points, seeds = seen[0]
+    names = ["part0", "part1"]  # the first batch: the two meshes (max_batch_size 2)
+    assert points.shape[0] == 6 and sorted(coords[:, 0].unique().tolist()) == list(range(6))
+    for b in range(2):
+        copies = [coords[coords[:, 0] == b * 3 + j, 1:] for j in range(3)]
+        assert all(torch.equal(c, copies[0]) for c in copies) and torch.equal(
+            points[b * 3], points[b * 3 + 2]
+        )
+    assert seeds == [input_seed(0, candidate_name(n, j)) for n in names for j in range(3)]
+    assert seeds[0] == input_seed(0, "part0")  # the first candidate is the plain output's stream
+    for name, (_, faces) in meshes.items():
+        record = json.loads((out / f"{name}.json").read_text())
+        assert record["candidates"] == 3 and record["chosen"] == 1
+        assert record["candidate_distances"][1] == min(record["candidate_distances"])
+        assert record["faces"] == len(faces) and record["metrics"]["cd"] < 0.15

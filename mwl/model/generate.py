@@ -43,7 +43,10 @@ class SamplingConfig:
     ``mwl predict``. Rows per mesh: ``max_steps``, else ``2 * max_faces``. ``scaffold``:
     mask empty voxels (``None``: the model config's default). ``orient`` and ``surface``:
     the orientation and surface guards; ``coverage``: the coverage guard, the share of occupied
-    voxels the faces must reach before EOS (docs/model.md; all three ours, not the paper's)."""
+    voxels the faces must reach before EOS (docs/model.md; all three ours, not the paper's).
+    ``candidates``: best of n in ``mwl predict``: ``MeshWeaverModule.predict_step`` samples that
+    many sequences per input and the writer keeps the one whose surface lies nearest the
+    condition's points (``generate`` itself samples one per input)."""
 
     temperature: float = 0.5
     top_p: float | None = None
@@ -55,8 +58,11 @@ class SamplingConfig:
     orient: bool = True
     surface: bool = False
     coverage: float | None = None
+    candidates: int = 1
 
     def __post_init__(self) -> None:
+        if self.candidates < 1:
+            raise ValueError(f"candidates must be >= 1, got {self.candidates}")
         if self.coverage is not None and not 0 < self.coverage <= 1:
             raise ValueError(f"coverage must be in (0, 1], got {self.coverage}")
         if self.temperature < 0:

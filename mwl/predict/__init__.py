@@ -29,7 +29,7 @@ from mwl.predict.inputs import (
     prediction_loader,
     read_input,
 )
-from mwl.predict.sampling import GenerationProgress, input_seed
+from mwl.predict.sampling import GenerationProgress, candidate_name, input_seed
 from mwl.predict.writer import MeshPredictionWriter, input_reference
 
 __all__ = [
@@ -43,6 +43,7 @@ __all__ = [
     "collate_predictions",
     "find_inputs",
     "input_names",
+    "candidate_name",
     "input_reference",
     "input_seed",
     "is_point_cloud",

@@ -53,3 +53,10 @@ def input_seed(seed: int, name: str) -> int:
     which inputs a resumed run skips."""
     digest = hashlib.sha256(f"{seed}\0{name}".encode("utf-8", "surrogateescape")).digest()
     return int.from_bytes(digest[:8], "little") >> 1
+
+
+def candidate_name(name: str, index: int) -> str:
+    """The name whose stream (:func:`input_seed`) candidate ``index`` of an input samples with:
+    the input's own name for the first, so best of n always contains the single-candidate
+    output, and ``name#index`` for the others."""
+    return name if index == 0 else f"{name}#{index}"

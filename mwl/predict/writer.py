@@ -20,6 +20,21 @@ from mwl.predict.inputs import PredictBatch, PredictItem
 log = logging.getLogger("mwl.predict")
 
 REFINE_SAMPLES = 100_000  # dense samples of a mesh input's surface that output vertices snap to
+CHOICE_SAMPLES = 4096  # surface samples of each candidate scored against the condition's points
+
+
+def condition_distance(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> float:
+    """How far a decoded candidate lies from its condition: the symmetric Chamfer distance
+    between ``CHOICE_SAMPLES`` samples of its surface and the condition's points ``[P, 6]`` (both
+    in the normalised frame; ``inf`` without faces). Best of n keeps the candidate with the
+    lowest; it sees only the input, never a reference."""
+    from mwl.metrics import point_metrics, sample_surface
+
+    try:
+        samples, normals = sample_surface(vertices, faces, CHOICE_SAMPLES, np.random.default_rng(0))
+    except ValueError:  # no faces, or no area
+        return float("inf")
+    return point_metrics(samples, normals, points[:, :3], points[:, 3:])["cd"]
 
 
 def input_reference(item: PredictItem, preset: str, seed: int):
@@ -68,6 +83,10 @@ class MeshPredictionWriter(BasePredictionWriter):
         coverage: Coverage guard: while the output's faces come within a cell of less than this
             share of the input's occupied voxels, an EOS the model asks for opens a new patch at
             an uncovered voxel instead (``None``: off). See docs/model.md.
+        candidates: Best of n: sample this many sequences per input (the first with the
+            input's own stream, so ``1`` is the plain output) and keep the one whose decoded
+            surface lies nearest the input's condition points (:func:`condition_distance`).
+            Generation costs n times as much. See docs/model.md.
         rewind: Winding repair: after decoding, flip each face whose normal opposes the input's
             surface normal at its centroid (:func:`mwl.geometry.rewind_faces`; the orientation
             guard's rule, applied to the faces no row decides, such as implicitly closed ones).
@@ -98,6 +117,7 @@ class MeshPredictionWriter(BasePredictionWriter):
         orient: bool = True,
         surface: bool = False,
         coverage: float | None = None,
+        candidates: int = 1,
         rewind: bool = True,
         refine: bool = False,
         metrics: bool = True,
@@ -109,7 +129,17 @@ class MeshPredictionWriter(BasePredictionWriter):
         super().__init__(write_interval="batch")
         self.output_dir = Path(output_dir)
         self.sampling = SamplingConfig(
-            temperature, top_p, top_k, seed, max_faces, max_steps, scaffold, orient, surface, coverage
+            temperature,
+            top_p,
+            top_k,
+            seed,
+            max_faces,
+            max_steps,
+            scaffold,
+            orient,
+            surface,
+            coverage,
+            candidates,
         )
         self.rewind, self.refine = rewind, refine
         self.metrics, self.metrics_preset, self.preview = metrics, metrics_preset, preview
@@ -153,12 +183,11 @@ class MeshPredictionWriter(BasePredictionWriter):
         from mwl.io import save_mesh
 
         tokenizer = pl_module.tokenizer
-        tokens = np.asarray(result["tokens"])
-        cells, faces = tokenizer.decode(tokens)
-        normalized = dequantize(cells, tokenizer.resolution)  # (V, 3) the condition's frame
-        rewound = 0
-        if self.rewind:
-            faces, rewound = rewind_faces(normalized, faces, item.points)
+        arrays = [np.asarray(t) for t in result.get("candidates") or [result["tokens"]]]
+        decoded = [self.decode(tokenizer, t, item) for t in arrays]  # best of n: one per candidate
+        scores = [condition_distance(v, f, item.points) for v, f, _ in decoded] if len(arrays) > 1 else [0.0]
+        chosen = int(np.argmin(scores))
+        tokens, (normalized, faces, rewound) = arrays[chosen], decoded[chosen]
         vertices = item.normalization.invert(normalized)  # (V, 3) input frame
         snapped = 0
         if self.refine:
@@ -176,7 +205,10 @@ class MeshPredictionWriter(BasePredictionWriter):
             "vertices": int(len(vertices)),
             "rewound": rewound,
             "snapped": snapped,
-            "steps": int(result["steps"]),
+            "steps": int(len(tokens)),
+            "candidates": len(decoded),
+            "chosen": chosen,
+            "candidate_distances": [float(x) for x in scores] if len(decoded) > 1 else None,
             "eos": bool(len(tokens) and tokens[-1, 0] == tokenizer.eos),
             "seconds": float(result["seconds"]),
             "batch_size": int(result["batch_size"]),
@@ -192,6 +224,16 @@ class MeshPredictionWriter(BasePredictionWriter):
             record["preview"] = str(self.render(item, vertices, faces))
         write_json(json_path, record)
         return record
+
+    def decode(self, tokenizer, tokens: np.ndarray, item: PredictItem) -> tuple[np.ndarray, np.ndarray, int]:
+        """Vertices ``[V, 3]`` in the condition's frame, faces (rewound with ``rewind``) and how many
+        faces the winding repair flipped, of one token array."""
+        cells, faces = tokenizer.decode(tokens)
+        normalized = dequantize(cells, tokenizer.resolution)  # (V, 3)
+        rewound = 0
+        if self.rewind:
+            faces, rewound = rewind_faces(normalized, faces, item.points)
+        return normalized, faces, rewound
 
     def snap(self, item: PredictItem, vertices: np.ndarray, resolution: int) -> tuple[np.ndarray, int]:
         """The vertex refinement (``refine``) of one output in the input's frame."""
