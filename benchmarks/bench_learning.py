@@ -40,7 +40,7 @@ CONFIG = REPO / "configs" / "learning.yaml"
 PARTITION = "4,8"  # must match model.arch.partition in configs/learning.yaml
 RESOLUTION = 32
 HELDOUT_SEED = 99
-SHOWN_SAMPLING = ("temperature", "top_p", "top_k", "scaffold", "orient", "surface", "coverage")
+SHOWN_SAMPLING = ("temperature", "top_p", "top_k", "scaffold", "orient", "surface", "coverage", "candidates")
 
 
 def _shown(path: Path) -> str:

@@ -46,4 +46,5 @@ writer:
   temperature: 0.85  # best of 0.7, 0.85, 1.0 for the shipped model (benchmarks/results/learning_sampling.md)
   surface: true  # the surface guard (docs/model.md); the orientation guard is on by default
   refine: true  # vertex refinement onto the input surface (docs/model.md); the winding repair is on by default
+  candidates: 4  # best of 4: NC 0.79 -> 0.82, CD -24 % for 4x the generation (benchmarks/results/learning_sampling.md)
   max_faces: 1000

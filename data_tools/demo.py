@@ -6,8 +6,8 @@ Every stage is the command a user would run (the same modules, called in-process
 2. with ``--train`` only: ``mwl-data prepare`` all but the last ``--holdout`` meshes into
    ``WORK/shards`` (partition 4x8) and ``mwl fit -c configs/tiny.yaml --ckpt_path last``
    (checkpoints in ``WORK/runs/tiny/checkpoints``): training from scratch, minutes on a CPU;
-3. ``mwl predict`` on the last ``--holdout`` meshes, into ``WORK/predictions`` (one ``.obj`` +
-   ``.json`` each, metrics against the input). Without ``--train`` the model is the checkpoint
+3. ``mwl predict`` on the last ``--holdout`` meshes, best of ``--candidates`` sequences each (4),
+   into ``WORK/predictions`` (one ``.obj`` + ``.json`` each, metrics against the input). Without ``--train`` the model is the checkpoint
    the learning benchmark trained and the repository ships (``checkpoints/learning.ckpt``,
    ``configs/learning.yaml``; it never saw these meshes), else the one just trained;
 4. ``mwl-data render``: ``WORK/sheet.png``, each input (grey) beside its output (blue).
@@ -110,10 +110,15 @@ def fit(work: Path, max_steps: int | None) -> dict:
 
 
 def predict(
-    work: Path, held_back: list[Path], checkpoint: Path | None, max_rows: int | None = None
+    work: Path,
+    held_back: list[Path],
+    checkpoint: Path | None,
+    max_rows: int | None = None,
+    candidates: int | None = None,
 ) -> list[dict]:
     """``mwl predict`` on ``held_back`` with ``checkpoint`` (``configs/learning.yaml``), or with the
-    tiny model trained in ``work`` when ``checkpoint`` is None; ``max_rows`` bounds the decoding."""
+    tiny model trained in ``work`` when ``checkpoint`` is None; ``max_rows`` bounds the decoding,
+    ``candidates`` the writer's best of n (``None``: the config's)."""
     from mwl.cli import cli
 
     listing = work / "heldout.txt"
@@ -133,6 +138,8 @@ def predict(
         args.append("--trainer.logger=false")
     if max_rows is not None:
         args.append(f"--writer.max_steps={max_rows}")
+    if candidates is not None:
+        args.append(f"--writer.candidates={candidates}")
     cli(["predict", *args, f"--data.predict={listing}"])
     records = []
     for path in held_back:
@@ -236,6 +243,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--max-rows", type=int, default=None, help="decoding rows per mesh (default: the writer's)"
     )
+    parser.add_argument(
+        "--candidates",
+        type=int,
+        default=None,
+        help="best of n: sequences sampled per mesh, the one nearest its input kept (default: the config's, "
+        "4 in configs/learning.yaml; docs/model.md)",
+    )
     parser.add_argument("--fresh", action="store_true", help="delete the work folder first")
     parser.add_argument(
         "--threads",
@@ -284,7 +298,7 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(
                 f"no checkpoint at {checkpoint}: pass --checkpoint PATH, or --train to train one"
             )
-    records = stage("predict", predict, work, held_back, checkpoint, args.max_rows)
+    records = stage("predict", predict, work, held_back, checkpoint, args.max_rows, args.candidates)
     model = "tiny, trained here" if args.train else f"{checkpoint.name} (learning benchmark)"
     sheet = stage(
         "render", render, work, held_back, f"mwl demo: inputs (grey) beside outputs (blue), {model}"
