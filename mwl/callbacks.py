@@ -22,9 +22,10 @@ import torch
 from lightning.pytorch.trainer.states import TrainerFn
 
 from mwl.batch import MeshBatch
-from mwl.geometry import dequantize, rewind_faces
+from mwl.geometry import dequantize
 from mwl.metrics import ReferenceCache, evaluate_meshes
 from mwl.model.generate import SamplingConfig
+from mwl.predict.writer import decode_mesh
 
 LOGGED = ("cd", "hd", "nc", "abs_nc")
 
@@ -127,10 +128,10 @@ class GenerationEval(pl.Callback):
             reference = batch.tokens[i, : lengths[i]].cpu().numpy()
             tokens = tokens.cpu().numpy() if isinstance(tokens, torch.Tensor) else np.asarray(tokens)
             points = batch.points[i].cpu().numpy() if self.rewind else None  # (P, 6)
-            prediction = _mesh(tokenizer, tokens, points)
+            prediction = decode_mesh(tokenizer, tokens, points)[:2]
             self.results.append(self.score(tokenizer, prediction, reference, len(tokens)))
             if trainer.is_global_zero and len(self.previews) < self.preview:
-                self.previews.append((_mesh(tokenizer, reference), prediction))
+                self.previews.append((decode_mesh(tokenizer, reference)[:2], prediction))
 
     def score(
         self, tokenizer, prediction: tuple[np.ndarray, np.ndarray], reference_tokens: np.ndarray, tokens: int
@@ -200,13 +201,3 @@ class GenerationEval(pl.Callback):
                     f"{self.prefix}/preview", image, trainer.global_step, dataformats="HWC"
                 )
         return path
-
-
-def _mesh(tokenizer, tokens: np.ndarray, points: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices in [-0.5, 0.5] and faces of a token array (possibly empty); with the condition's
-    ``points`` ``[P, 6]``, faces wound against their surface normals flipped (``rewind_faces``)."""
-    cells, faces = tokenizer.decode(tokens)
-    vertices = dequantize(cells, tokenizer.resolution)
-    if points is not None:
-        faces = rewind_faces(vertices, faces, points)[0]
-    return vertices, faces

@@ -241,9 +241,7 @@ def surface_normals(tree, normals: np.ndarray, query: np.ndarray, k: int = ORIEN
     return np.asarray(normals)[nearest].mean(axis=1)
 
 
-def rewind_faces(
-    vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, tree=None
-) -> tuple[np.ndarray, int]:
+def rewind_faces(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, int]:
     """``faces`` with each face whose normal opposes the input surface's normal at its centroid
     flipped (two of its corners swapped), and how many were flipped.
 
@@ -259,8 +257,7 @@ def rewind_faces(
         return faces, 0
     corners = np.asarray(vertices, dtype=np.float64)[faces]  # (F, 3, 3)
     normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])  # (F, 3)
-    tree = cKDTree(points[:, :3]) if tree is None else tree
-    surface = surface_normals(tree, points[:, 3:], corners.mean(axis=1))  # (F, 3)
+    surface = surface_normals(cKDTree(points[:, :3]), points[:, 3:], corners.mean(axis=1))  # (F, 3)
     flip = (normal * surface).sum(axis=1) < 0
     rewound = faces.copy()
     rewound[flip] = faces[flip][:, [0, 2, 1]]

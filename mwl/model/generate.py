@@ -198,12 +198,12 @@ def sample(
 
 @dataclass
 class _Guards:
-    """What the sampling guards read: the condition points ``[B, P, 6]`` and a k-d tree of each
-    condition's points (orientation guard; ``None``: off), and the distance field
-    ``[B, R, R, R]`` (surface guard; ``None``: off), and what the faces cover so far (coverage
-    guard; ``None``: off)."""
+    """What the sampling guards read: the condition points' unit normals ``[B, P, 3]`` (float64,
+    on the CPU) and a k-d tree of each condition's points (orientation guard; ``None``: off), and
+    the distance field ``[B, R, R, R]`` (surface guard; ``None``: off), and what the faces cover
+    so far (coverage guard; ``None``: off)."""
 
-    points: Tensor | None
+    normals: np.ndarray | None
     trees: list | None
     distance: Tensor | None
     coverage: _Coverage | None
@@ -216,12 +216,13 @@ class _Guards:
 
         b = points.shape[0]
         orient = sampling.orient
-        trees = [cKDTree(p[:, :3].double().cpu().numpy()) for p in points] if orient else None
+        condition = points.double().cpu().numpy() if orient else None  # (B, P, 6)
+        trees = [cKDTree(p[:, :3]) for p in condition] if orient else None
         distance = _surface_distance(voxel_coords, b, resolution) if sampling.surface else None
         coverage = None
         if sampling.coverage is not None:
             coverage = _Coverage.build(voxel_coords, b, resolution, sampling.coverage)
-        return cls(points if orient else None, trees, distance, coverage)
+        return cls(condition[:, :, 3:] if orient else None, trees, distance, coverage)
 
 
 COVER_REACH = 1  # cells: a face covers the voxels within this Chebyshev distance of its points
@@ -345,7 +346,7 @@ class _RowPicker:
         allowed = _allowed(
             grid, self.voxels, level, parent, state, self.scaffold, self.center_row
         )  # (B, V_l)
-        if guards.points is not None:  # facing cells; when none is allowed, the row keeps its choices
+        if guards.normals is not None:  # facing cells; when none is allowed, the row keeps its choices
             flipped = (~_facing(grid, guards, parent, state, level)).float()  # (B, D^3)
             allowed = _prefer(allowed, flipped, special, level, tie=0.0)
         if guards.distance is not None:  # cells on the surface, else the least far off
@@ -480,8 +481,8 @@ def _facing(grid, guards: _Guards, parent: Tensor, state: _Grammar, level: int) 
     levels, where a candidate is a block of cells, it is the edge ``(center, prev)``, and a
     block's corners are tested, so a block that straddles the boundary stays allowed.
 
-    ``guards.points`` ``[B, P, 6]``: xyz in the normalised cube and unit normals, as the encoder
-    sees them; a decoded face ``(c, p, q)`` faces along ``(p - c) x (q - c)``."""
+    ``guards.trees`` and ``guards.normals``: the condition points in the normalised cube and
+    their unit normals, as the encoder sees them; a decoded face ``(c, p, q)`` faces along ``(p - c) x (q - c)``."""
     scale = grid.resolution // grid.resolutions[level]
     cells = grid.children(parent, level)  # (B, D^3, 3) at this level's resolution
     corner = torch.tensor(
@@ -496,9 +497,8 @@ def _facing(grid, guards: _Guards, parent: Tensor, state: _Grammar, level: int) 
     else:
         anchor = ((center + prev) / 2)[:, None]  # (B, 1, 3) the edge's midpoint
     anchor = ((anchor + 0.5) / grid.resolution - 0.5).double().cpu().numpy()  # normalised cube
-    normals = guards.points[:, :, 3:].double().cpu().numpy()  # (B, P, 3)
     surface = np.stack(
-        [surface_normals(tree, n, a) for tree, n, a in zip(guards.trees, normals, anchor, strict=True)]
+        [surface_normals(tree, n, a) for tree, n, a in zip(guards.trees, guards.normals, anchor, strict=True)]
     )
     surface = torch.as_tensor(surface, dtype=torch.float32, device=cells.device)  # (B, A, 3), A = D^3 or 1
     facing = ((normal * surface[:, :, None]).sum(-1) >= 0).any(-1)  # (B, D^3)

@@ -149,22 +149,23 @@ class MeshWeaver(nn.Module):
         (valid where ``mask``; column 0 the null slot) of ``feats`` ``[M, C]``, or of the projected
         ``kv_cache`` ``[M + 1, 2, H, hd]``. Padded or packed as ``config.attention`` says."""
         filled = queries >= 0  # (U, Q)
+
+        def keys_values(slot: Tensor) -> Tensor:
+            """Projected keys and values ``[*slot.shape, 2, H, hd]`` of slot indices (0 = null)."""
+            if kv_cache is not None:
+                return kv_cache[slot]
+            return head.cross.project(head.cross.with_null(feats)[slot])
+
         if use_packed(self.config.attention, h.device):
             rows = PackedGroups.from_counts(queries[filled], filled.sum(1))  # (N,) query rows by group
             # (T,) slots by group: the null slot, then the group's feature rows
             slots = PackedGroups.from_counts(table[mask], mask.sum(1))
-            if kv_cache is None:
-                kv = head.cross.project(head.cross.with_null(feats)[slots.order])  # (T, 2, H, hd)
-            else:
-                kv = kv_cache[slots.order]
+            kv = keys_values(slots.order)  # (T, 2, H, hd)
             packed = head.attend_packed(h[rows.order], kv, rows, slots)  # (N, D) in group order
             context = packed.new_empty(h.shape)  # (N, D)
             context[rows.order] = packed
             return context
-        if kv_cache is None:
-            kv = head.cross.project(head.cross.with_null(feats)[table])  # (U, S, 2, H, hd)
-        else:
-            kv = kv_cache[table]
+        kv = keys_values(table)  # (U, S, 2, H, hd)
         grouped = head.attend(h[queries.clamp(min=0)], kv, mask)  # (U, Q, D)
         context = grouped.new_empty(h.shape)  # (N, D)
         context[queries[filled]] = grouped[filled]

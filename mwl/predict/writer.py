@@ -16,11 +16,26 @@ from mwl.geometry import dequantize, rewind_faces, snap_to_surface
 from mwl.io import write_json, write_npy
 from mwl.model.generate import SamplingConfig
 from mwl.predict.inputs import PredictBatch, PredictItem
+from mwl.predict.sampling import input_seed
 
 log = logging.getLogger("mwl.predict")
 
 REFINE_SAMPLES = 100_000  # dense samples of a mesh input's surface that output vertices snap to
 CHOICE_SAMPLES = 4096  # surface samples of each candidate scored against the condition's points
+
+
+def decode_mesh(
+    tokenizer, tokens: np.ndarray, points: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """The mesh of generated token rows ``[L, n_levels]``: vertices ``[V, 3]`` in the normalised
+    cube, faces, and how many faces the winding repair flipped. With the condition's ``points``
+    ``[P, 6]``, faces wound against their surface normals are flipped
+    (:func:`mwl.geometry.rewind_faces`); without, they stay as the model wound them."""
+    cells, faces = tokenizer.decode(tokens)
+    vertices = dequantize(cells, tokenizer.resolution)  # (V, 3)
+    if points is None:
+        return vertices, faces, 0
+    return vertices, *rewind_faces(vertices, faces, points)
 
 
 def condition_distance(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> float:
@@ -184,7 +199,8 @@ class MeshPredictionWriter(BasePredictionWriter):
 
         tokenizer = pl_module.tokenizer
         arrays = [np.asarray(t) for t in result.get("candidates") or [result["tokens"]]]
-        decoded = [self.decode(tokenizer, t, item) for t in arrays]  # best of n: one per candidate
+        points = item.points if self.rewind else None  # (P, 6)
+        decoded = [decode_mesh(tokenizer, t, points) for t in arrays]  # best of n: one per candidate
         scores = [condition_distance(v, f, item.points) for v, f, _ in decoded] if len(arrays) > 1 else [0.0]
         chosen = int(np.argmin(scores))
         tokens, (normalized, faces, rewound) = arrays[chosen], decoded[chosen]
@@ -225,19 +241,8 @@ class MeshPredictionWriter(BasePredictionWriter):
         write_json(json_path, record)
         return record
 
-    def decode(self, tokenizer, tokens: np.ndarray, item: PredictItem) -> tuple[np.ndarray, np.ndarray, int]:
-        """Vertices ``[V, 3]`` in the condition's frame, faces (rewound with ``rewind``) and how many
-        faces the winding repair flipped, of one token array."""
-        cells, faces = tokenizer.decode(tokens)
-        normalized = dequantize(cells, tokenizer.resolution)  # (V, 3)
-        rewound = 0
-        if self.rewind:
-            faces, rewound = rewind_faces(normalized, faces, item.points)
-        return normalized, faces, rewound
-
     def snap(self, item: PredictItem, vertices: np.ndarray, resolution: int) -> tuple[np.ndarray, int]:
         """The vertex refinement (``refine``) of one output in the input's frame."""
-        from mwl.predict.sampling import input_seed
         from mwl.voxels import sample_surface
 
         if item.source_faces is None:
