@@ -115,13 +115,15 @@ def train(work: Path, shards: Path, minutes: float, threads: int, arch: str | No
 def _training_record(runs: Path, seconds: float, upto: int | None = None) -> dict:
     """Steps, seconds and validation curve of the run logged under ``runs`` (every version folder,
     so a resumed run counts whole; ``upto``: only its first ``upto`` steps, those of a checkpoint
-    taken during the run)."""
+    taken during the run). Without logs there: no steps, no curve, ``runs`` None."""
     # a resumed run logs to a new version folder: read them all, in order
     rows = [
         row for path in sorted(runs.glob("*/version_*/metrics.csv")) for row in csv.DictReader(path.open())
     ]
     if upto is not None:
         rows = [r for r in rows if int(r["step"]) < upto]
+    if not rows:  # a checkpoint scored without its training logs (the shipped one)
+        return {"train_seconds": seconds, "steps": None, "val": {}, "val_curve": [], "runs": None}
     val = [r for r in rows if r.get("val/loss")]
     steps = max(int(r["step"]) for r in rows) + 1
     last_val = {k: float(v) for k, v in val[-1].items() if k.startswith("val/") and v} if val else {}
@@ -273,6 +275,8 @@ def report_markdown(summary: dict, command: str) -> str:
         if math.isfinite(seconds)
         else f" (checkpoint `{summary['checkpoint']}`, steps counted through its init_weights)"
     )
+    if summary["training"].get("steps_from") == "checkpoint":
+        trained += "; the steps come from the checkpoint (no training logs beside it, so no validation curve)"
     lines = [
         "## Learning: generation on unseen shapes",
         "",
@@ -352,8 +356,9 @@ def main(argv: list[str] | None = None) -> int:
         "--checkpoint",
         type=Path,
         default=None,
-        help="score this checkpoint instead of training (its logs: two folders up, e.g. a run's"
-        " dirpath/..); steps count those of its init_weights",
+        help="score this checkpoint instead of training (its logs, where present: two folders up, e.g. a"
+        " run's dirpath/..; without them, e.g. the shipped one, the steps come from the checkpoint);"
+        " steps count those of its init_weights",
     )
     parser.add_argument(
         "--ship", type=Path, default=None, help="also write a slim checkpoint here (the demo's)"
@@ -385,6 +390,7 @@ def main(argv: list[str] | None = None) -> int:
         own, total = checkpoint_steps(checkpoint)
         training = _training_record(checkpoint.parent.parent, float("nan"), upto=own)
         training["steps"], training["run_steps"] = total, own
+        training["steps_from"] = "checkpoint" if training["runs"] is None else "training logs"
     else:
         checkpoint = work / "runs" / "checkpoints" / "last.ckpt"
         training = train(work, shards, args.minutes, args.threads, args.arch, run=not args.no_train)

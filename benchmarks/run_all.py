@@ -99,12 +99,17 @@ def relink(markdown: str) -> str:
 def compose(statuses: dict[str, tuple[int, float]], command: str) -> str:
     """BENCHMARKS.md: header, then every results file (ordered like the benchmarks), then stray images."""
     files = sorted(RESULTS.glob("*.md"), key=lambda p: rank(p.stem))
+    # each section's "Machine: MODEL, N cores, ..." line: name every processor they were measured on
+    machines = sorted(
+        {m for path in files for m in re.findall(r"^Machine: ([^,;\n]+)", path.read_text(), re.M)}
+    )
     lines = [
         "# Benchmarks",
         "",
-        f"Made by `{command}` (every `benchmarks/bench_*.py` run in its own process),",
-        f"on {machine()}, {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC.",
-        "Each section below names its own command, machine and date; tables report medians over repeated runs.",
+        f"Composed by `{command}` on {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC from the results in"
+        " `benchmarks/results/` (every benchmark it runs runs in its own process).",
+        f"The sections were measured on different dates and {len(machines)} machine(s) ({'; '.join(machines)}):"
+        " each names its own command, machine and date. Tables report medians over repeated runs.",
         "",
     ]
     if statuses:

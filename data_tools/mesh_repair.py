@@ -35,6 +35,22 @@ def _components(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     return np.unique(labels[: len(faces)], return_inverse=True)[1]
 
 
+def _solid(mesh):
+    """``mesh`` (a manifold3d ``Mesh``) as a solid, or None when it is not one (open, non-manifold).
+
+    manifold3d 3.x returns a solid whose ``status()`` names the error; 4.x raises
+    ``ManifoldError`` instead. Both mean: keep this part as it is.
+    """
+    import manifold3d
+
+    raised_by_4x = getattr(manifold3d, "ManifoldError", ())  # an empty tuple catches nothing (3.x)
+    try:
+        solid = manifold3d.Manifold(mesh)
+    except raised_by_4x:
+        return None
+    return solid if solid.status().name == "NoError" else None
+
+
 def repair(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
     """Union overlapping closed parts with manifold3d; return (vertices, faces, changed).
 
@@ -55,8 +71,8 @@ def repair(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndar
             vert_properties=vertices[used].astype(np.float32),
             tri_verts=local.reshape(-1, 3).astype(np.uint32),
         )
-        solid = Manifold(mesh)
-        if solid.status().name == "NoError" and not solid.is_empty() and solid.volume() > 0:
+        solid = _solid(mesh)
+        if solid is not None and not solid.is_empty() and solid.volume() > 0:
             solids.append(solid)
         else:
             others.append(part)

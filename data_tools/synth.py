@@ -7,7 +7,8 @@ segment counts drawn per part. A mesh is kept when its face count after 7-bit
 quantisation and cleaning lies in ``[--min-faces, --max-faces]``, otherwise it is
 redrawn. Mesh ``i`` depends only on ``(--seed, i)``, so any subset can be
 regenerated and the corpus is identical on every machine with the same
-manifold3d. Written as ``OUT/synth-SSSS-IIIII.obj`` plus ``OUT/synth.json``.
+manifold3d (its version is recorded in ``synth.json``; 3.x and 4.x are both
+supported). Written as ``OUT/synth-SSSS-IIIII.obj`` plus ``OUT/synth.json``.
 """
 
 from __future__ import annotations
@@ -42,6 +43,18 @@ def _profile(rng: np.random.Generator) -> list[list[float]]:
     return outer + inner
 
 
+def _round_offset(section, delta: float, segments: int):
+    """``section`` offset by ``delta`` with round joins of ``segments`` per full circle.
+
+    The segment count is passed by position: manifold3d 3.x names that parameter
+    ``circular_segments``, 4.x ``quality``, and both keep it fourth, after the join
+    type and the miter limit (2.0, the default of both).
+    """
+    from manifold3d import JoinType
+
+    return section.offset(delta, JoinType.Round, 2.0, segments)
+
+
 def _polygon(rng: np.random.Generator):
     """A random 2-D cross-section: star, regular polygon, rounded rectangle or slotted disc."""
     from manifold3d import CrossSection
@@ -57,8 +70,8 @@ def _polygon(rng: np.random.Generator):
     if kind == 2:  # rounded rectangle
         w, h = rng.uniform(0.3, 0.8, 2)
         r = float(rng.uniform(0.02, 0.15))
-        rect = CrossSection.square((w, h), center=True).offset(-r, circular_segments=_segments(rng, 8, 48))
-        return rect.offset(r, circular_segments=_segments(rng, 8, 48))
+        rect = _round_offset(CrossSection.square((w, h), center=True), -r, _segments(rng, 8, 48))
+        return _round_offset(rect, r, _segments(rng, 8, 48))
     disc = CrossSection.circle(0.5, _segments(rng, 24, 192))  # slotted disc
     slot = CrossSection.square((float(rng.uniform(0.1, 0.3)), 0.6), center=True)
     return disc - slot.translate((0.3, 0.0))
@@ -149,6 +162,13 @@ def generate(seed: int, index: int, min_faces: int, max_faces: int) -> tuple[np.
     raise RuntimeError(f"synth: no mesh with {min_faces}-{max_faces} faces after {MAX_ATTEMPTS} attempts")
 
 
+def manifold3d_version() -> str:
+    """The installed manifold3d release: the corpus is identical only between equal versions."""
+    from importlib.metadata import version
+
+    return version("manifold3d")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("out", type=Path, help="output folder (created)")
     parser.add_argument("--count", type=int, default=64, help="number of meshes (default 64)")
@@ -179,6 +199,7 @@ def main(args: argparse.Namespace) -> int:
             save_mesh(args.out / name, vertices, faces)
             manifest.append({"file": name, **recipe})
             progress.advance(task)
-    (args.out / "synth.json").write_text(json.dumps({"seed": args.seed, "meshes": manifest}, indent=1))
+    record = {"seed": args.seed, "manifold3d": manifold3d_version(), "meshes": manifest}
+    (args.out / "synth.json").write_text(json.dumps(record, indent=1))
     log.info("wrote %d meshes to %s", args.count, args.out)
     return 0

@@ -135,8 +135,10 @@ def cli(args: list[str] | None = None, run: bool = True) -> MeshWeaverCLI:
         args=args,
         run=run,
         parser_kwargs={
-            "description": "MeshWeaver: train, evaluate and sample artist-style meshes."
-            " `mwl export CKPT DIR` writes a checkpoint's weights as safetensors + config.json."
+            "description": "MeshWeaver: train, evaluate and sample artist-style meshes.",
+            # export is no Trainer method, so LightningCLI cannot list it above: main() routes it
+            "epilog": "A fifth subcommand, export: `mwl export CKPT DIR [--half]` writes a checkpoint's"
+            " weights as safetensors + config.json, no pickle (`mwl export --help`).",
         },
     )
 

@@ -230,3 +230,11 @@ def test_fit_validate_test_predict_through_the_cli(tmp_path: Path) -> None:
     for name in ("part0", "part1", "scan"):
         tokens = np.load(out_legacy / f"{name}.tokens.npy")
         assert np.array_equal(tokens, np.load(tmp_path / "out-ckpt" / f"{name}.tokens.npy")), name
+
+
+def test_help_names_the_export_subcommand(capsys):
+    from mwl.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    assert "mwl export CKPT DIR" in capsys.readouterr().out

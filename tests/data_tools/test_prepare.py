@@ -174,11 +174,10 @@ def test_train_and_val_are_disjoint_by_source(baseline):
 def test_interrupted_run_resumes_byte_identical(corpus, baseline, tmp_path, monkeypatch):
     out = tmp_path / "out"
     real_write = ShardWriter.write
-    calls = {"n": 0}
 
     def interrupting_write(self, record):
-        calls["n"] += 1
-        if calls["n"] == 5:  # half-way: after one full shard, inside the next
+        # half-way: after one full shard, inside a started one (whatever the meshes' sizes)
+        if list(self.out.glob("*.tar")) and self._in_shard >= 1:
             raise KeyboardInterrupt
         real_write(self, record)
 
@@ -308,6 +307,28 @@ def test_repair_unions_overlapping_closed_parts():
     single, single_faces, changed = repair(np.asarray(a.vertices), np.asarray(a.faces))
     assert not changed and np.array_equal(single_faces, a.faces)
     assert edge_report(np.array([[0, 1, 2], [0, 1, 3], [0, 1, 4]]))["non_manifold_edges"] == 1
+
+
+def test_repair_keeps_parts_that_are_not_solids():
+    """An open part is no solid: manifold3d 3.x says so in its status, 4.x raises; either way
+    the part is kept as it was and the closed parts are still united."""
+    import trimesh
+
+    from data_tools.mesh_repair import repair
+
+    a = trimesh.creation.box()
+    b = trimesh.creation.box()
+    b.apply_translation([0.5, 0.5, 0.5])
+    sheet = np.array([[3.0, 0, 0], [4, 0, 0], [3, 1, 0]])  # one open triangle, far from both
+    vertices = np.concatenate([a.vertices, b.vertices, sheet])
+    offset = len(a.vertices) + len(b.vertices)
+    faces = np.concatenate([a.faces, b.faces + len(a.vertices), [[offset, offset + 1, offset + 2]]])
+    repaired_vertices, repaired_faces, changed = repair(vertices, faces)
+    assert changed
+    kept = repaired_vertices[repaired_faces[-1]]
+    assert np.array_equal(kept, sheet)
+    union = trimesh.Trimesh(repaired_vertices, repaired_faces[:-1])
+    assert union.is_watertight and np.isclose(union.volume, 2 - 0.125)
 
 
 def test_decimate_brings_large_meshes_into_range(tmp_path):
