@@ -25,6 +25,7 @@ from mwl.batch import MeshBatch
 from mwl.geometry import dequantize
 from mwl.metrics import ReferenceCache, evaluate_meshes
 from mwl.model.generate import SamplingConfig
+from mwl.predict.sampling import apply_protocol
 from mwl.predict.writer import decode_mesh
 
 LOGGED = ("cd", "hd", "nc", "abs_nc")
@@ -35,7 +36,9 @@ class GenerationEval(pl.Callback):
 
     Logs ``{prefix}/cd``, ``/hd``, ``/nc``, ``/abs_nc`` (means over meshes that
     could be scored; NaN when none could), ``{prefix}/success`` (share of
-    generated meshes with at least one face) and ``{prefix}/count``. References
+    generated meshes with at least one face), ``{prefix}/truncated`` (share cut at the
+    ``max_steps`` row limit before their EOS: their metrics score a partial mesh) and
+    ``{prefix}/count``. References
     are sampled once and cached (``preset="10k"`` by default: ~30 ms a mesh).
     The results of the last run are kept in ``self.results`` (one dict per mesh).
 
@@ -53,6 +56,9 @@ class GenerationEval(pl.Callback):
             its centroid, as ``mwl predict`` does by default (:func:`mwl.geometry.rewind_faces`).
         seed: generation and sampling seed (rank added), so runs are comparable.
         prefix: metric name prefix.
+        protocol: ``mwl`` (the settings above as given) or ``paper``: sample and decode as the
+            MeshWeaver paper does (temperature 0.5, the scaffold, no guards, no winding repair),
+            as ``mwl predict --writer.protocol paper`` (``mwl.predict.sampling.PAPER_SETTINGS``).
         preview: how many of rank 0's generated meshes to draw beside their references each time
             (0: none). The sheet is written to ``<log dir>/previews/<prefix>-step<N>.png`` and
             sent to the logger where it takes images (TensorBoard ``add_image``, W&B
@@ -75,15 +81,21 @@ class GenerationEval(pl.Callback):
         seed: int = 0,
         prefix: str = "val_gen",
         preview: int = 0,
+        protocol: str = "mwl",
     ) -> None:
         if every_n_epochs < 1 or num_samples < 1 or preview < 0:
             raise ValueError("every_n_epochs and num_samples must be at least 1, preview at least 0")
         self.every_n_epochs, self.num_samples = every_n_epochs, num_samples
         self.normalize = normalize
-        self.sampling = SamplingConfig(
-            temperature, top_p, top_k, seed, max_steps=max_steps, orient=orient, surface=surface
+        given = dict(
+            temperature=temperature, top_p=top_p, top_k=top_k, orient=orient, surface=surface, rewind=rewind
         )
-        self.rewind = rewind
+        if protocol == "paper":
+            given["scaffold"] = True
+        settings = apply_protocol(protocol, given, "GenerationEval")
+        self.protocol = protocol
+        self.rewind = settings.pop("rewind")
+        self.sampling = SamplingConfig(seed=seed, max_steps=max_steps, **settings)
         self.seed, self.prefix, self.preview = seed, prefix, preview
         self.previews: list[tuple] = []  # (reference, prediction) as (vertices, faces) pairs
         self.cache = ReferenceCache(preset=preset, seed=seed)
@@ -129,7 +141,9 @@ class GenerationEval(pl.Callback):
             tokens = tokens.cpu().numpy() if isinstance(tokens, torch.Tensor) else np.asarray(tokens)
             points = batch.points[i].cpu().numpy() if self.rewind else None  # (P, 6)
             prediction = decode_mesh(tokenizer, tokens, points)[:2]
-            self.results.append(self.score(tokenizer, prediction, reference, len(tokens)))
+            row = self.score(tokenizer, prediction, reference, len(tokens))
+            row["truncated"] = not (len(tokens) and tokens[-1, 0] == tokenizer.eos)  # cut at the row limit
+            self.results.append(row)
             if trainer.is_global_zero and len(self.previews) < self.preview:
                 self.previews.append((decode_mesh(tokenizer, reference)[:2], prediction))
 
@@ -157,18 +171,19 @@ class GenerationEval(pl.Callback):
             return
         rows = [row for row in self.results if row["reference_ok"]]
         ok = [row for row in rows if row["ok"]]
-        # [count, with faces, scored, sum cd, sum hd, sum nc, sum abs_nc], summed over ranks.
-        local = [len(rows), sum(row["faces"] > 0 for row in rows), len(ok)]
-        local += [sum(row[key] for row in ok) for key in LOGGED]
+        # [count, with faces, truncated, scored, sum cd, sum hd, sum nc, sum abs_nc], summed over ranks.
+        local = [len(rows), sum(row["faces"] > 0 for row in rows), sum(row["truncated"] for row in rows)]
+        local += [len(ok)] + [sum(row[key] for row in ok) for key in LOGGED]
         # float32: float64 collectives are not supported on every backend (e.g. MPS).
         totals = torch.tensor(local, dtype=torch.float32, device=pl_module.device)
         totals = trainer.strategy.reduce(totals, reduce_op="sum").cpu().tolist()
-        count, with_faces, scored = totals[:3]
+        count, with_faces, truncated, scored = totals[:4]
         values = {
             key: (total / scored if scored else float("nan"))
-            for key, total in zip(LOGGED, totals[3:], strict=True)
+            for key, total in zip(LOGGED, totals[4:], strict=True)
         }
         values["success"] = with_faces / count if count else float("nan")
+        values["truncated"] = truncated / count if count else float("nan")
         values["count"] = count
         for key, value in values.items():
             pl_module.log(f"{self.prefix}/{key}", float(value), sync_dist=False, on_epoch=True, on_step=False)

@@ -75,14 +75,16 @@ def test_every_shipped_config_loads(config: Path, capsys) -> None:
     assert printed["data"]["train"]
     # the paper's temperature, except the small learning model, measured best at 0.85 with the guards
     assert printed["writer"]["temperature"] == (0.85 if config.name == "learning.yaml" else 0.5)
-    assert printed["writer"]["orient"] is True and printed["writer"]["surface"] == (
-        config.name == "learning.yaml"
-    )
+    # the paper config samples under the paper's protocol (no guard, no repair); the others guard
+    paper = config.name == "paper.yaml"
+    assert printed["writer"]["protocol"] == ("paper" if paper else "mwl")
+    assert printed["writer"]["orient"] is not paper and printed["writer"]["rewind"] is not paper
+    assert printed["writer"]["surface"] == (config.name == "learning.yaml")
     model_config = ModelConfig.from_dict(printed["model"]["arch"])  # --print_config shows it resolved
     with torch.device("meta"):  # sizes without allocating the paper model
         n_params = sum(p.numel() for p in MeshWeaver(model_config).parameters())
     assert n_params > 0
-    if config.name == "paper.yaml":
+    if config.name in ("paper.yaml", "paper_mwl.yaml"):
         trainer = printed["trainer"]
         assert 550e6 < n_params < 650e6
         assert (trainer["devices"], trainer["max_steps"], trainer["precision"]) == (8, 200_000, "bf16-mixed")
@@ -91,6 +93,19 @@ def test_every_shipped_config_loads(config: Path, capsys) -> None:
         assert trainer["devices"] * data["max_batch_size"] * trainer["accumulate_grad_batches"] == 32
         assert model_config.grad_checkpointing and data["max_memory_gb"] == 70
         assert (printed["model"]["lr"], printed["model"]["min_lr"]) == (1e-4, 1e-5)
+        evaluation = [c for c in trainer["callbacks"] if c["class_path"].endswith("GenerationEval")][0]
+        assert evaluation["init_args"]["protocol"] == printed["writer"]["protocol"]
+        assert evaluation["init_args"]["max_steps"] is None  # twice each reference: 16K faces fit
+        # the paper as published: its head, loss, pooling, traversal and pruning
+        published = (False, False, 0, "paper", 0.5)
+        chosen = (
+            model_config.pointer_head,
+            model_config.scaffold_loss,
+            model_config.voxel_neighbours,
+            model_config.traversal,
+            model_config.prune_subvolumes,
+        )
+        assert (chosen == published) is paper
 
 
 def test_command_line_overrides_the_config(capsys) -> None:

@@ -322,3 +322,34 @@ def test_best_of_n_samples_each_input_n_times_and_keeps_the_candidate_nearest_it
         assert record["candidates"] == 3 and record["chosen"] == 1
         assert record["candidate_distances"][1] == min(record["candidate_distances"])
         assert record["faces"] == len(faces) and record["metrics"]["cd"] < 0.15
+
+
+def test_paper_protocol_samples_and_decodes_as_the_paper(caplog):
+    """--writer.protocol paper: temperature 0.5, the scaffold, one candidate, no guard, no winding
+    repair, no refinement, whatever else was given (each replaced setting logged); GenerationEval
+    takes the same protocol; mwl keeps the settings as given."""
+    from mwl.callbacks import GenerationEval
+    from mwl.predict.sampling import PAPER_SETTINGS, apply_protocol
+
+    given = dict(
+        temperature=0.85, orient=True, surface=True, coverage=0.9, candidates=4, refine=True, top_p=0.9
+    )
+    with caplog.at_level("INFO", logger="mwl.predict"):
+        writer = MeshPredictionWriter("unused", protocol="paper", **given)
+    sampling = writer.sampling
+    assert (sampling.temperature, sampling.scaffold, sampling.candidates) == (0.5, True, 1)
+    assert not (sampling.orient or sampling.surface or writer.rewind or writer.refine)
+    assert (sampling.coverage, sampling.top_p, sampling.top_k) == (None, None, None)
+    assert "candidates 4 -> 1" in caplog.text and "orient True -> False" in caplog.text
+    plain = MeshPredictionWriter("unused", **given)
+    assert (plain.sampling.temperature, plain.sampling.candidates, plain.rewind) == (0.85, 4, True)
+    evaluation = GenerationEval(protocol="paper", temperature=1.0)
+    assert (evaluation.sampling.temperature, evaluation.sampling.orient, evaluation.rewind) == (
+        0.5,
+        False,
+        False,
+    )
+    assert evaluation.sampling.scaffold is True
+    assert set(apply_protocol("paper", PAPER_SETTINGS, "test")) == set(PAPER_SETTINGS)
+    with pytest.raises(ValueError, match="protocol must be one of"):
+        MeshPredictionWriter("unused", protocol="bpt")

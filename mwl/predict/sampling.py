@@ -60,3 +60,39 @@ def candidate_name(name: str, index: int) -> str:
     the input's own name for the first, so best of n always contains the single-candidate
     output, and ``name#index`` for the others."""
     return name if index == 0 else f"{name}#{index}"
+
+
+# How outputs are sampled and decoded under each named protocol. ``mwl``: the settings as given
+# (our defaults: the orientation guard and the winding repair on). ``paper``: exactly as the
+# MeshWeaver paper samples (temperature 0.5, the generation scaffold, one sample, no guard, no
+# repair, no refinement), whatever else the config says.
+PROTOCOLS = ("mwl", "paper")
+PAPER_SETTINGS = {
+    "temperature": 0.5,
+    "top_p": None,
+    "top_k": None,
+    "scaffold": True,
+    "orient": False,
+    "surface": False,
+    "coverage": None,
+    "candidates": 1,
+    "rewind": False,
+    "refine": False,
+}
+
+
+def apply_protocol(protocol: str, settings: dict, owner: str) -> dict:
+    """``settings`` (sampling and decoding keyword arguments of ``owner``, a writer or callback)
+    under ``protocol``: unchanged for ``mwl``; for ``paper`` every key of ``PAPER_SETTINGS`` that
+    ``settings`` has takes the paper's value, and each value replaced is logged."""
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"{owner}: protocol must be one of {PROTOCOLS}, got {protocol!r}")
+    if protocol == "mwl":
+        return dict(settings)
+    fixed = {key: value for key, value in PAPER_SETTINGS.items() if key in settings}
+    replaced = [
+        f"{key} {settings[key]!r} -> {value!r}" for key, value in fixed.items() if settings[key] != value
+    ]
+    if replaced:
+        log.info("%s: protocol paper sets %s", owner, ", ".join(replaced))
+    return {**settings, **fixed}

@@ -16,7 +16,7 @@ from mwl.geometry import dequantize, rewind_faces, snap_to_surface
 from mwl.io import write_json, write_npy
 from mwl.model.generate import SamplingConfig
 from mwl.predict.inputs import PredictBatch, PredictItem
-from mwl.predict.sampling import input_seed
+from mwl.predict.sampling import apply_protocol, input_seed
 
 log = logging.getLogger("mwl.predict")
 
@@ -117,6 +117,11 @@ class MeshPredictionWriter(BasePredictionWriter):
         suffix: Mesh format of the outputs (``obj``, ``ply``, ``glb``, ``stl``, ``off``).
         save_tokens: Also write the generated token rows as ``OUT/<name>.tokens.npy`` (int64
             ``[L, n_levels]``), for analyses of the sequences themselves.
+        protocol: ``mwl`` (the settings above as given) or ``paper``: sample and decode exactly
+            as the MeshWeaver paper does, whatever the settings above say: temperature 0.5, no
+            top-p/top-k, the generation scaffold, one candidate, no orientation, surface or
+            coverage guard, no winding repair, no refinement (``mwl.predict.sampling.PAPER_SETTINGS``;
+            each replaced setting is logged). See docs/evaluation.md.
     """
 
     def __init__(
@@ -140,23 +145,26 @@ class MeshPredictionWriter(BasePredictionWriter):
         preview: bool = False,
         suffix: str = "obj",
         save_tokens: bool = False,
+        protocol: str = "mwl",
     ) -> None:
         super().__init__(write_interval="batch")
         self.output_dir = Path(output_dir)
-        self.sampling = SamplingConfig(
-            temperature,
-            top_p,
-            top_k,
-            seed,
-            max_faces,
-            max_steps,
-            scaffold,
-            orient,
-            surface,
-            coverage,
-            candidates,
+        given = dict(
+            temperature=temperature,
+            top_p=top_p,
+            top_k=top_k,
+            scaffold=scaffold,
+            orient=orient,
+            surface=surface,
+            coverage=coverage,
+            candidates=candidates,
+            rewind=rewind,
+            refine=refine,
         )
-        self.rewind, self.refine = rewind, refine
+        settings = apply_protocol(protocol, given, "writer")
+        self.protocol = protocol
+        self.rewind, self.refine = settings.pop("rewind"), settings.pop("refine")
+        self.sampling = SamplingConfig(seed=seed, max_faces=max_faces, max_steps=max_steps, **settings)
         self.metrics, self.metrics_preset, self.preview = metrics, metrics_preset, preview
         self.suffix = suffix.lstrip(".").lower()
         self.save_tokens = save_tokens
@@ -228,6 +236,7 @@ class MeshPredictionWriter(BasePredictionWriter):
             "eos": bool(len(tokens) and tokens[-1, 0] == tokenizer.eos),
             "seconds": float(result["seconds"]),
             "batch_size": int(result["batch_size"]),
+            "protocol": self.protocol,
             "sampling": asdict(self.sampling),
             "rewind": self.rewind,
             "refine": self.refine,

@@ -1,0 +1,85 @@
+"""Counters of what a GPU would stall on, measured on any device: host syncs and FLOPs.
+
+A host sync is an op whose result the host must wait for: ``aten._local_scalar_dense``
+(``int(t)``, ``t.item()``, ``bool(t)``, a Python ``if`` on a tensor) and every op whose
+output shape depends on the data (``nonzero``, ``unique``, boolean-mask indexing and its
+kin), since the host cannot size the output before the device has computed it. On a CPU
+nothing waits, but the same ops run, so the count made here is the count a GPU pays.
+``SyncCounter`` is a ``TorchDispatchMode``: it sees every aten op under it, autograd's
+backward included. FLOPs come from torch's own ``FlopCounterMode`` (matmuls, convolutions
+and attention; elementwise ops count zero).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Callable
+from typing import Any
+
+import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils.flop_counter import FlopCounterMode
+
+# aten ops whose output size depends on the values of their inputs (the host must wait for them)
+DATA_DEPENDENT_OPS = frozenset(
+    {
+        "_local_scalar_dense",
+        "nonzero",
+        "argwhere",
+        "_unique",
+        "_unique2",
+        "unique_consecutive",
+        "unique_dim",
+        "masked_select",
+        "masked_scatter",
+        "masked_scatter_",
+    }
+)
+# indexing syncs only with a boolean mask among its indices (it becomes a nonzero inside the kernel)
+MASK_INDEX_OPS = frozenset({"index", "index_put", "index_put_", "_index_put_impl_"})
+
+
+def op_syncs(name: str, args: tuple, kwargs: dict) -> bool:
+    """Whether the aten op ``name`` called with ``args``/``kwargs`` makes the host wait."""
+    if name in DATA_DEPENDENT_OPS:
+        return True
+    if name in MASK_INDEX_OPS:
+        indices = args[1] if len(args) > 1 else kwargs.get("indices", ())
+        return any(isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in indices)
+    if name == "repeat_interleave":  # the output size is known only when the caller gives it
+        return kwargs.get("output_size") is None
+    return False
+
+
+class SyncCounter(TorchDispatchMode):
+    """Counts host syncs by op name while active: ``with SyncCounter() as syncs: ...``, then
+    ``syncs.total`` and ``syncs.by_op``."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.by_op: Counter[str] = Counter()
+
+    @property
+    def total(self) -> int:
+        return sum(self.by_op.values())
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        name = func.overloadpacket.__name__
+        if op_syncs(name, args, kwargs):
+            self.by_op[name] += 1
+        return func(*args, **kwargs)
+
+
+def count_syncs(fn: Callable[[], Any]) -> tuple[Any, SyncCounter]:
+    """``fn()``'s result and the host syncs it made."""
+    with SyncCounter() as syncs:
+        result = fn()
+    return result, syncs
+
+
+def count_flops(fn: Callable[[], Any]) -> tuple[Any, int]:
+    """``fn()``'s result and torch's FLOP count of it (matmul-like ops only)."""
+    with FlopCounterMode(display=False) as counter:
+        result = fn()
+    return result, int(counter.get_total_flops())
