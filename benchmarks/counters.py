@@ -18,7 +18,7 @@ from typing import Any
 
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
-from torch.utils.flop_counter import FlopCounterMode
+from torch.utils.flop_counter import FlopCounterMode, sdpa_backward_flop_count, sdpa_flop_count
 
 # aten ops whose output size depends on the values of their inputs (the host must wait for them)
 DATA_DEPENDENT_OPS = frozenset(
@@ -78,8 +78,30 @@ def count_syncs(fn: Callable[[], Any]) -> tuple[Any, SyncCounter]:
     return result, syncs
 
 
+def _cpu_attention_flops(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
+    """CPU flash attention: the formula torch uses for the CUDA kernels (the whole score matrix,
+    causal or not), which torch's counter does not register for the CPU kernel."""
+    return sdpa_flop_count(query_shape, key_shape, value_shape)
+
+
+def _cpu_attention_backward_flops(grad_shape, query_shape, key_shape, value_shape, *args, **kwargs) -> int:
+    return sdpa_backward_flop_count(grad_shape, query_shape, key_shape, value_shape)
+
+
+CPU_FLOP_FORMULAS = {
+    torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _cpu_attention_flops,
+    torch.ops.aten._scaled_dot_product_flash_attention_for_cpu_backward: _cpu_attention_backward_flops,
+}
+
+
+def flop_counter() -> FlopCounterMode:
+    """torch's ``FlopCounterMode`` (matmuls, convolutions, attention; elementwise ops count zero),
+    with the CPU attention kernels counted like the CUDA ones."""
+    return FlopCounterMode(display=False, custom_mapping=CPU_FLOP_FORMULAS)
+
+
 def count_flops(fn: Callable[[], Any]) -> tuple[Any, int]:
-    """``fn()``'s result and torch's FLOP count of it (matmul-like ops only)."""
-    with FlopCounterMode(display=False) as counter:
+    """``fn()``'s result and its FLOP count (:func:`flop_counter`)."""
+    with flop_counter() as counter:
         result = fn()
     return result, int(counter.get_total_flops())

@@ -34,5 +34,11 @@ class MeshBatch:
         return MeshBatch(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
 
     def num_tokens(self) -> int:
-        """Rows that carry a target (what throughput is counted in)."""
+        """Rows that carry a target (what throughput is counted in); a host sync when the batch is
+        on a device (the training step logs :meth:`token_count` instead)."""
         return int(self.lengths.sum())
+
+    def token_count(self) -> torch.Tensor:
+        """:meth:`num_tokens` as a 0-d float32 tensor on the batch's device, read without waiting
+        for the device (exact up to 2^24 rows, the precision Lightning logs in)."""
+        return self.lengths.sum().float()

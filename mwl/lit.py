@@ -44,7 +44,8 @@ class MeshWeaverModule(L.LightningModule):
         warmup_steps: Linear warm-up steps from 0 to ``lr``.
         decay_steps: Steps of the cosine decay after warm-up; ``None``: until the end of training
             (``trainer.max_steps``, else the estimate from epochs x batches).
-        weight_decay: AdamW weight decay of matrices (norms, biases and 1-D parameters get none).
+        weight_decay: AdamW weight decay of the Linear and Embedding weights; biases, norm scales
+            and the model's own learned vectors and tokens get none (:func:`decay_groups`).
         betas: AdamW betas.
         init_weights: Weights to start from: a Lightning checkpoint, a folder written by
             ``mwl export`` or a Hub repo id (``mwl[hub]``). On the command line its
@@ -120,7 +121,7 @@ class MeshWeaverModule(L.LightningModule):
         if train:
             self.log(
                 "train/tokens",
-                float(batch.num_tokens()),
+                batch.token_count(),  # a device tensor: logging it makes no host sync
                 batch_size=batch.batch_size,
                 on_step=True,
             )
@@ -182,10 +183,7 @@ class MeshWeaverModule(L.LightningModule):
 
     def configure_optimizers(self):
         hp = self.hparams
-        decay, no_decay = [], []
-        for parameter in self.model.parameters():
-            if parameter.requires_grad:
-                (decay if parameter.ndim >= 2 else no_decay).append(parameter)
+        decay, no_decay = decay_groups(self.model)
         optimizer = torch.optim.AdamW(
             [{"params": decay, "weight_decay": hp.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
             lr=hp.lr,
@@ -231,6 +229,42 @@ class MeshWeaverModule(L.LightningModule):
                 " --ckpt_path PATH (which restores the checkpoint's model group) or the same config"
             )
         self._build(saved)
+
+
+DECAYED_LAYERS = (torch.nn.Linear, torch.nn.Embedding, torch.nn.modules.conv._ConvNd)
+"""Layers whose ``weight`` gets AdamW's weight decay (:func:`decay_groups`)."""
+
+
+def decay_groups(model: torch.nn.Module) -> tuple[list[torch.nn.Parameter], list[torch.nn.Parameter]]:
+    """``model``'s trainable parameters split by role into AdamW's ``(decay, no_decay)`` groups.
+
+    Decayed: the ``weight`` of every layer in :data:`DECAYED_LAYERS` (Linear, Embedding,
+    convolutions). Not decayed: their biases, norm scales (RMSNorm, LayerNorm) and every
+    parameter a module holds itself (the cross-attention null slots, the empty-cell and center
+    vectors, the point encoder's latent queries, gains). The role comes from the owning module's
+    type and the parameter's name, never from its shape: FSDP (Lightning's ``FSDPStrategy`` wraps
+    the model before ``configure_optimizers``) turns every parameter into a 1-D view of its
+    shard, so a split by ``ndim`` would put them all in the no-decay group. With
+    ``use_orig_params=True`` FSDP keeps the modules and the parameter names this reads; without
+    it a unit's parameters are one ``_flat_param`` of mixed roles, which raises a ValueError.
+    """
+    decay: list[torch.nn.Parameter] = []
+    no_decay: list[torch.nn.Parameter] = []
+    seen: set[int] = set()
+    for module_name, module in model.named_modules():
+        for name, parameter in module.named_parameters(recurse=False):
+            if "_flat_param" in name:
+                raise ValueError(
+                    f"{module_name}.{name} is an FSDP FlatParameter holding the weights, biases and norm"
+                    " scales of a whole unit, which weight decay must tell apart: set use_orig_params: true"
+                    " on the FSDPStrategy (as configs/fsdp.yaml does)"
+                )
+            if not parameter.requires_grad or id(parameter) in seen:
+                continue
+            seen.add(id(parameter))
+            decayed = name == "weight" and isinstance(module, DECAYED_LAYERS)
+            (decay if decayed else no_decay).append(parameter)
+    return decay, no_decay
 
 
 def compile_blocks(model: torch.nn.Module) -> int:

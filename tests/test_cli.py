@@ -59,6 +59,7 @@ def test_fsdp_overlay_wraps_every_block_of_the_paper_config(capsys) -> None:
     names = strategy["init_args"]["auto_wrap_policy"]
     assert sorted(names) == ["mwl.model.encoder.SparseBlock", "mwl.model.layers.Block"]
     assert strategy["init_args"]["state_dict_type"] == "full"
+    assert strategy["dict_kwargs"]["use_orig_params"] is True  # the decay groups need the names
     assert all("GenerationEval" not in c["class_path"] for c in printed["trainer"]["callbacks"])
     policy = FSDPStrategy(auto_wrap_policy={Block, SparseBlock}).kwargs["auto_wrap_policy"]
     assert isinstance(policy, ModuleWrapPolicy)

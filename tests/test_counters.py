@@ -66,3 +66,15 @@ def test_backward_syncs_and_flops_are_counted_too():
     assert syncs.by_op == {"_local_scalar_dense": 1}
     _, flops = count_flops(step)
     assert flops == 2 * (2 * 3 * 4 * 4)  # the forward matmul and the weight's gradient
+
+
+def test_cpu_attention_flops_are_counted_like_the_cuda_kernels():
+    q = torch.randn(1, 2, 8, 4, requires_grad=True)
+
+    def attention():
+        out = torch.nn.functional.scaled_dot_product_attention(q, q, q, is_causal=True)
+        out.sum().backward()
+
+    _, flops = count_flops(attention)
+    forward = 2 * (2 * 2 * 8 * 8 * 4)  # scores and values, per head: 2 * s * s * d each
+    assert flops == forward * 7 // 2  # torch's backward formula: five matmuls of the two the forward makes

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -9,9 +10,11 @@ import lightning as L
 import pytest
 import torch
 from test_data import small_meshes, write_mesh_shards
+from torch import nn
 
+from benchmarks.wrapping import flatten_like_fsdp
 from mwl.data import MeshDataModule
-from mwl.lit import MeshWeaverModule, lr_factor, upgrade_hparams
+from mwl.lit import MeshWeaverModule, decay_groups, lr_factor, upgrade_hparams
 from mwl.model import ModelConfig
 
 TINY = ModelConfig.preset("tiny", partition=(4, 8), cond_tokens=4)
@@ -88,7 +91,9 @@ def test_optimizer_groups_and_schedule() -> None:
     optimizer, scheduler = config["optimizer"], config["lr_scheduler"]["scheduler"]
     decay, no_decay = optimizer.param_groups
     assert decay["weight_decay"] == 0.1 and no_decay["weight_decay"] == 0.0
-    assert all(p.ndim >= 2 for p in decay["params"]) and all(p.ndim < 2 for p in no_decay["params"])
+    expected = decay_groups(module.model)
+    assert [id(p) for p in decay["params"]] == [id(p) for p in expected[0]]
+    assert [id(p) for p in no_decay["params"]] == [id(p) for p in expected[1]]
     n_params = sum(p.numel() for p in module.model.parameters())
     assert sum(p.numel() for g in optimizer.param_groups for p in g["params"]) == n_params
     rates = []
@@ -98,6 +103,83 @@ def test_optimizer_groups_and_schedule() -> None:
         scheduler.step()
     assert rates[0] == pytest.approx(2.5e-4) and rates[3] == pytest.approx(1e-3)
     assert rates[14] == pytest.approx(1e-4) and min(rates) >= 1e-4 - 1e-12
+
+
+def _numels(groups: tuple[list[nn.Parameter], list[nn.Parameter]]) -> tuple[int, int]:
+    return sum(p.numel() for p in groups[0]), sum(p.numel() for p in groups[1])
+
+
+def test_weight_decay_groups_follow_the_roles_not_the_shapes() -> None:
+    model = MeshWeaverModule(TINY).model
+    decay, no_decay = decay_groups(model)
+    counts = _numels((decay, no_decay))
+    assert counts[0] > 0 and counts[1] > 0
+    assert sum(counts) == sum(p.numel() for p in model.parameters())
+    layer_weights = {id(m.weight) for m in model.modules() if isinstance(m, nn.Linear | nn.Embedding)}
+    assert {id(p) for p in decay} == layer_weights
+    # as FSDP holds them when configure_optimizers runs: same modules and names, every one 1-D
+    flatten_like_fsdp(model)
+    assert sum(p.numel() for p in model.parameters() if p.ndim >= 2) == 0  # the old ndim rule: no decay
+    assert _numels(decay_groups(model)) == counts
+
+
+def _fsdp_wrapped(use_orig_params: bool, sharding: str) -> nn.Module:
+    """A fresh tiny model wrapped by real FSDP on CPU, one unit per block as configs/fsdp.yaml
+    (needs an initialised process group)."""
+    from torch.distributed.fsdp import FullyShardedDataParallel, ShardingStrategy
+    from torch.distributed.fsdp.wrap import ModuleWrapPolicy
+
+    from mwl.model.encoder import SparseBlock
+    from mwl.model.layers import Block
+
+    return FullyShardedDataParallel(
+        MeshWeaverModule(TINY).model,
+        auto_wrap_policy=ModuleWrapPolicy({Block, SparseBlock}),
+        sharding_strategy=ShardingStrategy[sharding],
+        use_orig_params=use_orig_params,
+        device_id=torch.device("cpu"),
+    )
+
+
+def test_weight_decay_groups_under_real_fsdp_in_one_process(tmp_path: Path) -> None:
+    torch.distributed.init_process_group(
+        "gloo", init_method=f"file://{tmp_path / 'pg'}", rank=0, world_size=1
+    )
+    counts = _numels(decay_groups(MeshWeaverModule(TINY).model))
+    # one process: FULL_SHARD would fall back to NO_SHARD, which keeps the shapes; this checks
+    # the module tree and the names FSDP leaves, and that flat parameters are refused
+    assert _numels(decay_groups(_fsdp_wrapped(use_orig_params=True, sharding="NO_SHARD"))) == counts
+    with pytest.raises(ValueError, match="use_orig_params: true"):
+        decay_groups(_fsdp_wrapped(use_orig_params=False, sharding="NO_SHARD"))
+
+
+def _fsdp_rank_groups(rank: int, init: str, folder: str) -> None:
+    """One rank of a two-process FULL_SHARD group: writes what its parameters and groups look like."""
+    torch.set_num_threads(1)
+    torch.distributed.init_process_group("gloo", init_method=init, rank=rank, world_size=2)
+    model = _fsdp_wrapped(use_orig_params=True, sharding="FULL_SHARD")
+    parameters = list(model.parameters())
+    decay, no_decay = decay_groups(model)
+    report = {
+        "ndims": sorted({p.ndim for p in parameters}),
+        "tensors": [len(decay), len(no_decay)],
+        "numels": list(_numels((decay, no_decay))),  # this rank's shard
+    }
+    (Path(folder) / f"rank{rank}.json").write_text(json.dumps(report))
+    torch.distributed.destroy_process_group()
+
+
+@pytest.mark.slow
+def test_weight_decay_groups_under_real_fsdp_full_shard_on_two_processes(tmp_path: Path) -> None:
+    import torch.multiprocessing
+
+    plain = decay_groups(MeshWeaverModule(TINY).model)
+    init = f"file://{tmp_path / 'pg'}"
+    torch.multiprocessing.spawn(_fsdp_rank_groups, args=(init, str(tmp_path)), nprocs=2)
+    reports = [json.loads((tmp_path / f"rank{rank}.json").read_text()) for rank in range(2)]
+    assert all(r["ndims"] == [1] for r in reports)  # every parameter a 1-D shard view: ndim says nothing
+    assert all(r["tensors"] == [len(plain[0]), len(plain[1])] for r in reports)
+    assert [sum(r["numels"][i] for r in reports) for i in range(2)] == list(_numels(plain))
 
 
 @pytest.mark.slow

@@ -16,8 +16,8 @@ from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
 from mwl.model.config import ModelConfig
-from mwl.model.layers import Block, CrossAttention, SwiGLU, fourier_features
-from mwl.sparse import AttentionLayout, SparseDownsample, SparseTensor, SparseWindowAttention
+from mwl.model.layers import Block, CrossAttention, SwiGLU, cell_coordinates, fourier_features
+from mwl.sparse import AttentionLayout, SparseDownsample, SparseTensor, SparseWindowAttention, group_slots
 
 
 class SparseBlock(nn.Module):
@@ -104,17 +104,22 @@ class VoxelPointNet(nn.Module):
 @torch.no_grad()
 def nearest_points(batch: Tensor, centers: Tensor, xyz: Tensor, k: int, chunk: int = 4096) -> Tensor:
     """Rows ``[M, k]`` of ``xyz.flatten(0, 1)`` (``[B, P, 3]``) nearest to each center ``[M, 3]`` of
-    batch item ``batch`` ``[M]`` (brute force in chunks of ``chunk`` centers; fine on CPU and GPU)."""
+    batch item ``batch`` ``[M]`` (brute force, fine on CPU and GPU).
+
+    The centers are laid out per item, padded to the largest item (``[B, n, 3]``; reading ``n`` is
+    the one host sync), and a batched ``cdist`` compares about ``chunk`` of them at a time with
+    their own item's points: no loop over items and no sync per item.
+    """
     b, p, _ = xyz.shape
     k = min(k, p)
-    out = torch.empty(centers.shape[0], k, dtype=torch.long, device=centers.device)
-    for item in range(b):
-        rows = (batch == item).nonzero()[:, 0]
-        for start in range(0, rows.shape[0], chunk):
-            sel = rows[start : start + chunk]
-            distance = torch.cdist(centers[sel], xyz[item])  # (c, P)
-            out[sel] = distance.topk(k, dim=1, largest=False).indices + item * p
-    return out
+    table, slot = group_slots(batch, b)  # (B, n) center rows per item, (M,) their flat slots
+    padded = centers[table.clamp(min=0)]  # (B, n, 3); padding repeats center 0 and is never read
+    index = torch.empty(*table.shape, k, dtype=torch.long, device=centers.device)  # (B, n, k)
+    step = max(1, chunk // b)
+    for start in range(0, table.shape[1], step):
+        distance = torch.cdist(padded[:, start : start + step], xyz)  # (B, c, P)
+        index[:, start : start + step] = distance.topk(k, dim=2, largest=False).indices
+    return index.flatten(0, 1)[slot] + batch[:, None] * p  # (M, k)
 
 
 class SparseVoxelEncoder(nn.Module):
@@ -156,7 +161,7 @@ class SparseVoxelEncoder(nn.Module):
         for i, r in enumerate(self.stage_res):
             if i > 0:
                 x = self.down[i - 1](x)
-            u = (x.coords[:, 1:].to(x.feats.dtype) + 0.5) / r  # (M, 3) in (0, 1)
+            u = cell_coordinates(x.coords[:, 1:], r)  # (M, 3) in (0, 1), float32 even under autocast
             x = x.replace(x.feats + self.pos[i](fourier_features(u, self.freqs)))
             for block in self.blocks[i]:
                 x = run_sparse_block(block, x, checkpointed)

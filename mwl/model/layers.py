@@ -14,10 +14,36 @@ from mwl.sparse.packed import PackedGroups, packed_attention
 
 
 def fourier_features(u: Tensor, n_freqs: int) -> Tensor:
-    """``[..., d]`` coordinates in about [0, 1] -> ``[..., 2 d n_freqs]`` sin/cos features."""
-    freqs = (2.0 ** torch.arange(n_freqs, device=u.device, dtype=u.dtype)) * math.pi  # (n_freqs,)
+    """``[..., d]`` coordinates in about [0, 1] -> ``[..., 2 d n_freqs]`` float32 sin/cos features.
+
+    Always float32, whatever ``u``'s dtype: the highest angle is ``2^(n_freqs - 1) pi u``, and in
+    bf16 (8 significant bits) its rounding alone moves the sin/cos by up to ~0.8 at 8 frequencies
+    on a 128^3 grid. None of these ops is one that autocast casts, so the features stay float32
+    up to the Linear that reads them (which autocast casts like any other Linear)."""
+    u = u.float()
+    freqs = (2.0 ** torch.arange(n_freqs, device=u.device, dtype=torch.float32)) * math.pi  # (n_freqs,)
     angles = (u[..., None] * freqs).flatten(-2)  # (..., d * n_freqs)
     return torch.cat([angles.sin(), angles.cos()], dim=-1)
+
+
+def cell_coordinates(cells: Tensor, resolution: int) -> Tensor:
+    """Integer cell indices ``[..., d]`` of a ``resolution``^d grid -> their centers ``[..., d]``
+    in (0, 1), in float32 (``(c + 0.5) / resolution``): the input of :func:`fourier_features` in
+    the sparse-voxel encoder. Not in the features' dtype: bf16 cannot hold ``(c + 0.5) / 128``."""
+    return (cells.float() + 0.5) / resolution
+
+
+def positional_feature_error(resolution: int, n_freqs: int, device: str | torch.device = "cpu") -> float:
+    """Largest absolute difference between the sparse-voxel encoder's positional features computed
+    under bf16 autocast and in float32, over every cell index ``0 .. resolution - 1`` of each axis
+    (the features of one axis do not depend on the others, so the diagonal cells cover them all).
+    What a precision benchmark reports: about 0 when the features stay float32 under autocast."""
+    device = torch.device(device)
+    cells = torch.arange(resolution, device=device)[:, None].expand(-1, 3)  # (R, 3)
+    reference = fourier_features(cell_coordinates(cells, resolution), n_freqs)  # (R, 6 n_freqs)
+    with torch.autocast(device.type, dtype=torch.bfloat16):
+        mixed = fourier_features(cell_coordinates(cells, resolution), n_freqs)
+    return (mixed.float() - reference).abs().max().item()
 
 
 def rope_tables(positions: Tensor, head_dim: int, base: float) -> tuple[Tensor, Tensor]:

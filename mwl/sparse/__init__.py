@@ -2,10 +2,10 @@
 down-sampling and shifted-window self-attention, padded or on packed rows. CPU and GPU,
 autograd everywhere."""
 
-from mwl.sparse.attention import SparseWindowAttention, window_groups
+from mwl.sparse.attention import SparseWindowAttention, WindowPartition, window_groups, window_partition
 from mwl.sparse.downsample import SparseDownsample
 from mwl.sparse.packed import AttentionLayout, PackedGroups, pack_groups, packed_attention, use_packed
-from mwl.sparse.tensor import SparseTensor, group_table
+from mwl.sparse.tensor import SparseTensor, group_slots, group_table
 
 __all__ = [
     "AttentionLayout",
@@ -13,9 +13,12 @@ __all__ = [
     "SparseDownsample",
     "SparseTensor",
     "SparseWindowAttention",
+    "WindowPartition",
+    "group_slots",
     "group_table",
     "pack_groups",
     "packed_attention",
     "use_packed",
     "window_groups",
+    "window_partition",
 ]

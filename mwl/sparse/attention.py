@@ -6,25 +6,79 @@ window's cells are attended with ``scaled_dot_product_attention``, in one of two
 (:mod:`mwl.sparse.packed`): padded to the largest window under a key-padding mask (the CPU
 path), or packed back to back as nested jagged tensors (the CUDA path: no padded slots, no
 mask, so SDPA's fused kernels run).
+
+The window partition depends on the cells, the window and the shift alone, never on the
+features: :func:`window_partition` builds it once per cells and shift and keeps it in the
+tensor's ``cell_cache``, so the blocks of one resolution share it and the host syncs that size
+its tables happen once per forward, however deep the encoder.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mwl.sparse.packed import AttentionLayout, pack_groups, packed_attention, use_packed
-from mwl.sparse.tensor import SparseTensor, group_table
+from mwl.sparse.packed import AttentionLayout, PackedGroups, packed_attention, use_packed
+from mwl.sparse.tensor import SparseTensor, group_slots
+
+
+@dataclass
+class PaddedWindows:
+    """The padded layout of a window partition: ``rows`` ``[G, n]`` the cell of every table slot
+    (padding points at cell 0), ``mask`` ``[G, 1, 1, n]`` the real slots (SDPA's key mask), and
+    ``slot`` ``[M]`` each cell's flat position in the table (reads the output back)."""
+
+    rows: Tensor
+    mask: Tensor
+    slot: Tensor
+
+
+class WindowPartition:
+    """Which cells of ``x`` share a window of edge ``window`` offset by ``shift``: dense window
+    ids ``group`` ``[M]`` in ``[0, n_groups)`` (ordered by window position) with the window
+    sizes ``counts`` ``[G]``, and the two attention layouts of it, each built on first use.
+
+    Host syncs: one for the window count (``torch.unique``), one for the padded table's width,
+    two for the packed layout's smallest and largest window.
+    """
+
+    def __init__(self, x: SparseTensor, window: int, shift: int) -> None:
+        per_axis = (x.resolution + shift + window - 1) // window
+        w = (x.coords[:, 1:] + shift) // window  # (M, 3)
+        wid = ((x.coords[:, 0] * per_axis + w[:, 0]) * per_axis + w[:, 1]) * per_axis + w[:, 2]  # (M,)
+        unique, self.group, self.counts = torch.unique(wid, return_inverse=True, return_counts=True)
+        self.n_groups = unique.shape[0]
+
+    @cached_property
+    def padded(self) -> PaddedWindows:
+        """Every window padded to the largest (the ``group_table`` layout)."""
+        table, slot = group_slots(self.group, self.n_groups, self.counts)  # (G, n), (M,)
+        return PaddedWindows(table.clamp(min=0), (table >= 0)[:, None, None, :], slot)
+
+    @cached_property
+    def packed(self) -> PackedGroups:
+        """The cells sorted by window, back to back (the ``pack_groups`` layout)."""
+        return PackedGroups.from_counts(torch.argsort(self.group, stable=True), self.counts)
+
+
+def window_partition(x: SparseTensor, window: int, shift: int) -> WindowPartition:
+    """The window partition of ``x``'s cells, built on the first call for these cells, ``window``
+    and ``shift`` and then read from ``x.cell_cache`` (shared by every ``x.replace``)."""
+    key = (WindowPartition, window, shift)
+    partition = x.cell_cache.get(key)
+    if partition is None:
+        partition = x.cell_cache[key] = WindowPartition(x, window, shift)
+    return partition
 
 
 def window_groups(x: SparseTensor, window: int, shift: int) -> tuple[Tensor, int]:
     """Window id of every cell ``[M]`` (dense ids in ``[0, G)``) and the window count G."""
-    per_axis = (x.resolution + shift + window - 1) // window
-    w = (x.coords[:, 1:] + shift) // window  # (M, 3)
-    wid = ((x.coords[:, 0] * per_axis + w[:, 0]) * per_axis + w[:, 1]) * per_axis + w[:, 2]
-    unique, inverse = torch.unique(wid, return_inverse=True)
-    return inverse, unique.shape[0]
+    partition = window_partition(x, window, shift)
+    return partition.group, partition.n_groups
 
 
 class SparseWindowAttention(nn.Module):
@@ -53,27 +107,21 @@ class SparseWindowAttention(nn.Module):
         m, c = x.feats.shape
         if m == 0:  # no cells, no windows
             return self.proj(x.feats)
-        group, n_groups = window_groups(x, self.window, self.shift)
-        if use_packed(self.layout, x.feats.device):
-            return self.proj(self._packed(x.feats, group, n_groups))
-        table = group_table(group, n_groups)  # (G, n)
-        valid = table >= 0  # (G, n)
+        windows = window_partition(x, self.window, self.shift)
         qkv = self.qkv(x.feats).view(m, 3, self.heads, c // self.heads)  # (M, 3, H, hd)
-        qkv = qkv[table.clamp(min=0)].permute(2, 0, 3, 1, 4)  # (3, G, H, n, hd)
-        mask = valid[:, None, None, :]  # (G, 1, 1, n)
-        out = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2], attn_mask=mask)  # (G, H, n, hd)
-        out = out.transpose(1, 2).reshape(n_groups, -1, c)  # (G, n, C)
-        rows = out.new_empty(m, c)
-        rows[table[valid]] = out[valid]
-        return self.proj(rows)
+        if use_packed(self.layout, x.feats.device):
+            return self.proj(self._packed(qkv, windows.packed))
+        padded = windows.padded
+        qkv = qkv[padded.rows].permute(2, 0, 3, 1, 4)  # (3, G, H, n, hd)
+        out = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2], attn_mask=padded.mask)  # (G, H, n, hd)
+        out = out.transpose(1, 2).reshape(-1, c)  # (G * n, C) in table order
+        return self.proj(out[padded.slot])  # (M, C)
 
-    def _packed(self, feats: Tensor, group: Tensor, n_groups: int) -> Tensor:
-        """Attended rows ``[M, C]`` of ``feats`` ``[M, C]`` in windows ``group`` ``[M]``, packed."""
-        m, c = feats.shape
-        windows = pack_groups(group, n_groups)
-        qkv = self.qkv(feats).view(m, 3, self.heads, c // self.heads)  # (M, 3, H, hd)
+    def _packed(self, qkv: Tensor, windows: PackedGroups) -> Tensor:
+        """Attended rows ``[M, C]`` of projections ``qkv`` ``[M, 3, H, hd]``, packed by window."""
+        m, _, heads, hd = qkv.shape
         q, k, v = qkv[windows.order].unbind(1)  # (M, H, hd) each, sorted by window
         out = packed_attention(q, k, v, windows, windows)  # (M, H, hd)
-        rows = out.new_empty(m, self.heads, c // self.heads)
+        rows = out.new_empty(m, heads, hd)
         rows[windows.order] = out
-        return rows.view(m, c)
+        return rows.view(m, heads * hd)

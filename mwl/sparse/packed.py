@@ -19,6 +19,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from mwl.sparse.tensor import group_counts
+
 AttentionLayout = Literal["auto", "padded", "packed"]
 LAYOUTS = ("auto", "padded", "packed")
 
@@ -43,7 +45,8 @@ class PackedGroups:
 
     @classmethod
     def from_counts(cls, order: Tensor, counts: Tensor) -> PackedGroups:
-        """Packed groups of ``order`` ``[N]`` (already grouped) with group sizes ``counts`` ``[G]``."""
+        """Packed groups of ``order`` ``[N]`` (already grouped) with group sizes ``counts`` ``[G]``;
+        the smallest and largest size are read on the host (two syncs)."""
         offsets = F.pad(torch.cumsum(counts, 0), (1, 0))  # (G + 1,)
         if counts.numel() == 0:
             return cls(order, offsets, 0, 0)
@@ -53,7 +56,7 @@ class PackedGroups:
 def pack_groups(group: Tensor, n_groups: int) -> PackedGroups:
     """Group ids ``[N]`` in ``[0, G)`` -> the packed layout; the same rows as the padded
     ``group_table(group, n_groups)`` read row by row without its ``-1`` slots."""
-    counts = torch.bincount(group, minlength=n_groups)  # (G,)
+    counts = group_counts(group, n_groups)  # (G,)
     order = torch.argsort(group, stable=True)  # (N,)
     return PackedGroups.from_counts(order, counts)
 

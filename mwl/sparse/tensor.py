@@ -7,8 +7,9 @@ no CUDA extension), in the style of ocnn's octree keys.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -31,6 +32,36 @@ def keys_to_coords(keys: Tensor, resolution: int) -> Tensor:
     return torch.stack([b, x, y, z], dim=-1)
 
 
+def group_counts(group: Tensor, n_groups: int) -> Tensor:
+    """Elements per group ``[G]`` of group ids ``[N]`` in ``[0, G)``. ``torch.bincount`` would do
+    the same but reads the largest id on the host to size its output (a hidden sync on CUDA)."""
+    return torch.zeros(n_groups, dtype=torch.long, device=group.device).index_add_(
+        0, group, torch.ones_like(group)
+    )
+
+
+def group_slots(group: Tensor, n_groups: int, counts: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """:func:`group_table` of ``group`` ``[N]`` plus each element's slot ``[N]`` in it: its flat
+    position ``g * n_max + rank`` in the table, so that rows laid out like the table
+    (``[G * n_max, ...]``) come back in element order with one gather (no boolean mask, so no
+    host sync). ``counts`` ``[G]``: the group sizes when the caller has them.
+
+    The table's width is the largest group, read on the host: the one sync of a grouping.
+    """
+    n = group.shape[0]
+    counts = group_counts(group, n_groups) if counts is None else counts  # (G,)
+    width = int(counts.max()) if n > 0 else 0
+    order = torch.argsort(group, stable=True)  # (N,)
+    starts = torch.cumsum(counts, 0) - counts  # (G,)
+    sorted_group = group[order]
+    rank = torch.arange(n, device=group.device) - starts[sorted_group]  # (N,) rank inside the group
+    table = torch.full((n_groups, width), -1, dtype=torch.long, device=group.device)
+    table[sorted_group, rank] = order
+    slot = torch.empty_like(order)
+    slot[order] = sorted_group * width + rank
+    return table, slot
+
+
 def group_table(group: Tensor, n_groups: int) -> Tensor:
     """Pad a grouping into a table: ``[N]`` group ids in ``[0, G)`` -> ``[G, n_max]`` int64.
 
@@ -38,27 +69,25 @@ def group_table(group: Tensor, n_groups: int) -> Tensor:
     This is how variable-size sets (windows, subvolumes, sequences) become dense
     batches for ``scaled_dot_product_attention``.
     """
-    n = group.shape[0]
-    counts = torch.bincount(group, minlength=n_groups)  # (G,)
-    width = int(counts.max()) if n > 0 else 0
-    order = torch.argsort(group, stable=True)  # (N,)
-    starts = torch.cumsum(counts, 0) - counts  # (G,)
-    sorted_group = group[order]
-    rank = torch.arange(n, device=group.device) - starts[sorted_group]
-    table = torch.full((n_groups, width), -1, dtype=torch.long, device=group.device)
-    table[sorted_group, rank] = order
-    return table
+    return group_slots(group, n_groups)[0]
 
 
 @dataclass
 class SparseTensor:
     """Occupied cells ``coords`` ``[M, 4]`` int64 ``[b, x, y, z]`` (unique, sorted by key) at
-    ``resolution`` per axis, with features ``feats`` ``[M, C]``, for ``batch_size`` grids."""
+    ``resolution`` per axis, with features ``feats`` ``[M, C]``, for ``batch_size`` grids.
+
+    ``cell_cache`` holds what depends on the cells alone (the window partitions of
+    :func:`mwl.sparse.window_partition`, keyed by their parameters); every tensor that
+    :meth:`replace` makes shares it, so the blocks of one resolution build a partition once
+    (and its host syncs happen once) instead of once per block.
+    """
 
     coords: Tensor
     feats: Tensor
     resolution: int
     batch_size: int
+    cell_cache: dict[Any, Any] = field(default_factory=dict, repr=False, compare=False)
 
     @classmethod
     def from_coords(cls, coords: Tensor, feats: Tensor, resolution: int, batch_size: int) -> SparseTensor:
@@ -67,17 +96,15 @@ class SparseTensor:
         coords = coords.long()
         if coords.ndim != 2 or coords.shape[1] != 4:
             raise ValueError(f"sparse coords must have shape (M, 4), got {tuple(coords.shape)}")
-        if coords.numel() and (
-            coords[:, 1:].min() < 0
-            or coords[:, 1:].max() >= resolution
-            or coords[:, 0].min() < 0
-            or coords[:, 0].max() >= batch_size
-        ):
-            raise ValueError(f"sparse coords outside the {batch_size} x {resolution}^3 grid")
+        outside = ((coords[:, 1:] < 0) | (coords[:, 1:] >= resolution)).any()
+        outside |= ((coords[:, 0] < 0) | (coords[:, 0] >= batch_size)).any()
         keys = linear_keys(coords, resolution)
         order = torch.argsort(keys)
         keys = keys[order]
-        if keys.numel() > 1 and bool((keys[1:] == keys[:-1]).any()):
+        duplicate = (keys[1:] == keys[:-1]).any()
+        if bool(outside | duplicate):  # both checks in one host sync; which one failed only on error
+            if bool(outside):
+                raise ValueError(f"sparse coords outside the {batch_size} x {resolution}^3 grid")
             raise ValueError("sparse coords contain duplicate cells")
         return cls(coords[order], feats[order], resolution, batch_size)
 
@@ -87,8 +114,8 @@ class SparseTensor:
         return linear_keys(self.coords, self.resolution)
 
     def replace(self, feats: Tensor) -> SparseTensor:
-        """Same cells, new features ``[M, C']``."""
-        return SparseTensor(self.coords, feats, self.resolution, self.batch_size)
+        """Same cells (and their ``cell_cache``), new features ``[M, C']``."""
+        return SparseTensor(self.coords, feats, self.resolution, self.batch_size, self.cell_cache)
 
     def lookup(self, coords: Tensor) -> Tensor:
         """Row index of each query cell ``[..., 4]``, ``-1`` where the cell is empty or outside."""

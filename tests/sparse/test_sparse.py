@@ -6,7 +6,17 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from mwl.sparse import SparseDownsample, SparseTensor, SparseWindowAttention, group_table, window_groups
+from benchmarks.counters import count_syncs
+from mwl.sparse import (
+    SparseDownsample,
+    SparseTensor,
+    SparseWindowAttention,
+    group_slots,
+    group_table,
+    window_groups,
+    window_partition,
+)
+from mwl.sparse.tensor import group_counts
 
 
 def random_sparse(resolution: int, batch: int, per_item: int, channels: int, seed: int = 0) -> SparseTensor:
@@ -64,6 +74,21 @@ def test_group_table_lists_each_group_in_order():
     assert table.tolist() == [[1, 4, -1], [-1, -1, -1], [0, 2, 3], [-1, -1, -1]]
 
 
+def test_group_slots_read_rows_laid_out_like_the_table_back_in_element_order():
+    group = torch.tensor([2, 0, 2, 2, 0])
+    table, slot = group_slots(group, 4)
+    assert torch.equal(table, group_table(group, 4))
+    assert torch.equal(table.flatten()[slot], torch.arange(5))
+    assert torch.equal(group_counts(group, 4), torch.bincount(group, minlength=4))
+
+
+def test_from_coords_checks_its_cells_in_one_host_sync():
+    x = random_sparse(8, 2, 40, 3)
+    shuffled = torch.randperm(x.coords.shape[0], generator=torch.Generator().manual_seed(1))
+    _, syncs = count_syncs(lambda: SparseTensor.from_coords(x.coords[shuffled], x.feats[shuffled], 8, 2))
+    assert syncs.by_op == {"_local_scalar_dense": 1}
+
+
 def test_downsample_equals_dense_stride2_conv():
     torch.manual_seed(0)
     x = random_sparse(8, 2, 50, 3)
@@ -98,6 +123,20 @@ def test_window_groups_follow_the_shift():
     shifted, n_shifted = window_groups(x, 4, 2)
     assert n_plain == 1 and plain[0] == plain[1]
     assert n_shifted == 2 and shifted[0] != shifted[1]
+
+
+def test_window_partition_is_built_once_per_cells_and_shift():
+    """Blocks after the first at one resolution and shift make no host sync, forward or backward."""
+    x = random_sparse(8, 2, 70, 8)
+    attn = SparseWindowAttention(8, heads=2, window=4, shifted=True, layout="padded")
+    _, first = count_syncs(lambda: attn(x))
+    assert first.by_op == {"_unique2": 1, "_local_scalar_dense": 1}  # window count, table width
+    feats = x.feats.clone().requires_grad_()
+    _, later = count_syncs(lambda: attn(x.replace(feats)).sum().backward())
+    assert later.total == 0, later.by_op
+    assert window_partition(x.replace(feats), 4, 2) is window_partition(x, 4, 2)
+    assert window_partition(x, 4, 0) is not window_partition(x, 4, 2)
+    assert SparseDownsample(8, 8)(x).cell_cache == {}  # other cells, other partitions
 
 
 def test_sparse_ops_backward_on_cpu():
