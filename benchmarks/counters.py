@@ -6,7 +6,7 @@ output shape depends on the data (``nonzero``, ``unique``, boolean-mask indexing
 kin), since the host cannot size the output before the device has computed it. On a CPU
 nothing waits, but the same ops run, so the count made here is the count a GPU pays.
 ``SyncCounter`` is a ``TorchDispatchMode``: it sees every aten op under it, autograd's
-backward included. FLOPs come from torch's own ``FlopCounterMode`` (matmuls, convolutions
+backward included. FLOPs come from the formulas of torch's ``FlopCounterMode`` (matmuls, convolutions
 and attention; elementwise ops count zero).
 """
 
@@ -18,7 +18,7 @@ from typing import Any
 
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
-from torch.utils.flop_counter import FlopCounterMode, sdpa_backward_flop_count, sdpa_flop_count
+from torch.utils.flop_counter import flop_registry, sdpa_backward_flop_count, sdpa_flop_count, shape_wrapper
 
 # aten ops whose output size depends on the values of their inputs (the host must wait for them)
 DATA_DEPENDENT_OPS = frozenset(
@@ -89,15 +89,44 @@ def _cpu_attention_backward_flops(grad_shape, query_shape, key_shape, value_shap
 
 
 CPU_FLOP_FORMULAS = {
-    torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _cpu_attention_flops,
-    torch.ops.aten._scaled_dot_product_flash_attention_for_cpu_backward: _cpu_attention_backward_flops,
+    torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: shape_wrapper(_cpu_attention_flops),
+    torch.ops.aten._scaled_dot_product_flash_attention_for_cpu_backward: shape_wrapper(
+        _cpu_attention_backward_flops
+    ),
 }
 
 
-def flop_counter() -> FlopCounterMode:
-    """torch's ``FlopCounterMode`` (matmuls, convolutions, attention; elementwise ops count zero),
-    with the CPU attention kernels counted like the CUDA ones."""
-    return FlopCounterMode(display=False, custom_mapping=CPU_FLOP_FORMULAS)
+class FlopCounter(TorchDispatchMode):
+    """FLOPs of the ops run while active, by torch's own formulas (``flop_registry``: matmuls,
+    convolutions, attention; elementwise ops count zero), the CPU attention kernels counted like
+    the CUDA ones. Unlike ``FlopCounterMode`` it tracks no modules, so it also runs under
+    activation checkpointing and through the views of leaf parameters that trip its tracker."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.formulas = {**flop_registry, **CPU_FLOP_FORMULAS}
+        self.total = 0
+
+    def get_total_flops(self) -> int:
+        return self.total
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        formula = self.formulas.get(func.overloadpacket)
+        if formula is None:  # as FlopCounterMode: an op without a formula may decompose into some
+            with self:
+                decomposed = func.decompose(*args, **kwargs)
+            if decomposed is not NotImplemented:
+                return decomposed
+        out = func(*args, **kwargs)
+        if formula is not None:
+            self.total += int(formula(*args, **kwargs, out_val=out))
+        return out
+
+
+def flop_counter() -> FlopCounter:
+    """A :class:`FlopCounter`: ``with flop_counter() as flops: ...``, then ``flops.get_total_flops()``."""
+    return FlopCounter()
 
 
 def count_flops(fn: Callable[[], Any]) -> tuple[Any, int]:
@@ -105,3 +134,10 @@ def count_flops(fn: Callable[[], Any]) -> tuple[Any, int]:
     with flop_counter() as counter:
         result = fn()
     return result, int(counter.get_total_flops())
+
+
+def count_both(fn: Callable[[], Any]) -> tuple[Any, SyncCounter, int]:
+    """``fn()``'s result, its host syncs and its FLOPs, counted in one run."""
+    with SyncCounter() as syncs, flop_counter() as flops:
+        result = fn()
+    return result, syncs, flops.get_total_flops()

@@ -31,12 +31,14 @@ import sys
 import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from benchmarks import REPO, shared_meshes_dir
+from benchmarks.counters import count_both
 from benchmarks.run_all import machine
 
 RESULTS = REPO / "benchmarks" / "results"
@@ -139,6 +141,15 @@ def train_row(model, batch, device: str, steps: int) -> dict:
             torch.cuda.synchronize()
         times.append(time.perf_counter() - start)
     seconds = float(np.median(times[1:]))
+
+    def counted_step() -> None:
+        with torch.autocast(device, dtype=torch.bfloat16, enabled=cuda):
+            loss = model(batch)["loss"]
+        loss.backward()
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+
+    _, syncs, flops = count_both(counted_step)  # one more step, with the counters on
     params = sum(p.numel() for p in model.parameters())
     peak = torch.cuda.max_memory_allocated() if cuda else saved + 16 * params
     row = {
@@ -151,12 +162,16 @@ def train_row(model, batch, device: str, steps: int) -> dict:
         "peak_bytes": int(peak),
         "predicted_bytes": int(predicted.total),
         "predicted_saved_bytes": int(sum(v for k, v in predicted.parts.items() if k in memory.GROUPS)),
+        "syncs_per_step": syncs.total,
+        "syncs_by_op": dict(syncs.by_op),
+        "flops_per_token": flops / batch.num_tokens(),
     }
     if saved is not None:
         row["measured_saved_bytes"] = int(saved)
     if cuda:  # model FLOPs utilisation, counting 6 x parameters x decoder positions per step
         positions = config.cond_tokens + int(batch.lengths.max())
         row["mfu"] = 6 * params * positions / seconds / H100_BF16_FLOPS
+        row["mfu_counted"] = flops / seconds / H100_BF16_FLOPS  # the FLOPs the step's ops really ran
     return row
 
 
@@ -202,6 +217,16 @@ def training(presets, meshes, device: str, deadline: Deadline, steps: int, varia
     return rows
 
 
+def _generate_once(model, coords, points, sampling, caches: tuple[bool, bool]):
+    """One seeded generation of ``model`` (caches: self-attention, cross-attention)."""
+    from mwl.model.generate import sample
+
+    generator = torch.Generator(device=coords.device).manual_seed(0)
+    return sample(
+        model, coords, points, sampling, generator=generator, use_cache=caches[0], use_cross_cache=caches[1]
+    )
+
+
 def generation(
     condition: dict,
     device: str,
@@ -213,7 +238,6 @@ def generation(
     """Generation tokens/s per cache mode at batch 1, then with both caches at ``batches``
     (the same condition repeated), random weights, EOS suppressed so every run decodes its steps."""
     from mwl.model import MeshWeaver, ModelConfig, SamplingConfig
-    from mwl.model.generate import sample as generate
 
     torch.manual_seed(0)
     model = MeshWeaver(ModelConfig.preset(preset)).to(device).eval()
@@ -236,22 +260,24 @@ def generation(
         coords = torch.cat([one.voxel_coords + torch.tensor([i, 0, 0, 0]) for i in range(batch_size)])
         points = one.points.expand(batch_size, -1, -1).contiguous()  # (B, P, 6)
         use_cache, use_cross = modes[mode]
+        sampling = SamplingConfig(max_steps=steps[mode], temperature=1.0, orient=False)
+
+        run_once = partial(
+            _generate_once, model, coords.to(device), points.to(device), sampling, (use_cache, use_cross)
+        )
         with torch.autocast(device, dtype=torch.bfloat16, enabled=device == "cuda"):
             if device == "cuda":
                 torch.cuda.synchronize()
             start = time.perf_counter()
-            out = generate(
-                model,
-                coords.to(device),
-                points.to(device),
-                SamplingConfig(max_steps=steps[mode], temperature=1.0, orient=False),
-                generator=torch.Generator(device=device).manual_seed(0),
-                use_cache=use_cache,
-                use_cross_cache=use_cross,
-            )
+            out = run_once()
             if device == "cuda":
                 torch.cuda.synchronize()
-        seconds = time.perf_counter() - start
+            seconds = time.perf_counter() - start
+            counted = {}
+            if batch_size == 1:  # the same generation again with the counters on, per row
+                _, syncs, flops = count_both(run_once)
+                n = int(out.lengths.max())
+                counted = {"syncs_per_row": syncs.total / n, "flops_per_row": flops / n}
         rows.append(
             base
             | {
@@ -260,6 +286,7 @@ def generation(
                 "tokens_per_second": float(out.lengths.max()) / seconds,  # per sequence
                 "batch_tokens_per_second": float(out.lengths.sum()) / seconds,
             }
+            | counted
         )
         print(json.dumps(rows[-1]), flush=True)
     return rows
@@ -279,27 +306,30 @@ def report(rows: list[dict], generated: list[dict], device: str, command: str, s
         f"Date: {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC; wall time {seconds:.0f} s  ",
         f"Random weights, batch 1 of one real mesh per size; peak = {peak}; predicted = `mwl.model.memory`",
         "for the batch's exact sizes; first step = warm-up (compilation included); MFU counts",
-        "6 x parameters x decoder positions per step against 989 TFLOP/s (H100 bf16 dense).",
+        "6 x parameters x decoder positions per step against 989 TFLOP/s (H100 bf16 dense); MFU counted",
+        "the FLOPs the step's ops ran (`benchmarks/counters.py`, one more step with the counters on), which",
+        "also counts the recomputation of checkpointing; syncs = host syncs of that step.",
         "",
         "| preset | faces | mesh | rows | voxels | ckpt | compile | attention | first step s | s/step"
-        " | tokens/s | peak GiB | predicted GiB | peak / predicted | MFU |",
-        "| --- | ---: | --- | ---: | ---: | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        " | tokens/s | peak GiB | predicted GiB | peak / predicted | MFU | MFU counted | syncs/step |",
+        "| --- | ---: | --- | ---: | ---: | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for r in rows:
         head = f"| {r['preset']} | {r['faces']} | {r['mesh']} |"
         flags = f" {'on' if r['checkpointing'] else 'off'} | {'on' if r['compile'] else 'off'} |"
         flags += f" {r.get('attention', '')} |"
         if "skipped" in r:
-            lines.append(head + " | |" + flags + f" {r['skipped']} | | | | | | |")
+            lines.append(head + " | |" + flags + f" {r['skipped']} | | | | | | | | |")
             continue
         mfu = f"{100 * r['mfu']:.0f} %" if "mfu" in r else ""
+        counted = f"{100 * r['mfu_counted']:.0f} %" if "mfu_counted" in r else ""
         lines.append(
             head
             + f" {r['rows']} | {r['voxels']} |"
             + flags
             + f" {r['first_step_seconds']:.1f} | {r['step_seconds']:.3f} | {r['tokens_per_second']:,.0f} |"
             + f" {r['peak_bytes'] / gib:.2f} | {r['predicted_bytes'] / gib:.2f} |"
-            + f" {r['peak_bytes'] / r['predicted_bytes']:.2f} | {mfu} |"
+            + f" {r['peak_bytes'] / r['predicted_bytes']:.2f} | {mfu} | {counted} | {r['syncs_per_step']} |"
         )
     if generated:
         lines += [
@@ -307,16 +337,21 @@ def report(rows: list[dict], generated: list[dict], device: str, command: str, s
             f"Generation, `{generated[0]['preset']}` (EOS suppressed, temperature 1): tokens/s per sequence"
             " and for the whole batch.",
             "",
-            "| caches | batch | steps | s | tokens/s per sequence | tokens/s batch |",
-            "| --- | ---: | ---: | ---: | ---: | ---: |",
+            "| caches | batch | steps | s | tokens/s per sequence | tokens/s batch | syncs/row | GFLOP/row |",
+            "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
         ]
         for r in generated:
             if "skipped" in r:
-                lines.append(f"| {r['caches']} | {r['batch']} | {r['skipped']} | | | |")
+                lines.append(f"| {r['caches']} | {r['batch']} | {r['skipped']} | | | | | |")
             else:
+                per_row = (
+                    f" {r['syncs_per_row']:.2f} | {r['flops_per_row'] / 1e9:.2f} |"
+                    if "syncs_per_row" in r
+                    else " | |"
+                )
                 lines.append(
                     f"| {r['caches']} | {r['batch']} | {r['steps']} | {r['seconds']:.1f} |"
-                    f" {r['tokens_per_second']:.1f} | {r['batch_tokens_per_second']:.1f} |"
+                    f" {r['tokens_per_second']:.1f} | {r['batch_tokens_per_second']:.1f} |" + per_row
                 )
     return "\n".join(lines) + "\n"
 

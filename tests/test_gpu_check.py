@@ -11,7 +11,16 @@ import pytest
 
 from benchmarks import gpu_check
 
-FIELDS = ("preset", "faces", "step_seconds", "tokens_per_second", "peak_bytes", "predicted_bytes")
+FIELDS = (
+    "preset",
+    "faces",
+    "step_seconds",
+    "tokens_per_second",
+    "peak_bytes",
+    "predicted_bytes",
+    "syncs_per_step",
+    "flops_per_token",
+)
 
 
 @pytest.mark.slow
@@ -50,3 +59,6 @@ def test_gpu_parts_run_on_cpu() -> None:
     ]
     text = gpu_check.report(rows + late, generated, "cpu", "test", 1.0)
     assert "out of time" in text and "| self+cross | 2 | 3 |" in text
+    # the rehearsal's counters: syncs and FLOPs per row at batch 1, per step in training
+    assert all(r["flops_per_row"] > 0 and r["syncs_per_row"] >= 0 for r in generated if r["batch"] == 1)
+    assert rows[0]["flops_per_token"] > 0 and rows[0]["syncs_per_step"] >= 0
