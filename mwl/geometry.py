@@ -235,7 +235,9 @@ def surface_normals(tree, normals: np.ndarray, query: np.ndarray, k: int = ORIEN
     """The input surface's normal ``[N, 3]`` at each query point ``[N, 3]``: the mean of the unit
     normals ``[P, 3]`` of the ``k`` condition points nearest to it (``tree``: a scipy
     ``cKDTree`` of those points). Not renormalised: only its direction's sign is used, and
-    the mean of opposed normals (a thin part's two sides) rightly comes out short."""
+    the mean of opposed normals (a thin part's two sides) rightly comes out short. Its torch
+    twin for generation on an accelerator, ``mwl.model.generate.nearest_normals``, is the same
+    rule to the last bit (tested)."""
     k = min(k, len(normals))
     nearest = tree.query(np.asarray(query, dtype=np.float64), k=k)[1].reshape(len(query), k)  # (N, k)
     return np.asarray(normals)[nearest].mean(axis=1)

@@ -1,10 +1,13 @@
 """Batched autoregressive generation (paper §3.3–3.4, docs/model.md).
 
 Each step emits one row (a whole vertex, coarse to fine). Speed-ups: a self-attention
-KV cache in every layer of every level (``use_cache``) and a cross-attention KV cache
-(F[l] projected once, the chosen parent's keys/values gathered per step,
-``use_cross_cache``). Masks: the scaffold (cells without voxels get -inf, at level l > 0
-within the chosen parent) and the token grammar, so every output decodes:
+KV cache in every layer of every level (``use_cache``) and a cache of F[l]'s projections
+(``use_cross_cache``: the cross-attention keys / values and the pointer keys of every voxel
+projected once per generation, the chosen parent's gathered per step). A row makes no host
+sync but the EOS check every ``DONE_CHECK_ROWS`` rows (the guards' tensors live on the
+model's device; the coverage guard, when on, still syncs). Masks: the scaffold (cells
+without voxels get -inf, at level l > 0 within the chosen parent) and the token grammar, so
+every output decodes:
 
 * BOS form: ``BOS, center, ring, ring, [ring ...], (BOS ... | EOS)``; the first row is BOS.
 * center_vocab: ``center', ring, ring, [ring ...], (center' ... | EOS)``.
@@ -27,10 +30,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from mwl.geometry import surface_normals
+from mwl.geometry import ORIENT_NEIGHBOURS, surface_normals
 from mwl.model.grid import PAD, VoxelLevels
 
 NEG_INF = float("-inf")
+DONE_CHECK_ROWS = 8  # rows between the checks whether every input is done (each a host sync)
+DRAW_ROWS = 256  # rows of uniforms each input's generator draws at a time (one generator per input)
 
 
 @dataclass(frozen=True)
@@ -126,14 +131,16 @@ def sample(
 
     ``voxel_coords`` ``[M, 4]`` (batch index, cell at resolution R) and ``points``
     ``[B, P, 6]`` as in :class:`mwl.batch.MeshBatch`; ``sampling`` says how
-    (:class:`SamplingConfig`). ``generator`` makes it reproducible: one for the batch, or
-    one per condition, so that each condition's output depends only on its own stream,
-    whatever else shares the batch. ``progress(step, tokens, done)`` is called after every
-    decoded row (``tokens[B, step + 1, n_levels]`` so far). The orientation guard masks, at
-    every level, the cells that could only close a face whose normal opposes the condition's
-    surface normals there (:func:`_facing`). The surface guard keeps, at every level, only the
-    cells that can close a face whose centroid and new edges' midpoints lie on the occupied
-    voxels, or when there are none the cells that come nearest (:func:`_on_surface`).
+    (:class:`SamplingConfig`). ``generator`` makes it reproducible: one for the batch
+    (``torch.multinomial``), or one per condition, whose uniforms :class:`_Uniforms` draws a
+    block of rows at a time for :func:`_inverse_cdf`, so that each condition's output depends
+    only on its own stream, whatever else shares the batch. ``progress(step, tokens, done)``
+    is called after every decoded row (``tokens[B, step + 1, n_levels]`` so far). The
+    orientation guard masks, at every level, the cells that could only close a face whose
+    normal opposes the condition's surface normals there (:func:`_facing`). The surface guard
+    keeps, at every level, only the cells that can close a face whose centroid and new edges'
+    midpoints lie on the occupied voxels, or when there are none the cells that come nearest
+    (:func:`_on_surface`).
     """
     max_steps = sampling.steps_limit
     scaffold = model.config.scaffold if sampling.scaffold is None else sampling.scaffold
@@ -144,7 +151,10 @@ def sample(
     voxels, prefix = model.encode(voxel_coords, points)
     g = prefix.shape[1]
     arange_b = torch.arange(b, device=device)
-    kv = [model.project_kv(lv, voxels) if use_cross_cache else None for lv in range(n)]
+    projected = [  # F[l]'s cross-attention keys / values and pointer keys, once per generation
+        (model.project_kv(lv, voxels), model.project_keys(lv, voxels)) if use_cross_cache else (None, None)
+        for lv in range(n)
+    ]
     caches = dec.new_caches(g + max_steps) if use_cache else None
     history: list[Tensor | None] = [None] * n
 
@@ -167,16 +177,23 @@ def sample(
     )
     seen = torch.zeros(b, 2, dtype=torch.bool, device=device)  # a center / a vertex was emitted
     guards = _Guards.build(voxel_coords, points, grid.resolution, sampling)
+    uniforms = None
+    if generator is not None and not isinstance(generator, torch.Generator) and sampling.temperature > 0:
+        uniforms = _Uniforms(generator, b, n + 1, device)  # a column per level, one for the EOS re-draw
     x = model.embedding.start(b)  # (B, 1, D)
     for step in range(max_steps):
         anchors = (torch.stack([state.center, state.prev], dim=1), seen)  # what the locality bias reads
+        if uniforms is not None:
+            draw = uniforms.row(step)  # (B, n + 1)
+        else:
+            draw = generator if isinstance(generator, torch.Generator) else None
         pick = _RowPicker(
-            model, voxels, kv, state, anchors, scaffold, guards, sampling, generator, logits_out
+            model, voxels, projected, state, anchors, scaffold, guards, sampling, draw, logits_out
         )
         dec.cascade(x, pick, partial(run, start=g + step))
         row, parent = pick.row, pick.parent
         live = ~done
-        tokens[live, step] = row[live]
+        tokens[:, step] = torch.where(live[:, None], row, PAD)
         lengths = torch.where(live, step + 1, lengths)
         done |= row[:, 0] == grid.eos
         vertex = grid.is_vertex(row[:, 0])
@@ -187,7 +204,8 @@ def sample(
         state = _advance(grid, state, row, parent)
         if progress is not None:
             progress(step, tokens[:, : step + 1], done)
-        if bool(done.all()):
+        # rows after every input is done write nothing, so checking every few rows keeps the output
+        if (step + 1) % DONE_CHECK_ROWS == 0 and bool(done.all()):
             break
         x = model.embedding(row, arange_b, voxels.feats)[:, None]  # (B, 1, D)
     steps = int(lengths.max())
@@ -196,14 +214,43 @@ def sample(
     return Sampled(tokens, lengths, logits)
 
 
+class _Uniforms:
+    """Each input's uniforms in [0, 1) for :func:`_inverse_cdf`, drawn from its own generator
+    ``DRAW_ROWS`` rows at a time: a block ``[B, DRAW_ROWS, columns]`` (float64, on the model's
+    device). The Python loop over the generators runs once a block instead of at every row and
+    level, and an input's draws depend on its generator alone: not on the batch, its order, or
+    ``max_steps``."""
+
+    def __init__(
+        self, generators: Sequence[torch.Generator], batch: int, columns: int, device: torch.device
+    ) -> None:
+        if len(generators) != batch:
+            raise ValueError(f"need one generator per input, got {len(generators)} for {batch} inputs")
+        self.generators, self.columns, self.device = list(generators), columns, device
+        self.block: Tensor | None = None
+
+    def row(self, step: int) -> Tensor:
+        """Float64 ``[B, columns]``: the uniforms of row ``step`` (rows are asked for in order)."""
+        if step % DRAW_ROWS == 0:
+            self.block = torch.stack(
+                [
+                    torch.rand(DRAW_ROWS, self.columns, generator=g, device=g.device, dtype=torch.float64)
+                    for g in self.generators
+                ]
+            ).to(self.device)  # (B, DRAW_ROWS, columns)
+        return self.block[:, step % DRAW_ROWS]
+
+
 @dataclass
 class _Guards:
-    """What the sampling guards read: the condition points' unit normals ``[B, P, 3]`` (float64,
-    on the CPU) and a k-d tree of each condition's points (orientation guard; ``None``: off), and
-    the distance field ``[B, R, R, R]`` (surface guard; ``None``: off), and what the faces cover
-    so far (coverage guard; ``None``: off)."""
+    """What the sampling guards read: the condition points ``[B, P, 3]`` and their unit normals
+    ``[B, P, 3]`` (float64, where the model runs; orientation guard; ``None``: off), with a k-d
+    tree of each condition's points where that is the CPU (:func:`_use_trees`), and the
+    distance field ``[B, R, R, R]`` (surface guard; ``None``: off), and what the faces cover so
+    far (coverage guard; ``None``: off)."""
 
-    normals: np.ndarray | None
+    points: Tensor | None
+    normals: Tensor | None
     trees: list | None
     distance: Tensor | None
     coverage: _Coverage | None
@@ -215,14 +262,70 @@ class _Guards:
         from scipy.spatial import cKDTree
 
         b = points.shape[0]
-        orient = sampling.orient
-        condition = points.double().cpu().numpy() if orient else None  # (B, P, 6)
-        trees = [cKDTree(p[:, :3]) for p in condition] if orient else None
+        condition = points.double() if sampling.orient else None  # (B, P, 6)
+        trees = None
+        if condition is not None and _use_trees(points.device):
+            trees = [cKDTree(p[:, :3]) for p in condition.numpy()]
         distance = _surface_distance(voxel_coords, b, resolution) if sampling.surface else None
         coverage = None
         if sampling.coverage is not None:
             coverage = _Coverage.build(voxel_coords, b, resolution, sampling.coverage)
-        return cls(condition[:, :, 3:] if orient else None, trees, distance, coverage)
+        if condition is None:
+            return cls(None, None, None, distance, coverage)
+        return cls(condition[:, :, :3], condition[:, :, 3:], trees, distance, coverage)
+
+    def normals_at(self, anchor: Tensor) -> Tensor:
+        """Float64 ``[B, A, 3]``: the surface normal at each anchor ``[B, A, 3]`` (float64,
+        normalised cube) by :func:`mwl.geometry.surface_normals`' rule: with the k-d trees on the
+        CPU, else :func:`nearest_normals` on the device (the same numbers, no host copy)."""
+        if self.trees is None:
+            return nearest_normals(self.points, self.normals, anchor)
+        normals, anchor = self.normals.numpy(), anchor.numpy()
+        return torch.from_numpy(
+            np.stack([surface_normals(t, n, a) for t, n, a in zip(self.trees, normals, anchor, strict=True)])
+        )
+
+
+def _use_trees(device: torch.device) -> bool:
+    """Whether the orientation guard asks scipy's k-d trees (built once per generation) for the
+    nearest condition points: on the CPU, where the tensors are host memory and the brute force
+    of :func:`nearest_normals` is ~25x slower (learning config: 512 anchors, 2,048 points); on an
+    accelerator the brute force runs where the tensors are, with no host copy per row."""
+    return device.type == "cpu"
+
+
+NEAREST_CHUNK = 1 << 22  # distances [B, anchors, P] computed at a time by nearest_normals (32 MB float64)
+
+
+def nearest_normals(points: Tensor, normals: Tensor, query: Tensor, k: int = ORIENT_NEIGHBOURS) -> Tensor:
+    """:func:`mwl.geometry.surface_normals` in torch, batched, on the tensors' device: the same
+    rule and, in float64, the same numbers (the orientation guard decides alike on every
+    device; a test checks both on random inputs). The input surface's normal ``[B, A, 3]`` at
+    each query point ``[B, A, 3]``: the mean of the unit normals ``[B, P, 3]`` of the ``k``
+    points ``[B, P, 3]`` nearest to it, not renormalised.
+
+    Exact brute force in the k-d tree's arithmetic: squared distances summed over x, y, z in
+    that order, the ``k`` normals summed in order of distance (as numpy's mean does), then
+    divided by ``k``; queries in chunks of ``NEAREST_CHUNK`` distances."""
+    b, a, p = query.shape[0], query.shape[1], points.shape[1]
+    k = min(k, p)
+    batch = torch.arange(b, device=query.device)[:, None, None]
+    chunk = max(1, NEAREST_CHUNK // max(b * p, 1))
+    out = []
+    for start in range(0, a, chunk):
+        q = query[:, start : start + chunk, None]  # (B, c, 1, 3)
+        diff = q[..., 0] - points[:, None, :, 0]  # (B, c, P)
+        distance = diff * diff
+        for axis in (1, 2):
+            diff = q[..., axis] - points[:, None, :, axis]
+            distance = distance + diff * diff
+        nearest = distance.topk(k, dim=-1, largest=False).indices  # (B, c, k) by rising distance
+        picked = normals[batch, nearest]  # (B, c, k, 3)
+        total = picked[:, :, 0]
+        for j in range(1, k):
+            total = total + picked[:, :, j]
+        out.append(total / k)
+    return torch.cat(out, dim=1) if out else query.new_zeros(query.shape)
 
 
 COVER_REACH = 1  # cells: a face covers the voxels within this Chebyshev distance of its points
@@ -297,11 +400,15 @@ class _RowPicker:
     """The ``choose`` of one decoding row's level cascade: score level ``l``'s hidden state,
     mask it (scaffold, grammar, guards), pick; the choice narrows level ``l + 1`` to its cell.
     After the cascade ``row`` ``[B, n_levels]`` holds the choices and ``parent`` ``[B, 3]``
-    the finest cell."""
+    the finest cell. ``draw``: the row's uniforms ``[B, n_levels + 1]`` (:class:`_Uniforms`), or
+    the one generator (or None) that ``torch.multinomial`` draws from."""
 
-    def __init__(self, model, voxels, kv, state, anchors, scaffold, guards, sampling, generator, logits_out):
-        self.model, self.voxels, self.kv, self.state, self.anchors = model, voxels, kv, state, anchors
-        self.scaffold, self.guards, self.sampling, self.generator = scaffold, guards, sampling, generator
+    def __init__(
+        self, model, voxels, projected, state, anchors, scaffold, guards, sampling, draw, logits_out
+    ):
+        self.model, self.voxels, self.projected, self.state = model, voxels, projected, state
+        self.anchors = anchors
+        self.scaffold, self.guards, self.sampling, self.draw = scaffold, guards, sampling, draw
         self.logits_out = logits_out
         b, device = state.ring.shape[0], state.ring.device
         self.batch = torch.arange(b, device=device)
@@ -314,11 +421,15 @@ class _RowPicker:
         group = voxels.group_of(level, self.batch, self.parent if level > 0 else None)
         if level > 0:
             group = torch.where(self.special, voxels.feats[level - 1].coords.shape[0], group)
-        logits = self.model.head_logits(level, h[:, 0], group, voxels, self.kv[level], anchors=self.anchors)
+        kv, keys = self.projected[level]
+        logits = self.model.head_logits(
+            level, h[:, 0], group, voxels, kv, anchors=self.anchors, key_cache=keys, per_row=True
+        )
         if self.logits_out is not None:
             self.logits_out[level].append(logits)  # (B, V_l)
         allowed = self.choices(level)
-        choice = _pick(logits.masked_fill(~allowed, NEG_INF), self.sampling, self.generator)
+        draw = self.draw[:, level] if isinstance(self.draw, Tensor) else self.draw
+        choice = _pick(logits.masked_fill(~allowed, NEG_INF), self.sampling, draw)
         if level == 0 and self.guards.coverage is not None:
             choice = self.instead_of_eos(logits, choice)
         if level == 0:
@@ -346,7 +457,7 @@ class _RowPicker:
         allowed = _allowed(
             grid, self.voxels, level, parent, state, self.scaffold, self.center_row
         )  # (B, V_l)
-        if guards.normals is not None:  # facing cells; when none is allowed, the row keeps its choices
+        if guards.points is not None:  # facing cells; when none is allowed, the row keeps its choices
             flipped = (~_facing(grid, guards, parent, state, level)).float()  # (B, D^3)
             allowed = _prefer(allowed, flipped, special, level, tie=0.0)
         if guards.distance is not None:  # cells on the surface, else the least far off
@@ -355,7 +466,7 @@ class _RowPicker:
         if guards.coverage is not None and bool(guards.coverage.seeking.any()):
             allowed = self.seek(allowed, level)
         if level == 0:
-            allowed[~allowed.any(-1), grid.eos] = True
+            allowed[:, grid.eos] |= ~allowed.any(-1)
         else:
             allowed |= special[:, None]
         return allowed
@@ -382,10 +493,8 @@ class _RowPicker:
         rows = torch.nonzero(redo)[:, 0]
         if rows.numel() == 0:
             return choice
-        gen = self.generator
-        if gen is not None and not isinstance(gen, torch.Generator):
-            gen = [gen[i] for i in rows.tolist()]
-        picked = _pick(logits[rows].masked_fill(~again[rows], NEG_INF), self.sampling, gen)
+        draw = self.draw[rows, -1] if isinstance(self.draw, Tensor) else self.draw
+        picked = _pick(logits[rows].masked_fill(~again[rows], NEG_INF), self.sampling, draw)
         return choice.index_put((rows,), picked)
 
     def seek(self, allowed: Tensor, level: int) -> Tensor:
@@ -481,8 +590,9 @@ def _facing(grid, guards: _Guards, parent: Tensor, state: _Grammar, level: int) 
     levels, where a candidate is a block of cells, it is the edge ``(center, prev)``, and a
     block's corners are tested, so a block that straddles the boundary stays allowed.
 
-    ``guards.trees`` and ``guards.normals``: the condition points in the normalised cube and
-    their unit normals, as the encoder sees them; a decoded face ``(c, p, q)`` faces along ``(p - c) x (q - c)``."""
+    ``guards.points`` and ``guards.normals``: the condition points in the normalised cube and
+    their unit normals, as the encoder sees them; a decoded face ``(c, p, q)`` faces along
+    ``(p - c) x (q - c)``."""
     scale = grid.resolution // grid.resolutions[level]
     cells = grid.children(parent, level)  # (B, D^3, 3) at this level's resolution
     corner = torch.tensor(
@@ -496,11 +606,8 @@ def _facing(grid, guards: _Guards, parent: Tensor, state: _Grammar, level: int) 
         anchor = (center[:, None] + prev[:, None] + q[:, :, 0]) / 3  # (B, D^3, 3) face centroids
     else:
         anchor = ((center + prev) / 2)[:, None]  # (B, 1, 3) the edge's midpoint
-    anchor = ((anchor + 0.5) / grid.resolution - 0.5).double().cpu().numpy()  # normalised cube
-    surface = np.stack(
-        [surface_normals(tree, n, a) for tree, n, a in zip(guards.trees, guards.normals, anchor, strict=True)]
-    )
-    surface = torch.as_tensor(surface, dtype=torch.float32, device=cells.device)  # (B, A, 3), A = D^3 or 1
+    anchor = ((anchor + 0.5) / grid.resolution - 0.5).double()  # normalised cube
+    surface = guards.normals_at(anchor).float()  # (B, A, 3), A = D^3 or 1
     facing = ((normal * surface[:, :, None]).sum(-1) >= 0).any(-1)  # (B, D^3)
     return facing | (state.ring < 1)[:, None]
 
@@ -568,9 +675,10 @@ def _advance(grid, state: _Grammar, row: Tensor, fine: Tensor) -> _Grammar:
     )
 
 
-def _pick(logits: Tensor, sampling: SamplingConfig, generator) -> Tensor:
-    """One choice per row of masked logits ``[B, V]``: greedy at temperature 0, else sampled
-    (``generator``: None, one generator, or one per row)."""
+def _pick(logits: Tensor, sampling: SamplingConfig, draw: torch.Generator | Tensor | None) -> Tensor:
+    """One choice per row of masked logits ``[B, V]``: greedy at temperature 0, else sampled:
+    by :func:`_inverse_cdf` from each row's uniform ``draw`` ``[B]``, or by ``torch.multinomial``
+    from one generator (None: torch's default one)."""
     temperature, top_k, top_p = sampling.temperature, sampling.top_k, sampling.top_p
     if temperature == 0:
         return logits.argmax(-1)
@@ -584,8 +692,19 @@ def _pick(logits: Tensor, sampling: SamplingConfig, generator) -> Tensor:
         drop = probs.cumsum(-1) - probs > top_p  # keeps the first token always
         logits = logits.scatter(-1, order, sorted_logits.masked_fill(drop, NEG_INF))
     probs = logits.softmax(-1)
-    if generator is None or isinstance(generator, torch.Generator):
-        return torch.multinomial(probs, 1, generator=generator)[:, 0]
-    return torch.cat(
-        [torch.multinomial(p[None], 1, generator=g)[0] for p, g in zip(probs, generator, strict=True)]
-    )
+    if isinstance(draw, Tensor):
+        return _inverse_cdf(probs, draw)
+    return torch.multinomial(probs, 1, generator=draw)[:, 0]
+
+
+def _inverse_cdf(probs: Tensor, u: Tensor) -> Tensor:
+    """Long ``[B]``: for each row of ``probs`` ``[B, V]`` and its uniform ``u`` ``[B]`` in [0, 1),
+    the first class whose cumulative probability (float64) exceeds ``u`` times the row's total:
+    class ``i`` takes the ``u`` of an interval of length ``p_i / total``. Batched, on the device.
+
+    A class of probability zero is never chosen: its cumulative value is that of the classes
+    before it (the running maximum; a device's parallel scan need not keep a flat step flat), so
+    it is never the first to exceed anything. And ``u < 1`` keeps ``u * total`` below the total
+    (rounding to nearest stays at least half an ulp under it), so some class always exceeds it."""
+    cdf = torch.where(probs > 0, probs.double().cumsum(-1), 0.0).cummax(-1).values  # (B, V) non-decreasing
+    return torch.searchsorted(cdf, u[:, None].double() * cdf[:, -1:], right=True)[:, 0]  # (B,)

@@ -4,6 +4,7 @@ subvolume pruning (paper §3.4), and the entry point of generation."""
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -63,6 +64,9 @@ class MeshWeaver(nn.Module):
         kv_cache: Tensor | None = None,
         candidates: bool = False,
         anchors: tuple[Tensor, Tensor] | None = None,
+        *,
+        key_cache: Tensor | None = None,
+        per_row: bool = False,
     ) -> Tensor | tuple[Tensor, Tensor]:
         """Level-``level`` logits ``[N, V_l]`` of hidden rows ``[N, D]`` whose cross-attention groups
         (batch item at level 0, parent cell above) are ``group`` ``[N]``.
@@ -70,24 +74,26 @@ class MeshWeaver(nn.Module):
         Rows of one group attend together to that group's feature rows only. ``kv_cache``
         (``[M_l + 1, 2, H, hd]``, from :meth:`project_kv`) skips re-projecting F[l]. With the
         pointer head every occupied cell of the group adds the score ``q . k(F[l][cell])`` to
-        its class. With the locality bias it also adds a learned function of the cell's
+        its class; ``key_cache`` (``[M_l, D]``, from :meth:`project_keys`) skips re-projecting
+        the keys. With the locality bias it also adds a learned function of the cell's
         distances to the row's ``anchors``: fine cells ``[N, 2, 3]`` of the current patch center
         and of the previous vertex, with flags ``[N, 2]`` saying whether they exist yet (see
         :meth:`anchors`). ``candidates=True`` also returns the bool mask ``[N, V_l]`` of the
         classes the scaffold allows: occupied cells of the group, and BOS/EOS at level 0.
+        ``per_row``: score every row as a group of its own (:meth:`QueryGroups.per_row`; what
+        generation's one row per input asks for), with no host sync.
         """
         head = self.decoder.heads[level]
         vocab = self.grid.vocab_sizes[level]
         if head.cross is None and head.pointer is None and not candidates:
             return head(h)
-        unique, inverse = torch.unique(group, return_inverse=True)
-        queries = group_table(inverse, unique.shape[0])  # (U, Q)
-        filled = queries >= 0
-        table, mask = voxels.tables[level][unique], voxels.masks[level][unique]  # (U, S)
+        rows = QueryGroups.per_row(group) if per_row else QueryGroups.of(group)
+        queries = rows.queries  # (U, Q)
+        table, mask = voxels.tables[level][rows.groups], voxels.masks[level][rows.groups]  # (U, S)
         feats = voxels.feats[level].feats  # (M, C)
         context = None
         if head.cross is not None:
-            context = self.cross_context(head, h, queries, table, mask, feats, kv_cache)
+            context = self.cross_context(head, h, rows, table, mask, feats, kv_cache)
         logits = head(h, context)  # (N, V)
         if head.pointer is None and not candidates:
             return logits
@@ -96,16 +102,16 @@ class MeshWeaver(nn.Module):
         live = mask[:, 1:]  # (U, S - 1)
         slots = table[:, 1:].clamp(max=m - 1)  # feature rows of the slots (padding on the last row, masked)
         column = torch.where(live, voxels.classes[level][slots], vocab)  # (U, S - 1)
-        order = queries[filled]  # (N,) query rows in grouped order
-        column_q = column[:, None].expand(-1, queries.shape[1], -1)[filled]  # (N, S - 1)
+        order = rows.flat(queries)  # (N,) query rows in grouped order
+        column_q = rows.flat(column[:, None].expand(-1, queries.shape[1], -1))  # (N, S - 1)
         if level == 0 and self.grid.center_vocab:  # a center id points at the same cell
             center = torch.where(column_q < vocab, column_q + self.grid.center_offset, vocab)
             column_q = torch.cat([column_q, center], dim=1)
         if head.pointer is not None:
-            keys = head.pointer_keys(feats)[slots]  # (U, S - 1, D)
+            keys = (head.pointer_keys(feats) if key_cache is None else key_cache)[slots]  # (U, S - 1, D)
             query = head.pointer_query(h, context)[queries.clamp(min=0)]  # (U, Q, D)
             scores = torch.einsum("uqd,usd->uqs", query, keys) * query.shape[-1] ** -0.5
-            scores = scores[filled]  # (N, S - 1)
+            scores = rows.flat(scores)  # (N, S - 1)
             if head.locality is not None:
                 if anchors is None:  # no patch state given: as before the first vertex
                     anchors = (
@@ -113,7 +119,7 @@ class MeshWeaver(nn.Module):
                         h.new_zeros(h.shape[0], 2, dtype=torch.bool),
                     )
                 cells = voxels.feats[level].coords[slots, 1:]  # (U, S - 1, 3)
-                cells = cells[:, None].expand(-1, queries.shape[1], -1, -1)[filled]  # (N, S - 1, 3)
+                cells = rows.flat(cells[:, None].expand(-1, queries.shape[1], -1, -1))  # (N, S - 1, 3)
                 position, present = anchors[0][order], anchors[1][order]  # (N, 2, 3), (N, 2)
                 scale = self.grid.resolution // self.grid.resolutions[level]
                 offset = (position[:, None].to(h.dtype) + 0.5) / scale - (cells[:, :, None].to(h.dtype) + 0.5)
@@ -138,17 +144,19 @@ class MeshWeaver(nn.Module):
         self,
         head: LevelHead,
         h: Tensor,
-        queries: Tensor,
+        rows: QueryGroups,
         table: Tensor,
         mask: Tensor,
         feats: Tensor,
         kv_cache: Tensor | None,
     ) -> Tensor:
-        """Cross-attention context ``[N, D]`` of hidden rows ``h`` ``[N, D]`` grouped by ``queries``
-        ``[U, Q]`` (row indices, ``-1`` padding) to their groups' feature rows ``table`` ``[U, S]``
-        (valid where ``mask``; column 0 the null slot) of ``feats`` ``[M, C]``, or of the projected
-        ``kv_cache`` ``[M + 1, 2, H, hd]``. Padded or packed as ``config.attention`` says."""
-        filled = queries >= 0  # (U, Q)
+        """Cross-attention context ``[N, D]`` of hidden rows ``h`` ``[N, D]`` grouped by ``rows``
+        to their groups' feature rows ``table`` ``[U, S]`` (valid where ``mask``; column 0 the
+        null slot) of ``feats`` ``[M, C]``, or of the projected ``kv_cache`` ``[M + 1, 2, H, hd]``.
+        Padded or packed as ``config.attention`` says; rows grouped :meth:`QueryGroups.per_row`
+        always padded (one query per group wastes no query slot, and the packed layout's group
+        sizes would be host syncs)."""
+        queries = rows.queries  # (U, Q)
 
         def keys_values(slot: Tensor) -> Tensor:
             """Projected keys and values ``[*slot.shape, 2, H, hd]`` of slot indices (0 = null)."""
@@ -156,19 +164,19 @@ class MeshWeaver(nn.Module):
                 return kv_cache[slot]
             return head.cross.project(head.cross.with_null(feats)[slot])
 
-        if use_packed(self.config.attention, h.device):
-            rows = PackedGroups.from_counts(queries[filled], filled.sum(1))  # (N,) query rows by group
+        if use_packed(self.config.attention, h.device) and not rows.single:
+            packed_rows = PackedGroups.from_counts(rows.flat(queries), (queries >= 0).sum(1))  # (N,) by group
             # (T,) slots by group: the null slot, then the group's feature rows
             slots = PackedGroups.from_counts(table[mask], mask.sum(1))
             kv = keys_values(slots.order)  # (T, 2, H, hd)
-            packed = head.attend_packed(h[rows.order], kv, rows, slots)  # (N, D) in group order
+            packed = head.attend_packed(h[packed_rows.order], kv, packed_rows, slots)  # (N, D) in group order
             context = packed.new_empty(h.shape)  # (N, D)
-            context[rows.order] = packed
+            context[packed_rows.order] = packed
             return context
         kv = keys_values(table)  # (U, S, 2, H, hd)
         grouped = head.attend(h[queries.clamp(min=0)], kv, mask)  # (U, Q, D)
         context = grouped.new_empty(h.shape)  # (N, D)
-        context[queries[filled]] = grouped[filled]
+        context[rows.flat(queries)] = rows.flat(grouped)
         return context
 
     def anchors(self, tokens: Tensor) -> tuple[Tensor, Tensor]:
@@ -197,6 +205,14 @@ class MeshWeaver(nn.Module):
         """The cross-attention KV cache of level ``level``: F[l] projected once, null slot last."""
         cross = self.decoder.heads[level].cross
         return None if cross is None else cross.project(cross.with_null(voxels.feats[level].feats))
+
+    def project_keys(self, level: int, voxels: VoxelLevels) -> Tensor | None:
+        """The pointer-key cache of level ``level``: the keys ``[M_l, D]`` of F[l] projected once
+        (None without the pointer head). Generation keeps it with :meth:`project_kv`'s: without
+        it every row would project the keys of all the level's voxels again (at the paper's
+        34K-225K level-1 voxels, 27-177 GFLOP a row against the decoder's ~1.2)."""
+        head = self.decoder.heads[level]
+        return None if head.pointer is None else head.pointer_keys(voxels.feats[level].feats)
 
     # ------------------------------------------------------------------ training
     def forward(self, batch: MeshBatch) -> dict[str, Tensor]:
@@ -312,6 +328,36 @@ class MeshWeaver(nn.Module):
         )
         tokens = out.tokens.cpu().numpy()
         return [tokens[i, : int(n)] for i, n in enumerate(out.lengths.cpu())]
+
+
+@dataclass(frozen=True)
+class QueryGroups:
+    """Hidden rows ``[N]`` by cross-attention group: ``groups`` ``[U]`` the group ids and
+    ``queries`` ``[U, Q]`` the rows of each (row indices, ``-1`` padding). ``single``: one row
+    per entry, in row order (U = N, Q = 1), built without a shape that depends on the data."""
+
+    groups: Tensor
+    queries: Tensor
+    single: bool
+
+    @classmethod
+    def of(cls, group: Tensor) -> QueryGroups:
+        """The rows of each distinct group of ``group`` ``[N]`` together (training's many rows
+        per group; ``torch.unique`` and the table's width are host syncs)."""
+        unique, inverse = torch.unique(group, return_inverse=True)
+        return cls(unique, group_table(inverse, unique.shape[0]), False)
+
+    @classmethod
+    def per_row(cls, group: Tensor) -> QueryGroups:
+        """Every row of ``group`` ``[N]`` a group of its own: rows that share a group attend to
+        it apart, to the same result. Generation's rows (one per input, each of its own input's
+        group but for BOS / EOS rows' null group above level 0) are scored so, with no host sync."""
+        return cls(group, torch.arange(group.shape[0], device=group.device)[:, None], True)
+
+    def flat(self, x: Tensor) -> Tensor:
+        """The entries ``[N, ...]`` of the filled query slots of ``x`` ``[U, Q, ...]``, in grouped
+        order (``flat(queries)``: the row of each)."""
+        return x[:, 0] if self.single else x[self.queries >= 0]
 
 
 def scaffold_masked(logits: Tensor, allowed: Tensor, target: Tensor) -> Tensor:

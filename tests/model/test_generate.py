@@ -1,13 +1,19 @@
-"""Generation: caches match the full forward, scaffold and grammar masks, sampling controls."""
+"""Generation: caches match the full forward, scaffold and grammar masks, sampling controls,
+what a row costs (FLOPs, host syncs)."""
 
 from __future__ import annotations
 
+from functools import partial
+
+import numpy as np
 import pytest
 import torch
 
+from benchmarks.counters import count_flops, count_syncs
 from mwl.batch import MeshBatch
-from mwl.geometry import normalize
+from mwl.geometry import normalize, surface_normals
 from mwl.model import MeshWeaver, ModelConfig, SamplingConfig
+from mwl.model import generate as generation
 from mwl.model.generate import _advance, _allowed, _Grammar, sample
 from mwl.tokenizer import MeshTokenizer
 
@@ -322,3 +328,184 @@ def test_coverage_guard_holds_eos_until_the_faces_reach_the_occupied_voxels(batc
             assert max(shares) < target, shares  # it stops with most of the surface bare
         else:
             assert min(shares) >= target, shares
+
+
+def _endless(model) -> None:
+    """Make ``model`` never choose EOS, so that a generation runs for all its rows."""
+    eos = model.grid.eos
+
+    def no_eos(module, args, logits):
+        return logits.index_fill(-1, torch.tensor([eos]), -1e4)
+
+    model.decoder.heads[0].register_forward_hook(no_eos)
+
+
+def test_pointer_keys_are_projected_once_per_generation(batch_of, monkeypatch):
+    model = tiny()
+    model.requires_grad_(False)  # the FLOP counter's module hooks want no parameter views in no_grad
+    _endless(model)
+    batch = batch_of(model.config)
+    calls = []
+    for head in model.decoder.heads:
+        keys = head.pointer_keys
+        monkeypatch.setattr(head, "pointer_keys", lambda feats, keys=keys: calls.append(1) or keys(feats))
+    for rows in (3, 12):
+        calls.clear()
+        cached = _run(model, batch, rows)
+        assert len(calls) == model.grid.n_levels  # once per level, not per row
+    assert torch.equal(cached.tokens, _run(model, batch, 12, use_cross_cache=False).tokens)
+    with torch.no_grad():
+        voxels, _ = model.encode(batch.voxel_coords, batch.points)
+    c, d = model.config.encoder_dim, model.config.dim
+    every_key = sum(2 * f.coords.shape[0] * c * d for f in voxels.feats)  # FLOPs: keys of every voxel
+    flops = [count_flops(lambda n=n: _run(model, batch, n))[1] for n in (1, 3)]
+    assert flops[1] - flops[0] < 2 * every_key  # two rows cost less than projecting the keys once
+
+
+def test_the_pointer_key_cache_saves_the_projection_of_every_voxel(batch_of):
+    model = tiny()
+    model.requires_grad_(False)
+    batch = batch_of(model.config)
+    with torch.no_grad():
+        voxels, _ = model.encode(batch.voxel_coords, batch.points)
+        h = torch.randn(2, model.config.dim)
+        for level in range(model.grid.n_levels):
+            group = voxels.group_of(
+                level, torch.arange(2), voxels.feats[0].coords[[0, -1], 1:] if level else None
+            )
+            kv, keys = model.project_kv(level, voxels), model.project_keys(level, voxels)
+            logits = partial(model.head_logits, level, h, group, voxels, kv)
+            uncached, flops = count_flops(partial(logits, per_row=True))
+            cached, flops_cached = count_flops(partial(logits, key_cache=keys, per_row=True))
+            assert torch.equal(cached, uncached)
+            assert torch.equal(cached, logits())  # one group per row: the logits of the grouped rows
+            m = voxels.feats[level].coords.shape[0]
+            assert flops - flops_cached == 2 * m * model.config.encoder_dim * model.config.dim
+
+
+@pytest.mark.parametrize("k", [8, 3, 40])
+def test_nearest_normals_is_the_kd_tree_rule_in_torch(monkeypatch, k):
+    from scipy.spatial import cKDTree
+
+    monkeypatch.setattr(generation, "NEAREST_CHUNK", 1000)  # several chunks of queries
+    rng = np.random.default_rng(k)
+    points = rng.uniform(-0.5, 0.5, (3, 30, 3))
+    normals = rng.normal(size=(3, 30, 3))
+    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+    queries = rng.uniform(-0.6, 0.6, (3, 77, 3))
+    reference = np.stack(
+        [surface_normals(cKDTree(p), n, q, k) for p, n, q in zip(points, normals, queries, strict=True)]
+    )
+    found = generation.nearest_normals(*map(torch.from_numpy, (points, normals, queries)), k)
+    assert found.dtype == torch.float64 and np.array_equal(found.numpy(), reference)  # to the last bit
+
+
+def test_orientation_guard_on_the_device_decides_as_the_kd_trees(batch_of, monkeypatch):
+    model = tiny()
+    _endless(model)  # 60 rows each: the guard decides many faces
+    batch = batch_of(model.config)
+    settings = {"orient": True, "temperature": 1.0}
+    with_trees = _run(model, batch, 60, **settings)
+
+    def no_host(*args):
+        raise AssertionError("the guard went to the host")
+
+    monkeypatch.setattr(generation, "_use_trees", lambda device: False)  # what an accelerator runs
+    monkeypatch.setattr(generation, "surface_normals", no_host)
+    on_device = _run(model, batch, 60, **settings)
+    assert torch.equal(on_device.tokens, with_trees.tokens)
+    assert not torch.equal(_run(model, batch, 60, orient=False).tokens, with_trees.tokens)  # the guard acted
+
+
+@pytest.mark.parametrize(("attention", "per_input"), [("padded", False), ("packed", True)])
+def test_a_generated_row_makes_no_host_sync_but_the_done_check(batch_of, monkeypatch, attention, per_input):
+    model = tiny(attention=attention)  # packed: the CUDA default, whose group sizes were host syncs
+    _endless(model)
+    batch = batch_of(model.config)
+    monkeypatch.setattr(generation, "_use_trees", lambda device: False)  # the guard on the device
+    settings = {"temperature": 1.0, "orient": True, "surface": True}
+
+    def run(n: int):
+        generator = (
+            [torch.Generator().manual_seed(s) for s in (1, 2)]
+            if per_input
+            else torch.Generator().manual_seed(0)
+        )
+        return sample(
+            model,
+            batch.voxel_coords,
+            batch.points,
+            SamplingConfig(max_steps=n, **settings),
+            generator=generator,
+        )
+
+    counts = {}
+    for n in (10, 42):
+        out, counts[n] = count_syncs(lambda n=n: run(n))
+        assert out.lengths.tolist() == [n, n]
+    extra = counts[42].by_op.copy()
+    extra.subtract(counts[10].by_op)
+    checks = 42 // generation.DONE_CHECK_ROWS - 10 // generation.DONE_CHECK_ROWS
+    assert +extra == {"_local_scalar_dense": checks}  # 32 rows, 4 syncs: whether every input is done
+
+
+def _alone(batch: MeshBatch, b: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Input ``b`` of ``batch`` as a batch of one: its voxel coords ``[M_b, 4]`` and points ``[1, P, 6]``."""
+    mine = batch.voxel_coords[batch.voxel_coords[:, 0] == b]
+    return torch.cat([torch.zeros_like(mine[:, :1]), mine[:, 1:]], 1), batch.points[b : b + 1]
+
+
+def test_each_input_samples_from_its_own_stream_a_block_of_rows_at_a_time(batch_of, monkeypatch):
+    monkeypatch.setattr(generation, "DRAW_ROWS", 16)  # 60 rows: four blocks
+    model = tiny()
+    _endless(model)
+    batch = batch_of(model.config)
+    seeds = (11, 12)
+    settings = SamplingConfig(max_steps=60, temperature=1.0)  # the orientation guard on
+
+    generators = [torch.Generator().manual_seed(s) for s in seeds]
+    both = sample(model, batch.voxel_coords, batch.points, settings, generator=generators)
+    for b, seed in enumerate(seeds):
+        alone = sample(model, *_alone(batch, b), settings, generator=[torch.Generator().manual_seed(seed)])
+        assert torch.equal(alone.tokens[0], both.tokens[b])  # whatever else shares the batch
+        # its generator was read once per block of 16 rows, not at every row and level
+        fresh = torch.Generator().manual_seed(seed)
+        for _ in range(4):
+            torch.rand(16, model.grid.n_levels + 1, generator=fresh, dtype=torch.float64)
+        assert torch.equal(generators[b].get_state(), fresh.get_state())
+    swapped = sample(model, batch.voxel_coords, batch.points, settings, generator=generators[::-1])
+    assert not torch.equal(swapped.tokens, both.tokens)  # the streams do steer the draws
+
+
+def test_inverse_cdf_never_picks_a_class_of_probability_zero():
+    from mwl.model.generate import _inverse_cdf, _pick
+
+    generator = torch.Generator().manual_seed(0)
+    logits = torch.randn(4000, 9, generator=generator) * 3
+    allowed = torch.rand(4000, 9, generator=generator) < 0.4
+    allowed[:, 0] &= torch.arange(4000) % 2 == 0  # first and last classes masked in many rows
+    allowed[:, -1] &= torch.arange(4000) % 3 == 0
+    allowed[torch.arange(4000), torch.randint(1, 8, (4000,), generator=generator)] = True  # never empty
+    masked = logits.masked_fill(~allowed, float("-inf"))
+    u = torch.rand(4000, generator=generator, dtype=torch.float64)
+    u[:1000] = 0.0  # the ends of [0, 1)
+    u[1000:2000] = 1 - 2**-53
+    picked = _pick(masked, SamplingConfig(temperature=1.0), u)
+    assert allowed[torch.arange(4000), picked].all()
+    assert allowed[torch.arange(4000), _pick(masked, SamplingConfig(temperature=1.0, top_k=2), u)].all()
+    probs = masked.softmax(-1)
+    first = allowed[:1000].int().argmax(-1)  # u = 0 takes the first allowed class
+    assert torch.equal(_inverse_cdf(probs[:1000], u[:1000]), first)
+
+
+def test_inverse_cdf_samples_the_distribution():
+    from mwl.model.generate import _inverse_cdf
+
+    probs = torch.tensor([0.05, 0.0, 0.3, 0.15, 0.0, 0.4, 0.1])
+    n = 200_000
+    u = torch.rand(n, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    counts = torch.bincount(_inverse_cdf(probs.expand(n, -1), u), minlength=7).double()
+    assert counts[probs == 0].sum() == 0
+    expected = probs.double()[probs > 0] * n
+    chi2 = float(((counts[probs > 0] - expected) ** 2 / expected).sum())
+    assert chi2 < 20.5  # chi-square, 4 degrees of freedom: p ~ 0.0004 for a fair sampler
