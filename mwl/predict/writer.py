@@ -101,7 +101,8 @@ class MeshPredictionWriter(BasePredictionWriter):
         candidates: Best of n: sample this many sequences per input (the first with the
             input's own stream, so ``1`` is the plain output) and keep the one whose decoded
             surface lies nearest the input's condition points (:func:`condition_distance`).
-            Generation costs n times as much. See docs/model.md.
+            The n sequences run in one batch: best of 4 measured about 3x one on two CPU threads.
+            See docs/model.md.
         rewind: Winding repair: after decoding, flip each face whose normal opposes the input's
             surface normal at its centroid (:func:`mwl.geometry.rewind_faces`; the orientation
             guard's rule, applied to the faces no row decides, such as implicitly closed ones).
