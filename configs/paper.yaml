@@ -11,10 +11,10 @@
 # scale/rotation augmentation; AdamW, cosine decay 1e-4 -> 1e-5; batch 4 per GPU on 8 GPUs; 200K steps;
 # sampling at temperature 0.5.
 #
-# The shards this reads: the paper's traversal and face range, at 128^3 (prepare never augments here;
-# the augmentation is online, in the loader workers, see data: below):
+# The shards this reads: the paper's traversal and face range, at 128^3, with each mesh stored for the
+# online augmentation (prepare does not augment here; the loader workers do, see data: below):
 #   mwl-data prepare RAW data/shards-paper --traversal paper --tokenizer-partition 16,8 \
-#       --min-faces 1000 --max-faces 16000 --workers 32
+#       --min-faces 1000 --max-faces 16000 --store-mesh --workers 32
 #   mwl fit -c configs/paper.yaml --data.train data/shards-paper
 # Many nodes: add --trainer.num_nodes N and launch with torchrun or srun (docs/training.md).
 # Ablations (docs/training.md, "The paper's ablations"): w/o VF --model.arch.vertex_repr vocab;

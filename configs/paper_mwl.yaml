@@ -13,7 +13,8 @@
 #     sampled faces faced inward without the guard; NC 0.35 -> 0.63 at 1,001 steps, and the repair adds
 #     +0.03 (docs/learning.md).
 # The shards:
-#   mwl-data prepare RAW data/shards --tokenizer-partition 16,8 --min-faces 1000 --max-faces 16000 --workers 32
+#   mwl-data prepare RAW data/shards --tokenizer-partition 16,8 --min-faces 1000 --max-faces 16000 \
+#       --store-mesh --workers 32
 #   mwl fit -c configs/paper_mwl.yaml --data.train data/shards
 seed_everything: 0
 trainer:
