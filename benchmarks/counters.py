@@ -17,6 +17,7 @@ from collections.abc import Callable
 from typing import Any
 
 import torch
+from torch.overrides import TorchFunctionMode
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import flop_registry, sdpa_backward_flop_count, sdpa_flop_count, shape_wrapper
 
@@ -51,13 +52,44 @@ def op_syncs(name: str, args: tuple, kwargs: dict) -> bool:
     return False
 
 
+# reads of a tensor into Python or numpy: each waits for the device (on a CPU they dispatch no aten
+# op, so only a function mode sees them); counted as syncs, as they are on a GPU
+HOST_READS = {torch.Tensor.tolist: "tolist", torch.Tensor.numpy: "numpy", torch.Tensor.cpu: "cpu"}
+
+
+class _HostReads(TorchFunctionMode):
+    """Counts :data:`HOST_READS` calls into ``by_op``."""
+
+    def __init__(self, by_op: Counter[str]) -> None:
+        super().__init__()
+        self.by_op = by_op
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        if func in HOST_READS:
+            self.by_op[HOST_READS[func]] += 1
+        return func(*args, **(kwargs or {}))
+
+
 class SyncCounter(TorchDispatchMode):
     """Counts host syncs by op name while active: ``with SyncCounter() as syncs: ...``, then
-    ``syncs.total`` and ``syncs.by_op``."""
+    ``syncs.total`` and ``syncs.by_op``. Besides the aten ops of :func:`op_syncs` it counts the
+    reads of :data:`HOST_READS` (``tolist``, ``numpy``, ``cpu``): conservatively, since on a CPU
+    every tensor is already on the host, each is counted as the device read it is on a GPU."""
 
     def __init__(self) -> None:
         super().__init__()
         self.by_op: Counter[str] = Counter()
+        self._reads = _HostReads(self.by_op)
+
+    def __enter__(self):
+        self._reads.__enter__()
+        return super().__enter__()
+
+    def __exit__(self, *exc):
+        try:
+            return super().__exit__(*exc)
+        finally:
+            self._reads.__exit__(*exc)
 
     @property
     def total(self) -> int:

@@ -31,6 +31,7 @@ import resource
 import time
 from datetime import datetime, timezone
 from pathlib import Path
+from unittest.mock import patch
 
 import numpy as np
 import torch
@@ -259,8 +260,11 @@ def generate_rows(model, batch, sampling, rows: int) -> dict:
     hook = model.decoder.heads[0].register_forward_hook(no_eos)
     model.eval()
     start = time.perf_counter()
+    # the orientation guard as on an accelerator: on the CPU it asks scipy's k-d trees instead,
+    # which reads the anchors into numpy every row (faster there, but not what a GPU runs)
+    on_device = patch("mwl.model.generate._use_trees", lambda device: False)
     try:
-        with SyncCounter() as syncs, flop_counter() as flops, torch.no_grad():
+        with on_device, SyncCounter() as syncs, flop_counter() as flops, torch.no_grad():
             with torch.autocast("cpu", dtype=torch.bfloat16):
                 out = sample(
                     model,

@@ -17,7 +17,14 @@ from torch.utils.checkpoint import checkpoint
 
 from mwl.model.config import ModelConfig
 from mwl.model.layers import Block, CrossAttention, SwiGLU, cell_coordinates, fourier_features
-from mwl.sparse import AttentionLayout, SparseDownsample, SparseTensor, SparseWindowAttention, group_slots
+from mwl.sparse import (
+    AttentionLayout,
+    SparseDownsample,
+    SparsePlan,
+    SparseTensor,
+    SparseWindowAttention,
+    group_slots,
+)
 
 
 class SparseBlock(nn.Module):
@@ -74,27 +81,38 @@ class VoxelPointNet(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(6, hidden), nn.GELU(), nn.Linear(hidden, hidden))
         self.out = nn.Linear(hidden, out_dim)
 
-    def forward(self, voxels: SparseTensor, points: Tensor) -> Tensor:
-        """``points`` ``[B, P, 6]`` -> per-voxel features ``[M, out_dim]``."""
+    def forward(self, voxels: SparseTensor, points: Tensor, item_width: int | None = None) -> Tensor:
+        """``points`` ``[B, P, 6]`` -> per-voxel features ``[M, out_dim]``. ``item_width``: the most
+        voxels of one batch item, when known (:class:`mwl.sparse.SparsePlan`), for the k-nearest
+        search's layout (which reads it on the host otherwise).
+
+        Pooling the points inside the voxels makes no host sync: every point passes the MLP and those
+        in no occupied voxel pool into a dummy row that is dropped, so no shape depends on the data.
+        The features are those of pooling only the points inside voxels; so are the gradients when
+        every point lies in an occupied voxel (the training pipeline samples the points on the
+        surface it voxelizes), else the MLP's gradients also sum the zeros of the other points' rows,
+        which can round differently in the last bit.
+        """
         if self.neighbours > 0:
-            return self._nearest(voxels, points)
+            return self._nearest(voxels, points, item_width)
         b, p, _ = points.shape
-        r = voxels.resolution
+        m, r = voxels.coords.shape[0], voxels.resolution
         grid = (points[..., :3] + 0.5) * r  # (B, P, 3) in cell units
         cell = grid.floor().clamp(0, r - 1)
         batch = torch.arange(b, device=points.device)[:, None, None].expand(b, p, 1)
-        row = voxels.lookup(torch.cat([batch, cell.long()], dim=-1)).reshape(-1)  # (B*P,)
+        row = voxels.lookup(torch.cat([batch, cell.long()], dim=-1)).reshape(-1)  # (B*P,), -1: no voxel
         local = torch.cat([(grid - cell - 0.5) * 2, points[..., 3:]], dim=-1).reshape(-1, 6)
-        keep = row >= 0
-        h = self.mlp(local[keep])  # (N, hidden)
-        pooled = h.new_zeros(voxels.coords.shape[0], h.shape[1])
-        pooled = pooled.scatter_reduce(0, row[keep, None].expand_as(h), h, "amax", include_self=False)
-        return self.out(pooled)
+        h = self.mlp(local)  # (B*P, hidden)
+        target = torch.where(row >= 0, row, m)[:, None].expand_as(h)  # (B*P, hidden); M: the dummy row
+        pooled = h.new_zeros(m + 1, h.shape[1]).scatter_reduce(0, target, h, "amax", include_self=False)
+        return self.out(pooled[:m])  # (M, out_dim)
 
-    def _nearest(self, voxels: SparseTensor, points: Tensor) -> Tensor:
+    def _nearest(self, voxels: SparseTensor, points: Tensor, item_width: int | None) -> Tensor:
         r = voxels.resolution
         centers = (voxels.coords[:, 1:].to(points.dtype) + 0.5) / r - 0.5  # (M, 3)
-        index = nearest_points(voxels.coords[:, 0], centers, points[..., :3], self.neighbours)  # (M, k)
+        index = nearest_points(
+            voxels.coords[:, 0], centers, points[..., :3], self.neighbours, width=item_width
+        )  # (M, k)
         flat = points.reshape(-1, points.shape[-1])  # (B*P, 6)
         near = flat[index]  # (M, k, 6)
         local = torch.cat([(near[..., :3] - centers[:, None]) * (2 * r), near[..., 3:]], dim=-1)
@@ -102,17 +120,20 @@ class VoxelPointNet(nn.Module):
 
 
 @torch.no_grad()
-def nearest_points(batch: Tensor, centers: Tensor, xyz: Tensor, k: int, chunk: int = 4096) -> Tensor:
+def nearest_points(
+    batch: Tensor, centers: Tensor, xyz: Tensor, k: int, chunk: int = 4096, width: int | None = None
+) -> Tensor:
     """Rows ``[M, k]`` of ``xyz.flatten(0, 1)`` (``[B, P, 3]``) nearest to each center ``[M, 3]`` of
     batch item ``batch`` ``[M]`` (brute force, fine on CPU and GPU).
 
-    The centers are laid out per item, padded to the largest item (``[B, n, 3]``; reading ``n`` is
-    the one host sync), and a batched ``cdist`` compares about ``chunk`` of them at a time with
-    their own item's points: no loop over items and no sync per item.
+    The centers are laid out per item, padded to the largest item (``[B, n, 3]``; ``n`` is
+    ``width`` when the caller knows it, else reading it is the one host sync), and a batched
+    ``cdist`` compares about ``chunk`` of them at a time with their own item's points: no loop over
+    items and no sync per item.
     """
     b, p, _ = xyz.shape
     k = min(k, p)
-    table, slot = group_slots(batch, b)  # (B, n) center rows per item, (M,) their flat slots
+    table, slot = group_slots(batch, b, width=width)  # (B, n) center rows per item, (M,) their flat slots
     padded = centers[table.clamp(min=0)]  # (B, n, 3); padding repeats center 0 and is never read
     index = torch.empty(*table.shape, k, dtype=torch.long, device=centers.device)  # (B, n, k)
     step = max(1, chunk // b)
@@ -149,18 +170,27 @@ class SparseVoxelEncoder(nn.Module):
             for _ in stages
         )
         self.norms = nn.ModuleList(nn.RMSNorm(c) for _ in self.level_res)
+        # the (window, shift) partitions the blocks attend in: SparsePlan builds them at every stage
+        self.windows = sorted(
+            {(block.attn.window, block.attn.shift) for stage in self.blocks for block in stage}
+        )
         self.checkpointing = config.encoder_checkpointing
 
     def forward(self, voxel_coords: Tensor, points: Tensor) -> list[SparseTensor]:
+        """Every stage's cells and window partitions are planned up front (:class:`SparsePlan`): the
+        syncs of a forward and backward are the input check and the plan's one read, however many
+        stages and blocks."""
         b = points.shape[0]
         empty = points.new_zeros(voxel_coords.shape[0], 0)
-        x = SparseTensor.from_coords(voxel_coords, empty, self.resolution, b)
-        x = x.replace(self.pointnet(x, points))  # (M, C)
+        cells = SparseTensor.from_coords(voxel_coords, empty, self.resolution, b)
+        plan = SparsePlan.build(cells, len(self.stage_res), self.windows)
+        x = plan.stages[0]
+        x = x.replace(self.pointnet(x, points, plan.item_width))  # (M, C)
         out = []
         checkpointed = recomputed(self, self.checkpointing)
         for i, r in enumerate(self.stage_res):
             if i > 0:
-                x = self.down[i - 1](x)
+                x = self.down[i - 1](x)  # the cells of plan.stages[i], with their partitions
             u = cell_coordinates(x.coords[:, 1:], r)  # (M, 3) in (0, 1), float32 even under autocast
             x = x.replace(x.feats + self.pos[i](fourier_features(u, self.freqs)))
             for block in self.blocks[i]:

@@ -3,17 +3,31 @@ and the per-batch voxel hierarchy the decoder heads and the scaffold read from."
 
 from __future__ import annotations
 
+import itertools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
 from mwl.batch import PAD
-from mwl.sparse import SparseTensor, group_table
+from mwl.sparse import SparseTensor, group_slots
+from mwl.sparse.tensor import group_counts
 from mwl.tokenizer import MeshTokenizer
 
-__all__ = ["PAD", "Grid", "VoxelLevels"]
+__all__ = ["PAD", "Grid", "VoxelLevels", "read_sizes"]
+
+
+def read_sizes(sizes: Sequence[Tensor]) -> list[list[int]]:
+    """Integer device tensors (scalars or 1-D), read to the host in one transfer, one list per
+    tensor: one host sync for all the sizes that shape a step, where an ``int()`` each would be
+    one sync each. No sync for an empty ``sizes``."""
+    if not sizes:
+        return []
+    flat = torch.cat([size.reshape(-1) for size in sizes]).tolist()
+    ends = list(itertools.accumulate(size.numel() for size in sizes))
+    return [flat[end - size.numel() : end] for size, end in zip(sizes, ends, strict=True)]
 
 
 class Grid:
@@ -101,19 +115,27 @@ class VoxelLevels:
 
     @classmethod
     def build(cls, feats: list[SparseTensor], partition: tuple[int, ...]) -> VoxelLevels:
-        tables, masks, classes = [], [], []
+        """The lookups of encoder features ``feats`` (one tensor per level) of a ``partition``.
+        The tables' widths (each level's largest group) are read to the host together: one host
+        sync for all levels."""
+        groups, counts, classes = [], [], []
         for lv, f in enumerate(feats):
             d = partition[lv]
             local = f.coords[:, 1:] % d  # (M_l, 3) digits inside the parent cell
             index = (local[:, 0] * d + local[:, 1]) * d + local[:, 2]
             classes.append(index)
             if lv == 0:
-                groups, n_groups = f.coords[:, 0], f.batch_size
+                group, n_groups = f.coords[:, 0], f.batch_size
             else:
-                parent = feats[lv - 1].lookup(parent_coords(f.coords, partition[lv]))  # (M_l,)
-                groups, n_groups = parent, feats[lv - 1].coords.shape[0] + 1
-            table = group_table(groups, n_groups)  # (G, n)
-            null = torch.full((n_groups, 1), -1, dtype=torch.long, device=table.device)
+                group = feats[lv - 1].lookup(parent_coords(f.coords, partition[lv]))  # (M_l,)
+                n_groups = feats[lv - 1].coords.shape[0] + 1
+            groups.append(group)
+            counts.append(group_counts(group, n_groups))  # (G_l,)
+        widths = read_sizes([torch.stack([count.max() for count in counts])])[0]
+        tables, masks = [], []
+        for f, group, count, width in zip(feats, groups, counts, widths, strict=True):
+            table = group_slots(group, count.shape[0], count, width)[0]  # (G, n)
+            null = torch.full((count.shape[0], 1), -1, dtype=torch.long, device=table.device)
             table = torch.cat([null, table], dim=1)  # (G, 1 + n)
             mask = table >= 0
             mask[:, 0] = True
@@ -121,9 +143,8 @@ class VoxelLevels:
             masks.append(mask)
         capacity = [torch.ones(feats[-1].coords.shape[0], dtype=torch.long, device=feats[-1].coords.device)]
         for lv in range(len(feats) - 1, 0, -1):
-            parent = feats[lv - 1].lookup(parent_coords(feats[lv].coords, partition[lv]))
-            coarse = torch.zeros(feats[lv - 1].coords.shape[0], dtype=torch.long, device=parent.device)
-            capacity.insert(0, coarse.index_add_(0, parent, capacity[0]))
+            coarse = torch.zeros(feats[lv - 1].coords.shape[0], dtype=torch.long, device=groups[lv].device)
+            capacity.insert(0, coarse.index_add_(0, groups[lv], capacity[0]))
         return cls(feats, tables, masks, capacity, classes)
 
     def group_of(self, level: int, batch: Tensor, parent_xyz: Tensor | None) -> Tensor:

@@ -16,8 +16,9 @@ from mwl.model.config import ModelConfig
 from mwl.model.decoder import Decoder, LevelHead, VertexEmbedding
 from mwl.model.encoder import PointCloudEncoder, SparseVoxelEncoder
 from mwl.model.generate import DEFAULT_SAMPLING, SamplingConfig
-from mwl.model.grid import PAD, Grid, VoxelLevels
-from mwl.sparse import PackedGroups, SparseTensor, group_table, use_packed
+from mwl.model.grid import PAD, Grid, VoxelLevels, read_sizes
+from mwl.sparse import PackedGroups, SparseTensor, group_slots, use_packed
+from mwl.sparse.tensor import group_counts
 
 
 class MeshWeaver(nn.Module):
@@ -67,6 +68,7 @@ class MeshWeaver(nn.Module):
         *,
         key_cache: Tensor | None = None,
         per_row: bool = False,
+        group_sizes: Sequence[int] | None = None,
     ) -> Tensor | tuple[Tensor, Tensor]:
         """Level-``level`` logits ``[N, V_l]`` of hidden rows ``[N, D]`` whose cross-attention groups
         (batch item at level 0, parent cell above) are ``group`` ``[N]``.
@@ -81,13 +83,18 @@ class MeshWeaver(nn.Module):
         :meth:`anchors`). ``candidates=True`` also returns the bool mask ``[N, V_l]`` of the
         classes the scaffold allows: occupied cells of the group, and BOS/EOS at level 0.
         ``per_row``: score every row as a group of its own (:meth:`QueryGroups.per_row`; what
-        generation's one row per input asks for), with no host sync.
+        generation's one row per input asks for), with no host sync. Else the rows of a group
+        attend together (:meth:`QueryGroups.of`), sized by ``group_sizes`` where the caller has
+        read them (:meth:`supervised_rows` does for every level at once), else with one host sync.
         """
         head = self.decoder.heads[level]
         vocab = self.grid.vocab_sizes[level]
         if head.cross is None and head.pointer is None and not candidates:
             return head(h)
-        rows = QueryGroups.per_row(group) if per_row else QueryGroups.of(group)
+        if per_row:
+            rows = QueryGroups.per_row(group)
+        else:
+            rows = QueryGroups.of(group, voxels.masks[level].sum(1), group_sizes)
         queries = rows.queries  # (U, Q)
         table, mask = voxels.tables[level][rows.groups], voxels.masks[level][rows.groups]  # (U, S)
         feats = voxels.feats[level].feats  # (M, C)
@@ -103,7 +110,7 @@ class MeshWeaver(nn.Module):
         slots = table[:, 1:].clamp(max=m - 1)  # feature rows of the slots (padding on the last row, masked)
         column = torch.where(live, voxels.classes[level][slots], vocab)  # (U, S - 1)
         order = rows.flat(queries)  # (N,) query rows in grouped order
-        column_q = rows.flat(column[:, None].expand(-1, queries.shape[1], -1))  # (N, S - 1)
+        column_q = rows.per_group(column)  # (N, S - 1)
         if level == 0 and self.grid.center_vocab:  # a center id points at the same cell
             center = torch.where(column_q < vocab, column_q + self.grid.center_offset, vocab)
             column_q = torch.cat([column_q, center], dim=1)
@@ -118,8 +125,7 @@ class MeshWeaver(nn.Module):
                         h.new_zeros(h.shape[0], 2, 3, dtype=torch.long),
                         h.new_zeros(h.shape[0], 2, dtype=torch.bool),
                     )
-                cells = voxels.feats[level].coords[slots, 1:]  # (U, S - 1, 3)
-                cells = rows.flat(cells[:, None].expand(-1, queries.shape[1], -1, -1))  # (N, S - 1, 3)
+                cells = rows.per_group(voxels.feats[level].coords[slots, 1:])  # (N, S - 1, 3)
                 position, present = anchors[0][order], anchors[1][order]  # (N, 2, 3), (N, 2)
                 scale = self.grid.resolution // self.grid.resolutions[level]
                 offset = (position[:, None].to(h.dtype) + 0.5) / scale - (cells[:, :, None].to(h.dtype) + 0.5)
@@ -153,9 +159,9 @@ class MeshWeaver(nn.Module):
         """Cross-attention context ``[N, D]`` of hidden rows ``h`` ``[N, D]`` grouped by ``rows``
         to their groups' feature rows ``table`` ``[U, S]`` (valid where ``mask``; column 0 the
         null slot) of ``feats`` ``[M, C]``, or of the projected ``kv_cache`` ``[M + 1, 2, H, hd]``.
-        Padded or packed as ``config.attention`` says; rows grouped :meth:`QueryGroups.per_row`
-        always padded (one query per group wastes no query slot, and the packed layout's group
-        sizes would be host syncs)."""
+        Padded or packed as ``config.attention`` says, the packed layout sized by ``rows``; rows
+        grouped :meth:`QueryGroups.per_row` always padded (one query per group wastes no query
+        slot, and the packed layout's group sizes would be host syncs)."""
         queries = rows.queries  # (U, Q)
 
         def keys_values(slot: Tensor) -> Tensor:
@@ -165,9 +171,15 @@ class MeshWeaver(nn.Module):
             return head.cross.project(head.cross.with_null(feats)[slot])
 
         if use_packed(self.config.attention, h.device) and not rows.single:
-            packed_rows = PackedGroups.from_counts(rows.flat(queries), (queries >= 0).sum(1))  # (N,) by group
-            # (T,) slots by group: the null slot, then the group's feature rows
-            slots = PackedGroups.from_counts(table[mask], mask.sum(1))
+            # (N,) rows by group
+            packed_rows = PackedGroups.from_counts(
+                rows.flat(queries), (queries >= 0).sum(1), rows.query_sizes
+            )
+            # (T,) slots by group: the null slot, then the group's feature rows (left-packed in the table)
+            width = mask.sum(1)  # (U,)
+            total, fewest, most = rows.slot_sizes
+            slots = table.flatten()[left_packed(width, table.shape[1], total)[0]]  # (T,)
+            slots = PackedGroups.from_counts(slots, width, (fewest, most))
             kv = keys_values(slots.order)  # (T, 2, H, hd)
             packed = head.attend_packed(h[packed_rows.order], kv, packed_rows, slots)  # (N, D) in group order
             context = packed.new_empty(h.shape)  # (N, D)
@@ -259,7 +271,7 @@ class MeshWeaver(nn.Module):
 
         The level-l head at row t sees rows < t and row t's levels < l (teacher forcing).
         Level 0 covers every row < length; level l > 0 the vertex rows, pruned to ``prune``
-        random parent cells per sample when given.
+        random parent cells per sample when given (:meth:`supervised_rows`).
         """
         tokens, lengths = batch.tokens, batch.lengths
         b, t, n = tokens.shape
@@ -270,34 +282,82 @@ class MeshWeaver(nn.Module):
         prev_batch = batch_idx.repeat_interleave(t - 1)
         emb = self.embedding(prev_rows, prev_batch, voxels.feats).view(b, t - 1, self.config.dim)
         x = torch.cat([prefix, self.embedding.start(b), emb], dim=1)  # (B, G + T, D)
-        valid = torch.arange(t, device=tokens.device)[None] < lengths[:, None]  # (B, T)
         none = torch.full((b, g), PAD, dtype=tokens.dtype, device=tokens.device)
         results = []
         anchor_cells, anchor_present = self.anchors(tokens)  # (B, T, 2, 3), (B, T, 2)
+        plan = self.supervised_rows(tokens, lengths, voxels, prune)
 
         def score(lv: int, h: Tensor) -> Tensor:
             """Level ``lv``'s logits of every row it supervises (``h``: ``[B, G + T, D]``); the
             known tokens feed the next level."""
-            rows = (valid & (tokens[:, :, lv] >= 0)).nonzero()  # (N, 2)
-            parent = None
-            if lv > 0:
-                parent = self.grid.cells(tokens[rows[:, 0], rows[:, 1]], upto=lv)[lv - 1]  # (N, 3)
-            group = voxels.group_of(lv, rows[:, 0], parent)
-            if lv > 0 and prune is not None:
-                keep = sample_groups(group, rows[:, 0], prune)
-                rows, group = rows[keep], group[keep]
+            rows, group, sizes = plan[lv]
             hidden = h[rows[:, 0], g + rows[:, 1]]  # (N, D)
             target = tokens[rows[:, 0], rows[:, 1], lv]  # (N,)
             anchors = (anchor_cells[rows[:, 0], rows[:, 1]], anchor_present[rows[:, 0], rows[:, 1]])
             if candidates:
-                logits, allowed = self.head_logits(lv, hidden, group, voxels, None, True, anchors)
+                logits, allowed = self.head_logits(
+                    lv, hidden, group, voxels, None, True, anchors, group_sizes=sizes
+                )
             else:
-                logits, allowed = self.head_logits(lv, hidden, group, voxels, anchors=anchors), None
+                logits = self.head_logits(lv, hidden, group, voxels, anchors=anchors, group_sizes=sizes)
+                allowed = None
             results.append((logits, target, rows, allowed))
             return torch.cat([none, tokens[:, :, lv]], dim=1)  # (B, G + T)
 
         self.decoder.cascade(x, score)
         return results
+
+    def supervised_rows(
+        self, tokens: Tensor, lengths: Tensor, voxels: VoxelLevels, prune: float | None
+    ) -> list[tuple[Tensor, Tensor, list[int]]]:
+        """Per level, the rows its head supervises ``[N_l, 2]`` as (b, t) in row order, their head
+        groups ``[N_l]`` and the sizes of that grouping (:meth:`QueryGroups.sizes`, on the host).
+
+        Level 0 covers every row < length of ``tokens`` ``[B, T, n_levels]``; level l > 0 the
+        vertex rows, pruned to ``prune`` random parent cells per sample when given
+        (:func:`sample_groups`). Groups and sizes are computed for all ``B x T`` rows with ops of
+        fixed shape and read to the host in one transfer, then a second for what pruning keeps
+        (its draws need the number of groups first): two host syncs for all the levels (one
+        without pruning), where each level would pay several (row count, distinct groups, table
+        width, boolean-mask gathers). Pruning draws what it drew when each level grouped its own
+        rows: one uniform per distinct group, level after level (nothing else in the forward draws
+        between them, so moving the draws before the decoder keeps them).
+        """
+        b, t, _ = tokens.shape
+        valid = torch.arange(t, device=tokens.device)[None] < lengths[:, None]  # (B, T)
+        item = torch.arange(b * t, device=tokens.device) // t  # (B T,) batch item of each row
+        pruned = [lv > 0 and prune is not None for lv in range(self.grid.n_levels)]
+        levels, wanted = [], []
+        for lv in range(self.grid.n_levels):
+            supervised = (valid & (tokens[:, :, lv] >= 0)).reshape(-1)  # (B T,)
+            parent = None if lv == 0 else self.grid.cells(tokens, upto=lv)[lv - 1].reshape(-1, 3)  # (B T, 3)
+            group = voxels.group_of(lv, item, parent)  # (B T,) meaningful where supervised
+            slot_counts = voxels.masks[lv].sum(1)  # (G,) feature slots of each group, the null one included
+            counts = group.new_zeros(slot_counts.shape[0]).index_add_(0, group, supervised.long())  # (G,)
+            sizes = (counts > 0).sum()[None] if pruned[lv] else QueryGroups.sizes(counts, slot_counts)
+            wanted.append(torch.cat([supervised.sum()[None], sizes]))
+            levels.append((supervised, group, slot_counts))
+        # per level: the row count, then the distinct groups (pruned levels) or the group sizes
+        first = read_sizes(wanted)
+        plan, wanted = [], []
+        for lv, ((supervised, group, slot_counts), sizes) in enumerate(zip(levels, first, strict=True)):
+            rows = true_positions(supervised, sizes[0])  # (N,) flat rows b * T + t, ascending
+            group = group[rows]  # (N,)
+            keep = None
+            if pruned[lv]:
+                keep = sample_groups(group, item[rows], prune, slot_counts.shape[0], b, sizes[1])  # (N,)
+                counts = group.new_zeros(slot_counts.shape[0]).index_add_(0, group, keep.long())  # (G,)
+                wanted.append(torch.cat([keep.sum()[None], QueryGroups.sizes(counts, slot_counts)]))
+            plan.append((rows, group, keep, sizes[1:]))
+        kept = iter(read_sizes(wanted))  # per pruned level: the rows kept, then their group sizes
+        out = []
+        for rows, group, keep, sizes in plan:
+            if keep is not None:
+                count, *sizes = next(kept)
+                chosen = true_positions(keep, count)  # (N',)
+                rows, group = rows[chosen], group[chosen]
+            out.append((torch.stack([rows // t, rows % t], dim=1), group, sizes))
+        return out
 
     # ------------------------------------------------------------------ inference
     def generate(
@@ -334,18 +394,59 @@ class MeshWeaver(nn.Module):
 class QueryGroups:
     """Hidden rows ``[N]`` by cross-attention group: ``groups`` ``[U]`` the group ids and
     ``queries`` ``[U, Q]`` the rows of each (row indices, ``-1`` padding). ``single``: one row
-    per entry, in row order (U = N, Q = 1), built without a shape that depends on the data."""
+    per entry, in row order (U = N, Q = 1), built without a shape that depends on the data.
+    Else ``slots`` ``[N]`` are the flat positions ``u * Q + rank`` of the filled query slots in
+    grouped order and ``owner`` ``[N]`` their groups ``u`` (gathers instead of boolean masks, so
+    no host sync), and ``query_sizes`` (the fewest and most rows of a group) and ``slot_sizes``
+    (the groups' feature slots in all, the fewest and the most of a group) size the packed layout.
+    """
 
     groups: Tensor
     queries: Tensor
     single: bool
+    slots: Tensor | None = None
+    owner: Tensor | None = None
+    query_sizes: tuple[int, int] | None = None
+    slot_sizes: tuple[int, int, int] | None = None
+
+    @staticmethod
+    def sizes(counts: Tensor, slot_counts: Tensor) -> Tensor:
+        """What sizes the grouping of rows that fall ``counts`` ``[G]`` to each group id, whose
+        groups hold ``slot_counts`` ``[G]`` feature slots: ``[6]`` int64 on the device (distinct
+        groups U, the most and the fewest rows of a group, the U groups' slots in all, the most and
+        the fewest of a group; zeros without rows), for :meth:`of` once read to the host."""
+        present = counts > 0  # (G,)
+        most_rows = counts.max()
+        slots = torch.where(present, slot_counts, 0)  # (G,)
+        most_slots = slots.max()
+        fewest_rows = torch.where(present, counts, most_rows).min()
+        fewest_slots = torch.where(present, slot_counts, most_slots).min()
+        return torch.stack([present.sum(), most_rows, fewest_rows, slots.sum(), most_slots, fewest_slots])
 
     @classmethod
-    def of(cls, group: Tensor) -> QueryGroups:
-        """The rows of each distinct group of ``group`` ``[N]`` together (training's many rows
-        per group; ``torch.unique`` and the table's width are host syncs)."""
-        unique, inverse = torch.unique(group, return_inverse=True)
-        return cls(unique, group_table(inverse, unique.shape[0]), False)
+    def of(cls, group: Tensor, slot_counts: Tensor, sizes: Sequence[int] | None = None) -> QueryGroups:
+        """The rows of each distinct group of ``group`` ``[N]`` (ids in ``[0, G)``, groups of
+        ``slot_counts`` ``[G]`` feature slots) together, groups in ascending order, rows in row
+        order (training's many rows per group). ``sizes``: :meth:`sizes` of them read to the host
+        by the caller (a plan reads those of many groupings at once), else read here: one sync."""
+        counts = group_counts(group, slot_counts.shape[0])  # (G,) rows per group id
+        if sizes is None:
+            sizes = read_sizes([cls.sizes(counts, slot_counts)])[0]
+        distinct, most_rows, fewest_rows, slots, most_slots, fewest_slots = sizes
+        inverse = distinct_rank(counts)[group]  # (N,) each row's group among the distinct ones
+        unique = group.new_empty(distinct).scatter_(0, inverse, group)  # (U,) ascending
+        members = counts[unique]  # (U,) rows per group
+        queries = group_slots(inverse, distinct, members, most_rows)[0]  # (U, Q)
+        position, owner = left_packed(members, most_rows, group.shape[0])  # (N,), (N,)
+        return cls(
+            unique,
+            queries,
+            False,
+            position,
+            owner,
+            (fewest_rows, most_rows),
+            (slots, fewest_slots, most_slots),
+        )
 
     @classmethod
     def per_row(cls, group: Tensor) -> QueryGroups:
@@ -357,7 +458,38 @@ class QueryGroups:
     def flat(self, x: Tensor) -> Tensor:
         """The entries ``[N, ...]`` of the filled query slots of ``x`` ``[U, Q, ...]``, in grouped
         order (``flat(queries)``: the row of each)."""
-        return x[:, 0] if self.single else x[self.queries >= 0]
+        return x[:, 0] if self.single else x.flatten(0, 1)[self.slots]
+
+    def per_group(self, x: Tensor) -> Tensor:
+        """The entry of each query's group of ``x`` ``[U, ...]``: ``[N, ...]`` in grouped order
+        (:meth:`flat` of ``x`` repeated over the query slots)."""
+        return x if self.single else x[self.owner]
+
+
+def distinct_rank(counts: Tensor) -> Tensor:
+    """The rank ``[G]`` of each group id among those that hold elements (``counts`` ``[G]`` > 0):
+    indexed by the elements' group ids, the ``inverse`` of ``torch.unique`` without its host sync."""
+    return torch.cumsum(counts > 0, 0) - 1
+
+
+def left_packed(counts: Tensor, width: int, total: int) -> tuple[Tensor, Tensor]:
+    """Flat positions ``[total]`` of the first ``counts[u]`` entries of each row ``u`` of a
+    ``[U, width]`` table, row by row, and the row of each ``[total]``: ``table[mask]`` as one
+    gather where ``mask`` holds those entries (a boolean mask is a host sync); ``total`` is
+    ``counts.sum()``, known to the caller."""
+    row = torch.repeat_interleave(
+        torch.arange(counts.shape[0], device=counts.device), counts, output_size=total
+    )
+    starts = torch.cumsum(counts, 0) - counts  # (U,)
+    return row * width + torch.arange(total, device=counts.device) - starts[row], row
+
+
+def true_positions(mask: Tensor, count: int) -> Tensor:
+    """The indices ``[count]`` of the true entries of ``mask`` ``[M]`` in ascending order, what
+    ``mask.nonzero()[:, 0]`` gives, when their ``count`` is known (read by a plan): no host sync."""
+    position = torch.where(mask, torch.cumsum(mask, 0) - 1, count)  # (M,) false entries to a spare slot
+    out = torch.empty(count + 1, dtype=torch.long, device=mask.device)
+    return out.scatter_(0, position, torch.arange(mask.shape[0], device=mask.device))[:count]
 
 
 def scaffold_masked(logits: Tensor, allowed: Tensor, target: Tensor) -> Tensor:
@@ -366,15 +498,20 @@ def scaffold_masked(logits: Tensor, allowed: Tensor, target: Tensor) -> Tensor:
     return logits.masked_fill(~allowed.scatter(1, target[:, None], True), -1e4)
 
 
-def sample_groups(group: Tensor, batch: Tensor, k: float) -> Tensor:
+def sample_groups(
+    group: Tensor, batch: Tensor, k: float, n_groups: int, batch_size: int, distinct: int
+) -> Tensor:
     """Subvolume pruning: keep the rows ``[N]`` whose group is among the distinct groups drawn
     uniformly per batch item: ``k`` of them for ``k >= 1``, else the share ``k`` of the item's
-    groups (rounded up, at least one). Returns a bool mask ``[N]``."""
-    unique, inverse = torch.unique(group, return_inverse=True)
-    owner = torch.zeros_like(unique).scatter_(0, inverse, batch)  # (U,) batch item of each group
-    score = owner.double() + torch.rand(unique.shape[0], device=group.device, dtype=torch.float64)
+    groups (rounded up, at least one). ``group`` ``[N]`` holds ids in ``[0, n_groups)``, ``distinct``
+    of them different (read to the host by the caller: the draw is one uniform per group), ``batch``
+    ``[N]`` items in ``[0, batch_size)``. Returns a bool mask ``[N]``; no host sync."""
+    inverse = distinct_rank(group_counts(group, n_groups))[group]  # (N,) as torch.unique's
+    owner = torch.zeros(distinct, dtype=torch.long, device=group.device)
+    owner.scatter_(0, inverse, batch)  # (U,) batch item of each group
+    score = owner.double() + torch.rand(distinct, device=group.device, dtype=torch.float64)
     order = torch.argsort(score)
-    counts = torch.bincount(owner, minlength=int(owner.max()) + 1 if owner.numel() else 0)
+    counts = group_counts(owner, batch_size)  # (B,) groups per item
     starts = torch.cumsum(counts, 0) - counts
     rank = torch.empty_like(order)
     rank[order] = torch.arange(order.shape[0], device=group.device) - starts[owner[order]]

@@ -10,7 +10,9 @@ mask, so SDPA's fused kernels run).
 The window partition depends on the cells, the window and the shift alone, never on the
 features: :func:`window_partition` builds it once per cells and shift and keeps it in the
 tensor's ``cell_cache``, so the blocks of one resolution share it and the host syncs that size
-its tables happen once per forward, however deep the encoder.
+its tables happen once per forward, however deep the encoder. An encoder plans the partitions of
+all its resolutions and shifts at once (:class:`mwl.sparse.SparsePlan`), which leaves one host
+read for all of them.
 """
 
 from __future__ import annotations
@@ -37,41 +39,63 @@ class PaddedWindows:
     slot: Tensor
 
 
-class WindowPartition:
-    """Which cells of ``x`` share a window of edge ``window`` offset by ``shift``: dense window
-    ids ``group`` ``[M]`` in ``[0, n_groups)`` (ordered by window position) with the window
-    sizes ``counts`` ``[G]``, and the two attention layouts of it, each built on first use.
+def window_ids(coords: Tensor, resolution: int, window: int, shift: int) -> Tensor:
+    """Cells ``[..., 4]`` ``[b, x, y, z]`` -> key ``[...]`` int64 of the window of edge ``window``
+    offset by ``shift`` that holds each, ordered by (batch item, window position)."""
+    per_axis = (resolution + shift + window - 1) // window
+    w = (coords[..., 1:] + shift) // window  # (..., 3)
+    return ((coords[..., 0] * per_axis + w[..., 0]) * per_axis + w[..., 1]) * per_axis + w[..., 2]
 
-    Host syncs: one for the window count (``torch.unique``), one for the padded table's width,
-    two for the packed layout's smallest and largest window.
+
+class WindowPartition:
+    """Which cells share a window: dense window ids ``group`` ``[M]`` in ``[0, n_groups)`` (ordered
+    by window position) with the window sizes ``counts`` ``[G]``, and the two attention layouts of
+    it, each built on first use. ``sizes``: the smallest and largest window, when known.
+
+    Host syncs when built from the cells (:meth:`of`): one for the window count (``torch.unique``),
+    one for the padded table's width, two for the packed layout's smallest and largest window.
+    Built by a :class:`mwl.sparse.SparsePlan`, which knows all of them: none.
     """
 
-    def __init__(self, x: SparseTensor, window: int, shift: int) -> None:
-        per_axis = (x.resolution + shift + window - 1) // window
-        w = (x.coords[:, 1:] + shift) // window  # (M, 3)
-        wid = ((x.coords[:, 0] * per_axis + w[:, 0]) * per_axis + w[:, 1]) * per_axis + w[:, 2]  # (M,)
-        unique, self.group, self.counts = torch.unique(wid, return_inverse=True, return_counts=True)
-        self.n_groups = unique.shape[0]
+    def __init__(self, group: Tensor, counts: Tensor, sizes: tuple[int, int] | None = None) -> None:
+        self.group = group  # (M,)
+        self.counts = counts  # (G,)
+        self.n_groups = counts.shape[0]
+        self.sizes = sizes
+
+    @classmethod
+    def of(cls, x: SparseTensor, window: int, shift: int) -> WindowPartition:
+        """The partition of ``x``'s cells into windows of edge ``window`` offset by ``shift``."""
+        wid = window_ids(x.coords, x.resolution, window, shift)  # (M,)
+        _, group, counts = torch.unique(wid, return_inverse=True, return_counts=True)
+        return cls(group, counts)
 
     @cached_property
     def padded(self) -> PaddedWindows:
         """Every window padded to the largest (the ``group_table`` layout)."""
-        table, slot = group_slots(self.group, self.n_groups, self.counts)  # (G, n), (M,)
+        width = None if self.sizes is None else self.sizes[1]
+        table, slot = group_slots(self.group, self.n_groups, self.counts, width)  # (G, n), (M,)
         return PaddedWindows(table.clamp(min=0), (table >= 0)[:, None, None, :], slot)
 
     @cached_property
     def packed(self) -> PackedGroups:
         """The cells sorted by window, back to back (the ``pack_groups`` layout)."""
-        return PackedGroups.from_counts(torch.argsort(self.group, stable=True), self.counts)
+        return PackedGroups.from_counts(torch.argsort(self.group, stable=True), self.counts, self.sizes)
+
+
+def partition_key(window: int, shift: int) -> tuple[type, int, int]:
+    """The ``cell_cache`` key of the window partition for ``window`` and ``shift``."""
+    return (WindowPartition, window, shift)
 
 
 def window_partition(x: SparseTensor, window: int, shift: int) -> WindowPartition:
     """The window partition of ``x``'s cells, built on the first call for these cells, ``window``
-    and ``shift`` and then read from ``x.cell_cache`` (shared by every ``x.replace``)."""
-    key = (WindowPartition, window, shift)
+    and ``shift`` (unless a plan put it there) and then read from ``x.cell_cache`` (shared by every
+    ``x.replace``)."""
+    key = partition_key(window, shift)
     partition = x.cell_cache.get(key)
     if partition is None:
-        partition = x.cell_cache[key] = WindowPartition(x, window, shift)
+        partition = x.cell_cache[key] = WindowPartition.of(x, window, shift)
     return partition
 
 

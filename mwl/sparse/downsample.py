@@ -21,10 +21,11 @@ class SparseDownsample(nn.Module):
         self.linear = nn.Linear(8 * in_dim, out_dim)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
-        coords, parent = x.coarsen(2)  # (Mp, 4), (M,)
+        """The coarse cells (:meth:`SparseTensor.parents`: planned, or built on the first call for
+        these cells) with features ``[Mp, out_dim]``."""
+        coarse, parent = x.parents(2)  # (Mp cells), (M,)
         offset = x.coords[:, 1:] % 2  # (M, 3)
         slot = (offset[:, 0] * 2 + offset[:, 1]) * 2 + offset[:, 2]  # (M,)
-        children = x.feats.new_zeros(coords.shape[0], 8, self.in_dim)  # (Mp, 8, C)
+        children = x.feats.new_zeros(coarse.coords.shape[0], 8, self.in_dim)  # (Mp, 8, C)
         children = children.index_put((parent, slot), x.feats)
-        feats = self.linear(children.flatten(1))  # (Mp, out_dim)
-        return SparseTensor(coords, feats, x.resolution // 2, x.batch_size)
+        return coarse.replace(self.linear(children.flatten(1)))  # (Mp, out_dim)

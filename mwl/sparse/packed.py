@@ -44,10 +44,14 @@ class PackedGroups:
     max_len: int
 
     @classmethod
-    def from_counts(cls, order: Tensor, counts: Tensor) -> PackedGroups:
+    def from_counts(cls, order: Tensor, counts: Tensor, sizes: tuple[int, int] | None = None) -> PackedGroups:
         """Packed groups of ``order`` ``[N]`` (already grouped) with group sizes ``counts`` ``[G]``;
-        the smallest and largest size are read on the host (two syncs)."""
+        the smallest and largest size are ``sizes`` when the caller knows them (a
+        :class:`mwl.sparse.SparsePlan` reads them with the rest of its sizes), else read on the
+        host here (two syncs)."""
         offsets = F.pad(torch.cumsum(counts, 0), (1, 0))  # (G + 1,)
+        if sizes is not None:
+            return cls(order, offsets, *sizes)
         if counts.numel() == 0:
             return cls(order, offsets, 0, 0)
         return cls(order, offsets, int(counts.min()), int(counts.max()))

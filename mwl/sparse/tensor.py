@@ -40,17 +40,22 @@ def group_counts(group: Tensor, n_groups: int) -> Tensor:
     )
 
 
-def group_slots(group: Tensor, n_groups: int, counts: Tensor | None = None) -> tuple[Tensor, Tensor]:
+def group_slots(
+    group: Tensor, n_groups: int, counts: Tensor | None = None, width: int | None = None
+) -> tuple[Tensor, Tensor]:
     """:func:`group_table` of ``group`` ``[N]`` plus each element's slot ``[N]`` in it: its flat
     position ``g * n_max + rank`` in the table, so that rows laid out like the table
     (``[G * n_max, ...]``) come back in element order with one gather (no boolean mask, so no
     host sync). ``counts`` ``[G]``: the group sizes when the caller has them.
 
-    The table's width is the largest group, read on the host: the one sync of a grouping.
+    The table's width is the largest group: ``width`` when the caller knows it (a
+    :class:`mwl.sparse.SparsePlan` reads it with the rest of its sizes), else read on the host
+    here, the one sync of a grouping.
     """
     n = group.shape[0]
     counts = group_counts(group, n_groups) if counts is None else counts  # (G,)
-    width = int(counts.max()) if n > 0 else 0
+    if width is None:
+        width = int(counts.max()) if n > 0 else 0
     order = torch.argsort(group, stable=True)  # (N,)
     starts = torch.cumsum(counts, 0) - counts  # (G,)
     sorted_group = group[order]
@@ -72,15 +77,21 @@ def group_table(group: Tensor, n_groups: int) -> Tensor:
     return group_slots(group, n_groups)[0]
 
 
+def parents_key(factor: int) -> tuple[str, int]:
+    """The ``cell_cache`` key of :meth:`SparseTensor.parents` for ``factor``."""
+    return ("parents", factor)
+
+
 @dataclass
 class SparseTensor:
     """Occupied cells ``coords`` ``[M, 4]`` int64 ``[b, x, y, z]`` (unique, sorted by key) at
     ``resolution`` per axis, with features ``feats`` ``[M, C]``, for ``batch_size`` grids.
 
     ``cell_cache`` holds what depends on the cells alone (the window partitions of
-    :func:`mwl.sparse.window_partition`, keyed by their parameters); every tensor that
-    :meth:`replace` makes shares it, so the blocks of one resolution build a partition once
-    (and its host syncs happen once) instead of once per block.
+    :func:`mwl.sparse.window_partition` and the parent cells of :meth:`parents`, keyed by their
+    parameters); every tensor that :meth:`replace` makes shares it, so the blocks of one
+    resolution build a partition once (and its host syncs happen once) instead of once per
+    block. A :class:`mwl.sparse.SparsePlan` fills it for every stage of an encoder up front.
     """
 
     coords: Tensor
@@ -137,3 +148,15 @@ class SparseTensor:
         coarse = torch.cat([self.coords[:, :1], self.coords[:, 1:] // factor], dim=1)
         keys, inverse = torch.unique(linear_keys(coarse, self.resolution // factor), return_inverse=True)
         return keys_to_coords(keys, self.resolution // factor), inverse
+
+    def parents(self, factor: int) -> tuple[SparseTensor, Tensor]:
+        """The parent cells at ``resolution // factor`` as a tensor with no feature channels
+        (``[Mp, 0]``; its own ``cell_cache``) and the parent row of every cell ``[M]``: :meth:`coarsen`
+        on the first call (one host sync), then read from ``cell_cache`` (where a plan puts them)."""
+        key = parents_key(factor)
+        if key not in self.cell_cache:
+            coords, parent = self.coarsen(factor)  # (Mp, 4), (M,)
+            empty = self.feats.new_zeros(coords.shape[0], 0)
+            coarse = SparseTensor(coords, empty, self.resolution // factor, self.batch_size)
+            self.cell_cache[key] = coarse, parent
+        return self.cell_cache[key]
