@@ -34,6 +34,7 @@ ORDER = (
     "memory",
     "train",
     "gpu",
+    "paper_rehearsal",
     "generat",
     "predict",
     "metrics",
