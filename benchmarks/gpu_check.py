@@ -217,6 +217,18 @@ def training(presets, meshes, device: str, deadline: Deadline, steps: int, varia
     return rows
 
 
+def suppress_eos(model):
+    """Make ``model`` never sample EOS (a hook on the level-0 head), so a generation decodes all its
+    rows; returns the hook's handle (``.remove()`` undoes it)."""
+    eos = model.grid.eos
+
+    def no_eos(module, args, logits):
+        logits[..., eos] -= 1e4
+        return logits
+
+    return model.decoder.heads[0].register_forward_hook(no_eos)
+
+
 def _generate_once(model, coords, points, sampling, caches: tuple[bool, bool]):
     """One seeded generation of ``model`` (caches: self-attention, cross-attention)."""
     from mwl.model.generate import sample
@@ -241,13 +253,7 @@ def generation(
 
     torch.manual_seed(0)
     model = MeshWeaver(ModelConfig.preset(preset)).to(device).eval()
-    eos = model.grid.eos
-
-    def no_eos(module, args, logits):
-        logits[..., eos] -= 1e4
-        return logits
-
-    model.decoder.heads[0].register_forward_hook(no_eos)
+    suppress_eos(model)
     modes = {"none": (False, False), "self": (True, False), "self+cross": (True, True)}
     plan = [(mode, 1) for mode in modes] + [("self+cross", b) for b in batches]
     one = as_batch(condition, "cpu")

@@ -37,7 +37,8 @@ import numpy as np
 import torch
 
 from benchmarks import REPO, shared_meshes_dir
-from benchmarks.counters import SyncCounter, flop_counter
+from benchmarks.counters import count_both
+from benchmarks.gpu_check import suppress_eos
 from benchmarks.run_all import machine
 from benchmarks.wrapping import flatten_like_fsdp
 from mwl.model.grid import Grid
@@ -131,7 +132,7 @@ def ideal_flops(config, batch, prune: float | None) -> dict[str, float]:
                 slots = len(coarse[0]) + 1  # every level-0 cell of the mesh and the null slot
                 heads += n * 2 * 2 * d * slots
             else:  # the occupied children of each row's parent cell, and the null slot
-                children = _children_per_parent(coarse[lv - 1], coarse[lv], config.partition[lv])
+                children = _children_per_parent(coarse[lv], config.partition[lv])
                 parents = _row_parents(tokens, grid, lv)
                 slots = np.array([children.get(tuple(p), 0) + 1 for p in parents], dtype=np.float64)
                 heads += 2 * 2 * d * slots.sum() * (kept / max(vertex_rows, 1))
@@ -184,8 +185,8 @@ def ideal_flops(config, batch, prune: float | None) -> dict[str, float]:
     }
 
 
-def _children_per_parent(parents: np.ndarray, children: np.ndarray, d: int) -> dict[tuple, int]:
-    """Occupied level-l cells inside each occupied level-(l-1) cell."""
+def _children_per_parent(children: np.ndarray, d: int) -> dict[tuple, int]:
+    """Occupied level-l ``children`` cells inside each occupied level-(l-1) cell (``children // d``)."""
     keys, counts = np.unique(children // d, axis=0, return_counts=True)
     return {tuple(k): int(n) for k, n in zip(keys, counts, strict=True)}
 
@@ -226,22 +227,25 @@ def train_step(model, batch, run) -> dict:
         fused=True,  # as configure_optimizers on a GPU: one kernel, no per-parameter step sync
     )
     model.train()
-    start = time.perf_counter()
-    with SyncCounter() as syncs, flop_counter() as flops:
+
+    def step() -> tuple[torch.Tensor, torch.Tensor]:
         with torch.autocast("cpu", dtype=torch.bfloat16):
             loss = model(batch)["loss"]
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), run["clip"])
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
-    seconds = time.perf_counter() - start
+        return loss.detach(), grad_norm
+
+    start = time.perf_counter()
+    (loss, grad_norm), syncs, flops = count_both(step)
     return {
-        "loss": float(loss.detach()),
+        "loss": float(loss),
         "grad_norm": float(grad_norm),
         "syncs": syncs.total,
         "syncs_by_op": dict(syncs.by_op),
-        "flops": int(flops.get_total_flops()),
-        "seconds": seconds,
+        "flops": flops,
+        "seconds": time.perf_counter() - start,
     }
 
 
@@ -251,35 +255,34 @@ def generate_rows(model, batch, sampling, rows: int) -> dict:
 
     from mwl.model.generate import sample
 
-    eos = model.grid.eos
-
-    def no_eos(module, args, logits):
-        logits[..., eos] -= 1e4
-        return logits
-
-    hook = model.decoder.heads[0].register_forward_hook(no_eos)
+    hook = suppress_eos(model)
     model.eval()
-    start = time.perf_counter()
     # the orientation guard as on an accelerator: on the CPU it asks scipy's k-d trees instead,
     # which reads the anchors into numpy every row (faster there, but not what a GPU runs)
     on_device = patch("mwl.model.generate._use_trees", lambda device: False)
+
+    def run() -> torch.Tensor:
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+            generator = torch.Generator().manual_seed(0)
+            return sample(
+                model,
+                batch.voxel_coords,
+                batch.points,
+                replace(sampling, max_steps=rows),
+                generator=generator,
+            )
+
+    start = time.perf_counter()
     try:
-        with on_device, SyncCounter() as syncs, flop_counter() as flops, torch.no_grad():
-            with torch.autocast("cpu", dtype=torch.bfloat16):
-                out = sample(
-                    model,
-                    batch.voxel_coords,
-                    batch.points,
-                    replace(sampling, max_steps=rows),
-                    generator=torch.Generator().manual_seed(0),
-                )
+        with on_device:
+            out, syncs, flops = count_both(run)
     finally:
         hook.remove()
     return {
         "rows": int(out.lengths.max()),
         "syncs": syncs.total,
         "syncs_by_op": dict(syncs.by_op),
-        "flops": int(flops.get_total_flops()),
+        "flops": flops,
         "seconds": time.perf_counter() - start,
     }
 

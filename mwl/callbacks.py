@@ -88,10 +88,14 @@ class GenerationEval(pl.Callback):
         self.every_n_epochs, self.num_samples = every_n_epochs, num_samples
         self.normalize = normalize
         given = dict(
-            temperature=temperature, top_p=top_p, top_k=top_k, orient=orient, surface=surface, rewind=rewind
+            temperature=temperature,
+            top_p=top_p,
+            top_k=top_k,
+            scaffold=None,  # the model config's default, as mwl predict's
+            orient=orient,
+            surface=surface,
+            rewind=rewind,
         )
-        if protocol == "paper":
-            given["scaffold"] = True
         settings = apply_protocol(protocol, given, "GenerationEval")
         self.protocol = protocol
         self.rewind = settings.pop("rewind")
