@@ -181,7 +181,10 @@ def evaluate(pred: Path, ref: Path, json_path: Path) -> dict:
 
 
 def baselines(heldout_dir: Path, out: Path) -> dict:
-    """The quantise floor at 32^3 and QEM at half the faces, scored like the predictions."""
+    """The quantise floor at 32^3 and QEM at half the faces, scored like the predictions.
+
+    Their ``median`` and ``mean`` are ``mwl-data evaluate``'s: the surface metrics, completeness
+    and the mesh-quality figures (``mwl.topology``; the mean of ``watertight`` is the share)."""
     results = {}
     for name, argv in (
         ("quantize_32", ["--method", "quantize", "--resolution", str(RESOLUTION)]),
@@ -199,25 +202,26 @@ def baselines(heldout_dir: Path, out: Path) -> dict:
 
 
 def output_stats(predictions: Path, report: dict) -> dict:
-    """EOS rate, output/input face ratio and the watertight share from the predict records."""
-    import trimesh
-
+    """EOS rate and output/input face ratio from the predict records; the mesh quality from the
+    eval report (``mwl.topology`` via ``mwl-data evaluate``): median boundary-edge ratio, vertices
+    per face, sliver share and components, and the watertight share (the mean of ``watertight``),
+    all over the successfully scored outputs."""
     records = [json.loads(p.read_text()) for p in sorted(predictions.glob("*.json"))]
-    ratios, watertight = [], 0
+    ratios = []
     ref_faces = {row["name"]: row["ref_faces"] for row in report["per_mesh"]}
     for record in records:
         if record["faces"] and ref_faces.get(record["name"]):
             ratios.append(record["faces"] / ref_faces[record["name"]])
-        if record["faces"]:
-            mesh = trimesh.load(record["output"], force="mesh", process=True)
-            watertight += bool(mesh.is_watertight)
     n = max(len(records), 1)
     ratios.sort()
+    median, mean = report.get("median", {}), report.get("mean", {})
+    quality = ("boundary_edge_ratio", "vertices_per_face", "sliver_share", "components")
     return {
         "count": len(records),
         "eos_rate": sum(bool(r["eos"]) for r in records) / n,
         "face_ratio_median": ratios[len(ratios) // 2] if ratios else float("nan"),
-        "watertight_share": watertight / n,
+        "watertight_share": mean.get("watertight", float("nan")),
+        **{f"{key}_median": median.get(key, float("nan")) for key in quality},
         "steps_median": sorted(r["steps"] for r in records)[len(records) // 2] if records else 0,
         "generation_seconds": sum(r["seconds"] / max(r["batch_size"], 1) for r in records),
         "sampling": records[0]["sampling"] if records else None,
@@ -285,18 +289,20 @@ def report_markdown(summary: dict, command: str) -> str:
         f"Corpus: {summary['corpus']}. Held out: {summary['heldout']}. Config `configs/learning.yaml`"
         f" ({summary['parameters'] / 1e6:.2f}M parameters), {trained}, {summary['threads']} torch thread(s).",
         "",
-        "| method | median CD | median HD | median NC | median abs NC | success |",
-        "| --- | ---: | ---: | ---: | ---: | ---: |",
+        "| method | median CD | median HD | median NC | median abs NC | median boundary edges |"
+        " watertight share | median v/f | median completeness | success |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for name, row in (
         ("mwl (this run)", ev),
         ("quantise floor 32^3", base["quantize_32"]),
         ("QEM 50 %", base["qem_50"]),
     ):
-        m = row["median"]
+        m, share = row["median"], row["mean"].get("watertight")  # older summaries lack the quality keys
         lines.append(
             f"| {name} | {fmt(m['cd'], 4)} | {fmt(m['hd'], 4)} | {fmt(m['nc'])} | {fmt(m['abs_nc'])} | "
-            f"{fmt(row['success_rate'], 2)} |"
+            f"{fmt(m.get('boundary_edge_ratio'))} | {fmt(share, 2)} | {fmt(m.get('vertices_per_face'), 2)} | "
+            f"{fmt(m.get('completeness'))} | {fmt(row['success_rate'], 2)} |"
         )
     floor = base["quantize_32"]["median"]["cd"]
     lines += [
@@ -312,7 +318,9 @@ def report_markdown(summary: dict, command: str) -> str:
         )
         + ".",
         f"Outputs: EOS rate {fmt(out['eos_rate'], 2)}, median output/input faces {fmt(out['face_ratio_median'], 2)},"
-        f" watertight {fmt(out['watertight_share'], 2)}, median decoded rows {out['steps_median']},"
+        f" watertight {fmt(out['watertight_share'], 2)} (of the scored outputs), median sliver share"
+        f" {fmt(out.get('sliver_share_median'))}, median components {fmt(out.get('components_median'), 1)},"
+        f" median decoded rows {out['steps_median']},"
         f" generation {out['generation_seconds']:.0f} s in all.",
         "Sampling: "
         + ", ".join(f"{k} {v}" for k, v in (out.get("sampling") or {}).items() if k in SHOWN_SAMPLING)

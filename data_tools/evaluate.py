@@ -1,5 +1,10 @@
 """Score predicted meshes against references (CD, HD, NC, |NC|) under the mwl-eval-v1 protocol.
 
+Every row also carries completeness and the reference-free mesh-quality figures of
+the prediction (``mwl.topology``: boundary and non-manifold edge ratios, watertight,
+vertices per face, sliver share, components); ``mean``/``median`` cover them too, so
+the mean of ``watertight`` is the watertight share of the successful predictions.
+
 ``mwl-data evaluate PRED REF`` pairs files by stem (``PRED/chair.obj`` with
 ``REF/chair.ply``; PRED and REF may also be single files), prints a table and
 optionally writes JSON. A reference without a prediction, or with an empty or
@@ -19,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from mwl.io import MESH_SUFFIXES, load_mesh
-from mwl.metrics import METRIC_KEYS, NORMALIZE_MODES, PRESETS, evaluate_meshes, failed_result, protocol_name
+from mwl.metrics import NORMALIZE_MODES, PRESETS, RESULT_KEYS, evaluate_meshes, failed_result, protocol_name
 from mwl.metrics import protocol_description as describe
 
 SUMMARY_KEYS = ("cd", "hd", "nc", "abs_nc")
@@ -90,8 +95,8 @@ def summarize(rows: list[dict], preset: str, normalize: str, seed: int) -> dict:
         "n_ok": len(ok),
         "success_rate": len(ok) / len(scored) if scored else float("nan"),
         "failures": FAILURE_RULE,
-        "mean": {key: stat(np.mean, key) for key in METRIC_KEYS},
-        "median": {key: stat(np.median, key) for key in METRIC_KEYS},
+        "mean": {key: stat(np.mean, key) for key in RESULT_KEYS},
+        "median": {key: stat(np.median, key) for key in RESULT_KEYS},
         "per_mesh": [{k: v for k, v in row.items() if k != "protocol"} for row in scored],
         "bad_references": [row for row in rows if "bad_reference" in row],
     }
@@ -115,8 +120,16 @@ def print_report(report: dict, unmatched: list[str]) -> None:
     def fmt(x: float, digits: int = 4) -> str:
         return "—" if x is None or not math.isfinite(x) else f"{x:.{digits}f}"
 
-    table = Table(title=f"protocol {report['protocol']}  (CD shown x10)")
-    for column in ("mesh", "faces pred/ref", "CD×10", "HD", "NC", "|NC|", "status"):
+    def yes_no(x: float) -> str:
+        return "—" if x is None or not math.isfinite(x) else ("yes" if x else "no")
+
+    table = Table(
+        title=f"protocol {report['protocol']}  (CD shown x10)",
+        caption="bnd: boundary-edge ratio, wt: watertight (mean: the share), v/f: vertices per face,"
+        " compl: completeness",
+    )
+    columns = ("mesh", "faces pred/ref", "CD×10", "HD", "NC", "|NC|", "bnd", "wt", "v/f", "compl", "status")
+    for column in columns:
         left = column in ("mesh", "status")
         table.add_column(column, justify="left" if left else "right", overflow="fold", no_wrap=not left)
     for row in report["per_mesh"]:
@@ -129,6 +142,10 @@ def print_report(report: dict, unmatched: list[str]) -> None:
             fmt(row["hd"]),
             fmt(row["nc"]),
             fmt(row["abs_nc"]),
+            fmt(row["boundary_edge_ratio"], 3),
+            yes_no(row["watertight"]),
+            fmt(row["vertices_per_face"], 2),
+            fmt(row["completeness"], 3),
             status,
         )
     mean = report["mean"]
@@ -140,6 +157,10 @@ def print_report(report: dict, unmatched: list[str]) -> None:
         fmt(mean["hd"]),
         fmt(mean["nc"]),
         fmt(mean["abs_nc"]),
+        fmt(mean["boundary_edge_ratio"], 3),
+        fmt(mean["watertight"], 2),  # the watertight share
+        fmt(mean["vertices_per_face"], 2),
+        fmt(mean["completeness"], 3),
         "",
     )
     console = Console()

@@ -14,7 +14,14 @@ numbers are comparable across runs, machines and peers:
 4. HD = max of the two directed maxima;
 5. NC = mean of the two directed mean cosines to the nearest sample's normal,
    |NC| the same with absolute cosines;
-6. a prediction without faces or with zero area scores NaN with ``ok = False``.
+6. completeness = share of reference samples whose nearest prediction sample lies
+   within ``COMPLETENESS_DISTANCE`` (0.05);
+7. a prediction without faces or with zero area scores NaN with ``ok = False``.
+
+Beside these, every result carries the reference-free mesh-quality figures of
+:func:`mwl.topology.topology_metrics` (boundary and non-manifold edge ratios,
+watertight, vertices per face, sliver share, components) of the prediction as
+given. Neither addition changes a figure above, so the version stays ``mwl-eval-v1``.
 
 Pure numpy + scipy (no torch), so evaluation runs anywhere.
 """
@@ -29,13 +36,27 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from mwl.geometry import Normalization, normalization_of, validate_mesh
+from mwl.topology import MESH_KEYS, SLIVER_DEGREES, TOPOLOGY_KEYS, topology_metrics
 from mwl.voxels import sample_surface as voxel_sample_surface
 
 PROTOCOL_VERSION = "mwl-eval-v1"
 HALF_EXTENT = 0.95  # normalised meshes span [-0.95, 0.95] along their longest side
 NormalizeMode = Literal["each", "reference"]
 NORMALIZE_MODES: tuple[str, ...] = ("each", "reference")
-METRIC_KEYS: tuple[str, ...] = ("cd", "cd_pred_to_ref", "cd_ref_to_pred", "hd", "nc", "abs_nc")
+# About one cell of a 32^3 grid over the normalised side 1.9 (1.9 / 32 = 0.059): a reference
+# sample counts as covered when the prediction passes within that distance of it.
+COMPLETENESS_DISTANCE = 0.05
+METRIC_KEYS: tuple[str, ...] = (
+    "cd",
+    "cd_pred_to_ref",
+    "cd_ref_to_pred",
+    "hd",
+    "nc",
+    "abs_nc",
+    "completeness",
+)  # what point_metrics returns
+# Every number of an evaluate_meshes result: the metrics above, then the mesh-quality figures.
+RESULT_KEYS: tuple[str, ...] = METRIC_KEYS + tuple(k for k in TOPOLOGY_KEYS if k not in METRIC_KEYS)
 
 
 @dataclass(frozen=True)
@@ -75,6 +96,17 @@ def protocol_description(preset: str = "default", normalize: str = "each", seed:
         "hd": "max of the two directed maximum nearest-neighbour distances",
         "nc": "mean of the two directed mean cosines between sample normals and their nearest sample's normal",
         "abs_nc": "as nc with |cos|",
+        "completeness": f"share of reference samples whose nearest prediction sample lies within"
+        f" {COMPLETENESS_DISTANCE} (ref->pred), meshes in [-0.95, 0.95]",
+        "mesh_quality": "of the prediction as given, without the reference, after merging vertices"
+        " whose coordinates agree when rounded to 1e-9 of its bounding-box diagonal; faces with a"
+        " repeated vertex are left out of the edge counts and components",
+        "boundary_edge_ratio": "undirected edges used by exactly one face / all distinct undirected edges",
+        "non_manifold_edge_ratio": "undirected edges used by more than two faces / all distinct undirected edges",
+        "watertight": "1 when every edge is used by exactly two faces, else 0; its mean is the watertight share",
+        "vertices_per_face": "distinct vertices the faces use / faces",
+        "sliver_share": f"share of faces with a repeated vertex, zero area or an angle below {SLIVER_DEGREES:g} degrees",
+        "components": "connected components of the faces, two faces joined when they share an edge",
     }
 
 
@@ -191,8 +223,9 @@ class ReferenceCache:
 
 
 def failed_result(protocol: str, error: str) -> dict:
-    """The result of a prediction that cannot be scored: NaN metrics, ``ok = False``."""
-    return {**dict.fromkeys(METRIC_KEYS, float("nan")), "ok": False, "error": error, "protocol": protocol}
+    """The result of a prediction that cannot be scored: NaN for every figure (:data:`RESULT_KEYS`,
+    mesh quality included), ``ok = False``."""
+    return {**dict.fromkeys(RESULT_KEYS, float("nan")), "ok": False, "error": error, "protocol": protocol}
 
 
 def point_metrics(
@@ -202,7 +235,11 @@ def point_metrics(
     ref_normals: np.ndarray,
     ref_tree: cKDTree | None = None,
 ) -> dict[str, float]:
-    """CD (and both directions), HD, NC and |NC| between two oriented point sets."""
+    """CD (and both directions), HD, NC, |NC| and completeness between two oriented point sets.
+
+    Completeness is the share of ``ref_points`` whose nearest prediction point lies
+    within :data:`COMPLETENESS_DISTANCE`, read off the ref->pred distances CD already needs.
+    """
     ref_tree = cKDTree(ref_points) if ref_tree is None else ref_tree
     d_pr, i_pr = ref_tree.query(pred_points, k=1)  # (Np,): nearest reference sample of each pred sample
     d_rp, i_rp = cKDTree(pred_points).query(ref_points, k=1)  # (Nr,)
@@ -215,6 +252,7 @@ def point_metrics(
         "hd": float(max(d_pr.max(), d_rp.max())),
         "nc": float(0.5 * (cos_pr.mean() + cos_rp.mean())),
         "abs_nc": float(0.5 * (np.abs(cos_pr).mean() + np.abs(cos_rp).mean())),
+        "completeness": float(np.count_nonzero(d_rp <= COMPLETENESS_DISTANCE) / len(d_rp)),
     }
 
 
@@ -233,9 +271,12 @@ def evaluate_meshes(
     Give the reference either as ``ref_vertices, ref_faces`` or precomputed as
     ``reference`` (from :func:`reference_samples` / :class:`ReferenceCache`; its
     preset and seed then apply). Returns ``{"cd", "cd_pred_to_ref",
-    "cd_ref_to_pred", "hd", "nc", "abs_nc", "ok", "error", "protocol"}``; a
-    prediction that is malformed, has no faces or zero area gives NaN metrics,
-    ``ok = False`` and the reason in ``error``. A bad reference raises
+    "cd_ref_to_pred", "hd", "nc", "abs_nc", "completeness", "boundary_edge_ratio",
+    "non_manifold_edge_ratio", "watertight", "vertices_per_face", "sliver_share",
+    "components", "ok", "error", "protocol"}`` (the mesh-quality figures of
+    :func:`mwl.topology.topology_metrics`, computed on the prediction as given); a
+    prediction that is malformed, has no faces or zero area gives NaN for every
+    figure, ``ok = False`` and the reason in ``error``. A bad reference raises
     ``ValueError`` (it is the caller's data, not the model's failure).
     """
     if reference is None:
@@ -263,4 +304,5 @@ def evaluate_meshes(
             protocol, message if message.startswith("prediction") else f"prediction: {message}"
         )
     metrics = point_metrics(points, normals, reference.points, reference.normals, reference.tree)
-    return {**metrics, "ok": True, "error": None, "protocol": protocol}
+    quality = topology_metrics(pred_vertices, pred_faces)
+    return {**metrics, **{k: quality[k] for k in MESH_KEYS}, "ok": True, "error": None, "protocol": protocol}

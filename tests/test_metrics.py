@@ -7,6 +7,7 @@ import pytest
 import trimesh
 
 from mwl.metrics import (
+    COMPLETENESS_DISTANCE,
     METRIC_KEYS,
     PROTOCOLS,
     ReferenceCache,
@@ -49,6 +50,41 @@ def test_point_metrics_match_brute_force(rng):
     assert got["hd"] == pytest.approx(max(dist.min(axis=1).max(), dist.min(axis=0).max()), rel=1e-12)
     assert got["nc"] == pytest.approx(0.5 * (cos_pr.mean() + cos_rp.mean()), rel=1e-12)
     assert got["abs_nc"] == pytest.approx(0.5 * (np.abs(cos_pr).mean() + np.abs(cos_rp).mean()), rel=1e-12)
+    completeness = (dist.min(axis=0) <= COMPLETENESS_DISTANCE).mean()
+    assert 0 < completeness < 1  # some reference points are covered, some not: the case can fail
+    assert got["completeness"] == pytest.approx(completeness, rel=1e-12)
+    assert tuple(got) == METRIC_KEYS
+
+
+# The six figures of the fixed pair below as the protocol computed them before completeness and
+# the mesh-quality keys were added (which compute them bit for bit as before).
+FIXED_PAIR = {
+    ("10k", "each"): {
+        "cd": 0.34765850519351593,
+        "cd_pred_to_ref": 0.1681915406749785,
+        "cd_ref_to_pred": 0.17946696451853744,
+        "hd": 0.31750495691937636,
+        "nc": -0.9695627571464487,
+        "abs_nc": 0.9695627571464487,
+    },
+    ("bpt", "reference"): {
+        "cd": 0.20835122648453522,
+        "cd_pred_to_ref": 0.10288148983975827,
+        "cd_ref_to_pred": 0.10546973664477695,
+        "hd": 0.21464013265408274,
+        "nc": -0.9623982623319235,
+        "abs_nc": 0.9623982623319235,
+    },
+}
+
+
+@pytest.mark.parametrize(("preset", "normalize"), list(FIXED_PAIR))
+def test_existing_figures_are_unchanged_on_a_fixed_pair(preset, normalize):
+    v, f = sphere()
+    pred = (v + 0.01 * np.sin(7 * v))[:, ::-1] * [1.0, 0.8, 1.2]  # wobbled, mirrored, stretched
+    result = evaluate_meshes(pred, f, v, f, preset=preset, normalize=normalize, seed=5)
+    for key, value in FIXED_PAIR[preset, normalize].items():
+        assert result[key] == pytest.approx(value, rel=1e-12, abs=0), key
 
 
 def test_sample_surface_is_area_uniform_and_on_the_faces(rng):

@@ -62,8 +62,15 @@ def test_report_counts_missing_and_empty_predictions_as_failures(folders, tmp_pa
     assert rows["cone"]["cd"] is None  # NaN is written as null: strict JSON
     assert rows["box"]["nc"] < -0.9 < 0.9 < rows["box"]["abs_nc"]
     ok = [rows["ball"], rows["box"]]
-    for key in ("cd", "hd", "nc", "abs_nc"):
+    for key in ("cd", "hd", "nc", "abs_nc", "completeness", "vertices_per_face"):
         assert report["mean"][key] == pytest.approx(np.mean([row[key] for row in ok]))
+    # the mesh-quality figures of the predictions, per mesh and in mean/median; null for failures
+    for row in ok:
+        assert row["watertight"] == 1.0 and row["boundary_edge_ratio"] == 0.0 and row["components"] == 1
+        assert 0 < row["completeness"] <= 1 and row["sliver_share"] == 0.0
+    assert rows["box"]["vertices_per_face"] == pytest.approx(8 / 12)
+    assert report["mean"]["watertight"] == 1.0 and report["median"]["non_manifold_edge_ratio"] == 0.0
+    assert all(rows["cone"][key] is None for key in ("watertight", "components", "completeness"))
     assert [bad["name"] for bad in report["bad_references"]] == ["broken"]
     assert report["unmatched_predictions"] == ["extra"]
 

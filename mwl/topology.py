@@ -1,0 +1,163 @@
+"""Mesh quality without a reference: boundary, manifoldness, watertightness, slivers, components.
+
+Chamfer and normal figures say how close a generated surface lies to its reference,
+not whether it is a usable mesh: a cloud of disconnected triangles near the surface
+can score well while having open edges everywhere and three times the vertices a
+connected mesh needs. The figures here read only the predicted mesh itself, so they
+also apply where no reference exists (a point-cloud input, a text prompt).
+
+Every figure is computed after :func:`merge_coincident`, because mesh files often
+store a vertex once per face (STL always does); without the merge every edge would
+look like a boundary. Definitions (docs/evaluation.md, "Mesh quality without a
+reference"):
+
+- ``boundary_edge_ratio``: undirected edges used by exactly one face / distinct undirected edges;
+- ``non_manifold_edge_ratio``: edges used by more than two faces / distinct undirected edges;
+- ``watertight``: 1.0 when every edge is used by exactly two faces (trimesh's ``is_watertight``);
+- ``vertices_per_face``: distinct vertices the faces use / faces (about 0.5 for a closed
+  mesh of genus 0, 3 for a triangle soup);
+- ``sliver_share``: share of faces that are degenerate (a repeated vertex or zero area) or
+  have an interior angle below :data:`SLIVER_DEGREES`;
+- ``components``: connected components of the faces, two faces joined when they share an edge.
+
+Faces with a repeated vertex (after merging) span no surface and have no proper three
+edges: they are left out of the edge counts and the components, and counted as slivers.
+
+Pure numpy + scipy (no torch) and vectorised, like :mod:`mwl.metrics`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+SLIVER_DEGREES = 5.0  # a face with an interior angle below this counts as a sliver
+MERGE_TOLERANCE = 1e-9  # coordinates are rounded to this fraction of the bounding-box diagonal
+TOPOLOGY_KEYS: tuple[str, ...] = (
+    "boundary_edge_ratio",
+    "non_manifold_edge_ratio",
+    "watertight",
+    "vertices_per_face",
+    "sliver_share",
+    "components",
+    "completeness",  # needs the reference: computed by mwl.metrics.point_metrics
+)
+MESH_KEYS: tuple[str, ...] = TOPOLOGY_KEYS[:-1]  # what topology_metrics returns
+
+
+def _as_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Float64 vertices ``[V, 3]`` and int64 faces ``[F, 3]``; ``ValueError`` for bad shapes or indices."""
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces)
+    if faces.size == 0:
+        faces = faces.reshape(0, 3)
+    faces = faces.astype(np.int64)
+    if vertices.ndim != 2 or vertices.shape[1] != 3:
+        raise ValueError(f"vertices must have shape (V, 3), got {vertices.shape}")
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise ValueError(f"faces must have shape (F, 3), got {faces.shape}")
+    if not np.isfinite(vertices).all():
+        raise ValueError("vertices must be finite")
+    if faces.size and (faces.min() < 0 or faces.max() >= len(vertices)):
+        raise ValueError(f"face indices must lie in [0, {len(vertices)})")
+    return vertices, faces
+
+
+def merge_coincident(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One vertex per position: merge vertices whose coordinates are equal after rounding.
+
+    Coordinates are rounded to a grid of ``MERGE_TOLERANCE`` (1e-9) times the diagonal
+    of the bounding box of the vertices the faces use, so the rule does not depend on
+    the mesh's scale and absorbs the last-digit noise of a text file round trip;
+    vertices that are merely close stay apart. Returns ``(vertices [U, 3], faces
+    [F, 3])``: only the vertices the faces use, in the order of their rounded
+    coordinates (the first original of each group), and *all* faces re-indexed,
+    including those that became degenerate (a repeated index), so that the caller
+    decides what to do with them (:func:`topology_metrics` counts them as slivers).
+    """
+    vertices, faces = _as_mesh(vertices, faces)
+    if len(faces) == 0:
+        return vertices[:0], faces
+    used, local = np.unique(faces.reshape(-1), return_inverse=True)  # (U0,), (3F,)
+    points = vertices[used]  # (U0, 3)
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    step = MERGE_TOLERANCE * float(np.linalg.norm(hi - lo))
+    if step == 0.0:  # all used vertices at one position
+        keys = np.zeros((len(points), 3), dtype=np.int64)
+    else:
+        keys = np.round((points - lo) / step).astype(np.int64)  # (U0, 3), each in [0, 1e9]
+    _, first, group = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    return points[first], group.reshape(-1)[local.reshape(-1)].reshape(-1, 3)
+
+
+def _nan_metrics() -> dict[str, float | int]:
+    nan = float("nan")
+    return {
+        "boundary_edge_ratio": nan,
+        "non_manifold_edge_ratio": nan,
+        "watertight": 0.0,
+        "vertices_per_face": nan,
+        "sliver_share": nan,
+        "components": 0,
+    }
+
+
+def min_angles(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """The smallest interior angle of each face in degrees ``[F]`` (0 for a face with a zero-length edge).
+
+    Each corner's angle is ``atan2(|a x b|, a . b)`` of its two edge vectors, which
+    stays accurate for angles near 0 and 180 degrees, where ``arccos`` of the
+    normalised dot product loses its digits.
+    """
+    corners = vertices[faces]  # (F, 3, 3)
+    angles = []
+    for i in range(3):  # the three corners, not the faces
+        a = corners[:, (i + 1) % 3] - corners[:, i]  # (F, 3)
+        b = corners[:, (i + 2) % 3] - corners[:, i]
+        cross = np.linalg.norm(np.cross(a, b), axis=1)
+        angles.append(np.arctan2(cross, np.einsum("ij,ij->i", a, b)))
+    return np.degrees(np.min(angles, axis=0))  # (F,)
+
+
+def topology_metrics(vertices: np.ndarray, faces: np.ndarray) -> dict[str, float | int]:
+    """The reference-free quality figures of a triangle mesh (keys :data:`MESH_KEYS`).
+
+    Coincident vertices are merged first (:func:`merge_coincident`). Faces with a
+    repeated vertex index after the merge are left out of the edge counts and the
+    components and counted in ``sliver_share``. Ratios are Python floats,
+    ``components`` an int, so the dict is JSON-ready. A mesh without faces gives
+    NaN ratios, ``watertight`` 0.0 and ``components`` 0; a mesh whose faces are all
+    degenerate has no edges: NaN edge ratios, ``watertight`` 0.0, ``components`` 0.
+    Raises ``ValueError`` for arrays of the wrong shape, non-finite vertices or
+    out-of-range indices.
+    """
+    vertices, faces = merge_coincident(vertices, faces)
+    n_faces = len(faces)
+    if n_faces == 0:
+        return _nan_metrics()
+    degenerate = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 2] == faces[:, 0])
+    slivers = degenerate.copy()
+    proper = faces[~degenerate]  # (M, 3)
+    slivers[~degenerate] = ~(min_angles(vertices, proper) >= SLIVER_DEGREES)  # NaN angles count too
+    result = _nan_metrics()
+    result["vertices_per_face"] = float(len(np.unique(faces)) / n_faces)
+    result["sliver_share"] = float(slivers.mean())
+    if len(proper) == 0:
+        return result
+    # Undirected edges: both ends sorted, one int64 key per edge.
+    edges = np.sort(proper[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)  # (3M, 2), face-major
+    keys = edges[:, 0] * np.int64(len(vertices)) + edges[:, 1]
+    _, edge_of, uses = np.unique(keys, return_inverse=True, return_counts=True)  # (3M,), (E,)
+    edge_of = edge_of.reshape(-1)
+    n_edges = len(uses)
+    result["boundary_edge_ratio"] = float(np.count_nonzero(uses == 1) / n_edges)
+    result["non_manifold_edge_ratio"] = float(np.count_nonzero(uses > 2) / n_edges)
+    result["watertight"] = 1.0 if bool((uses == 2).all()) else 0.0
+    # Faces and edges as the nodes of one graph, each face joined to its three edges: every
+    # edge node touches a face, so its components are exactly the edge-connected face sets.
+    m = len(proper)
+    face_of = np.repeat(np.arange(m, dtype=np.int64), 3)
+    graph = coo_matrix((np.ones(3 * m, dtype=np.int8), (face_of, m + edge_of)), shape=(m + n_edges,) * 2)
+    result["components"] = int(connected_components(graph, directed=False)[0])
+    return result
