@@ -54,10 +54,13 @@ class GenerationEval(pl.Callback):
             orientation guard on, the surface guard off by default).
         rewind: flip each generated face whose normal opposes the condition's surface normal at
             its centroid, as ``mwl predict`` does by default (:func:`mwl.geometry.rewind_faces`).
+        weld: stitch boundary edges whose ends lie within one grid cell before scoring, as
+            ``mwl predict --writer.weld true`` (:func:`mwl.weld.weld_cells`; ours, not the
+            paper's). Off by default.
         seed: generation and sampling seed (rank added), so runs are comparable.
         prefix: metric name prefix.
         protocol: ``mwl`` (the settings above as given) or ``paper``: sample and decode as the
-            MeshWeaver paper does (temperature 0.5, the scaffold, no guards, no winding repair),
+            MeshWeaver paper does (temperature 0.5, the scaffold, no guards, no winding repair, no weld),
             as ``mwl predict --writer.protocol paper`` (``mwl.predict.sampling.PAPER_SETTINGS``).
         preview: how many of rank 0's generated meshes to draw beside their references each time
             (0: none). The sheet is written to ``<log dir>/previews/<prefix>-step<N>.png`` and
@@ -78,6 +81,7 @@ class GenerationEval(pl.Callback):
         orient: bool = True,
         surface: bool = False,
         rewind: bool = True,
+        weld: bool = False,
         seed: int = 0,
         prefix: str = "val_gen",
         preview: int = 0,
@@ -95,10 +99,11 @@ class GenerationEval(pl.Callback):
             orient=orient,
             surface=surface,
             rewind=rewind,
+            weld=weld,
         )
         settings = apply_protocol(protocol, given, "GenerationEval")
         self.protocol = protocol
-        self.rewind = settings.pop("rewind")
+        self.rewind, self.weld = settings.pop("rewind"), settings.pop("weld")
         self.sampling = SamplingConfig(seed=seed, max_steps=max_steps, **settings)
         self.seed, self.prefix, self.preview = seed, prefix, preview
         self.previews: list[tuple] = []  # (reference, prediction) as (vertices, faces) pairs
@@ -144,7 +149,7 @@ class GenerationEval(pl.Callback):
             reference = batch.tokens[i, : lengths[i]].cpu().numpy()
             tokens = tokens.cpu().numpy() if isinstance(tokens, torch.Tensor) else np.asarray(tokens)
             points = batch.points[i].cpu().numpy() if self.rewind else None  # (P, 6)
-            prediction = decode_mesh(tokenizer, tokens, points)[:2]
+            prediction = decode_mesh(tokenizer, tokens, points, weld=self.weld)[:2]
             row = self.score(tokenizer, prediction, reference, len(tokens))
             row["truncated"] = not (len(tokens) and tokens[-1, 0] == tokenizer.eos)  # cut at the row limit
             self.results.append(row)

@@ -65,7 +65,7 @@ def candidate_name(name: str, index: int) -> str:
 # How outputs are sampled and decoded under each named protocol. ``mwl``: the settings as given
 # (our defaults: the orientation guard and the winding repair on). ``paper``: exactly as the
 # MeshWeaver paper samples (temperature 0.5, the generation scaffold, one sample, no guard, no
-# repair, no refinement), whatever else the config says.
+# repair, no refinement, no weld), whatever else the config says.
 PROTOCOLS = ("mwl", "paper")
 PAPER_SETTINGS = {
     "temperature": 0.5,
@@ -78,6 +78,7 @@ PAPER_SETTINGS = {
     "candidates": 1,
     "rewind": False,
     "refine": False,
+    "weld": False,
 }
 
 

@@ -6,7 +6,7 @@ import logging
 from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import lightning as L
 import numpy as np
@@ -25,17 +25,40 @@ CHOICE_SAMPLES = 4096  # surface samples of each candidate scored against the co
 
 
 def decode_mesh(
-    tokenizer, tokens: np.ndarray, points: np.ndarray | None = None
-) -> tuple[np.ndarray, np.ndarray, int]:
+    tokenizer, tokens: np.ndarray, points: np.ndarray | None = None, weld: bool = False
+) -> tuple[np.ndarray, np.ndarray, int, int]:
     """The mesh of generated token rows ``[L, n_levels]``: vertices ``[V, 3]`` in the normalised
-    cube, faces, and how many faces the winding repair flipped. With the condition's ``points``
-    ``[P, 6]``, faces wound against their surface normals are flipped
-    (:func:`mwl.geometry.rewind_faces`); without, they stay as the model wound them."""
+    cube, faces, how many faces the winding repair flipped and how many vertices the weld merged.
+    With ``weld``, boundary edges whose ends lie within one grid cell are first stitched on the
+    cells (:func:`mwl.weld.weld_cells`). With the condition's ``points`` ``[P, 6]``, faces wound
+    against their surface normals are flipped (:func:`mwl.geometry.rewind_faces`); without, they
+    stay as the model wound them."""
     cells, faces = tokenizer.decode(tokens)
+    welded = 0
+    if weld:
+        from mwl.weld import weld_cells
+
+        cells, faces, welded = weld_cells(cells, faces)
     vertices = dequantize(cells, tokenizer.resolution)  # (V, 3)
     if points is None:
-        return vertices, faces, 0
-    return vertices, *rewind_faces(vertices, faces, points)
+        return vertices, faces, 0, welded
+    return vertices, *rewind_faces(vertices, faces, points), welded
+
+
+def stack_candidates(arrays: Sequence[np.ndarray]) -> np.ndarray:
+    """Candidates' token rows ``[L_i, n_levels]`` as one int64 array ``[n, L_max, n_levels]``,
+    each padded with rows of -1 (``PAD``) to the longest."""
+    longest = max(len(a) for a in arrays)
+    out = np.full((len(arrays), longest, arrays[0].shape[1]), -1, dtype=np.int64)
+    for i, array in enumerate(arrays):
+        out[i, : len(array)] = array
+    return out
+
+
+def read_candidates(path: Path | BinaryIO) -> list[np.ndarray]:
+    """The candidates of a ``<name>.candidates.npy`` (:func:`stack_candidates`), padding removed."""
+    stacked = np.load(path, allow_pickle=False)  # (n, L_max, n_levels)
+    return [rows[: int((rows[:, 0] != -1).sum())] for rows in stacked]
 
 
 def condition_distance(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> float:
@@ -112,16 +135,24 @@ class MeshPredictionWriter(BasePredictionWriter):
             the input surface onto it (the nearest of ``REFINE_SAMPLES`` samples of a mesh
             input, or of a point cloud's own points; :func:`mwl.geometry.snap_to_surface`).
             The connectivity stays the model's; the vertices leave the grid. Off by default.
+        weld: Weld: after decoding, before the winding repair, stitch pairs of boundary edges
+            whose ends lie within one grid cell of each other by merging those vertices on the
+            grid (:func:`mwl.weld.weld_cells`), for the seams where the model wrote a new vertex
+            a cell away instead of reusing its neighbour's. Ours: the MeshWeaver paper never
+            merges vertices after decoding. Off by default. See docs/model.md.
         metrics: Score each output against its input surface with ``mwl.metrics``.
         metrics_preset: ``mwl.metrics`` preset (``default`` = 100K samples, ``10k``, ``bpt``).
         preview: Also write ``OUT/<name>.png`` (input and output, several views).
         suffix: Mesh format of the outputs (``obj``, ``ply``, ``glb``, ``stl``, ``off``).
         save_tokens: Also write the generated token rows as ``OUT/<name>.tokens.npy`` (int64
-            ``[L, n_levels]``), for analyses of the sequences themselves.
+            ``[L, n_levels]``), for analyses of the sequences themselves; with more than one
+            candidate also every candidate's as ``OUT/<name>.candidates.npy`` (int64
+            ``[n, L_max, n_levels]``, padded with -1 rows; :func:`read_candidates`), what
+            ``mwl-data pairs`` builds preference pairs from.
         protocol: ``mwl`` (the settings above as given) or ``paper``: sample and decode exactly
             as the MeshWeaver paper does, whatever the settings above say: temperature 0.5, no
             top-p/top-k, the generation scaffold, one candidate, no orientation, surface or
-            coverage guard, no winding repair, no refinement (``mwl.predict.sampling.PAPER_SETTINGS``;
+            coverage guard, no winding repair, no refinement, no weld (``mwl.predict.sampling.PAPER_SETTINGS``;
             each replaced setting is logged). See docs/evaluation.md.
     """
 
@@ -141,6 +172,7 @@ class MeshPredictionWriter(BasePredictionWriter):
         candidates: int = 1,
         rewind: bool = True,
         refine: bool = False,
+        weld: bool = False,
         metrics: bool = True,
         metrics_preset: str = "default",
         preview: bool = False,
@@ -161,10 +193,12 @@ class MeshPredictionWriter(BasePredictionWriter):
             candidates=candidates,
             rewind=rewind,
             refine=refine,
+            weld=weld,
         )
         settings = apply_protocol(protocol, given, "writer")
         self.protocol = protocol
         self.rewind, self.refine = settings.pop("rewind"), settings.pop("refine")
+        self.weld = settings.pop("weld")
         self.sampling = SamplingConfig(seed=seed, max_faces=max_faces, max_steps=max_steps, **settings)
         self.metrics, self.metrics_preset, self.preview = metrics, metrics_preset, preview
         self.suffix = suffix.lstrip(".").lower()
@@ -209,10 +243,11 @@ class MeshPredictionWriter(BasePredictionWriter):
         tokenizer = pl_module.tokenizer
         arrays = [np.asarray(t) for t in result.get("candidates") or [result["tokens"]]]
         points = item.points if self.rewind else None  # (P, 6)
-        decoded = [decode_mesh(tokenizer, t, points) for t in arrays]  # best of n: one per candidate
-        scores = [condition_distance(v, f, item.points) for v, f, _ in decoded] if len(arrays) > 1 else [0.0]
+        # best of n: one per candidate, each welded (when on) before it is scored
+        decoded = [decode_mesh(tokenizer, t, points, self.weld) for t in arrays]
+        scores = [condition_distance(v, f, item.points) for v, f, *_ in decoded] if len(arrays) > 1 else [0.0]
         chosen = int(np.argmin(scores))
-        tokens, (normalized, faces, rewound) = arrays[chosen], decoded[chosen]
+        tokens, (normalized, faces, rewound, welded) = arrays[chosen], decoded[chosen]
         vertices = item.normalization.invert(normalized)  # (V, 3) input frame
         snapped = 0
         if self.refine:
@@ -221,6 +256,8 @@ class MeshPredictionWriter(BasePredictionWriter):
         save_mesh(mesh_path, vertices, faces)
         if self.save_tokens:
             write_npy(self.output_dir / f"{item.name}.tokens.npy", tokens.astype(np.int64))
+            if len(arrays) > 1:
+                write_npy(self.output_dir / f"{item.name}.candidates.npy", stack_candidates(arrays))
         record: dict[str, Any] = {
             "name": item.name,
             "input": item.path,
@@ -230,6 +267,7 @@ class MeshPredictionWriter(BasePredictionWriter):
             "vertices": int(len(vertices)),
             "rewound": rewound,
             "snapped": snapped,
+            "welded": welded,
             "steps": int(len(tokens)),
             "candidates": len(decoded),
             "chosen": chosen,
@@ -241,6 +279,7 @@ class MeshPredictionWriter(BasePredictionWriter):
             "sampling": asdict(self.sampling),
             "rewind": self.rewind,
             "refine": self.refine,
+            "weld": self.weld,
             "tokenizer": tokenizer.config(),
             "frame": "input",
             "normalization": {"center": list(item.normalization.center), "scale": item.normalization.scale},
@@ -263,7 +302,10 @@ class MeshPredictionWriter(BasePredictionWriter):
         return snap_to_surface(vertices, surface, reach=item.normalization.scale / resolution)
 
     def score(self, item: PredictItem, vertices: np.ndarray, faces: np.ndarray) -> dict[str, Any]:
-        """``mwl.metrics`` of the output against the input surface (NaN with ``ok: false`` on failure)."""
+        """``mwl.metrics`` of the output against the input surface (NaN with ``ok: false`` on failure).
+
+        ``evaluate_meshes`` also returns the output's mesh-quality figures (``mwl.topology``) and
+        its completeness, for a point cloud against the input points themselves."""
         from mwl.metrics import evaluate_meshes, failed_result, protocol_name
 
         if len(faces) == 0:
