@@ -21,6 +21,7 @@ COMMANDS: dict[str, str] = {
     "evaluate": "data_tools.evaluate",
     "baseline": "data_tools.baseline",
     "render": "data_tools.render",
+    "pairs": "data_tools.pairs",
 }
 
 

@@ -42,3 +42,24 @@ class MeshBatch:
         """:meth:`num_tokens` as a 0-d float32 tensor on the batch's device, read without waiting
         for the device (exact up to 2^24 rows, the precision Lightning logs in)."""
         return self.lengths.sum().float()
+
+
+@dataclass
+class PreferenceBatch:
+    """B preference pairs (``mwl-data pairs``) as one ``MeshBatch`` of 2B sequences: items
+    ``0 .. B-1`` the chosen sequences, ``B .. 2B-1`` the rejected ones, item ``B + i`` with the
+    condition (voxels, points) of item ``i``. One batch, so the model encodes and decodes both
+    halves in one pass."""
+
+    both: MeshBatch
+
+    @property
+    def batch_size(self) -> int:
+        """Pairs in the batch."""
+        return self.both.batch_size // 2
+
+    def to(self, device: torch.device | str) -> PreferenceBatch:
+        return PreferenceBatch(self.both.to(device))
+
+    def token_count(self) -> torch.Tensor:
+        return self.both.token_count()

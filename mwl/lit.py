@@ -17,18 +17,19 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import replace
+from dataclasses import asdict, replace
 from functools import cached_property
 from typing import Any
 
 import lightning as L
 import torch
 
-from mwl.batch import MeshBatch
+from mwl.batch import MeshBatch, PreferenceBatch
 from mwl.model import MeshWeaver, ModelConfig
 from mwl.model.config import TINY
 from mwl.model.generate import DEFAULT_SAMPLING
 from mwl.predict import GenerationProgress, PredictBatch, SamplingConfig, candidate_name, input_seed
+from mwl.preference import PreferenceConfig, frozen_reference, preference_loss
 from mwl.pretrained import load_state, read_pretrained
 
 
@@ -58,6 +59,10 @@ class MeshWeaverModule(L.LightningModule):
         compile: Compile every transformer block of the decoder and both encoders with
             ``torch.compile(dynamic=True)`` (:func:`compile_blocks`); a training switch, not
             part of the architecture: checkpoints load with it on or off.
+        preference: Post-training by DPO on preference pairs (``mwl-data pairs``, with
+            ``data.pairs: true``) against a frozen reference model (``preference.reference``,
+            default ``init_weights``); ``None``: maximum likelihood. Validation stays the
+            teacher-forced loss of the validation shards. See docs/posttraining.md.
     """
 
     def __init__(
@@ -71,17 +76,29 @@ class MeshWeaverModule(L.LightningModule):
         betas: tuple[float, float] = (0.9, 0.95),
         init_weights: str | None = None,
         compile: bool = False,
+        preference: PreferenceConfig | None = None,
     ) -> None:
         super().__init__()
         if not 0 <= min_lr <= lr:
             raise ValueError(f"need 0 <= min_lr <= lr, got min_lr={min_lr}, lr={lr}")
         if not isinstance(arch, ModelConfig):
             raise TypeError(f"arch must be a ModelConfig, got {type(arch).__name__}")
+        if isinstance(preference, dict):  # Lightning's load_from_checkpoint passes the saved dict
+            preference = PreferenceConfig(**preference)
+        if preference is not None and (preference.reference or init_weights) is None:
+            raise ValueError(
+                "model.preference needs a reference model: set preference.reference or init_weights"
+            )
         start = read_pretrained(init_weights) if init_weights else None
         if start is not None and arch is TINY:  # not given: the source's architecture
             arch = ModelConfig.from_dict(start.model)
         self.save_hyperparameters()
         self.hparams["init_weights"] = None  # the weights travel in the checkpoint itself
+        if preference is not None and preference.reference is None:  # a resumed run finds it again
+            preference = replace(preference, reference=str(init_weights))
+        self.preference = preference
+        self.hparams["preference"] = None if preference is None else asdict(preference)
+        self._reference: list[torch.nn.Module] = []  # the frozen reference, built on first use
         self.init_weights_steps = start.steps if start is not None else 0
         self.sampling: SamplingConfig = DEFAULT_SAMPLING  # predict_step's; the writer hands its own over
         self._build(replace(arch))  # a copy: the default is shared
@@ -127,8 +144,36 @@ class MeshWeaverModule(L.LightningModule):
             )
         return out["loss"]
 
-    def training_step(self, batch: MeshBatch, batch_idx: int) -> torch.Tensor:
+    def training_step(self, batch: MeshBatch | PreferenceBatch, batch_idx: int) -> torch.Tensor:
+        if (self.preference is not None) != isinstance(batch, PreferenceBatch):
+            raise ValueError(
+                "model.preference trains on preference pairs and needs data.pairs: true (and the"
+                " other way round); see docs/posttraining.md"
+            )
+        if isinstance(batch, PreferenceBatch):
+            return self._preference_step(batch)
         return self._step(batch, "train")
+
+    def _preference_step(self, batch: PreferenceBatch) -> torch.Tensor:
+        """DPO on a batch of pairs: both halves scored by the policy and the frozen reference."""
+        both = batch.both
+        policy = self.model.sequence_logprobs(both)  # (2B,)
+        with torch.no_grad():
+            reference = self.reference_model().sequence_logprobs(both)  # (2B,)
+        out = preference_loss(policy, reference, both.lengths, self.preference)
+        for name, value in out.items():
+            self.log(
+                f"train/{name}", value, batch_size=batch.batch_size, on_step=True, prog_bar=name == "loss"
+            )
+        self.log("train/tokens", batch.token_count(), batch_size=batch.batch_size, on_step=True)
+        return out["loss"]
+
+    def reference_model(self) -> torch.nn.Module:
+        """The frozen reference of ``preference`` on this module's device (built on first use;
+        not a submodule, so it is in no checkpoint, optimizer or DDP wrapper)."""
+        if not self._reference:
+            self._reference.append(frozen_reference(self.preference.reference, self.config, self.device))
+        return self._reference[0]
 
     def validation_step(self, batch: MeshBatch, batch_idx: int) -> torch.Tensor:
         return self._step(batch, "val")

@@ -3,7 +3,9 @@ bytes, and the per-shard record table that lets training start without reading a
 
 A shard ``{split}-{number:06d}.tar`` holds records ``KEY.tokens.npy``, ``KEY.voxels.npy``,
 ``KEY.points.npy``, ``KEY.meta.json`` and, with ``prepare --store-mesh``, ``KEY.mesh_vertices.npy``
-and ``KEY.mesh_faces.npy`` (docs/data.md). Beside it, ``prepare`` writes the shard's record
+and ``KEY.mesh_faces.npy`` (docs/data.md). A preference pair of ``mwl-data pairs`` also holds
+``KEY.rejected.npy``, the rejected sequence beside the chosen one in ``tokens.npy``
+(docs/posttraining.md). Beside it, ``prepare`` writes the shard's record
 table ``{shard}.records.json``: the shard's size and sha256, and per record its key, token
 rows, voxel count and the byte offset and size of every array member. ``shard_table`` reads it when it matches the shard's
 size and scans the tar otherwise (older shards, or a table that was not copied along).
@@ -23,7 +25,8 @@ import numpy as np
 SPLITS = ("train", "val")
 FIELDS = ("tokens.npy", "voxels.npy", "points.npy")  # every record
 MESH_FIELDS = ("mesh_vertices.npy", "mesh_faces.npy")  # the normalised mesh, for online augmentation
-ARRAY_FIELDS = FIELDS + MESH_FIELDS
+PAIR_FIELDS = ("rejected.npy",)  # a preference pair's rejected sequence (tokens.npy is the chosen one)
+ARRAY_FIELDS = FIELDS + MESH_FIELDS + PAIR_FIELDS
 META_FIELD = "meta.json"
 DTYPES = {  # what prepare writes, per array member
     "tokens.npy": ("int16", "int32"),
@@ -31,6 +34,7 @@ DTYPES = {  # what prepare writes, per array member
     "points.npy": ("float16",),
     "mesh_vertices.npy": ("float32",),
     "mesh_faces.npy": ("int32",),
+    "rejected.npy": ("int16", "int32"),
 }
 INDEX_NAME, STATS_NAME = "index.json", "stats.json"
 WIDS_SUFFIX = ".wids.json"  # {split}.wids.json: the same shard list for webdataset's wids
@@ -229,26 +233,33 @@ def wids_index(split: str, shards: dict[str, int], folder: Path) -> dict:
 
 def read_records(shard: str | Path) -> ShardTable | None:
     """The shard's record table, or None when it is absent, of another version or describes a
-    file of another size (so the caller scans the tar instead)."""
+    file of another size (so the caller scans the tar instead). A table of the same version whose
+    fields are the first of today's (written before ``PAIR_FIELDS``) is read with those absent."""
     text = read_text(records_path(shard))
     try:
         data = json.loads(text) if text is not None else None
     except ValueError:
         return None
+    fields = data.get("fields") if isinstance(data, dict) else None
     if (
-        not isinstance(data, dict)
+        not isinstance(fields, list)
         or data.get("version") != RECORDS_VERSION
-        or data.get("fields") != list(ARRAY_FIELDS)
+        or fields != list(ARRAY_FIELDS[: len(fields)])
         or data.get("bytes") != location_size(shard)
     ):
         return None
-    width = len(ARRAY_FIELDS)
+    # a table written before the later fields (PAIR_FIELDS) existed: those members are absent
+    absent = np.full((len(data["keys"]), len(ARRAY_FIELDS) - len(fields)), -1, dtype=np.int64)
+
+    def columns(name: str) -> np.ndarray:
+        return np.concatenate([np.asarray(data[name], dtype=np.int64).reshape(-1, len(fields)), absent], 1)
+
     return ShardTable(
         list(data["keys"]),
         np.asarray(data["lengths"], dtype=np.int64),
         np.asarray(data["voxels"], dtype=np.int64),
-        np.asarray(data["offsets"], dtype=np.int64).reshape(-1, width),
-        np.asarray(data["sizes"], dtype=np.int64).reshape(-1, width),
+        columns("offsets"),
+        columns("sizes"),
     )
 
 

@@ -74,13 +74,18 @@ def test_every_shipped_config_loads(config: Path, capsys) -> None:
     printed = printed_config(capsys, "-c", str(config))
     assert printed["checkpoint"]["save_last"] is True
     assert printed["data"]["train"]
-    # the paper's temperature, except the small learning model, measured best at 0.85 with the guards
-    assert printed["writer"]["temperature"] == (0.85 if config.name == "learning.yaml" else 0.5)
+    # the paper's temperature, except the small learning model (and its post-training), measured
+    # best at 0.85 with the guards
+    learning = config.name in ("learning.yaml", "posttrain.yaml")
+    assert printed["writer"]["temperature"] == (0.85 if learning else 0.5)
     # the paper config samples under the paper's protocol (no guard, no repair); the others guard
     paper = config.name == "paper.yaml"
     assert printed["writer"]["protocol"] == ("paper" if paper else "mwl")
     assert printed["writer"]["orient"] is not paper and printed["writer"]["rewind"] is not paper
-    assert printed["writer"]["surface"] == (config.name == "learning.yaml")
+    assert printed["writer"]["surface"] == learning
+    if config.name == "posttrain.yaml":  # DPO on pairs against the frozen learning model
+        assert printed["model"]["preference"]["beta"] > 0 and printed["data"]["pairs"] is True
+        assert printed["model"]["init_weights"] == "checkpoints/learning.ckpt"
     model_config = ModelConfig.from_dict(printed["model"]["arch"])  # --print_config shows it resolved
     with torch.device("meta"):  # sizes without allocating the paper model
         n_params = sum(p.numel() for p in MeshWeaver(model_config).parameters())

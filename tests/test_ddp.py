@@ -127,3 +127,66 @@ def test_ddp_streams_pipe_shards_with_equal_batches_per_rank(tmp_path: Path) -> 
     assert fit.returncode == 0, fit.stderr[-3000:]
     reports = [json.loads((tmp_path / f"rank{r}.json").read_text()) for r in range(2)]
     assert [(r["step"], r["batches"]) for r in reports] == [(6, 6), (6, 6)]
+
+
+def pair_shards(root: Path) -> Path:
+    """Preference pairs of 4 small meshes in one shard: each mesh's own tokens chosen, their first
+    half rejected (the layout ``mwl-data pairs`` writes)."""
+    import numpy as np
+    import webdataset as wds
+
+    from mwl.preprocess import prepare_sample
+    from mwl.tokenizer import MeshTokenizer
+
+    tokenizer = MeshTokenizer(partition=(4, 8))
+    rng = np.random.default_rng(0)
+    root.mkdir(parents=True)
+    with wds.TarWriter(str(root / "train-000000.tar")) as writer:
+        for i, (vertices, faces) in enumerate(small_meshes(4)):
+            sample = prepare_sample(vertices, faces, tokenizer, 64, rng)
+            writer.write(
+                {
+                    "__key__": f"pair{i}",
+                    "tokens.npy": sample["tokens"],
+                    "rejected.npy": sample["tokens"][: len(sample["tokens"]) // 2],
+                    "voxels.npy": sample["voxels"],
+                    "points.npy": sample["points"],
+                    "meta.json": {"tokenizer": tokenizer.config()},
+                }
+            )
+    (root / "stats.json").write_text(json.dumps({"tokenizer": tokenizer.config()}))
+    return root
+
+
+@pytest.mark.slow
+def test_ddp_dpo_on_two_cpu_processes(tmp_path: Path) -> None:
+    """DPO (``model.preference``, ``data.pairs``) under DDP: every rank builds its own frozen
+    reference and both run the same steps; the checkpoint names the reference."""
+    from mwl.model import MeshWeaver, ModelConfig
+
+    config = ModelConfig.preset("tiny", partition=(4, 8), cond_tokens=4)
+    reference = tmp_path / "reference.ckpt"
+    state = {f"model.{k}": v for k, v in MeshWeaver(config).state_dict().items()}
+    torch.save({"state_dict": state, "model_config": config.to_dict()}, reference)
+    shards = uneven_shards(tmp_path)
+    args = [
+        a
+        for a in ddp_args(tmp_path, str(pair_shards(tmp_path / "pairs")))
+        if not a.startswith("--model.arch")
+    ]
+    fit = mwl(
+        "fit",
+        *args,
+        f"--model.init_weights={reference}",
+        '--model.preference={"beta": 0.1}',
+        "--data.pairs=true",
+        f"--data.val={shards}",
+        "--trainer.max_steps=2",
+        "--trainer.callbacks+=test_ddp.ReportEnd",
+        f"--trainer.callbacks.folder={tmp_path}",
+    )
+    assert fit.returncode == 0, fit.stderr[-3000:]
+    reports = [json.loads((tmp_path / f"rank{r}.json").read_text()) for r in range(2)]
+    assert [r["step"] for r in reports] == [2, 2]
+    hparams = torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=True)["hyper_parameters"]
+    assert hparams["preference"]["reference"] == str(reference)

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from mwl.batch import PAD, MeshBatch
+from mwl.batch import PAD, MeshBatch, PreferenceBatch
 from mwl.model.memory import BatchCost
 
 
@@ -93,3 +93,11 @@ def collate(samples: Sequence[dict[str, np.ndarray]]) -> MeshBatch:
         voxel_coords=torch.from_numpy(voxels),
         points=torch.from_numpy(points),
     )
+
+
+def collate_pairs(samples: Sequence[dict[str, np.ndarray]]) -> PreferenceBatch:
+    """Stack preference pairs (``tokens`` chosen, ``rejected``, one condition each) into a
+    ``PreferenceBatch``: the chosen sequences first, then the rejected ones with the same conditions."""
+    chosen = [{key: s[key] for key in ("tokens", "voxels", "points")} for s in samples]
+    rejected = [{**c, "tokens": s["rejected"]} for c, s in zip(chosen, samples, strict=True)]
+    return PreferenceBatch(collate(chosen + rejected))

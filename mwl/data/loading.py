@@ -12,10 +12,10 @@ import numpy as np
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from mwl.batch import MeshBatch
-from mwl.data.batching import collate, deal_batches, pack_batches
+from mwl.data.batching import collate, collate_pairs, deal_batches, pack_batches
 from mwl.data.shards import ShardIndex, _load_npy, _ShardFiles
 from mwl.model.memory import BatchCost
-from mwl.schema import ARRAY_FIELDS, FIELDS, MESH_FIELDS
+from mwl.schema import ARRAY_FIELDS, FIELDS, MESH_FIELDS, PAIR_FIELDS, npy_shape
 
 # Each worker loads its own slice of this rank's batch plan, so the length Lightning warns about is exact.
 warnings.filterwarnings("ignore", message=r"Your `IterableDataset` has `__len__` defined")
@@ -66,7 +66,9 @@ def draw_points(points: np.ndarray, count: int, shuffle: bool, rng: np.random.Ge
 class ShardBatches(IterableDataset):
     """Yields this rank's ``MeshBatch``es of one epoch; ``epoch`` and ``skip`` are set before each iteration.
 
-    ``len()`` is the fixed number of batches per rank and epoch.
+    ``len()`` is the fixed number of batches per rank and epoch. With ``pairs`` the records are
+    preference pairs (``mwl-data pairs``) and the batches ``PreferenceBatch``es; a pair is planned
+    as ``2 * max(chosen rows, rejected rows)``, the rows it occupies in the padded batch.
     """
 
     def __init__(
@@ -84,11 +86,16 @@ class ShardBatches(IterableDataset):
         augmentation: OnlineAugmentation | None = None,
         cost: BatchCost | None = None,
         max_bytes: float | None = None,
+        pairs: bool = False,
     ) -> None:
         if len(index) == 0:
             raise ValueError(f"no samples in {', '.join(index.paths) or 'an empty shard list'}")
         self.index = index
         self.files = _ShardFiles(index.paths)
+        self.pairs = pairs
+        self.lengths = self._pair_lengths() if pairs else index.lengths
+        if pairs and augmentation is not None:
+            raise ValueError("preference pairs are trained as sampled: turn off the online augmentation")
         self.plan_args = dict(
             max_tokens=max_tokens,
             max_batch_size=max_batch_size,
@@ -118,7 +125,28 @@ class ShardBatches(IterableDataset):
         self.skip = 0
 
     def plan(self, epoch: int) -> list[np.ndarray]:
-        return pack_batches(self.index.lengths, epoch=epoch, **self.plan_args)
+        return pack_batches(self.lengths, epoch=epoch, **self.plan_args)
+
+    def _pair_lengths(self) -> np.ndarray:
+        """``2 * max(chosen, rejected)`` rows of every pair (the rejected rows from its ``.npy`` header)."""
+        column = ARRAY_FIELDS.index(PAIR_FIELDS[0])
+        missing = np.flatnonzero(self.index.offsets[:, column] < 0)
+        if len(missing):
+            first = f"{self.index.paths[self.index.shard[missing[0]]]}:{self.index.keys[missing[0]]}"
+            raise ValueError(
+                f"data.pairs needs preference pairs, but {len(missing)} samples have no rejected sequence"
+                f" (e.g. {first}); make them with `mwl-data pairs`"
+            )
+        import io
+
+        rejected = np.array(
+            [
+                npy_shape(io.BytesIO(self.files.read(int(shard), int(offset), 256)), "rejected.npy")[0]
+                for shard, offset in zip(self.index.shard, self.index.offsets[:, column], strict=True)
+            ],
+            dtype=np.int64,
+        )
+        return 2 * np.maximum(self.index.lengths, rejected)
 
     def rank_batches(self, epoch: int) -> list[np.ndarray]:
         """This rank's batches (sample rows) for ``epoch``, before skipping."""
@@ -137,7 +165,7 @@ class ShardBatches(IterableDataset):
             if sample is not None:
                 return sample
             return self._read(row, FIELDS)
-        arrays = self._read(row, FIELDS)
+        arrays = self._read(row, FIELDS + PAIR_FIELDS if self.pairs else FIELDS)
         if self.num_points is not None:
             rng = np.random.default_rng([self.seed, epoch, row])
             arrays["points"] = draw_points(arrays["points"], self.num_points, self.shuffle, rng)
@@ -161,8 +189,9 @@ class ShardBatches(IterableDataset):
         worker = get_worker_info()
         if worker is not None:
             batches = batches[worker.id :: worker.num_workers]
+        stack = collate_pairs if self.pairs else collate
         for rows in batches:
-            yield collate([self.load(int(row), self.epoch) for row in rows])
+            yield stack([self.load(int(row), self.epoch) for row in rows])
 
 
 class _PositionedLoader(DataLoader):

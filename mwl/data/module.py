@@ -70,6 +70,12 @@ class MeshDataModule(L.LightningDataModule):
             budgets; no start-up index; batches packed within buffers of ``bucket_size``.
         stream_batches: Batches per rank and epoch in the streaming mode (required there): every
             rank trains on exactly this many, cycling through its shards, so DDP never waits.
+        pairs: The train shards hold preference pairs (``mwl-data pairs``): training batches are
+            ``PreferenceBatch``es of chosen and rejected sequences, what ``model.preference``
+            (DPO) trains on; a pair counts ``2 * max(chosen, rejected)`` rows of ``max_tokens``
+            and one item of ``max_batch_size``. Validation and test read their shards as usual.
+            Off: the same shards train as plain samples of their chosen sequences (rejection
+            sampling fine-tuning). See docs/posttraining.md.
     """
 
     def __init__(
@@ -92,8 +98,11 @@ class MeshDataModule(L.LightningDataModule):
         up_axis: Literal["x", "y", "z"] = "y",
         stream: bool = False,
         stream_batches: int | None = None,
+        pairs: bool = False,
     ) -> None:
         super().__init__()
+        if pairs and stream:
+            raise ValueError("data.pairs reads pairs by offset: it cannot be combined with data.stream")
         if augment_rotation not in ROTATIONS:
             raise ValueError(f"augment_rotation must be one of {ROTATIONS}, got {augment_rotation!r}")
         if not 0 < augment_scale[0] <= augment_scale[1]:
@@ -120,6 +129,7 @@ class MeshDataModule(L.LightningDataModule):
         self.augment_scale = (float(augment_scale[0]), float(augment_scale[1]))
         self.up_axis = up_axis
         self.stream, self.stream_batches = stream, stream_batches
+        self.pairs = pairs
         self.model_config: ModelConfig | None = None  # the model fed (attach)
         self.writer: MeshPredictionWriter | None = None  # the prediction writer (attach)
         # prediction deals inputs to ranks, so a rank may get none (training ranks never do)
@@ -205,10 +215,14 @@ class MeshDataModule(L.LightningDataModule):
             return None
         augmentation = self._augmentation(index.paths[0]) if split == "train" else None
         cost = self._budget()
+        pairs = self.pairs and split == "train"
         dataset = ShardBatches(
-            index, shuffle=self.shuffle and split == "train", **self._loading_args(augmentation, cost)
+            index,
+            shuffle=self.shuffle and split == "train",
+            pairs=pairs,
+            **self._loading_args(augmentation, None if pairs else cost),
         )
-        if split == "train" and cost is not None:
+        if split == "train" and cost is not None and not pairs:
             self._report_memory(dataset, cost)
         return dataset
 

@@ -152,9 +152,10 @@ class ShardIndex:
 
     Compact numpy arrays so that worker processes get it cheaply.
     shard:   (N,) int32 index into ``paths``
-    offsets: (N, 5) int64 byte offsets of the tokens/voxels/points payloads and of the optional
-             mesh vertices/faces (``MESH_FIELDS``; -1 where the record has none)
-    sizes:   (N, 5) int64 payload sizes
+    offsets: (N, 6) int64 byte offsets of the tokens/voxels/points payloads and of the optional
+             mesh vertices/faces (``MESH_FIELDS``) and rejected sequence (``PAIR_FIELDS``; -1 where
+             the record has none), in ``ARRAY_FIELDS`` order
+    sizes:   (N, 6) int64 payload sizes
     lengths: (N,) int64 token rows L per sample
     keys:    (N,) str ``__key__`` per sample
     voxels:  (N,) int64 occupied voxels per sample (what the memory model needs besides L)

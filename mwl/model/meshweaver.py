@@ -263,6 +263,19 @@ class MeshWeaver(nn.Module):
         out["loss"] = total
         return out
 
+    def sequence_logprobs(self, batch: MeshBatch) -> Tensor:
+        """Log-probability ``[B]`` of each whole sequence under teacher forcing: the sum over its
+        rows and levels of ``log p(token)``, every row counted (no pruning), with the logits the
+        loss sees (scaffold-masked with ``scaffold_loss``). What preference optimisation compares
+        between the policy and its reference (``mwl.lit.preference_loss``)."""
+        total = batch.points.new_zeros(batch.batch_size, dtype=torch.float32)  # (B,)
+        for logits, target, rows, allowed in self.level_logits(batch, None, self.config.scaffold_loss):
+            if allowed is not None:
+                logits = scaffold_masked(logits, allowed, target)
+            picked = torch.log_softmax(logits.float(), -1).gather(1, target[:, None])[:, 0]  # (N_l,)
+            total = total.index_add(0, rows[:, 0], picked)
+        return total
+
     def level_logits(
         self, batch: MeshBatch, prune: float | None, candidates: bool = False
     ) -> list[tuple[Tensor, Tensor, Tensor, Tensor | None]]:

@@ -1,0 +1,307 @@
+"""Post-training on the model's own samples: candidates saved, pairs scored and written, pair
+batches, sequence log-probabilities, the DPO loss and its training step."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import tarfile
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import pytest
+import torch
+from test_data import small_meshes
+
+from data_tools import pairs as pairs_tool
+from mwl.batch import PreferenceBatch
+from mwl.data import MeshDataModule
+from mwl.lit import MeshWeaverModule
+from mwl.model import ModelConfig
+from mwl.predict.writer import read_candidates, stack_candidates
+from mwl.preference import PreferenceConfig, preference_loss
+
+PARTITION = [4, 8]
+
+
+def test_candidates_stack_and_read_back_without_padding() -> None:
+    arrays = [np.arange(10).reshape(5, 2), np.arange(4).reshape(2, 2) + 100, np.zeros((0, 2), np.int64)]
+    stacked = stack_candidates(arrays)
+    assert stacked.shape == (3, 5, 2) and stacked.dtype == np.int64 and (stacked[1, 2:] == -1).all()
+    buffer = io.BytesIO()
+    np.save(buffer, stacked)
+    buffer.seek(0)
+    back = read_candidates(buffer)
+    assert [a.tolist() for a in back] == [a.tolist() for a in arrays]
+
+
+def _scores(rewards: list[float]) -> list[dict]:
+    return [{"reward": r} for r in rewards]
+
+
+def test_pairs_take_best_against_worst_while_the_gap_is_large_enough() -> None:
+    assert pairs_tool.select_pairs(_scores([0.1, 0.9, 0.5, 0.2]), pairs=1, margin=0.05) == [(1, 0)]
+    assert pairs_tool.select_pairs(_scores([0.1, 0.9, 0.5, 0.2]), pairs=2, margin=0.05) == [(1, 0), (2, 3)]
+    assert pairs_tool.select_pairs(_scores([0.1, 0.9, 0.5, 0.2]), pairs=2, margin=0.35) == [(1, 0)]
+    assert pairs_tool.select_pairs(_scores([0.5, 0.52]), pairs=1, margin=0.05) == []
+
+
+def test_reward_prefers_closed_faithful_finished_meshes() -> None:
+    good = {
+        "ok": True,
+        "nc": 0.9,
+        "completeness": 0.95,
+        "boundary_edge_ratio": 0.0,
+        "non_manifold_edge_ratio": 0.0,
+    }
+    holey = {**good, "boundary_edge_ratio": 0.6}
+    assert pairs_tool.reward(good, eos=True) == pytest.approx(0.9 + 0.95 + 2 + 1)
+    assert pairs_tool.reward(holey, eos=True) == pytest.approx(0.9 + 0.95 + 2 * 0.4 + 1)
+    assert pairs_tool.reward(good, eos=False) == pytest.approx(pairs_tool.reward(good, eos=True) - 1)
+    assert pairs_tool.reward({"ok": False}, eos=True) == pairs_tool.FAILED_REWARD
+
+
+def test_dpo_loss_is_log2_at_the_reference_and_falls_as_the_margin_grows() -> None:
+    config = PreferenceConfig(beta=0.5)
+    reference = torch.tensor([-10.0, -12.0, -11.0, -9.0])  # 2 pairs: chosen first, then rejected
+    lengths = torch.tensor([5, 6, 5, 7])
+    same = preference_loss(reference.clone(), reference, lengths, config)
+    assert same["loss"].item() == pytest.approx(math.log(2)) and same["accuracy"].item() == 0.0
+    better = reference + torch.tensor([1.0, 1.0, -1.0, -1.0])  # chosen up, rejected down
+    out = preference_loss(better, reference, lengths, config)
+    assert out["loss"].item() == pytest.approx(-math.log(1 / (1 + math.exp(-0.5 * 2))))
+    assert out["accuracy"].item() == 1.0 and out["margin"].item() == pytest.approx(1.0)
+    with_sft = preference_loss(better, reference, lengths, PreferenceConfig(beta=0.5, sft_weight=2.0))
+    nll = ((9.0 / 5) + (11.0 / 6)) / 2
+    assert with_sft["loss"].item() == pytest.approx(out["loss"].item() + 2.0 * nll)
+    with pytest.raises(ValueError):
+        PreferenceConfig(beta=0.0)
+
+
+@pytest.fixture(scope="module")
+def prepared(tmp_path_factory) -> Path:
+    import trimesh
+
+    from data_tools.cli import main as mwl_data
+
+    root = tmp_path_factory.mktemp("pairs")
+    sources = root / "sources"
+    sources.mkdir()
+    for i, (vertices, faces) in enumerate(small_meshes(4, seed=5)):
+        trimesh.Trimesh(vertices, faces, process=False).export(sources / f"m{i}.obj")
+    out = root / "shards"
+    argv = ["prepare", str(sources), str(out), "--tokenizer-partition", "4,8", "--points", "128"]
+    argv += ["--val-fraction", "0", "--min-faces", "4", "--quiet", "--workers", "0"]
+    assert mwl_data(argv) == 0
+    return out
+
+
+def _broken(tokens: np.ndarray) -> np.ndarray:
+    """The first half of a sequence without its EOS: an open surface that never ended."""
+    return tokens[: max(len(tokens) // 2, 4)]
+
+
+@pytest.fixture(scope="module")
+def pair_shards(prepared: Path, tmp_path_factory) -> Path:
+    """``mwl-data pairs`` with the sampling replaced: every input's candidates are its own tokens
+    (closed, faithful) and a broken copy, so the chosen and rejected sequences are known."""
+    from data_tools.cli import main as mwl_data
+    from mwl.io import write_json, write_npy
+    from mwl.predict.inputs import input_names
+
+    records = {Path(r.source): r for r in pairs_tool.read_records(prepared)}
+
+    def fake_sample(args, sources, folder):
+        folder.mkdir(parents=True, exist_ok=True)
+        for source, name in zip(sources, input_names(sources), strict=True):
+            tokens = np.load(io.BytesIO(records[source].arrays["tokens.npy"])).astype(np.int64)
+            write_npy(folder / f"{name}.candidates.npy", stack_candidates([_broken(tokens), tokens]))
+            write_json(folder / f"{name}.json", {"name": name})
+        return 0.0
+
+    out = tmp_path_factory.mktemp("pair_out") / "pairs"
+    original = pairs_tool.sample
+    pairs_tool.sample = fake_sample
+    try:
+        argv = ["pairs", str(prepared), str(out), "--checkpoint", "none.ckpt", "--candidates", "2", "--quiet"]
+        assert mwl_data(argv) == 0
+    finally:
+        pairs_tool.sample = original
+    return out
+
+
+def test_pairs_command_writes_the_better_candidate_as_chosen(prepared: Path, pair_shards: Path) -> None:
+    from mwl.schema import split_member
+
+    stats = json.loads((pair_shards / "stats.json").read_text())
+    assert stats["inputs"] == 4 and stats["pairs"] == 4 and stats["without_candidates"] == 0
+    originals = {r.key: r for r in pairs_tool.read_records(prepared)}
+    seen = 0
+    with tarfile.open(pair_shards / "train-000000.tar") as tar:
+        members = {}
+        for member in tar:
+            key, field = split_member(member.name)
+            members.setdefault(key, {})[field] = tar.extractfile(member).read()
+    for fields in members.values():
+        meta = json.loads(fields["meta.json"])
+        original = originals[meta["key"]]
+        chosen = np.load(io.BytesIO(fields["tokens.npy"]))
+        rejected = np.load(io.BytesIO(fields["rejected.npy"]))
+        stored = np.load(io.BytesIO(original.arrays["tokens.npy"]))
+        assert np.array_equal(chosen, stored) and np.array_equal(rejected, _broken(stored))
+        assert fields["voxels.npy"] == original.arrays["voxels.npy"]
+        assert meta["chosen"]["reward"] > meta["rejected"]["reward"] and meta["chosen"]["eos"]
+        assert meta["chosen"]["boundary_edge_ratio"] == 0.0 and not meta["rejected"]["eos"]
+        seen += 1
+    assert seen == 4
+
+
+def test_pair_batches_hold_chosen_then_rejected_with_one_condition(pair_shards: Path) -> None:
+    data = MeshDataModule(
+        train=str(pair_shards), pairs=True, num_workers=0, max_batch_size=2, max_tokens=10**6
+    )
+    data.setup("fit")
+    batches = list(data.train_dataloader())
+    assert batches and all(isinstance(b, PreferenceBatch) for b in batches)
+    assert sum(b.batch_size for b in batches) == 4
+    for batch in batches:
+        both, n = batch.both, batch.batch_size
+        for i in range(n):
+            chosen_voxels = both.voxel_coords[both.voxel_coords[:, 0] == i, 1:]
+            rejected_voxels = both.voxel_coords[both.voxel_coords[:, 0] == n + i, 1:]
+            assert torch.equal(chosen_voxels, rejected_voxels)
+            assert torch.equal(both.points[i], both.points[n + i])
+            assert both.tokens[i, both.lengths[i] - 1, 0] != both.tokens[n + i, both.lengths[n + i] - 1, 0]
+    plain = MeshDataModule(train=str(pair_shards), num_workers=0)
+    plain.setup("fit")
+    assert not isinstance(next(iter(plain.train_dataloader())), PreferenceBatch)  # RFT: chosen only
+
+
+def test_pairs_mode_refuses_plain_shards(prepared: Path) -> None:
+    data = MeshDataModule(train=str(prepared), pairs=True, num_workers=0)
+    data.setup("fit")
+    with pytest.raises(ValueError, match="no rejected sequence"):
+        data.train_dataloader()
+
+
+def test_sequence_logprobs_sum_to_the_teacher_forced_loss(pair_shards: Path) -> None:
+    torch.manual_seed(0)
+    module = MeshWeaverModule(ModelConfig.preset("tiny", partition=PARTITION, cond_tokens=4)).eval()
+    data = MeshDataModule(
+        train=str(pair_shards), pairs=True, num_workers=0, max_batch_size=4, max_tokens=10**6
+    )
+    data.setup("fit")
+    both = next(iter(data.train_dataloader())).both
+    with torch.no_grad():
+        logprobs = module.model.sequence_logprobs(both)
+        levels = module.model.level_logits(both, None, candidates=True)
+        out = module.model(both)
+    rows = [len(target) for _, target, _, _ in levels]
+    expected = -sum(out[f"loss_l{lv}"].item() * n for lv, n in enumerate(rows))
+    assert logprobs.sum().item() == pytest.approx(expected, rel=1e-4)
+    with torch.no_grad():  # each sequence's value does not depend on the others in its batch
+        from mwl.data.batching import collate
+
+        single = module.model.sequence_logprobs(collate([_item(both, 1)]))
+    assert single.item() == pytest.approx(logprobs[1].item(), rel=1e-4, abs=1e-3)
+
+
+def _item(batch, i: int) -> dict:
+    voxels = batch.voxel_coords[batch.voxel_coords[:, 0] == i, 1:].numpy()
+    return {
+        "tokens": batch.tokens[i, : batch.lengths[i]].numpy(),
+        "voxels": voxels,
+        "points": batch.points[i].numpy(),
+    }
+
+
+def _checkpoint(tmp_path: Path, prepared: Path) -> Path:
+    """A tiny model trained one step, saved as a Lightning checkpoint (the reference)."""
+    module = MeshWeaverModule(ModelConfig.preset("tiny", partition=PARTITION, cond_tokens=4), warmup_steps=1)
+    trainer = L.Trainer(
+        accelerator="cpu", max_steps=1, logger=False, enable_checkpointing=False, enable_progress_bar=False
+    )
+    data = MeshDataModule(train=str(prepared), num_workers=0, max_batch_size=2)
+    data.attach(module.config)
+    trainer.fit(module, datamodule=data)
+    path = tmp_path / "reference.ckpt"
+    trainer.save_checkpoint(path)
+    return path
+
+
+def test_dpo_training_moves_the_policy_toward_the_chosen_and_keeps_the_reference(
+    tmp_path: Path, prepared: Path, pair_shards: Path
+) -> None:
+    reference_path = _checkpoint(tmp_path, prepared)
+    module = MeshWeaverModule(
+        init_weights=str(reference_path), preference=PreferenceConfig(beta=0.1), lr=3e-3, warmup_steps=1
+    )
+    assert module.preference.reference == str(reference_path)  # resolved from init_weights, saved
+    data = MeshDataModule(
+        train=str(pair_shards), pairs=True, num_workers=0, max_batch_size=4, max_tokens=10**6
+    )
+    data.setup("fit")
+    batch = next(iter(data.train_dataloader()))
+    with torch.no_grad():
+        start = preference_loss(
+            module.model.sequence_logprobs(batch.both),
+            module.reference_model().sequence_logprobs(batch.both),
+            batch.both.lengths,
+            module.preference,
+        )
+    assert start["loss"].item() == pytest.approx(math.log(2), abs=1e-5)
+    frozen = {k: v.clone() for k, v in module.reference_model().state_dict().items()}
+    trainer = L.Trainer(
+        accelerator="cpu",
+        max_steps=8,
+        logger=False,
+        enable_progress_bar=False,
+        default_root_dir=tmp_path,
+        limit_val_batches=0,
+    )
+    data.attach(module.config)
+    trainer.fit(module, datamodule=data)
+    assert trainer.callback_metrics["train/accuracy"].item() == 1.0
+    assert trainer.callback_metrics["train/margin"].item() > 0
+    assert all(torch.equal(frozen[k], v) for k, v in module.reference_model().state_dict().items())
+    saved = tmp_path / "dpo.ckpt"
+    trainer.save_checkpoint(saved)
+    hparams = torch.load(saved, weights_only=True)["hyper_parameters"]
+    assert hparams["preference"] == {"beta": 0.1, "reference": str(reference_path), "sft_weight": 0.0}
+    again = MeshWeaverModule(init_weights=str(saved), preference=PreferenceConfig(**hparams["preference"]))
+    assert again.preference == module.preference
+
+
+def test_preference_and_pairs_must_come_together(tmp_path: Path, prepared: Path, pair_shards: Path) -> None:
+    with pytest.raises(ValueError, match="reference"):
+        MeshWeaverModule(preference=PreferenceConfig())
+    module = MeshWeaverModule(ModelConfig.preset("tiny", partition=PARTITION, cond_tokens=4))
+    data = MeshDataModule(train=str(pair_shards), pairs=True, num_workers=0)
+    data.setup("fit")
+    with pytest.raises(ValueError, match="data.pairs"):
+        module.training_step(next(iter(data.train_dataloader())), 0)
+
+
+def test_record_tables_written_before_the_pair_field_are_still_read(prepared: Path, monkeypatch) -> None:
+    """A ``.records.json`` of today's version without ``rejected.npy`` (written before pairs
+    existed) is read, not rescanned, with that member absent."""
+    import mwl.schema as schema
+
+    shard = next(prepared.glob("train-*.tar"))
+    table_path = schema.records_path(shard)
+    data = json.loads(table_path.read_text())
+    assert data["fields"] == list(schema.ARRAY_FIELDS)
+    old = dict(data, fields=data["fields"][:-1])
+    old["offsets"] = [row[:-1] for row in data["offsets"]]
+    old["sizes"] = [row[:-1] for row in data["sizes"]]
+    table_path.write_text(json.dumps(old))
+    monkeypatch.setattr(schema, "scan_shard", lambda path: pytest.fail("rescanned"))
+    try:
+        table = schema.shard_table(shard)
+    finally:
+        table_path.write_text(json.dumps(data))
+    assert table.offsets.shape[1] == len(schema.ARRAY_FIELDS)
+    assert (table.offsets[:, -1] == -1).all() and (table.sizes[:, -1] == -1).all()
+    assert np.array_equal(table.offsets[:, :-1], np.asarray(data["offsets"])[:, :-1])
