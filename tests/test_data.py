@@ -393,15 +393,20 @@ def test_truncated_shard_keeps_its_complete_samples_and_compressed_is_refused(tm
         ShardIndex.build([shard])
 
 
-def test_batches_are_padded_mesh_batches(shards: Path) -> None:
-    data = MeshDataModule(shards, max_tokens=100, max_batch_size=3, num_points=32, num_workers=0)
+@pytest.mark.parametrize("max_tokens", [100, 30])  # 30: shorter than some samples (3..39 rows)
+def test_batches_are_padded_mesh_batches(shards: Path, max_tokens: int) -> None:
+    """Every batch, single-sample ones included, is a padded ``MeshBatch`` within the budget;
+    only a sample longer than the budget exceeds it, alone in its batch."""
+    data = MeshDataModule(shards, max_tokens=max_tokens, max_batch_size=3, num_points=32, num_workers=0)
     data.setup("fit")
     dataset = data.batches("train")
-    total = 0
+    total = alone_over_budget = 0
     for batch in dataset:
         assert isinstance(batch, MeshBatch)
         B, T, n_levels = batch.tokens.shape
-        assert n_levels == 2 and B <= 3 and B * T <= 100 or B == 1
+        assert n_levels == 2 and 1 <= B <= 3
+        assert B * T <= max_tokens or B == 1
+        alone_over_budget += B * T > max_tokens
         assert int(batch.lengths.max()) == T
         for i, length in enumerate(batch.lengths.tolist()):
             assert (batch.tokens[i, :length] >= 0).all() and (batch.tokens[i, length:] == PAD).all()
@@ -409,6 +414,7 @@ def test_batches_are_padded_mesh_batches(shards: Path) -> None:
         assert set(batch.voxel_coords[:, 0].tolist()) == set(range(B))
         total += B
     assert total == 13
+    assert (alone_over_budget > 0) == (max_tokens == 30)
 
 
 def test_workers_keep_the_plan_order(shards: Path) -> None:

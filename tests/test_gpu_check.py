@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import math
 import time
 from pathlib import Path
 
@@ -25,9 +26,10 @@ FIELDS = (
 
 @pytest.mark.slow
 def test_cpu_interface_writes_gpu_json(tmp_path: Path) -> None:
-    start = time.perf_counter()
-    assert gpu_check.main(["--device", "cpu", "--preset", "tiny", "--out", str(tmp_path)]) == 0
-    assert time.perf_counter() - start < 180
+    """The CPU run measures its row whatever the machine's load: with an unbounded ``--budget``
+    no part is skipped for time, and nothing here asserts speed."""
+    args = ["--device", "cpu", "--preset", "tiny", "--out", str(tmp_path), "--budget", "inf"]
+    assert gpu_check.main(args) == 0
     result = json.loads((tmp_path / "gpu.json").read_text())
     (row,) = result["rows"]
     assert all(row[field] is not None for field in FIELDS), row
@@ -42,7 +44,7 @@ def test_cpu_interface_writes_gpu_json(tmp_path: Path) -> None:
 def test_gpu_parts_run_on_cpu() -> None:
     meshes = gpu_check.pick_meshes([1000, 10**7])  # no mesh near 10M faces: that size is skipped
     assert list(meshes) == [1000]
-    far = gpu_check.Deadline(time.perf_counter() + 300)
+    far = gpu_check.Deadline(math.inf)  # never out of time, however loaded the machine
     rows = gpu_check.training(["tiny"], meshes, "cpu", far, 1, [(True, False)])
     assert rows[0]["checkpointing"] and rows[0]["step_seconds"] > 0
     late = gpu_check.training(

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import stat
+from collections.abc import Iterator
 from dataclasses import asdict
 from pathlib import Path
 
@@ -18,6 +21,19 @@ from mwl.model import ModelConfig
 from mwl.predict import GenerationProgress, MeshPredictionWriter, find_inputs, input_names
 
 PARTITION = [4, 8]
+# a fixed umask, so the expected file modes do not depend on the machine's; not the common 022,
+# so that a hard-coded 0644 shows as well as mkstemp's 0600
+UMASK = 0o027
+
+
+@pytest.fixture
+def umask() -> Iterator[int]:
+    """Run the test under ``UMASK`` and restore the process's own afterwards."""
+    previous = os.umask(UMASK)
+    try:
+        yield UMASK
+    finally:
+        os.umask(previous)
 
 
 def write_inputs(folder: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -89,7 +105,7 @@ def test_find_inputs_and_names(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_writer_outputs_in_input_frame_and_skips_bad_and_finished(tmp_path: Path) -> None:
+def test_writer_outputs_in_input_frame_and_skips_bad_and_finished(tmp_path: Path, umask: int) -> None:
     meshes = write_inputs(tmp_path / "in")
     module = EchoModule({})
     tokenizer = module.tokenizer
@@ -130,7 +146,8 @@ def test_writer_outputs_in_input_frame_and_skips_bad_and_finished(tmp_path: Path
         # the generated rows themselves, as the echo model produced them; readable by a collaborator
         tokens = np.load(out / f"{name}.tokens.npy", allow_pickle=False)
         assert np.array_equal(tokens, module.references[name]) and tokens.dtype == np.int64
-        assert (out / f"{name}.obj").stat().st_mode & 0o044 == 0o044
+        # a normal open's mode (0666 less the umask: 0640, the group reads), not mkstemp's 0600
+        assert stat.S_IMODE((out / f"{name}.obj").stat().st_mode) == 0o666 & ~umask
         metrics = record["metrics"]
         # bpt preset (1,024 samples): a mesh against itself scores CD ~ 0.07
         assert metrics["ok"] and metrics["cd"] < 0.15 and metrics["protocol"].startswith("mwl-eval-v1/bpt")

@@ -80,7 +80,7 @@ def assert_round_trip(tokenizer, vertices: np.ndarray, faces: np.ndarray, expect
 
 
 @pytest.mark.parametrize("scheme", SCHEMES)
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(suppress_health_check=[HealthCheck.too_slow])
 @given(mesh=meshes())
 def test_generated_meshes_round_trip_exactly(scheme, mesh):
     assert_round_trip(get_scheme(scheme), *mesh)

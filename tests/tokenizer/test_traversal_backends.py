@@ -31,7 +31,7 @@ def test_native_backend_is_built_and_the_default():
 
 
 @native
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=5 * settings().max_examples, suppress_health_check=[HealthCheck.too_slow])  # cheap
 @given(mesh=meshes())
 def test_backends_agree_on_generated_meshes(mesh):
     cells, faces = quantize_mesh(*mesh, RESOLUTION, normalized=True)
