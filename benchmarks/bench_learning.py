@@ -239,10 +239,11 @@ def render_sheet(predictions: Path, heldout: list[Path], path: Path, rows: int, 
     tool(*argv)
 
 
-def ship(checkpoint: Path, target: Path) -> Path:
+def ship(checkpoint: Path, target: Path, cleared: tuple[str, ...] = ()) -> Path:
     """A slim copy of a Lightning checkpoint for the repository: weights in float16, the
-    hyper-parameters and the resolved configs; no optimizer state (a few MB). Loads with
-    ``weights_only=True`` and as ``mwl predict --ckpt_path``."""
+    hyper-parameters (those named in ``cleared`` set to None, e.g. a post-training run's
+    ``preference``, which a model that only samples does not need) and the resolved configs; no
+    optimizer state (a few MB). Loads with ``weights_only=True`` and as ``mwl predict --ckpt_path``."""
     import torch
 
     full = torch.load(checkpoint, map_location="cpu", weights_only=True)
@@ -256,6 +257,7 @@ def ship(checkpoint: Path, target: Path) -> Path:
         "init_weights_steps",
     )
     slim = {key: full[key] for key in keep if key in full}
+    slim["hyper_parameters"] = {**slim.get("hyper_parameters", {}), **dict.fromkeys(cleared)}
     slim["state_dict"] = {k: v.half() if v.is_floating_point() else v for k, v in full["state_dict"].items()}
     target.parent.mkdir(parents=True, exist_ok=True)
     partial = target.with_suffix(".tmp")

@@ -26,6 +26,7 @@ Writes ``OUT/summary.json`` and, without ``--out``, ``benchmarks/results/posttra
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import math
 import os
@@ -38,7 +39,7 @@ from concurrent.futures import ThreadPoolExecutor
 from datetime import datetime, timezone
 from pathlib import Path
 
-from benchmarks.bench_learning import HELDOUT_SEED, baselines, prepare, synth_corpus
+from benchmarks.bench_learning import HELDOUT_SEED, baselines, prepare, ship, synth_corpus
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
@@ -66,15 +67,29 @@ def run(argv: list[str], log: Path, threads: int = 1) -> float:
     return time.perf_counter() - start
 
 
-def side_by_side(jobs: list[tuple[list[str], Path]]) -> list[float]:
-    """Run the commands two at a time (one per core), in order; their wall times."""
+def side_by_side(jobs: list[tuple[list[str], Path] | None]) -> list[float]:
+    """Run the commands two at a time (one per core), in order; their wall times (0 for a job
+    that is ``None``: nothing left to do)."""
     with ThreadPoolExecutor(2) as pool:
-        return list(pool.map(lambda job: run(*job), jobs))
+        return list(pool.map(lambda job: 0.0 if job is None else run(*job), jobs))
 
 
-def make_pairs(args: argparse.Namespace, shards: Path, pairs: Path) -> dict:
-    """``mwl-data pairs`` in two parts side by side; the parts' stats merged."""
-    base = [sys.executable, "-m", "data_tools.cli", "pairs", str(shards), str(pairs)]
+def add_time(work: Path, stage: str, seconds: float) -> dict[str, float]:
+    """Add ``seconds`` of wall time to ``stage`` in ``work/timings.json`` (what each stage cost,
+    summed over the runs of the benchmark that did the work: a resumed run adds only what it
+    did) and return the ledger."""
+    path = work / "timings.json"
+    ledger = json.loads(path.read_text()) if path.is_file() else {}
+    if seconds > 1.0:  # a stage whose outputs were all there did nothing
+        ledger[stage] = ledger.get(stage, 0.0) + seconds
+        path.write_text(json.dumps(ledger, indent=1))
+    return ledger
+
+
+def make_pairs(args: argparse.Namespace, shards: Path, pairs: Path, *extra: str) -> dict:
+    """``mwl-data pairs`` in two parts side by side (``extra``: more of its options); the parts'
+    stats merged."""
+    base = [sys.executable, "-m", "data_tools.cli", "pairs", str(shards), str(pairs), *extra]
     base += ["--checkpoint", str(args.checkpoint), "--candidates", str(args.candidates)]
     base += ["--limit", str(args.inputs), "--threads", "1", "--quiet", "--num-shards", "2"]
     start = time.perf_counter()
@@ -91,24 +106,43 @@ def make_pairs(args: argparse.Namespace, shards: Path, pairs: Path) -> dict:
     }
 
 
-def train(args: argparse.Namespace, pairs: Path, shards: Path, runs: Path) -> dict:
-    """DPO and RFT side by side for ``--minutes`` each; their last checkpoints and wall times."""
+def train(args: argparse.Namespace, pairs: dict[str, Path], shards: Path, runs: Path) -> dict:
+    """DPO on the best/worst pairs, RFT on their chosen samples and DPO on the real/worst pairs,
+    two at a time for ``--minutes`` each; their last checkpoints and wall times."""
     limit = f"00:00:{int(args.minutes):02d}:{int(round(args.minutes * 60)) % 60:02d}"
     jobs, checkpoints = [], {}
-    for name, extra in (("dpo", []), ("rft", ["--model.preference=null", "--data.pairs=false"])):
+    runs_of = (
+        ("dpo", pairs["best"], []),
+        ("rft", pairs["best"], ["--model.preference=null", "--data.pairs=false"]),
+        ("dpo_real", pairs["record"], []),
+    )
+    for name, data, extra in runs_of:
         folder = runs / name
         checkpoints[name] = folder / "checkpoints" / "last.ckpt"
         if checkpoints[name].is_file():
             continue
         argv = [sys.executable, "-m", "mwl.cli", "fit", "-c", str(POSTTRAIN), *extra]
-        argv += [f"--model.init_weights={args.checkpoint}", f"--data.train={pairs}", f"--data.val={shards}"]
+        argv += [f"--model.init_weights={args.checkpoint}", f"--data.train={data}", f"--data.val={shards}"]
         argv += [f"--trainer.max_time={limit}", f"--trainer.logger.init_args.save_dir={runs}"]
         argv += [f"--trainer.logger.init_args.name={name}", f"--checkpoint.dirpath={folder / 'checkpoints'}"]
         jobs.append((argv, runs / f"{name}.log"))
     start = time.perf_counter()
     side_by_side(jobs)
     steps = {name: _steps(path) for name, path in checkpoints.items()}
-    return {"seconds": time.perf_counter() - start, "checkpoints": checkpoints, "steps": steps}
+    val = {name: _last_val_loss(runs / name) for name in checkpoints}
+    return {
+        "seconds": time.perf_counter() - start,
+        "checkpoints": checkpoints,
+        "steps": steps,
+        "val_loss": val,
+    }
+
+
+def _last_val_loss(run: Path) -> float | None:
+    """The teacher-forced validation loss of a run's last validation (on the pre-training val split)."""
+    rows = [row for path in sorted(run.glob("version_*/metrics.csv")) for row in csv.DictReader(path.open())]
+    losses = [float(row["val/loss"]) for row in rows if row.get("val/loss")]
+    return losses[-1] if losses else None
 
 
 def _steps(checkpoint: Path) -> int:
@@ -118,7 +152,11 @@ def _steps(checkpoint: Path) -> int:
 
 
 def sample_job(checkpoint: Path, heldout: Path, folder: Path, seed: int, writer: tuple[str, ...]):
-    """The ``mwl predict`` of one variant and seed (resumes: finished outputs are skipped)."""
+    """The ``mwl predict`` of one variant and seed (resumes: finished outputs are skipped;
+    ``None`` when every input of the listing ``heldout`` has its output)."""
+    names = [Path(line).stem for line in heldout.read_text().split()]
+    if all((folder / f"{name}.json").is_file() for name in names):
+        return None
     argv = [sys.executable, "-m", "mwl.cli", "predict", "-c", str(LEARNING), "--ckpt_path", str(checkpoint)]
     argv += [f"--data.predict={heldout}", f"--writer.output_dir={folder}", f"--writer.seed={seed}"]
     argv += ["--writer.metrics=false", "--writer.save_tokens=true"]
@@ -151,6 +189,20 @@ def over_seeds(rows: list[dict]) -> dict:
     return out
 
 
+def _fmt(value: float | None) -> str:
+    return "—" if value is None else f"{value:.3f}"
+
+
+def validation_loss(checkpoint: Path, shards: Path, log: Path) -> float | None:
+    """``mwl validate`` of a checkpoint on the pre-training validation split: its teacher-forced loss."""
+    argv = [sys.executable, "-m", "mwl.cli", "validate", "-c", str(LEARNING), "--ckpt_path", str(checkpoint)]
+    argv += [f"--data.train={shards}", "--trainer.logger=false"]
+    run(argv, log)
+    rows = [line.strip("│ ").split("│") for line in log.read_text().splitlines() if "│" in line]  # rich table
+    losses = [float(row[-1]) for row in rows if len(row) == 2 and row[0].strip() == "val/loss"]
+    return losses[-1] if losses else None
+
+
 def markdown(summary: dict, command: str) -> str:
     from benchmarks.run_all import machine
 
@@ -165,17 +217,23 @@ def markdown(summary: dict, command: str) -> str:
         return f"{figure['mean']:.{digits}f}{spread}"
 
     labels = [label for label, _, _ in COLUMNS] + ["EOS"]
+    times = summary["timings"]
+    steps, val = summary["train"]["steps"], summary["train"]["val_loss"]
+    runs = ", ".join(f"{name} {steps[name]} steps (validation loss {_fmt(val[name])})" for name in steps)
     lines = [
         "## Post-training: DPO on the model's own samples",
         "",
         f"`{command}` — {summary['date']}, {machine()}.",
         "",
-        f"Pairs: {summary['pairs']['pairs']} from {summary['pairs']['inputs']} train inputs,"
+        f"Pairs: {summary['pairs']['pairs']} best/worst pairs from {summary['pairs']['inputs']} train inputs,"
         f" {summary['candidates']} candidates each (median reward gap {summary['pairs']['reward_gap_median']:.2f}),"
-        f" {summary['pairs']['seconds'] / 60:.1f} min. Training: {summary['minutes']:g} min each, side by side"
-        f" (DPO {summary['train']['steps']['dpo']} steps, RFT {summary['train']['steps']['rft']} steps),"
-        f" {summary['train']['seconds'] / 60:.1f} min. Sampling {summary['sample_seconds'] / 60:.1f} min,"
-        f" evaluation {summary['evaluate_seconds'] / 60:.1f} min; {summary['seconds'] / 60:.0f} min in all.",
+        f" and {summary['pairs_record']['pairs']} pairs of each input's real sequence against its worst sample."
+        f" Training, {summary['minutes']:g} min each from the pre-trained model (`{summary['checkpoint']}`): {runs}; its"
+        f" teacher-forced validation loss is {_fmt(summary['val_loss_before'])}.",
+        "",
+        "Wall time on the two cores, each stage two processes side by side: "
+        + ", ".join(f"{stage} {seconds / 60:.1f} min" for stage, seconds in times.items())
+        + f"; {sum(times.values()) / 60:.0f} min in all.",
         "",
         f"Held out: {summary['heldout']}. One candidate as the model samples (temperature 0.85, the"
         f" orientation and surface guards, the winding repair, no refinement), seeds"
@@ -194,14 +252,20 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m benchmarks.bench_posttrain", description=__doc__.splitlines()[0]
     )
-    parser.add_argument("--checkpoint", type=Path, default=REPO / "checkpoints" / "learning.ckpt")
+    parser.add_argument("--checkpoint", type=Path, default=REPO / "checkpoints" / "learning_pretrained.ckpt")
     parser.add_argument("--work", type=Path, default=REPO / "work" / "posttrain", help="pairs, runs, samples")
     parser.add_argument("--learning", type=Path, default=REPO / "work" / "learning", help="corpus and shards")
     parser.add_argument("--out", type=Path, default=None, help="results folder (default: --work)")
-    parser.add_argument("--inputs", type=int, default=240, help="train records sampled for pairs")
+    parser.add_argument("--inputs", type=int, default=160, help="train records sampled for pairs")
     parser.add_argument("--candidates", type=int, default=4, help="samples per input")
-    parser.add_argument("--minutes", type=float, default=20.0, help="training wall time of each run")
+    parser.add_argument("--minutes", type=float, default=15.0, help="training wall time of each run")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="sampling seeds")
+    parser.add_argument(
+        "--ship",
+        type=Path,
+        default=None,
+        help="also write the best post-trained model here, slim (the demo's)",
+    )
     parser.add_argument(
         "--quick", action="store_true", help="16 inputs, 2 candidates, 2 minutes, seed 0 (smoke test)"
     )
@@ -222,8 +286,21 @@ def main(argv: list[str] | None = None) -> int:
     listing = work / "heldout.txt"
     listing.write_text("".join(f"{p}\n" for p in heldout))
     pairs = make_pairs(args, shards, work / "pairs")
-    trained = train(args, work / "pairs", shards, work / "runs")
+    add_time(work, "pairs: sampling", pairs["sample_seconds"])
+    # the same samples again, each record's real sequence chosen against its worst sample
+    real = make_pairs(
+        args,
+        shards,
+        work / "pairs_record",
+        "--chosen",
+        "record",
+        "--samples",
+        str(work / "pairs" / "samples"),
+    )
+    trained = train(args, {"best": work / "pairs", "record": work / "pairs_record"}, shards, work / "runs")
+    add_time(work, "training", trained["seconds"])
     models = {"before": args.checkpoint, **trained["checkpoints"]}
+    val_loss_before = validation_loss(args.checkpoint, shards, work / "validate_before.log")
 
     variants = {}  # name -> (model, writer options, seeds)
     for model in models:
@@ -251,14 +328,14 @@ def main(argv: list[str] | None = None) -> int:
             for n, (m, w, _) in aided.items()
         ]
     )
-    sample_seconds = time.perf_counter() - start
+    add_time(work, "sampling and evaluation", time.perf_counter() - start)
     start = time.perf_counter()
     for name in aided:
         rows[name] = [evaluate(samples / f"{name.split(',')[0]}_aids_seed0", heldout_dir)]
-    for name, result in baselines(heldout_dir, work).items():  # the quantise floor and QEM
+    timings = add_time(work, "sampling and evaluation", time.perf_counter() - start)
+    for name, result in baselines(heldout_dir, work).items():  # the quantise floor and QEM, not timed
         figures = {label: result[stat][key] for label, key, stat in COLUMNS}
         rows[{"quantize_32": "quantise floor 32^3", "qem_50": "QEM 50 %"}[name]] = [figures | {"EOS": None}]
-    evaluate_seconds = time.perf_counter() - start
 
     summary = {
         "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
@@ -270,10 +347,11 @@ def main(argv: list[str] | None = None) -> int:
         "minutes": args.minutes,
         "seeds": args.seeds,
         "pairs": pairs,
+        "pairs_record": real,
         "train": {**trained, "checkpoints": {k: str(v) for k, v in trained["checkpoints"].items()}},
         "best": best,
-        "sample_seconds": sample_seconds,
-        "evaluate_seconds": evaluate_seconds,
+        "val_loss_before": val_loss_before,
+        "timings": timings,
         "per_seed": rows,
         "variants": {name: over_seeds(r) for name, r in rows.items()},
         "seconds": time.perf_counter() - begin,
@@ -303,6 +381,8 @@ def main(argv: list[str] | None = None) -> int:
         ],
         out / "render.log",
     )
+    if args.ship is not None:
+        ship(trained["checkpoints"][best], args.ship.resolve(), cleared=("preference",))
     if args.out is None:
         RESULTS.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(sheet, RESULTS / "posttrain_sheet.png")

@@ -47,4 +47,5 @@ writer:
   surface: true  # the surface guard (docs/model.md); the orientation guard is on by default
   refine: true  # vertex refinement onto the input surface (docs/model.md); the winding repair is on by default
   candidates: 4  # best of 4: NC 0.79 -> 0.82, CD -24 % for 4x the generation (benchmarks/results/learning_sampling.md)
+  weld: true  # stitch seams one cell wide after decoding (docs/model.md): boundary edges 0.58 -> 0.49 (benchmarks/results/posttrain.md)
   max_faces: 1000

@@ -1,6 +1,6 @@
 # Post-training the learning model by DPO on its own samples (docs/posttraining.md): what
 # `python -m benchmarks.bench_posttrain` trains. First make the pairs:
-#   mwl-data pairs work/learning/shards work/posttrain/pairs --checkpoint checkpoints/learning.ckpt
+#   mwl-data pairs work/learning/shards work/posttrain/pairs --checkpoint checkpoints/learning_pretrained.ckpt
 # then:  mwl fit -c configs/posttrain.yaml
 # Rejection-sampling fine-tuning (the chosen samples as plain training data) on the same pairs:
 #   mwl fit -c configs/posttrain.yaml --model.preference=null --data.pairs=false
@@ -22,7 +22,7 @@ trainer:
       save_dir: work/posttrain/runs
       name: dpo
 model:
-  init_weights: checkpoints/learning.ckpt  # the policy's start and, by default, the frozen reference
+  init_weights: checkpoints/learning_pretrained.ckpt  # the pre-trained policy's start and, by default, the frozen reference
   lr: 1.0e-4
   min_lr: 1.0e-5
   warmup_steps: 10

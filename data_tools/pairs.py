@@ -191,6 +191,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--candidates", type=int, default=8, help="samples per input (default 8)")
     parser.add_argument("--pairs-per-input", type=int, default=1, help="i-th best vs i-th worst pairs")
     parser.add_argument("--margin", type=float, default=0.05, help="least reward gap of a pair")
+    parser.add_argument(
+        "--chosen",
+        choices=("best", "record"),
+        default="best",
+        help="best: the best sample against the worst; record: the record's own (real) sequence against"
+        " the worst samples",
+    )
+    parser.add_argument(
+        "--samples", type=Path, default=None, help="where the samples are or go (default OUT/samples)"
+    )
     parser.add_argument("--limit", type=int, default=None, help="at most this many records (all parts)")
     parser.add_argument("--seed", type=int, default=0, help="sampling seed (writer.seed)")
     parser.add_argument("--writer", nargs="*", default=[], help="more writer settings, e.g. temperature=1.0")
@@ -223,7 +233,7 @@ def main(args: argparse.Namespace) -> int:
         log.error("%s: not a prepared folder (%s)", args.shards, error)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
-    folder = args.out / "samples"
+    folder = args.samples or args.out / "samples"
     sources = [Path(r.source) for r in records]
     missing = [str(s) for s in sources if not s.is_file()]
     if missing:
@@ -255,22 +265,40 @@ def main(args: argparse.Namespace) -> int:
             points = np.load(io.BytesIO(record.arrays["points.npy"]), allow_pickle=False)
             reference = points_reference(points)
             scores = [score_candidate(tokenizer, tokens, reference) for tokens in candidates]
-            chosen = select_pairs(scores, args.pairs_per_input, args.margin)
+            if args.chosen == "record":  # the real mesh against the model's worst samples
+                own = np.load(io.BytesIO(record.arrays["tokens.npy"]), allow_pickle=False).astype(np.int64)
+                own_score = {"candidate": "record", **score_candidate(tokenizer, own, reference)}
+                worst_first = sorted(range(len(scores)), key=lambda i: (scores[i]["reward"], i))
+                chosen = [
+                    (own, own_score, candidates[j], {"candidate": j, **scores[j]})
+                    for j in worst_first[: args.pairs_per_input]
+                    if own_score["reward"] - scores[j]["reward"] >= args.margin
+                ]
+            else:
+                chosen = [
+                    (
+                        candidates[b],
+                        {"candidate": b, **scores[b]},
+                        candidates[w],
+                        {"candidate": w, **scores[w]},
+                    )
+                    for b, w in select_pairs(scores, args.pairs_per_input, args.margin)
+                ]
             groups.append({"key": record.key, "rewards": [s["reward"] for s in scores], "pairs": len(chosen)})
-            for i, (best, worst) in enumerate(chosen):
+            for i, (best, best_score, worst, worst_score) in enumerate(chosen):
                 meta = {
                     "key": record.key,
                     "source": record.source,
-                    "chosen": {"candidate": best, **scores[best]},
-                    "rejected": {"candidate": worst, **scores[worst]},
+                    "chosen": best_score,
+                    "rejected": worst_score,
                     "checkpoint": str(args.checkpoint),
                     "tokenizer": record.tokenizer,
                 }
                 writer.write(
                     {
                         "__key__": f"{record.key}_p{i}",
-                        "tokens.npy": npy_bytes(candidates[best].astype(np.int32)),
-                        "rejected.npy": npy_bytes(candidates[worst].astype(np.int32)),
+                        "tokens.npy": npy_bytes(best.astype(np.int32)),
+                        "rejected.npy": npy_bytes(worst.astype(np.int32)),
                         "voxels.npy": record.arrays["voxels.npy"],
                         "points.npy": record.arrays["points.npy"],
                         "meta.json": json.dumps(meta, sort_keys=True).encode(),
@@ -290,6 +318,7 @@ def main(args: argparse.Namespace) -> int:
         "pairs": written,
         "candidates": args.candidates,
         "margin": args.margin,
+        "chosen": args.chosen,
         "reward": {"weights": REWARD_WEIGHTS, "no_eos_penalty": NO_EOS_PENALTY, "failed": FAILED_REWARD},
         "reward_gap_median": float(np.median(gaps)) if gaps else None,
         "best_reward_median": float(np.median([max(g["rewards"]) for g in groups])) if groups else None,

@@ -85,7 +85,7 @@ def test_every_shipped_config_loads(config: Path, capsys) -> None:
     assert printed["writer"]["surface"] == learning
     if config.name == "posttrain.yaml":  # DPO on pairs against the frozen learning model
         assert printed["model"]["preference"]["beta"] > 0 and printed["data"]["pairs"] is True
-        assert printed["model"]["init_weights"] == "checkpoints/learning.ckpt"
+        assert printed["model"]["init_weights"] == "checkpoints/learning_pretrained.ckpt"
     model_config = ModelConfig.from_dict(printed["model"]["arch"])  # --print_config shows it resolved
     with torch.device("meta"):  # sizes without allocating the paper model
         n_params = sum(p.numel() for p in MeshWeaver(model_config).parameters())
