@@ -305,3 +305,38 @@ def test_record_tables_written_before_the_pair_field_are_still_read(prepared: Pa
     assert table.offsets.shape[1] == len(schema.ARRAY_FIELDS)
     assert (table.offsets[:, -1] == -1).all() and (table.sizes[:, -1] == -1).all()
     assert np.array_equal(table.offsets[:, :-1], np.asarray(data["offsets"])[:, :-1])
+
+
+def _members(shard: Path) -> dict[str, dict[str, bytes]]:
+    from mwl.schema import split_member
+
+    members: dict[str, dict[str, bytes]] = {}
+    with tarfile.open(shard) as tar:
+        for member in tar:
+            key, field = split_member(member.name)
+            members.setdefault(key, {})[field] = tar.extractfile(member).read()
+    return members
+
+
+def test_pairs_of_the_real_sequence_reuse_the_samples_of_another_run(
+    prepared: Path, pair_shards: Path, tmp_path: Path
+) -> None:
+    """``--chosen record --samples DIR``: each record's own sequence chosen against its worst
+    sample, from the samples another run left in DIR (nothing is sampled again)."""
+    from data_tools.cli import main as mwl_data
+
+    out = tmp_path / "real"
+    argv = ["pairs", str(prepared), str(out), "--checkpoint", "none.ckpt", "--candidates", "2", "--quiet"]
+    argv += ["--chosen", "record", "--samples", str(pair_shards / "samples")]
+    # every sample is there, so the real sampling step runs nothing (it would fail: no checkpoint)
+    assert mwl_data(argv) == 0
+    originals = {r.key: r for r in pairs_tool.read_records(prepared)}
+    members = _members(out / "train-000000.tar")
+    assert len(members) == 4
+    for fields in members.values():
+        meta = json.loads(fields["meta.json"])
+        stored = np.load(io.BytesIO(originals[meta["key"]].arrays["tokens.npy"]))
+        assert np.array_equal(np.load(io.BytesIO(fields["tokens.npy"])), stored)
+        assert np.array_equal(np.load(io.BytesIO(fields["rejected.npy"])), _broken(stored))
+        assert meta["chosen"]["candidate"] == "record" and meta["rejected"]["candidate"] == 0
+    assert json.loads((out / "stats.json").read_text())["chosen"] == "record"
