@@ -43,7 +43,7 @@ def unseen_batch(partition: tuple[int, ...], count: int, seed: int) -> torch.Ten
         ("tiny", (16, 8), 1, "fp32", False, False),  # the paper's 128^3 grid: 10x the calibration voxels
         ("tiny", (16, 8), 2, "bf16", True, False),
         ("small", (4, 8), 3, "fp32", False, False),
-        ("small", (8, 8), 2, "bf16", False, False),  # a partition the fit never saw
+        ("small", (8, 8), 1, "bf16", False, False),  # a partition the fit never saw
         ("tiny", (16, 8), 2, "bf16", True, True),  # both encoders' blocks recomputed
         ("small", (8, 8), 1, "fp32", False, True),
     ],

@@ -39,8 +39,8 @@ def group_of_module(name: str) -> str:
 def measure_saved(
     model: torch.nn.Module, batch: MeshBatch, precision: Precision = "fp32"
 ) -> tuple[dict[str, int], int]:
-    """One training forward + backward of ``model`` (a ``MeshWeaver``) on ``batch``: bytes of the
-    distinct storages autograd saved for backward, per group of the module that saved them
+    """One training forward of ``model`` (a ``MeshWeaver``) on ``batch``: bytes of the distinct
+    storages autograd saves for the backward, per group of the module that saved them
     (parameters excluded), and the bytes of autocast's weight copies among them. The inputs of
     decoder blocks count as the decoder's, and with ``encoder_checkpointing`` those of the
     encoders' blocks as their encoder's: under checkpointing autograd saves nothing inside a
@@ -91,7 +91,7 @@ def measure_saved(
     finally:
         for hook in hooks:
             hook.remove()
-    loss.backward()
+    del loss  # what the backward would read is known now: running it would only cost time
     out = dict.fromkeys(GROUPS, 0)
     copies = 0
     for nbytes, group in seen.values():
