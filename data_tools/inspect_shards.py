@@ -195,7 +195,11 @@ def main(args: argparse.Namespace) -> int:
     _print_drops(console, stats)
     _print_histograms(console, stats)
     for failure in stats["failures"][: args.failures]:
-        console.print(f"[yellow]dropped[/] {failure['source']}: {failure['reason']} ({failure['message']})")
+        line = f"{failure['source']}: {failure['reason']} ({failure['message']})"
+        # a file name that is not UTF-8 (POSIX allows any bytes) is shown with its bad bytes replaced
+        console.print(
+            "[yellow]dropped[/] " + line.encode("utf-8", "surrogateescape").decode("utf-8", "replace")
+        )
     if record is not None:
         _print_record_check(console, record)
     return 0

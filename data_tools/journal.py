@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from data_tools.sources import Source
 from mwl.io import atomic_write
 from mwl.schema import SPLITS
 
@@ -22,20 +23,30 @@ class Journal:
     def __init__(self, path: Path) -> None:
         self.path = path
 
-    def read(self, sources: list[str]) -> list[dict]:
-        """Entries that match ``sources`` in order; stops at the first torn or mismatching line."""
+    def read(self, sources: list[Source]) -> list[dict]:
+        """Entries that match ``sources`` (path and options) in order; stops at the first torn or
+        mismatching line."""
         entries = []
         if not self.path.exists():
             return entries
-        for line in self.path.read_text().splitlines():
-            try:
-                entry = json.loads(line)
-            except json.JSONDecodeError:
+        for entry in self.entries():
+            if len(entries) == len(sources) or entry.get("index") != len(entries):
                 break
-            if entry.get("index") != len(entries) or entry.get("source") != sources[len(entries)]:
+            source = sources[len(entries)]
+            if entry.get("source") != source.path or entry.get("options", {}) != source.options():
                 break
             entries.append(entry)
         return entries
+
+    def entries(self) -> list[dict]:
+        """Every whole entry, in order (a finished run's journal, as merge-stats reads it)."""
+        out = []
+        for line in self.path.read_text().splitlines():
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                break
+        return out
 
     def rewrite(self, entries: list[dict]) -> None:
         with atomic_write(self.path, "w") as handle:

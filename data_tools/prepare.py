@@ -16,73 +16,35 @@ byte-identical shards, ``index.json`` and ``stats.json``.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import logging
 import sys
 import time
 from collections import Counter, deque
+from dataclasses import dataclass
 from pathlib import Path
 
 from data_tools import stats as stats_lib
 from data_tools.journal import Journal, resume_point
-from data_tools.prepare_worker import init_worker, mark_dropped, safe_process
+from data_tools.prepare_worker import (
+    duplicate_keys,
+    duplicate_of,
+    init_worker,
+    mark_dropped,
+    new_entry,
+    safe_process,
+)
 from data_tools.shards import ShardWriter, finished_shards, remove_shards, remove_temporaries
+from data_tools.sources import Source, list_sources, part_of
 from mwl.augment import ROTATIONS
-from mwl.io import write_json
-from mwl.schema import SPLITS, WIDS_SUFFIX, wids_index
+from mwl.io import atomic_write, write_json
+from mwl.schema import SPLITS, WIDS_SUFFIX, records_path, wids_index
 from mwl.tokenizer.meshweaver import TRAVERSALS
 
 log = logging.getLogger("mwl.prepare")
 
-# Files that sit beside meshes (materials, textures, buffers, docs) and are not sources.
-COMPANION_SUFFIXES = {
-    ".mtl",
-    ".png",
-    ".jpg",
-    ".jpeg",
-    ".tga",
-    ".bmp",
-    ".webp",
-    ".ktx2",
-    ".bin",
-    ".json",
-    ".md",
-    ".txt",
-    ".gif",
-    ".tif",
-    ".tiff",
-    ".exr",
-    ".hdr",
-    ".dds",
-}
 # Arguments that do not change the content (left out of stats.json and the resume signature).
 RUNTIME_ONLY = {"workers", "timeout", "quiet", "overwrite", "entry", "command", "out"}
-
-
-# ----------------------------------------------------------------------------- sources
-
-
-def list_sources(input_path: Path) -> list[str]:
-    """Source paths, sorted: every non-companion file under a folder, or the lines of a list file.
-
-    List files hold one path per line (``#`` comments and blank lines ignored);
-    relative paths are relative to the list file's folder.
-    """
-    if input_path.is_dir():
-        files = [
-            p
-            for p in input_path.rglob("*")
-            if p.is_file()
-            and not any(part.startswith(".") for part in p.relative_to(input_path).parts)
-            and p.suffix.lower() not in COMPANION_SUFFIXES
-        ]
-        return sorted(str(p) for p in files)
-    if input_path.is_file():
-        lines = [line.strip() for line in input_path.read_text().splitlines()]
-        paths = [line for line in lines if line and not line.startswith("#")]
-        return [str(p if Path(p).is_absolute() else input_path.parent / p) for p in paths]
-    raise ValueError(f"{input_path}: input is neither a folder nor a list file")
 
 
 # ----------------------------------------------------------------------------- command
@@ -90,7 +52,10 @@ def list_sources(input_path: Path) -> list[str]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "input", type=Path, help="folder of meshes (searched recursively) or a file listing paths"
+        "input",
+        type=Path,
+        help="folder of meshes (searched recursively), a file listing paths, or a CSV/JSONL manifest "
+        "(path, optional up_axis, split, weight, tags per row; docs/data.md)",
     )
     parser.add_argument("out", type=Path, help="output folder for shards, stats.json and index.json")
     group = parser.add_argument_group("filtering and repair")
@@ -126,7 +91,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--rotation", choices=ROTATIONS, default="up", help="random rotation of augmented copies"
     )
-    group.add_argument("--up-axis", choices=("x", "y", "z"), default="y", help="axis for --rotation up")
+    group.add_argument(
+        "--up-axis",
+        choices=("x", "y", "z"),
+        default="y",
+        help="the sources' up axis (a manifest row may give its own): turned to +Y in the shards, "
+        "and --rotation up turns about it (default y)",
+    )
     group.add_argument(
         "--scale-min", type=float, default=0.75, help="per-axis scale range of augmented copies"
     )
@@ -227,7 +198,7 @@ def _check_args(args: argparse.Namespace) -> None:
         raise ValueError("need 0 < --scale-min <= --scale-max")
 
 
-def _results(sources: list[str], first: int, workers: int, config: dict, timeout: float):
+def _results(sources: list[Source], first: int, workers: int, config: dict, timeout: float):
     """(entry, records, timings) per source from ``first`` on, in order, with a bounded look-ahead.
 
     ``workers == 0`` runs in this process (for debugging). Otherwise each file is
@@ -256,7 +227,7 @@ def _results(sources: list[str], first: int, workers: int, config: dict, timeout
             try:
                 yield result.get(timeout=timeout)
             except multiprocessing.TimeoutError:
-                entry = {"index": position, "source": sources[position], "copy_drops": {}}
+                entry = new_entry(position, sources[position])
                 message = (
                     f"no result after {timeout:g} s (worker crashed, was killed, or the file is too slow)"
                 )
@@ -303,50 +274,130 @@ def _comparable(signature: dict) -> dict:
     return out
 
 
-def _open_run(
-    args: argparse.Namespace, sources: list[str], config: dict
-) -> tuple[Journal, list[dict], dict[str, ShardWriter]] | None:
-    """Start or resume the run in OUT: (journal, entries kept from before, writers); None if refused.
+def _order_path(state: Path, suffix: str) -> Path:
+    return state / f"sources{suffix}.jsonl"
 
-    A run in OUT with another signature (settings, inputs, version) is refused
-    unless ``--overwrite``. Otherwise finished shards are kept, the journal is cut
-    back to the first source whose records are not all in finished shards, and
-    the writers skip the records that are already on disk.
+
+def _read_order(path: Path) -> list[Source]:
+    """The processing order an earlier run of this OUT wrote (empty when there is none)."""
+    if not path.exists():
+        return []
+    rows = [json.loads(line) for line in path.read_text().splitlines()]
+    return [Source.from_options(row["path"], row.get("options", {})) for row in rows]
+
+
+def _write_order(path: Path, order: list[Source]) -> None:
+    with atomic_write(path, "w") as handle:
+        for source in order:
+            row = (
+                {"path": source.path, "options": source.options()}
+                if source.options()
+                else {"path": source.path}
+            )
+            handle.write(json.dumps(row, sort_keys=True) + "\n")
+
+
+def _trim_to_stream(
+    entries: list[dict], done: dict[str, dict[str, int]], out: Path
+) -> tuple[list[dict], dict[str, dict[str, int]]]:
+    """Cut the journal back, and drop trailing finished shards, until every finished record
+    belongs to a kept entry: needed when a source that is not kept (so would be processed
+    again) has left the input, which changes the stream of records the shards were cut from."""
+    while True:
+        entries = entries[: resume_point(entries, {s: sum(done[s].values()) for s in SPLITS})]
+        kept = {
+            s: sum(len(e["samples"]) for e in entries if e["status"] == "ok" and e["split"] == s)
+            for s in SPLITS
+        }
+        over = [s for s in SPLITS if kept[s] < sum(done[s].values())]
+        if not over:
+            return entries, done
+        for split in over:
+            name = list(done[split])[-1]
+            (out / name).unlink()
+            records_path(out / name).unlink(missing_ok=True)
+            done[split] = dict(list(done[split].items())[:-1])
+
+
+def _open_run(args: argparse.Namespace, current: list[Source], config: dict) -> Run | None:
+    """Start, resume or grow the run in OUT; None if refused (a run with other settings).
+
+    The processing order is the earlier run's (``.prepare/sources.jsonl``), then the
+    sources new to the input, sorted: a plain re-run resumes where it stopped and gives
+    the same bytes; a grown input processes only its new sources, whose records go to
+    new shards, so the old ones keep their keys, splits and shards. Sources of the
+    earlier run that left the input keep their records and are reported. A source is
+    its path and its manifest options: a row whose options change counts as a new source
+    (and its old records as a removed one).
     """
     out, state, suffix = args.out, args.out / ".prepare", _part_suffix(args)
     state.mkdir(parents=True, exist_ok=True)
     parts = (args.shard_index, args.num_shards)
-    signature = {
-        "arguments": _arguments(args),
-        "config": config,
-        "sources": hashlib.sha1("\n".join(sources).encode("utf-8", "surrogateescape")).hexdigest(),
-    }
+    signature = {"arguments": _arguments(args), "config": config}
     signature_path = state / f"signature{suffix}.json"
+    order_path = _order_path(state, suffix)
     journal = Journal(state / f"journal{suffix}.jsonl")
-    signature_cmp = _comparable(signature)
-    if signature_path.exists() and _comparable(json.loads(signature_path.read_text())) != signature_cmp:
+    if signature_path.exists() and _comparable(json.loads(signature_path.read_text())) != _comparable(
+        signature
+    ):
         if not args.overwrite:
-            log.error("%s holds a run with other settings or inputs; use --overwrite or another OUT", out)
+            log.error(
+                "%s holds a run with other settings (or of an earlier mwl); use --overwrite or another OUT",
+                out,
+            )
             return None
         remove_shards(out, *parts)
         journal.path.unlink(missing_ok=True)
+        order_path.unlink(missing_ok=True)
     write_json(signature_path, signature)
     remove_temporaries(out, *parts)
 
-    skip = {s: finished_shards(out, s, args.samples_per_shard, *parts) for s in SPLITS}
-    entries = journal.read(sources)
-    entries = entries[: resume_point(entries, skip)]
+    previous = _read_order(order_path)
+    done = {s: finished_shards(out, s, *parts) for s in SPLITS}
+    entries = journal.read(previous)
+    present = set(current)
+    if any(source not in present for source in previous[len(entries) :]):
+        entries, done = _trim_to_stream(entries, done, out)
+    else:
+        entries = entries[: resume_point(entries, {s: sum(done[s].values()) for s in SPLITS})]
+    kept = previous[: len(entries)]
+    planned = [source for source in previous[len(entries) :] if source in present]
+    known = set(kept) | set(planned)
+    order = kept + planned + [source for source in current if source not in known]
+    removed = [source.path for source in kept if source not in present]
+    _write_order(order_path, order)
     journal.rewrite(entries)
     start = {
         s: sum(len(e["samples"]) for e in entries if e["status"] == "ok" and e["split"] == s) for s in SPLITS
     }
     writers = {
-        s: ShardWriter(out, s, args.samples_per_shard, *parts, start=start[s], skip=skip[s]) for s in SPLITS
+        s: ShardWriter(out, s, args.samples_per_shard, *parts, start=start[s], done=done[s]) for s in SPLITS
     }
+    new = len(order) - len(kept) - len(planned)
     if entries:
-        kept = ", ".join(f"{skip[s] // args.samples_per_shard} {s}" for s in SPLITS)
-        log.info("resuming at source %d of %d (%s shards kept)", len(entries), len(sources), kept)
-    return journal, entries, writers
+        log.info(
+            "%d of %d sources done before (%s shards kept); %d to do, %d of them new to the input",
+            len(entries), len(order), ", ".join(f"{len(done[s])} {s}" for s in SPLITS), len(order) - len(entries), new,
+        )  # fmt: skip
+    if removed:
+        log.warning(
+            "%d sources of the earlier run are no longer in the input; their samples stay (first: %s)"
+            " - use --overwrite to rebuild without them",
+            len(removed), removed[0],
+        )  # fmt: skip
+    return Run(journal, entries, writers, order, removed)
+
+
+@dataclass
+class Run:
+    """What ``_open_run`` hands the loop: the journal, the entries kept from before, the shard
+    writers, the processing order and the earlier run's sources that left the input."""
+
+    journal: Journal
+    entries: list[dict]
+    writers: dict[str, ShardWriter]
+    order: list[Source]
+    removed: list[str]
 
 
 def main(args: argparse.Namespace) -> int:
@@ -356,19 +407,20 @@ def main(args: argparse.Namespace) -> int:
         )
     try:
         _check_args(args)
-        all_sources = list_sources(args.input)
+        current = [
+            s for s in list_sources(args.input) if part_of(s.path, args.num_shards) == args.shard_index
+        ]
         config = _config(args)
     except ValueError as error:
         log.error("%s", error)
         return 2
-    sources = all_sources[args.shard_index :: args.num_shards]
     out: Path = args.out
-    resumed = _open_run(args, sources, config)
-    if resumed is None:
+    run = _open_run(args, current, config)
+    if run is None:
         return 2
-    journal, entries, writers = resumed
+    journal, entries, writers, sources = run.journal, run.entries, run.writers, run.order
     first = len(entries)
-    seen = {e["hash"] for e in entries if e["status"] == "ok"}
+    seen = duplicate_keys(e for e in entries if e["status"] == "ok")  # geometry or shape -> first source
     suffix = _part_suffix(args)
     state = out / ".prepare"
 
@@ -381,11 +433,13 @@ def main(args: argparse.Namespace) -> int:
         with _progress(args.quiet) as progress:
             task = progress.add_task("prepare", total=len(sources), completed=first, rate="")
             for entry, records, timings in _results(sources, first, args.workers, config, args.timeout):
-                if entry["status"] == "ok" and entry["hash"] in seen:
-                    mark_dropped(entry, "duplicate", "same content as an earlier source")
+                first_source = duplicate_of(entry, seen)
+                if first_source is not None:
+                    mark_dropped(entry, "duplicate", f"{entry['source']}: same geometry as {first_source}")
+                    entry["duplicate_of"] = first_source
                     records = []
                 if entry["status"] == "ok":
-                    seen.add(entry["hash"])
+                    seen.update(duplicate_keys([entry]))
                 else:
                     log.warning("skip %s: %s (%s)", entry["source"], entry["reason"], entry["message"])
                 journal.append(entry)
@@ -407,7 +461,7 @@ def main(args: argparse.Namespace) -> int:
     index = {s: writers[s].finish() for s in SPLITS}
     elapsed = time.perf_counter() - began
 
-    summary = stats_lib.summarize(entries)
+    summary = stats_lib.summarize(entries, removed=run.removed)
     summary.update(
         stats_version=stats_lib.STATS_VERSION,
         mwl_version=config["version"],
@@ -445,7 +499,9 @@ def main(args: argparse.Namespace) -> int:
     )
     if total and args.val_fraction > 0 and summary["samples"]["val"] == 0:
         log.warning("no validation samples: too few sources for --val-fraction %g", args.val_fraction)
-    if total == 0:
+    if total == 0 and set(summary["sources"]["dropped_by_reason"]) == {"duplicate"}:
+        log.warning("no samples of its own: every source duplicates one kept elsewhere")
+    elif total == 0:
         log.error(
             "no samples written: all %d sources were dropped (%s); see %s",
             len(sources),

@@ -9,6 +9,7 @@ file gives the same records in any worker, in any order, on any re-run.
 from __future__ import annotations
 
 import hashlib
+import json
 import resource
 import time
 from collections import Counter
@@ -16,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from data_tools.sources import Source
 from mwl.augment import Augmentation, draw
 from mwl.geometry import Normalization
 from mwl.schema import json_bytes, npy_bytes
@@ -34,6 +36,9 @@ def classify(message: str) -> str:
         ("zero extent", "degenerate"),
         ("coordinates too large", "huge_coordinates"),
         ("without vertices", "degenerate"),
+        ("needs the Python module", "missing_module"),
+        ("truncated STL file", "truncated"),
+        ("unsupported glTF extension", "unsupported_extension"),
     ):
         if needle in message:
             return reason
@@ -66,28 +71,72 @@ class _Drop(Exception):
         self.reason = reason
 
 
-def _load(path: Path, config: dict, entry: dict) -> tuple[np.ndarray, np.ndarray, Normalization]:
-    """Read, hash, check and normalise one source (optionally repaired and decimated); raises ``_Drop``."""
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def _missing_companions(path: Path, content: bytes) -> list[str]:
+    """Material libraries (OBJ ``mtllib``) and external buffers or images (glTF ``uri``) a text
+    mesh names but that are not beside it: harmless for the geometry, reported in the stats."""
+    names: list[str] = []
+    if path.suffix.lower() == ".obj":
+        for line in content.splitlines():
+            if line.startswith(b"mtllib"):
+                names += line.decode("utf-8", "replace").split()[1:]
+    elif path.suffix.lower() == ".gltf":
+        try:
+            document = json.loads(content)
+        except ValueError:
+            return []  # the loader names the parse error
+        for kind in ("buffers", "images"):
+            for item in document.get(kind, []) if isinstance(document, dict) else []:
+                uri = item.get("uri") if isinstance(item, dict) else None
+                if isinstance(uri, str) and not uri.startswith("data:"):
+                    names.append(uri)
+    return sorted({name for name in names if not (path.parent / name).is_file()})
+
+
+def _load(source: Source, config: dict, entry: dict) -> tuple[np.ndarray, np.ndarray, Normalization]:
+    """Read, hash, check, turn to +Y up and normalise one source (optionally repaired and decimated);
+    raises ``_Drop``.
+
+    Coordinates are rounded to float32 first, so the same geometry saved as float32 (STL,
+    most glb) and as float64 (text formats) gives the same quantised mesh, the same tokens
+    and the same geometry hash. Closed parts wound inside out are turned the right way
+    (``mwl.topology.orient_closed_parts``; counted in ``flipped_parts``).
+    """
     from data_tools.mesh_repair import repair
+    from mwl.augment import up_to_y
     from mwl.geometry import clean, normalize
     from mwl.io import load_mesh
+    from mwl.topology import orient_closed_parts
 
+    path = Path(source.path)
     size = path.stat().st_size if path.is_file() else None
     if size is not None and size > config["max_file_bytes"]:
-        raise _Drop("file_too_large", f"{size / 2**20:.1f} MiB > --max-file-mb")
-    entry["hash"] = hashlib.sha1(path.read_bytes()).hexdigest() if size is not None else None
+        raise _Drop("file_too_large", f"{path}: {size / 2**20:.1f} MiB > --max-file-mb")
+    content = path.read_bytes() if size is not None else b""
+    entry["hash"] = hashlib.sha1(content).hexdigest() if size is not None else None
+    missing = _missing_companions(path, content)
+    if missing:
+        entry["missing_companions"] = missing
     try:
         vertices, faces = load_mesh(path, max_bytes=config["max_file_bytes"])
         if len(faces) > config["max_input_faces"]:
-            raise _Drop("too_many_input_faces", f"{len(faces)} faces > --max-input-faces")
+            raise _Drop("too_many_input_faces", f"{path}: {len(faces)} faces > --max-input-faces")
         entry["input_faces"] = int(len(faces))
+        if np.abs(vertices).max(initial=0.0) > FLOAT32_MAX:
+            raise ValueError(f"{path}: coordinates too large for float32 (|coordinate| > {FLOAT32_MAX:.3g})")
+        vertices = (
+            vertices.astype(np.float32).astype(np.float64) @ up_to_y(source.up_axis or config["up_axis"]).T
+        )
         if (
             config["repair"] or config["decimate_above"]
         ):  # both need shared vertices; quantising merges anyway
             vertices, faces = clean(vertices, faces)
         vertices, normalization = normalize(vertices, faces)
     except ValueError as error:
-        raise _Drop(classify(str(error)), str(error)) from error
+        message = str(error) if str(path) in str(error) else f"{path}: {error}"
+        raise _Drop(classify(message), message) from error
     if config["repair"]:
         vertices, faces, entry["repaired"] = repair(vertices, faces)
         if entry["repaired"]:
@@ -99,7 +148,45 @@ def _load(path: Path, config: dict, entry: dict) -> tuple[np.ndarray, np.ndarray
         vertices, faces = fast_simplification.simplify(vertices, faces, target_reduction=reduction)
         vertices, faces = clean(np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64))
         entry["decimated"] = True
+    faces, flipped = orient_closed_parts(vertices, faces)
+    if flipped:
+        entry["flipped_parts"] = flipped
     return vertices, faces, normalization
+
+
+def geometry_hash(vertices: np.ndarray, faces: np.ndarray, resolution: int) -> str:
+    """The canonical hash of a normalised mesh: sha1 of its quantised, cleaned mesh in canonical
+    order (``mwl.geometry.quantize_mesh``), so it does not depend on the file format, the
+    vertex or face order or (with ``_load``'s float32 rounding) the float width."""
+    from mwl.geometry import quantize_mesh
+
+    cells, qfaces = quantize_mesh(vertices, faces, resolution, normalized=True)
+    digest = hashlib.sha1(np.ascontiguousarray(cells, dtype="<i8").tobytes())
+    digest.update(np.ascontiguousarray(qfaces, dtype="<i8").tobytes())
+    return digest.hexdigest()
+
+
+SHAPE_GRID = 1e-3  # the rounding of shape_hash's figures, in units of the normalised cube
+
+
+def shape_hash(vertices: np.ndarray, faces: np.ndarray) -> str:
+    """A hash that also matches near-duplicates: the face count and the surface area, enclosed
+    volume, area-weighted centroid and second moments of a normalised mesh, each rounded to
+    ``SHAPE_GRID``. The exact :func:`geometry_hash` changes when a last-digit difference (a
+    float64 text file against a float32 binary one) moves a vertex lying on a cell border into
+    the next cell; these figures move by about 1e-7 then, so they round alike unless one lies
+    within that of a rounding step. Splits are drawn from it."""
+    corners = vertices[faces]  # (F, 3, 3)
+    cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])  # (F, 3)
+    area = np.linalg.norm(cross, axis=1) / 2  # (F,)
+    total = max(float(area.sum()), 1e-300)
+    centers = corners.mean(axis=1)  # (F, 3)
+    centroid = (area[:, None] * centers).sum(axis=0) / total
+    offsets = centers - centroid
+    moments = np.einsum("f,fi,fj->ij", area, offsets, offsets)[np.triu_indices(3)] / total
+    volume = np.einsum("fi,fi->", corners[:, 0], np.cross(corners[:, 1], corners[:, 2])) / 6
+    figures = np.round(np.concatenate([[total, volume], centroid, moments]) / SHAPE_GRID).astype(np.int64)
+    return hashlib.sha1(np.concatenate([[len(faces)], figures]).astype("<i8").tobytes()).hexdigest()
 
 
 def _record(
@@ -107,26 +194,34 @@ def _record(
 ):
     """The shard record of one prepared copy and its summary for the journal."""
     from data_tools.mesh_repair import edge_report
+    from mwl.topology import orientation_report
 
     key = f"{entry['hash'][:16]}_{copy:03d}"
-    topology = edge_report(sample["faces"])
+    topology = {
+        **edge_report(sample["faces"]),
+        **orientation_report(sample["vertices"], sample["faces"]),
+    }
     faces, tokens = int(len(sample["faces"])), int(len(sample["tokens"]))
     summary = {"key": key, "faces": faces, "tokens": tokens, "voxels": int(len(sample["voxels"])), **topology}
     meta = {
         "source": entry["source"],
         "source_hash": entry["hash"],
+        "geometry_hash": entry["geometry"],
+        "shape_hash": entry["shape"],
         "key": key,
         "split": entry["split"],
         "copy": copy,
         "faces": faces,
         "vertices": int(len(sample["vertices"])),
         "tokens": tokens,
+        "up_axis": entry["up_axis"],
         "augmentation": augmentation.to_json(),
         "normalization": {
             name: {"center": list(n.center), "scale": n.scale} for name, n in normalizations.items()
         },
         "tokenizer": config["tokenizer"],
         "version": config["version"],
+        **{name: value for name, value in entry.get("options", {}).items() if name in ("weight", "tags")},
         **topology,
     }
     record = {
@@ -142,7 +237,7 @@ def _record(
     return record, summary
 
 
-def process_source(index: int, source: str) -> tuple[dict, list[tuple[str, dict]], dict]:
+def process_source(index: int, source: Source) -> tuple[dict, list[tuple[str, dict]], dict]:
     """One source file -> (journal entry, records for the shards, CPU seconds per stage + peak RSS).
 
     Never raises for bad input: the entry says why the file was dropped. Each
@@ -154,27 +249,31 @@ def process_source(index: int, source: str) -> tuple[dict, list[tuple[str, dict]
 
     config, tokenizer = _CONFIG, _CONFIG["tokenizer_object"]
     timings: dict[str, float] = {}
-    entry = {"index": index, "source": source, "copy_drops": {}}
+    entry = new_entry(index, source)
     started = time.process_time()
     try:
-        vertices, faces, source_normalization = _load(Path(source), config, entry)
+        vertices, faces, source_normalization = _load(source, config, entry)
     except _Drop as drop:
         return mark_dropped(entry, drop.reason, str(drop)), [], timings
     finally:
         timings["load"] = time.process_time() - started
+    hashing = time.process_time()
+    entry["geometry"] = geometry_hash(vertices, faces, tokenizer.resolution)
+    entry["shape"] = shape_hash(vertices, faces)
+    timings["quantize"] = time.process_time() - hashing  # prepare_sample adds its quantising
 
-    digest = entry["hash"]
-    rng = np.random.default_rng([config["seed"], int(digest[:16], 16)])
-    entry.update(
-        split="val" if int(digest[-8:], 16) / 2**32 < config["val_fraction"] else "train", samples=[]
-    )
+    # augmentation draws follow the file, the split follows the shape: a shape saved twice
+    # (other format, order or float width) can never land in train and in val
+    rng = np.random.default_rng([config["seed"], int(entry["hash"][:16], 16)])
+    drawn = "val" if int(entry["shape"][-8:], 16) / 2**32 < config["val_fraction"] else "train"
+    entry.update(split=source.split or drawn, up_axis=source.up_axis or config["up_axis"], samples=[])
     records, drops, messages = [], Counter(), []
     for copy in range(config["augment"]):
         if copy == 0 and config["keep_original"]:
             augmentation = Augmentation.identity()
         else:
-            augmentation = draw(
-                rng, config["rotation"], config["scale_min"], config["scale_max"], config["up_axis"]
+            augmentation = draw(  # about +Y: every source is turned to +Y up in _load
+                rng, config["rotation"], config["scale_min"], config["scale_max"], "y"
             )
         try:
             copy_vertices, copy_normalization = normalize(augmentation.apply(vertices), faces)
@@ -206,10 +305,38 @@ def process_source(index: int, source: str) -> tuple[dict, list[tuple[str, dict]
     return entry, records, timings
 
 
-def safe_process(index: int, source: str) -> tuple[dict, list, dict]:
+def duplicate_keys(entries) -> dict[tuple[str, str], str]:
+    """``(kind, hash) -> source`` for kept entries: what a later source is compared with."""
+    out = {}
+    for entry in entries:
+        for kind in ("geometry", "shape"):
+            out.setdefault((kind, entry[kind]), entry["source"])
+    return out
+
+
+def duplicate_of(entry: dict, seen: dict[tuple[str, str], str]) -> str | None:
+    """The earlier source a kept ``entry`` duplicates (same geometry hash, or same shape hash:
+    a near-duplicate), or None."""
+    if entry["status"] != "ok":
+        return None
+    for kind in ("geometry", "shape"):
+        if (kind, entry[kind]) in seen:
+            return seen[(kind, entry[kind])]
+    return None
+
+
+def new_entry(index: int, source: Source) -> dict:
+    """The journal entry of ``source`` before it is processed: its position, path and options."""
+    entry = {"index": index, "source": source.path, "copy_drops": {}}
+    if source.options():
+        entry["options"] = source.options()
+    return entry
+
+
+def safe_process(index: int, source: Source) -> tuple[dict, list, dict]:
     """``process_source`` that turns any unexpected exception into a dropped entry (the run goes on)."""
     try:
         return process_source(index, source)
     except Exception as error:  # a bug or a library crash on one file must not stop a 100K-file job
-        entry = {"index": index, "source": source, "copy_drops": {}}
-        return mark_dropped(entry, "error", f"{type(error).__name__}: {error}"), [], {}
+        message = f"{source.path}: {type(error).__name__}: {error}"
+        return mark_dropped(new_entry(index, source), "error", message), [], {}

@@ -1,20 +1,25 @@
 """Deterministic webdataset shards: fixed samples per shard, temp name + rename, reproducible tar headers.
 
-A shard holds exactly ``samples_per_shard`` records (the last one of a split
+A shard holds exactly ``samples_per_shard`` records (the last one a run wrote
 fewer), so which record lands in which shard depends only on the ordered
 stream of records, never on timing or worker count. Tar headers carry a fixed
 mtime, owner and mode, so re-running (or resuming) a job gives byte-identical
 files. A shard is written as ``.NAME.tmp`` and renamed when complete: a file
-with a final name is always whole.
+with a final name is always whole. The archives are written with the standard
+library's ``tarfile`` in webdataset's layout (one member per field, ``KEY.FIELD``,
+sorted), the bytes webdataset's ``TarWriter`` writes, without importing
+webdataset (which imports torch) into the main process of ``prepare``.
 """
 
 from __future__ import annotations
 
+import io
 import os
+import tarfile
 from pathlib import Path
 
 from mwl.io import write_json
-from mwl.schema import SPLITS, records_json, records_path, scan_shard, shard_name
+from mwl.schema import SPLITS, records_json, records_path, scan_shard, shard_name, shard_table
 
 TAR_MTIME = 946684800  # 2000-01-01T00:00:00Z, fixed so archives are reproducible
 
@@ -27,10 +32,13 @@ def global_shard_number(local: int, part: int, parts: int) -> int:
 class ShardWriter:
     """Writes one split's records into ``OUT/{split}-%06d.tar`` with fixed-size shards.
 
-    A resumed run passes ``start`` (records of the sources it does not process
-    again) and ``skip`` (records already in finished shards, a multiple of
-    ``samples_per_shard`` or all of them); records before ``skip`` are counted
-    but not written again.
+    ``done`` names the shards of this split already on disk with their record counts (a
+    resumed or grown run; see :func:`finished_shards`): their records are counted but not
+    written again, and new shards are numbered after them. ``start`` is the number of
+    records of the sources not processed again (at most the records in ``done``): the
+    stream of regenerated records skips the rest of ``done``'s records, then writes.
+    Shards are full except the last one a finished run wrote, so a run grown later
+    starts a new shard after that short one.
     """
 
     def __init__(
@@ -41,27 +49,24 @@ class ShardWriter:
         part: int,
         parts: int,
         start: int = 0,
-        skip: int = 0,
+        done: dict[str, int] | None = None,
     ) -> None:
         self.out, self.split, self.size = Path(out), split, samples_per_shard
         self.part, self.parts = part, parts
+        self.shards = dict(done or {})  # shard name -> records, in order
+        self.local = len(self.shards)  # this part's number of the next shard
         self.count = start  # records of this split so far (written, skipped or before the resume point)
-        self.skip = skip
+        self.skip = sum(self.shards.values())
         self._tar = None
         self._temp: Path | None = None
         self._name: str | None = None
         self._in_shard = 0
 
     def _open(self) -> None:
-        import webdataset as wds
-
-        local = self.count // self.size
-        self._name = shard_name(self.split, global_shard_number(local, self.part, self.parts))
+        self._name = shard_name(self.split, global_shard_number(self.local, self.part, self.parts))
         self._temp = self.out / f".{self._name}.tmp"
         self._file = open(self._temp, "wb")  # noqa: SIM115 - closed in _close
-        self._tar = wds.TarWriter(
-            self._file, encoder=False, mtime=TAR_MTIME, user="mwl", group="mwl", mode=0o644
-        )
+        self._tar = tarfile.open(fileobj=self._file, mode="w|")  # noqa: SIM115 - closed in _close
         self._in_shard = 0
 
     def _close(self) -> None:
@@ -73,6 +78,8 @@ class ShardWriter:
         # the record table first: a shard under its final name always has its table beside it
         write_json(records_path(final), records_json(scan_shard(self._temp), self._temp))
         os.replace(self._temp, final)
+        self.shards[self._name] = self._in_shard
+        self.local += 1
         self._tar = None
 
     def write(self, record: dict[str, bytes | str]) -> None:
@@ -82,21 +89,27 @@ class ShardWriter:
             return
         if self._tar is None:
             self._open()
-        self._tar.write(record)
+        key = record["__key__"]
+        for name in sorted(record):  # webdataset's member order: the key's extensions, sorted
+            if name == "__key__":
+                continue
+            value = record[name]
+            data = value.encode("utf-8") if isinstance(value, str) else bytes(value)
+            info = tarfile.TarInfo(f"{key}.{name}")
+            info.size, info.mtime, info.mode = len(data), TAR_MTIME, 0o644
+            info.uname = info.gname = "mwl"
+            self._tar.addfile(info, io.BytesIO(data))
         self._in_shard += 1
         self.count += 1
         if self._in_shard == self.size:
             self._close()
 
     def finish(self) -> dict[str, int]:
-        """Close the last (possibly short) shard; return ``{shard name: records}``."""
+        """Close the last (possibly short) shard; return ``{shard name: records}`` of every shard
+        of this split and part, those of earlier runs included."""
         if self._tar is not None:
             self._close()
-        index = {}
-        for local in range(-(-self.count // self.size)):
-            name = shard_name(self.split, global_shard_number(local, self.part, self.parts))
-            index[name] = min(self.size, self.count - local * self.size)
-        return index
+        return dict(self.shards)
 
     def abort(self) -> None:
         """Drop the unfinished shard (on errors/interrupts), leaving only whole shards behind."""
@@ -107,12 +120,15 @@ class ShardWriter:
             self._tar = None
 
 
-def finished_shards(out: Path, split: str, samples_per_shard: int, part: int, parts: int) -> int:
-    """Records of ``split`` in this part's finished shards: the leading run of final-named files."""
+def finished_shards(out: Path, split: str, part: int, parts: int) -> dict[str, int]:
+    """This part's finished shards of ``split`` (the leading run of final-named files) with their
+    record counts, read from the record table beside each (a scan where it is missing)."""
+    shards = {}
     local = 0
-    while (out / shard_name(split, global_shard_number(local, part, parts))).exists():
+    while (shard := out / shard_name(split, global_shard_number(local, part, parts))).exists():
+        shards[shard.name] = len(shard_table(shard).keys)
         local += 1
-    return local * samples_per_shard
+    return shards
 
 
 def remove_shards(out: Path, part: int, parts: int) -> None:

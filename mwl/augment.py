@@ -35,6 +35,21 @@ class Augmentation:
         return {"rotation": self.rotation.round(12).tolist(), "scale": self.scale.round(12).tolist()}
 
 
+def up_to_y(up_axis: str) -> np.ndarray:
+    """The rotation ``[3, 3]`` that turns a file whose up axis is ``up_axis`` to +Y up (the frame
+    of every shard): a quarter turn about z for x-up, about x for z-up (+Z to +Y, +Y to -Z,
+    the usual Z-up to Y-up conversion), the identity for y-up. A proper rotation, so winding
+    and handedness are kept."""
+    rotations = {
+        "x": [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]],  # +X -> +Y
+        "y": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+        "z": [[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]],  # +Z -> +Y
+    }
+    if up_axis not in rotations:
+        raise ValueError(f"unknown up axis {up_axis!r}; choose one of {', '.join(AXES)}")
+    return np.array(rotations[up_axis])
+
+
 def random_rotation(rng: np.random.Generator, mode: str, up_axis: str = "y") -> np.ndarray:
     """``none``: identity; ``up``: uniform angle about the up axis; ``so3``: uniform over all rotations."""
     if mode == "none":

@@ -161,3 +161,89 @@ def topology_metrics(vertices: np.ndarray, faces: np.ndarray) -> dict[str, float
     graph = coo_matrix((np.ones(3 * m, dtype=np.int8), (face_of, m + edge_of)), shape=(m + n_edges,) * 2)
     result["components"] = int(connected_components(graph, directed=False)[0])
     return result
+
+
+def _half_edges(faces: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For proper faces ``[M, 3]``: the undirected edge of each half-edge ``[3M]`` (face-major),
+    each undirected edge's use count ``[E]``, and each half-edge's direction ``[3M]`` (+1 when it
+    runs from the lower vertex index to the higher, -1 otherwise)."""
+    ends = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)  # (3M, 2) directed
+    low, high = ends.min(axis=1), ends.max(axis=1)
+    _, edge_of, uses = np.unique(low * np.int64(n_vertices) + high, return_inverse=True, return_counts=True)
+    direction = np.where(ends[:, 0] < ends[:, 1], 1, -1)
+    return edge_of.reshape(-1), uses, direction
+
+
+def _proper(faces: np.ndarray) -> np.ndarray:
+    """Mask ``[F]`` of faces with three distinct vertex indices."""
+    return (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 2] != faces[:, 0])
+
+
+def orientation_report(vertices: np.ndarray, faces: np.ndarray) -> dict[str, float | int]:
+    """How consistently a mesh is wound, and its faces without area (what ``prepare`` records per sample).
+
+    - ``winding_disagreement``: share of faces that have a neighbour across a two-face edge
+      traversing that edge in the same direction (an orientable surface wound consistently
+      has none; a part glued on reversed shows its seam);
+    - ``zero_area_faces``: faces with a repeated vertex or a zero cross product (exact for
+      integer grid cells, such as a quantised mesh's collinear faces).
+
+    Vertices are taken as given (no merge): call it on a welded mesh such as a quantised one.
+    """
+    vertices, faces = _as_mesh(vertices, faces)
+    if len(faces) == 0:
+        return {"winding_disagreement": 0.0, "zero_area_faces": 0}
+    proper = _proper(faces)
+    corners = vertices[faces]  # (F, 3, 3)
+    cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])  # (F, 3)
+    zero_area = ~proper | ~(np.abs(cross).max(axis=1) > 0)
+    kept = faces[proper]  # (M, 3)
+    if len(kept) == 0:
+        return {"winding_disagreement": 0.0, "zero_area_faces": int(zero_area.sum())}
+    edge_of, uses, direction = _half_edges(kept, len(vertices))
+    net = np.bincount(edge_of, weights=direction, minlength=len(uses))  # (E,) 0 when opposed
+    clash = (uses[edge_of] == 2) & (net[edge_of] != 0)  # (3M,)
+    disagreeing = clash.reshape(-1, 3).any(axis=1)
+    return {
+        "winding_disagreement": float(disagreeing.sum() / len(faces)),
+        "zero_area_faces": int(zero_area.sum()),
+    }
+
+
+def orient_closed_parts(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, int]:
+    """Faces with every closed part that is wound inside out turned the right way, and how many were.
+
+    A part is a set of faces connected across edges (after :func:`merge_coincident`); it is
+    *closed* when each of its edges is used by exactly two of its faces in opposite
+    directions, so it bounds a volume and its winding has one meaning: outward when its
+    signed volume is positive. Parts whose volume is negative are reversed (two corners
+    swapped); open, non-manifold and inconsistently wound parts are left as they are,
+    since for them inside and outside are undefined. Returns new int64 faces ``[F, 3]``
+    in the input's order and indexing.
+    """
+    vertices, faces = _as_mesh(vertices, faces)
+    if len(faces) == 0:
+        return faces.copy(), 0
+    merged_vertices, merged = merge_coincident(vertices, faces)
+    proper = np.flatnonzero(_proper(merged))
+    kept = merged[proper]  # (M, 3)
+    if len(kept) == 0:
+        return faces.copy(), 0
+    edge_of, uses, direction = _half_edges(kept, len(merged_vertices))
+    m, n_edges = len(kept), len(uses)
+    face_of = np.repeat(np.arange(m, dtype=np.int64), 3)
+    graph = coo_matrix((np.ones(3 * m, dtype=np.int8), (face_of, m + edge_of)), shape=(m + n_edges,) * 2)
+    part = connected_components(graph, directed=False)[1][:m]  # (M,) component label per face
+    net = np.bincount(edge_of, weights=direction, minlength=n_edges)
+    bad_edge = (uses != 2) | (net != 0)  # (E,)
+    n_parts = int(part.max()) + 1
+    open_part = np.bincount(part[face_of], weights=bad_edge[edge_of], minlength=n_parts) > 0
+    corners = merged_vertices[kept]  # (M, 3, 3)
+    corners = corners - merged_vertices.mean(axis=0)  # fewer cancelled digits in the volume
+    volume = np.einsum("ij,ij->i", corners[:, 0], np.cross(corners[:, 1], corners[:, 2]))  # 6x signed
+    part_volume = np.bincount(part, weights=volume, minlength=n_parts)
+    inverted = ~open_part & (part_volume < 0)
+    out = faces.copy()
+    flip = proper[inverted[part]]
+    out[flip] = out[flip][:, [0, 2, 1]]
+    return out, int(inverted.sum())

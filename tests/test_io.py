@@ -77,6 +77,8 @@ def test_atomic_write_replaces_whole_or_not_at_all_with_normal_permissions(tmp_p
         ("model.fbx", b"Kaydara FBX Binary", "unsupported format"),
         ("lines.obj", b"v 0 0 0\nv 1 0 0\n", "no triangles"),
         ("nan.obj", b"v nan 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", "NaN"),
+        ("facetless.stl", b"solid x\nendsolid x\n", "no triangles"),  # complete, not truncated
+        ("stub.stl", b"\x00" * 40, r"truncated STL file \(binary, 40 bytes, shorter than the 84-byte header"),
     ],
 )
 def test_bad_files_raise_value_error_naming_the_file(tmp_path, name, content, needle):

@@ -261,3 +261,48 @@ def test_failed_predictions_are_nan_for_every_figure():
     )
     assert result["ok"] is False
     assert set(TOPOLOGY_KEYS) <= set(RESULT_KEYS) and all(math.isnan(result[key]) for key in RESULT_KEYS)
+
+
+def test_orientation_report_counts_disagreeing_faces_and_zero_area_ones():
+    import trimesh
+
+    from mwl.topology import orientation_report
+
+    sphere = trimesh.creation.icosphere(subdivisions=1)
+    assert orientation_report(sphere.vertices, sphere.faces) == {
+        "winding_disagreement": 0.0,
+        "zero_area_faces": 0,
+    }
+    faces = sphere.faces.copy()
+    faces[0] = faces[0, ::-1]  # one face turned: it and its three neighbours disagree
+    assert orientation_report(sphere.vertices, faces)["winding_disagreement"] == 4 / len(faces)
+    cells = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 1, 0]])
+    report = orientation_report(cells, np.array([[0, 1, 2], [0, 1, 3], [0, 0, 3]]))
+    assert report["zero_area_faces"] == 2  # the collinear face and the one with a repeated vertex
+
+
+def test_orient_closed_parts_turns_only_closed_parts_that_are_inside_out():
+    import trimesh
+
+    from mwl.topology import orient_closed_parts
+
+    box = trimesh.creation.box()
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    sphere.vertices += 3
+    open_cap = trimesh.creation.icosphere(subdivisions=1)
+    open_cap.vertices -= 3
+    pieces = [(box, True), (sphere, False), (open_cap, True)]  # (mesh, turned inside out)
+    vertices, faces, offset = [], [], 0
+    for mesh, turned in pieces:
+        part = mesh.faces[:-1] if mesh is open_cap else mesh.faces  # a hole: not closed
+        faces.append((part[:, ::-1] if turned else part) + offset)
+        vertices.append(mesh.vertices)
+        offset += len(mesh.vertices)
+    vertices, faces = np.concatenate(vertices), np.concatenate(faces)
+    oriented, flipped = orient_closed_parts(vertices, faces)
+    assert flipped == 1
+    n_box = len(box.faces)
+    assert trimesh.Trimesh(vertices, oriented[:n_box]).volume > 0  # the box turned out
+    np.testing.assert_array_equal(oriented[n_box:], faces[n_box:])  # the sphere and the open cap kept
+    soup = box.triangles.reshape(-1, 3)  # unwelded, as an STL stores it: merged before the test
+    assert orient_closed_parts(soup, np.arange(len(soup)).reshape(-1, 3)[:, ::-1])[1] == 1

@@ -15,6 +15,7 @@ import webdataset as wds
 
 from data_tools import inspect_shards, merge_stats, prepare, prepare_worker, synth
 from data_tools.shards import ShardWriter
+from data_tools.sources import list_sources
 from mwl.tokenizer import MeshTokenizer
 from mwl.tokenizer.levels import levels_to_cells
 
@@ -55,7 +56,9 @@ def _write_broken(folder: Path, good: Path) -> None:
     (folder / "copy.obj").write_bytes(good.read_bytes())  # exact duplicate of a source
     # a valid source whose name is not UTF-8 (POSIX allows any bytes): prepared like any other.
     # Both sort last, so the parts of the multi-part test keep each duplicate with its original.
-    (folder / os.fsdecode(b"zz odd \xff name.obj")).write_bytes(good.read_bytes() + b"\n# another source\n")
+    odd = trimesh.load(good, process=False)  # a shape of its own (a stretched copy is no duplicate)
+    odd.vertices[:, 0] *= 1.7
+    (folder / os.fsdecode(b"zz odd \xff name.obj")).write_bytes(odd.export(file_type="obj").encode())
     (folder / "notes.txt").write_text("companion files are ignored")
 
 
@@ -362,7 +365,7 @@ def test_a_crashing_worker_costs_only_its_file(corpus, tmp_path, monkeypatch):
     real = prepare_worker.process_source
 
     def crashing(index, source):
-        if source.endswith("crash.obj"):
+        if source.path.endswith("crash.obj"):
             os._exit(1)  # like a segfault or an out-of-memory kill
         return real(index, source)
 
@@ -380,11 +383,11 @@ def test_list_sources_and_merge_refuses_missing_parts(tmp_path):
     (tmp_path / "in" / "sub" / "loop").symlink_to("..")  # a symlink loop is not followed forever
     (tmp_path / "in" / "dangling.obj").symlink_to("nowhere.obj")  # nor is a dangling link a source
     (tmp_path / "in" / "empty").mkdir()
-    found = [Path(p).relative_to(tmp_path / "in").as_posix() for p in prepare.list_sources(tmp_path / "in")]
+    found = [Path(s.path).relative_to(tmp_path / "in").as_posix() for s in list_sources(tmp_path / "in")]
     assert found == ["b.obj", "c.fbx", "sub/a.GLB"]
     listing = tmp_path / "in" / "list.txt"
     listing.write_text("# comment\n\nsub/a.GLB\n/abs/path.obj\n")
-    assert prepare.list_sources(listing) == [str(tmp_path / "in" / "sub/a.GLB"), "/abs/path.obj"]
+    assert [s.path for s in list_sources(listing)] == ["/abs/path.obj", str(tmp_path / "in" / "sub/a.GLB")]
     out = tmp_path / "out"
     out.mkdir()
     (out / "stats.part-00001-of-00002.json").write_text("{}")
