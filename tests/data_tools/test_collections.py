@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from benchmarks.bench_collections import shard_metas as _metas
 from data_tools import merge_stats, prepare
 from data_tools.shards import ShardWriter
 from data_tools.sources import list_sources, part_of
@@ -54,14 +55,6 @@ def _stats(out: Path) -> dict:
     return json.loads((out / "stats.json").read_text())
 
 
-def _metas(out: Path) -> list[dict]:
-    metas = []
-    for shard in sorted(out.glob("*.tar")):
-        with tarfile.open(shard) as tar:
-            metas += [json.load(tar.extractfile(m)) for m in tar if m.name.endswith(".meta.json")]
-    return metas
-
-
 @pytest.fixture(scope="module")
 def three_formats(tmp_path_factory) -> Path:
     """Each shape as OBJ (float64 text), binary STL (float32, a soup) and PLY (float64), in
@@ -98,19 +91,13 @@ def test_the_same_geometry_in_three_formats_is_kept_once(three_formats, tmp_path
 
 def test_duplicates_never_straddle_splits_across_parts(three_formats, tmp_path):
     out = tmp_path / "parts"
-    for part in ("0", "1", "2"):
-        args = (
-            *FAST,
-            "--min-faces",
-            "1",
-            "--val-fraction",
-            "0.5",
-            "--shard-index",
-            part,
-            "--num-shards",
-            "3",
-        )
-        assert _call(prepare, three_formats, out, *args) == 0
+
+    def run_parts() -> None:
+        for part in ("0", "1", "2"):
+            args = ("--val-fraction", "0.5", "--shard-index", part, "--num-shards", "3")
+            assert _call(prepare, three_formats, out, *FAST, *args) == 0
+
+    run_parts()
     parts = [json.loads(p.read_text()) for p in sorted(out.glob("stats.part-*.json"))]
     assert sum(p["sources"]["kept"] for p in parts) > 4  # some shapes kept by two parts
     assert _call(merge_stats, out) == 0
@@ -122,19 +109,7 @@ def test_duplicates_never_straddle_splits_across_parts(three_formats, tmp_path):
     before = {p.name: p.read_bytes() for p in sorted(out.glob("*.tar"))}
     assert _call(merge_stats, out) == 0  # merging again changes nothing
     assert {p.name: p.read_bytes() for p in sorted(out.glob("*.tar"))} == before
-    for part in ("0", "1", "2"):  # a part re-run after the merge resumes from the merged state
-        args = (
-            *FAST,
-            "--min-faces",
-            "1",
-            "--val-fraction",
-            "0.5",
-            "--shard-index",
-            part,
-            "--num-shards",
-            "3",
-        )
-        assert _call(prepare, three_formats, out, *args) == 0
+    run_parts()  # a part re-run after the merge resumes from the merged state
     assert {p.name: p.read_bytes() for p in sorted(out.glob("*.tar"))} == before
 
 
