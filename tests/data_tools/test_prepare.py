@@ -205,20 +205,17 @@ def test_interrupted_run_resumes_byte_identical(corpus, baseline, tmp_path, monk
     assert reseeded.keys() == _outputs(baseline).keys() and reseeded != _outputs(baseline)
 
 
-def test_a_run_from_before_the_later_settings_still_resumes(corpus, baseline, tmp_path):
-    import json as json_module
-
+def test_a_run_of_an_earlier_mwl_is_refused_not_mixed(corpus, baseline, tmp_path, caplog):
     out = tmp_path / "old"
     assert _call(prepare, corpus, out, "--max-file-mb", "2", *FAST) == 0
     signature_path = out / ".prepare" / "signature.json"
-    signature = json_module.loads(signature_path.read_text())
-    for part in ("arguments", "config"):  # what an earlier mwl wrote: no store_mesh, no traversal
-        signature[part].pop("store_mesh", None)
-        signature[part].pop("traversal", None)
-    signature_path.write_text(json_module.dumps(signature))
-    assert _call(prepare, corpus, out, "--max-file-mb", "2", *FAST) == 0
+    signature = json.loads(signature_path.read_text())
+    signature["sources"] = "0" * 40  # what an mwl before geometric splits wrote
+    signature_path.write_text(json.dumps(signature))
+    assert _call(prepare, corpus, out, "--max-file-mb", "2", *FAST) == 2
+    assert "other settings (or of an earlier mwl)" in caplog.text
+    assert _call(prepare, corpus, out, "--max-file-mb", "2", *FAST, "--overwrite") == 0
     assert _outputs(out) == _outputs(baseline)
-    assert _call(prepare, corpus, out, "--max-file-mb", "2", *FAST, "--store-mesh") == 2  # a real change
 
 
 @pytest.mark.slow
