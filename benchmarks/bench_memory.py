@@ -42,6 +42,7 @@ def held_out(quick: bool) -> list[str]:
     sys.path.insert(0, str(REPO / "tests" / "model"))
     from test_memory import unseen_batch
 
+    from benchmarks.memory_calibration import measure
     from mwl.model import ModelConfig, memory
 
     lines = [
@@ -51,7 +52,7 @@ def held_out(quick: bool) -> list[str]:
     for preset, partition, count, precision, ckpt in HELD_OUT[:2] if quick else HELD_OUT:
         config = ModelConfig.preset(preset, partition=partition, grad_checkpointing=ckpt)
         batch = unseen_batch(partition, count, seed=len(partition) + count)
-        measured = memory.measure(config, batch, precision)
+        measured = measure(config, batch, precision)
         predicted = memory.predicted_saved(measured.sizes, config, precision)
         total, guess = sum(measured.saved.values()), sum(predicted.values())
         errors = {g: predicted[g] / measured.saved[g] - 1 for g in memory.GROUPS if measured.saved[g]}
@@ -126,15 +127,16 @@ def paper_budget() -> list[str]:
     """Predicted peak per GPU of ``configs/paper.yaml`` for one mesh per batch, by size."""
     from dataclasses import replace
 
+    from data_tools.memory import ROWS_PER_FACE, RunConfig
     from mwl.model import memory
 
-    run = memory.RunConfig.from_yaml(str(REPO / "configs" / "paper.yaml"))
+    run = RunConfig.from_yaml(str(REPO / "configs" / "paper.yaml"))
     lines = [
         "| faces | rows | voxels | ckpt off GiB | decoder ckpt GiB | + encoder ckpt GiB | fits 70 GiB (config) |",
         "| ---: | ---: | ---: | ---: | ---: | ---: | --- |",
     ]
     for faces in (1000, 4000, 16000):
-        rows = int(np.ceil(memory.ROWS_PER_FACE * faces))
+        rows = int(np.ceil(ROWS_PER_FACE * faces))
         for voxels in (50_000, 160_000, 225_000):
             costs = []
             for ckpt, encoder in ((False, False), (True, False), (True, True)):
@@ -184,9 +186,9 @@ def paper_budget() -> list[str]:
 
 def compile_cpu(quick: bool) -> list[str]:
     """Eager vs compiled training step of the tiny model on one CPU thread."""
+    from benchmarks.memory_calibration import calibration_batches
     from mwl.lit import compile_blocks
     from mwl.model import MeshWeaver, ModelConfig
-    from mwl.model.memory import calibration_batches
 
     batch = calibration_batches((4, 8))[1]
     lines = ["| blocks | first step s | median step s |", "| --- | ---: | ---: |"]
@@ -254,7 +256,7 @@ def main(argv: list[str] | None = None) -> int:
         "",
         "Measured = distinct storages autograd saves for backward (saved-tensor hooks) plus the inputs",
         "checkpointing keeps; predicted = `mwl.model.memory.predicted_saved` on the batch's exact sizes.",
-        "The fit (`python -m mwl.model.memory calibrate`) used small synthetic batches on partitions 4x8",
+        "The fit (`python -m benchmarks.memory_calibration`) used small synthetic batches on partitions 4x8",
         "and 8x4 only.",
         "",
         *held_out(args.quick),
@@ -265,7 +267,7 @@ def main(argv: list[str] | None = None) -> int:
             "",
             "### Estimate from record counts vs exact shapes (`paper` preset, bf16 saved bytes)",
             "",
-            "The DataModule and `python -m mwl.model.memory SHARDS` know a sample only by its token rows and",
+            "The DataModule and `mwl-data memory SHARDS` know a sample only by its token rows and",
             "voxels; the padded window and head-group slots are then estimated with factors measured on the",
             "shared meshes (each a high percentile). Ratio = estimated / exact saved bytes, on every shared",
             "mesh alone and on random batches of 4:",
@@ -277,7 +279,7 @@ def main(argv: list[str] | None = None) -> int:
         "### `configs/paper.yaml` per GPU (bf16, DDP, one mesh per batch, predicted)",
         "",
         "Parameters, gradients, AdamW moments, DDP buckets and bf16 weight copies (11.9 GiB) plus saved",
-        "activations plus the backward bound, for one mesh (`python -m mwl.model.memory --config",
+        "activations plus the backward bound, for one mesh (`mwl-data memory --config",
         "configs/paper.yaml --faces N --voxels V`). Not measured on a GPU: none was lent to this task;",
         "`benchmarks/gpu_check.py` compares both when run on one.",
         "",

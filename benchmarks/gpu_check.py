@@ -112,6 +112,7 @@ def build(preset: str, device: str, checkpointing: bool, compiled: bool, attenti
 
 def train_row(model, batch, device: str, steps: int) -> dict:
     """Time ``steps`` training steps (forward, backward, AdamW) after one warm-up step; peak memory."""
+    from benchmarks.memory_calibration import measure_saved
     from mwl.model import memory
 
     config = model.config
@@ -130,7 +131,7 @@ def train_row(model, batch, device: str, steps: int) -> dict:
             torch.cuda.synchronize()
         start = time.perf_counter()
         if not cuda and step == 0:  # the warm-up step counts the saved bytes
-            saved = sum(memory.measure_saved(model, batch, "fp32")[0].values())
+            saved = sum(measure_saved(model, batch, "fp32")[0].values())
         else:
             with torch.autocast(device, dtype=torch.bfloat16, enabled=cuda):
                 loss = model(batch)["loss"]

@@ -290,9 +290,9 @@ def generate_rows(model, batch, sampling, rows: int) -> dict:
 def rehearse(config_path: Path, mesh: Path | None, rows: int) -> dict:
     import yaml
 
+    from data_tools.memory import RunConfig
     from mwl.model import MeshWeaver
     from mwl.model.layers import positional_feature_error
-    from mwl.model.memory.cli import RunConfig
     from mwl.predict import MeshPredictionWriter
 
     raw = yaml.safe_load(config_path.read_text())

@@ -22,6 +22,7 @@ COMMANDS: dict[str, str] = {
     "baseline": "data_tools.baseline",
     "render": "data_tools.render",
     "pairs": "data_tools.pairs",
+    "memory": "data_tools.memory",
 }
 
 

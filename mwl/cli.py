@@ -21,8 +21,9 @@ line decides them.
 from __future__ import annotations
 
 import importlib.util
+import os
 import sys
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Literal
 
@@ -33,7 +34,9 @@ from lightning.pytorch.cli import ArgsType, LightningArgumentParser, LightningCL
 from mwl.data import MeshDataModule
 from mwl.lit import MeshWeaverModule, upgrade_hparams
 from mwl.model.config import ModelConfig
+from mwl.model.memory import BatchCost
 from mwl.predict import MeshPredictionWriter
+from mwl.pretrained import read_pretrained, read_pretrained_config, write_pretrained
 
 # TensorBoard when installed (the `viz` extra), else CSV files: an inference-only install stays light.
 _LOGGER = "TensorBoardLogger" if importlib.util.find_spec("tensorboard") else "CSVLogger"
@@ -83,13 +86,14 @@ class MeshWeaverCLI(LightningCLI):
         return super().parse_arguments(parser, args)
 
     def instantiate_classes(self) -> None:
-        """Build the classes, then wire them: the DataModule learns the architecture it feeds
-        and the prediction writer (``MeshDataModule.attach``); the writer hands the module its
-        sampling settings when prediction starts."""
+        """Build the classes, then wire them: the DataModule learns the architecture it feeds,
+        the prediction writer and the memory model that prices its batches
+        (``MeshDataModule.attach``); the writer hands the module its sampling settings when
+        prediction starts."""
         super().instantiate_classes()
         subcommand = self.config.get("subcommand")
         init = self.config_init[subcommand] if subcommand else self.config_init
-        self.datamodule.attach(self.model.config, init["writer"])
+        self.datamodule.attach(self.model.config, init["writer"], cost=BatchCost)
 
     def _parse_ckpt_path(self) -> None:
         """Restore the ``model`` group from ``--ckpt_path``'s hyper-parameters (as LightningCLI
@@ -111,8 +115,6 @@ class MeshWeaverCLI(LightningCLI):
 def _starting_arch(group: jsonargparse.Namespace) -> ModelConfig | None:
     """The architecture ``model.arch`` starts from: ``--model.init_weights``'s, else
     ``--preset``'s (``None``: neither given, the signature's default stays)."""
-    from mwl.pretrained import read_pretrained_config
-
     if source := group.get("model.init_weights"):
         try:  # the config only: the module reads the weights once, when it is built
             return ModelConfig.from_dict(read_pretrained_config(source))
@@ -143,11 +145,19 @@ def cli(args: list[str] | None = None, run: bool = True) -> MeshWeaverCLI:
     )
 
 
+def export(checkpoint: str | os.PathLike, folder: str | os.PathLike, half: bool = False) -> Path:
+    """Write ``folder/model.safetensors`` + ``folder/config.json`` from a checkpoint (or another
+    exported folder), the architecture resolved (``ModelConfig``, with its tokenizer's config);
+    ``half`` stores floating-point weights as float16. Returns the folder (:mod:`mwl.pretrained`)."""
+    pretrained = read_pretrained(checkpoint)
+    model = ModelConfig.from_dict(pretrained.model)
+    resolved = replace(pretrained, model=model.to_dict(), tokenizer=model.tokenizer().config())
+    return write_pretrained(resolved, folder, half=half)
+
+
 def export_main(argv: list[str]) -> int:
     """``mwl export CKPT DIR [--half]``: a checkpoint's weights in the Hub layout, no pickle."""
     import argparse
-
-    from mwl.pretrained import export
 
     parser = argparse.ArgumentParser(prog="mwl export", description=export_main.__doc__)
     parser.add_argument("checkpoint", help="a Lightning checkpoint (or a folder written by mwl export)")

@@ -8,7 +8,9 @@
 
 :func:`read_pretrained` reads such a folder, a Hub repo id (through the optional
 ``huggingface_hub``) or a Lightning checkpoint (``weights_only=True``), so
-``MeshWeaver.from_pretrained`` and ``--model.init_weights`` take any of them.
+``MeshWeaver.from_pretrained`` and ``--model.init_weights`` take any of them;
+:func:`write_pretrained` writes the folder (``mwl.cli.export`` resolves the architecture first).
+Pure I/O beneath the model: nothing here imports ``mwl.model``.
 """
 
 from __future__ import annotations
@@ -160,12 +162,12 @@ def _download(repo_id: str) -> Path:
     return Path(snapshot_download(repo_id, allow_patterns=[CONFIG_NAME, WEIGHTS_NAME]))
 
 
-def export(checkpoint: str | os.PathLike, folder: str | os.PathLike, half: bool = False) -> Path:
-    """Write ``folder/model.safetensors`` + ``folder/config.json`` from a checkpoint (or another
-    exported folder); ``half`` stores floating-point weights as float16. Returns the folder."""
+def write_pretrained(pretrained: Pretrained, folder: str | os.PathLike, half: bool = False) -> Path:
+    """Write ``pretrained`` as ``folder/model.safetensors`` + ``folder/config.json`` (its model and
+    tokenizer configs as given: ``mwl.cli.export`` resolves them first); ``half`` stores
+    floating-point weights as float16. Returns the folder."""
     from safetensors.torch import save
 
-    pretrained = read_pretrained(checkpoint)
     folder = Path(folder)
     state = {
         key: (value.half() if half and value.is_floating_point() else value).contiguous()
@@ -173,14 +175,11 @@ def export(checkpoint: str | os.PathLike, folder: str | os.PathLike, half: bool 
     }
     with atomic_write(folder / WEIGHTS_NAME) as handle:
         handle.write(save(state, metadata={"format": "pt"}))
-    from mwl.model import ModelConfig
-
-    model = ModelConfig.from_dict(pretrained.model)
     config = {
         "format": FORMAT,
         "version": FORMAT_VERSION,
-        "model": model.to_dict(),
-        "tokenizer": model.tokenizer().config(),
+        "model": pretrained.model,
+        "tokenizer": pretrained.tokenizer,
         "steps": pretrained.steps,
     }
     write_json(folder / CONFIG_NAME, config)

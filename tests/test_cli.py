@@ -13,7 +13,7 @@ import yaml
 from test_data import small_meshes, write_mesh_shards
 from test_predict import write_inputs
 
-from mwl.cli import cli
+from mwl.cli import cli, export
 from mwl.model import MeshWeaver, ModelConfig
 
 REPO = Path(__file__).resolve().parents[1]
@@ -148,7 +148,6 @@ def test_preset_starts_the_architecture_and_explicit_fields_win(capsys) -> None:
 
 def test_init_weights_starts_the_architecture(tmp_path: Path, capsys) -> None:
     from mwl.lit import MeshWeaverModule
-    from mwl.pretrained import export
 
     source = MeshWeaverModule(ModelConfig.preset("tiny", dim=96, partition=(4, 8)))
     checkpoint = {"state_dict": source.state_dict(), "hyper_parameters": dict(source.hparams)}
@@ -207,8 +206,6 @@ def test_fit_validate_test_predict_through_the_cli(tmp_path: Path) -> None:
     assert record["steps"] <= 40 and set(record) >= {"faces", "vertices", "seconds", "metrics", "output"}
 
     # exported weights predict without a Lightning checkpoint, and give the same tokens
-    from mwl.pretrained import export
-
     export(last, tmp_path / "export")
     common_exported = [a for a in common if not a.startswith("--writer.output_dir")]
     common_exported.append(f"--writer.output_dir={tmp_path / 'out-exported'}")

@@ -7,9 +7,9 @@ import shutil
 import pytest
 import torch
 
+from benchmarks.memory_calibration import calibration_batches
 from mwl.lit import MeshWeaverModule
 from mwl.model import ModelConfig
-from mwl.model.memory import calibration_batches
 
 NO_COMPILER = not any(shutil.which(name) for name in ("c++", "g++", "clang++"))
 

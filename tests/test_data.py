@@ -197,7 +197,7 @@ def test_memory_budget_keeps_ranks_equal_and_logs_the_costliest_batch(tmp_path: 
             num_points=64,
             num_workers=0,
         )
-        data.attach(cost.config)
+        data.attach(cost.config, cost=BatchCost)
         data.setup("fit")
         with caplog.at_level("INFO"):
             dataset = data.batches("train")
@@ -218,11 +218,10 @@ def test_memory_budget_keeps_ranks_equal_and_logs_the_costliest_batch(tmp_path: 
 
 
 def test_memory_cli_reports_the_costliest_batch_of_the_shards(shards: Path, capsys) -> None:
-    from mwl.model import memory
+    from data_tools.cli import main as mwl_data
 
-    assert (
-        memory.main([str(shards), "--preset", "tiny", "--precision", "fp32", "--max-memory-gb", "0.2"]) == 0
-    )
+    argv = ["memory", str(shards), "--preset", "tiny", "--precision", "fp32", "--max-memory-gb", "0.2"]
+    assert mwl_data(argv) == 0
     out = capsys.readouterr().out.splitlines()
     assert out[0].startswith("13 samples in ") and "the costliest" in out[0]
     index = ShardIndex.build(resolve_shards(shards, "train"))

@@ -15,13 +15,14 @@ Per epoch, every rank computes the same global plan from ``(seed, epoch)``:
 shuffle, sort by length inside buffers of ``bucket_size`` samples, pack greedily
 into batches whose padded size ``B * max(L)`` stays within ``max_tokens`` (and
 ``B <= max_batch_size``, and with ``max_memory_gb`` whose predicted training-step
-memory, :mod:`mwl.model.memory`, stays within it), shuffle the batches, cycle or truncate the list to a
+memory stays within it: a :class:`CostModel` such as ``mwl.model.memory.BatchCost``, attached by
+``mwl fit``; this package never imports the model), shuffle the batches, cycle or truncate the list to a
 fixed ``world_size * batches_per_rank`` and deal batch ``i`` to rank
 ``i % world_size``. Worker ``w`` of a rank loads that rank's batches ``w, w +
 num_workers, …``; the DataLoader's round-robin over workers keeps the plan order.
 """
 
-from mwl.data.batching import collate, deal_batches, pack_batches
+from mwl.data.batching import CostModel, collate, deal_batches, pack_batches
 from mwl.data.loading import OnlineAugmentation, ShardBatches
 from mwl.data.module import MeshDataModule
 from mwl.data.shards import (
@@ -39,6 +40,7 @@ __all__ = [
     "shard_tokenizer_config",
     "check_tokenizer",
     "ShardIndex",
+    "CostModel",
     "pack_batches",
     "deal_batches",
     "collate",

@@ -3,13 +3,21 @@ gets the same number of batches, and collated into a ``MeshBatch``."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
+from typing import Protocol
 
 import numpy as np
 import torch
 
 from mwl.batch import PAD, MeshBatch, PreferenceBatch
-from mwl.model.memory import BatchCost
+
+
+class CostModel(Protocol):
+    """What prices a batch for the memory budget: the predicted peak bytes of a training step on
+    samples known by their (token rows, voxels). ``mwl.model.memory.BatchCost`` is one; the data
+    code takes any, so that it never depends on the model."""
+
+    def bytes(self, samples: Iterable[tuple[int, int]]) -> float: ...
 
 
 def pack_batches(
@@ -22,7 +30,7 @@ def pack_batches(
     seed: int,
     epoch: int,
     voxels: np.ndarray | None = None,
-    cost: BatchCost | None = None,
+    cost: CostModel | None = None,
     max_bytes: float | None = None,
 ) -> list[np.ndarray]:
     """The global batch plan of one epoch: lists of sample rows, identical on every rank.
@@ -31,7 +39,7 @@ def pack_batches(
     samples are sorted by length and packed greedily while ``B * max(L) <=
     max_tokens`` and ``B <= max_batch_size`` and, with a ``cost`` model and
     ``max_bytes``, while the batch's predicted training-step bytes (from the rows and
-    ``voxels`` of its samples, :mod:`mwl.model.memory`) stay within ``max_bytes``, so
+    ``voxels`` of its samples, :class:`CostModel`) stay within ``max_bytes``, so
     long and short meshes end up in different batches and padding stays small. A
     sample over a budget gets a batch of its own.
     """

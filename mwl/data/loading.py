@@ -12,9 +12,8 @@ import numpy as np
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from mwl.batch import MeshBatch
-from mwl.data.batching import collate, collate_pairs, deal_batches, pack_batches
+from mwl.data.batching import CostModel, collate, collate_pairs, deal_batches, pack_batches
 from mwl.data.shards import ShardIndex, _load_npy, _ShardFiles
-from mwl.model.memory import BatchCost
 from mwl.schema import ARRAY_FIELDS, FIELDS, MESH_FIELDS, PAIR_FIELDS, npy_shape
 
 # Each worker loads its own slice of this rank's batch plan, so the length Lightning warns about is exact.
@@ -84,7 +83,7 @@ class ShardBatches(IterableDataset):
         world_size: int = 1,
         rank: int = 0,
         augmentation: OnlineAugmentation | None = None,
-        cost: BatchCost | None = None,
+        cost: CostModel | None = None,
         max_bytes: float | None = None,
         pairs: bool = False,
     ) -> None:

@@ -14,6 +14,7 @@ from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 from torch.utils.data import DataLoader
 
 from mwl.augment import ROTATIONS
+from mwl.data.batching import CostModel
 from mwl.data.loading import OnlineAugmentation, ShardBatches, _PositionedLoader
 from mwl.data.shards import (
     ShardIndex,
@@ -23,14 +24,14 @@ from mwl.data.shards import (
     sibling_val_spec,
 )
 from mwl.data.streaming import StreamBatches, stream_locations
-from mwl.model.config import ModelConfig
-from mwl.model.memory import GIB, BatchCost
 from mwl.schema import parent_of
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # annotations only: the data code runs without the model
+    from mwl.model.config import ModelConfig
     from mwl.predict import MeshPredictionWriter
 
 DEFAULT_PREDICT_POINTS = 8192  # points per input when --data.num_points is null
+GIB = 2**30
 
 
 class MeshDataModule(L.LightningDataModule):
@@ -48,8 +49,9 @@ class MeshDataModule(L.LightningDataModule):
         max_memory_gb: Memory budget per batch (GiB): the model's predicted peak of a training
             step on the batch (:mod:`mwl.model.memory`: parameters, optimizer, activations of
             this architecture and precision) stays within it, as well as ``max_tokens``. Needs
-            the model (:meth:`attach`). ``None``: tokens only. Either way
-            the predicted cost of the costliest training batch is logged at start-up.
+            the model and its memory model (:meth:`attach`). ``None``: tokens only. Either way,
+            with a memory model the predicted cost of the costliest training batch is logged at
+            start-up.
         max_length: Drop samples with more token rows than this (``None``: keep all).
         num_points: Points per sample fed to the point encoder (random subset for training;
             ``None``: all stored points).
@@ -132,6 +134,7 @@ class MeshDataModule(L.LightningDataModule):
         self.pairs = pairs
         self.model_config: ModelConfig | None = None  # the model fed (attach)
         self.writer: MeshPredictionWriter | None = None  # the prediction writer (attach)
+        self.cost: Callable[[ModelConfig, str, int, bool], CostModel] | None = None  # memory model (attach)
         # prediction deals inputs to ranks, so a rank may get none (training ranks never do)
         self.allow_zero_length_dataloader_with_multiple_devices = True
         self._indexes: dict[str, ShardIndex] = {}
@@ -139,15 +142,25 @@ class MeshDataModule(L.LightningDataModule):
         self._train_batches: ShardBatches | None = None
         self._served = 0  # training batches of the current epoch handed to the model
 
-    def attach(self, config: ModelConfig, writer: MeshPredictionWriter | None = None) -> None:
-        """Name the model this DataModule feeds, and for ``mwl predict`` the writer of its outputs.
+    def attach(
+        self,
+        config: ModelConfig,
+        writer: MeshPredictionWriter | None = None,
+        cost: Callable[[ModelConfig, str, int, bool], CostModel] | None = None,
+    ) -> None:
+        """Name the model this DataModule feeds, for ``mwl predict`` the writer of its outputs,
+        and the memory model that prices its batches.
 
         The architecture's tokenizer is checked against the shards' and drives online
-        augmentation and the prediction grid; the architecture prices batches for
-        ``max_memory_gb``; the writer's seed fixes each input's points, and its finished outputs
-        are skipped. ``mwl`` calls this; in Python call it before ``trainer.fit`` / ``predict``.
+        augmentation and the prediction grid; the writer's seed fixes each input's points, and
+        its finished outputs are skipped. ``cost(config, precision, points, ddp)`` builds what
+        prices batches for ``max_memory_gb`` (and the start-up report of the costliest one), at
+        the trainer's precision and world size: ``mwl.model.memory.BatchCost`` (the data code
+        takes any :class:`~mwl.data.batching.CostModel`, so that it never imports the model).
+        ``mwl`` calls this; in Python call it before ``trainer.fit`` / ``predict``, e.g.
+        ``data.attach(module.config, cost=BatchCost)``.
         """
-        self.model_config, self.writer = config, writer
+        self.model_config, self.writer, self.cost = config, writer, cost
 
     # ---- shards
 
@@ -246,7 +259,7 @@ class MeshDataModule(L.LightningDataModule):
             **self._loading_args(self._augmentation(None), self._budget()),
         )
 
-    def _loading_args(self, augmentation: OnlineAugmentation | None, cost: BatchCost | None) -> dict:
+    def _loading_args(self, augmentation: OnlineAugmentation | None, cost: CostModel | None) -> dict:
         """What both training batch streams take alike: the budgets, the points, the seed, this
         rank's place, the augmentation and the memory model."""
         world_size, rank = self._distributed()
@@ -277,37 +290,40 @@ class MeshDataModule(L.LightningDataModule):
             )
         return OnlineAugmentation(tokenizer, self.augment_rotation, self.augment_scale, self.up_axis)
 
-    def _budget(self) -> BatchCost | None:
-        """The memory model that prices batches, when ``max_memory_gb`` is set or the model is known."""
+    def _budget(self) -> CostModel | None:
+        """The memory model that prices batches, when ``max_memory_gb`` is set or one is attached."""
         cost = self._memory_model()
         if self.max_memory_gb is not None and cost is None:
             raise ValueError(
-                "max_memory_gb needs the model's architecture: call attach(model.config) first (mwl fit does)"
+                "max_memory_gb needs the model's architecture and memory model: call"
+                " attach(model.config, cost=mwl.model.memory.BatchCost) first (mwl fit does)"
             )
         return cost
 
-    def _memory_model(self) -> BatchCost | None:
-        """The memory model of the attached architecture, at the trainer's precision and world size."""
-        if self.model_config is None:
-            return None
+    def _precision(self) -> str:
         trainer = self.trainer
-        precision = "bf16" if trainer is not None and str(trainer.precision).startswith("bf16") else "fp32"
+        return "bf16" if trainer is not None and str(trainer.precision).startswith("bf16") else "fp32"
+
+    def _memory_model(self) -> CostModel | None:
+        """The attached memory model of the architecture, at the trainer's precision and world size."""
+        if self.model_config is None or self.cost is None:
+            return None
         world_size, _ = self._distributed()
-        return BatchCost(
-            self.model_config, precision, self.num_points or DEFAULT_PREDICT_POINTS, world_size > 1
+        return self.cost(
+            self.model_config, self._precision(), self.num_points or DEFAULT_PREDICT_POINTS, world_size > 1
         )
 
-    def _report_memory(self, dataset: ShardBatches, cost: BatchCost) -> None:
+    def _report_memory(self, dataset: ShardBatches, cost: CostModel) -> None:
         """Log what the costliest batch of epoch 0 will take (and warn when it exceeds the budget)."""
-        index, plan = dataset.index, dataset.plan(0)
+        index, plan, config = dataset.index, dataset.plan(0), self.model_config
         costs = [cost.bytes(zip(index.lengths[r], index.voxels[r], strict=True)) for r in plan]
         worst = int(np.argmax(costs))
         rows = plan[worst]
         message = (
             f"train: the costliest of {len(costs)} batches ({len(rows)} samples, up to "
             f"{int(index.lengths[rows].max())} rows) is predicted to take {costs[worst] / GIB:.1f} GiB per "
-            f"device ({cost.precision}, grad_checkpointing {_on(cost.config.grad_checkpointing)}, "
-            f"encoder_checkpointing {_on(cost.config.encoder_checkpointing)}; mwl.model.memory)"
+            f"device ({self._precision()}, grad_checkpointing {_on(config.grad_checkpointing)}, "
+            f"encoder_checkpointing {_on(config.encoder_checkpointing)}; mwl.model.memory)"
         )
         rank_zero_info(message)
         if self.max_memory_gb is not None and costs[worst] > self.max_memory_gb * GIB:

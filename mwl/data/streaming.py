@@ -23,10 +23,9 @@ from braceexpand import braceexpand
 from torch.utils.data import IterableDataset, get_worker_info
 
 from mwl.batch import MeshBatch
-from mwl.data.batching import collate, pack_batches
+from mwl.data.batching import CostModel, collate, pack_batches
 from mwl.data.loading import OnlineAugmentation, draw_points
 from mwl.data.shards import _canonical, _load_npy, resolve_shards
-from mwl.model.memory import BatchCost
 from mwl.schema import FIELDS, MESH_FIELDS, META_FIELD, open_binary, split_member
 
 
@@ -112,7 +111,7 @@ class StreamBatches(IterableDataset):
         world_size: int = 1,
         rank: int = 0,
         augmentation: OnlineAugmentation | None = None,
-        cost: BatchCost | None = None,
+        cost: CostModel | None = None,
         max_bytes: float | None = None,
         expected_tokenizer: dict | None = None,
     ) -> None:

@@ -17,6 +17,7 @@ from mwl.model.decoder import Decoder, LevelHead, VertexEmbedding
 from mwl.model.encoder import PointCloudEncoder, SparseVoxelEncoder
 from mwl.model.generate import DEFAULT_SAMPLING, SamplingConfig
 from mwl.model.grid import PAD, Grid, VoxelLevels, read_sizes
+from mwl.pretrained import load_state, read_pretrained
 from mwl.sparse import PackedGroups, SparseTensor, group_slots, use_packed
 from mwl.sparse.tensor import group_counts
 
@@ -41,8 +42,6 @@ class MeshWeaver(nn.Module):
     def from_pretrained(cls, source: str) -> MeshWeaver:
         """A model in eval mode from a folder written by ``mwl export``, a Hugging Face Hub repo id
         (needs ``huggingface_hub``) or a Lightning checkpoint; see :mod:`mwl.pretrained`."""
-        from mwl.pretrained import load_state, read_pretrained
-
         pretrained = read_pretrained(source)
         model = cls(ModelConfig.from_dict(pretrained.model))
         load_state(model, pretrained)

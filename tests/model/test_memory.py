@@ -9,6 +9,8 @@ import pytest
 import torch
 import trimesh
 
+from benchmarks.memory_calibration import measure
+from data_tools.cli import main as mwl_data
 from mwl.data import collate
 from mwl.geometry import normalize
 from mwl.model import ModelConfig, memory
@@ -55,7 +57,7 @@ def test_predicted_saved_bytes_match_the_measured_ones_on_unseen_sizes(
         preset, partition=partition, grad_checkpointing=checkpointing, encoder_checkpointing=encoder
     )
     batch = unseen_batch(partition, count, seed=len(partition) + count)
-    measured = memory.measure(config, batch, precision)
+    measured = measure(config, batch, precision)
     predicted = memory.predicted_saved(measured.sizes, config, precision)
     total = sum(measured.saved.values())
     assert abs(sum(predicted.values()) / total - 1) < TOLERANCE, (predicted, measured.saved)
@@ -132,7 +134,7 @@ def test_encoder_checkpointing_keeps_block_inputs_and_bounds_the_recompute():
 
 
 def test_cli_reports_the_paper_config_within_an_80_gb_gpu(capsys):
-    assert memory.main(["--config", "configs/paper.yaml", "--faces", "16000"]) == 0
+    assert mwl_data(["memory", "--config", "configs/paper.yaml", "--faces", "16000"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert lines[-1].startswith("peak_gib=")
     assert 10 < float(lines[-1].split("=")[1]) < 80 * 10**9 / 2**30

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from mwl.cli import export
 from mwl.cli import main as mwl_main
 from mwl.lit import MeshWeaverModule
 from mwl.model import MeshWeaver, ModelConfig
@@ -61,8 +62,6 @@ def test_export_then_from_pretrained_gives_identical_logits(tmp_path: Path, batc
 def test_init_weights_from_an_export_starts_a_run_and_counts_its_steps(tmp_path: Path, batch_of) -> None:
     torch.manual_seed(0)
     source = MeshWeaverModule(replace(TINY, dim=96))
-    from mwl.pretrained import export
-
     export(_checkpoint(tmp_path / "a.ckpt", source, steps=11), tmp_path / "export", half=True)
     # no arch given: the architecture comes from the export (not the default's dim 64)
     assert MeshWeaverModule(init_weights=str(tmp_path / "export")).config == source.config

@@ -12,44 +12,26 @@ parent cells of the level heads), which the code pads to the largest group of th
 Each part of the model (:data:`GROUPS`) saves ``sum(units * bytes per unit)``: the units
 are products of a batch size and a width of the config (``decoder positions x blocks x
 dim``, ``window slots x encoder heads``, …, see :func:`columns`) and the bytes per unit
-(:data:`COEFFICIENTS`) are fitted by :func:`calibrate`, which counts the bytes autograd
-saves (``torch.autograd.graph.saved_tensors_hooks``) in the real model on the CPU for
-several configs and batches and solves a non-negative least-squares problem per part.
-``python -m mwl.model.memory calibrate`` reruns that fit.
+(:data:`COEFFICIENTS`) are fitted by ``benchmarks/memory_calibration.py``, which counts the
+bytes autograd saves (``torch.autograd.graph.saved_tensors_hooks``) in the real model on the
+CPU for several configs and batches and solves a non-negative least-squares problem per part.
+``python -m benchmarks.memory_calibration`` reruns that fit.
 
 Sizes come either exactly from a batch (:func:`batch_shape`) or from the two counts the
 shards' record tables hold per sample, token rows and voxels (:func:`estimated_sample`,
 with conservative factors measured on real meshes, see ``docs/training.md``).
-``python -m mwl.model.memory SHARDS --preset paper`` or ``--config configs/paper.yaml
+``mwl-data memory SHARDS --preset paper`` or ``--config configs/paper.yaml
 --faces 16000`` prints what the largest batch costs.
 
 The package, one job a module: :mod:`~mwl.model.memory.shapes` (the sizes of a batch),
 :mod:`~mwl.model.memory.estimate` (bytes from sizes), :mod:`~mwl.model.memory.coefficients`
-(the stored fit), :mod:`~mwl.model.memory.cost` (:class:`BatchCost`, what batching packs
-with), :mod:`~mwl.model.memory.calibration` (measurement and the fit) and
-:mod:`~mwl.model.memory.cli` (the command line). Its public names are importable from here.
+(the stored fit) and :mod:`~mwl.model.memory.cost` (:class:`BatchCost`, what batching packs
+with; ``mwl.data`` takes it through its ``CostModel`` protocol and never imports this package).
+It depends on the model's config and, to count parameters and to group a real batch as the
+model does, on the model's modules; the measurement and the command line are tools in
+``benchmarks/``. Its public names are importable from here.
 """
 
-from mwl.model.memory.calibration import (
-    CALIBRATION_CONFIGS,
-    CHECKPOINTED_BATCHES,
-    Measurement,
-    calibrate,
-    calibration_batches,
-    fit,
-    format_coefficients,
-    group_of_module,
-    measure,
-    measure_saved,
-)
-from mwl.model.memory.cli import (
-    DEFAULT_VOXELS,
-    ROWS_PER_FACE,
-    RunConfig,
-    largest_shard_batch,
-    largest_uniform_batch,
-    main,
-)
 from mwl.model.memory.coefficients import COEFFICIENTS
 from mwl.model.memory.cost import BatchCost
 from mwl.model.memory.estimate import (
@@ -84,45 +66,29 @@ from mwl.model.memory.shapes import (
 )
 
 __all__ = [
-    "CALIBRATION_CONFIGS",
-    "CHECKPOINTED_BATCHES",
     "COEFFICIENTS",
-    "DEFAULT_VOXELS",
     "GIB",
     "GROUPS",
     "GROUP_FILL",
     "PRECISIONS",
     "QUERY_SLOTS_PER_ROW",
-    "ROWS_PER_FACE",
     "STAGE_FITS",
     "VERTEX_SHARE",
     "WINDOW_FILL",
     "BatchCost",
     "BatchShape",
     "BatchSizes",
-    "Measurement",
     "MemoryEstimate",
     "Precision",
-    "RunConfig",
     "SampleShape",
     "backward_bytes",
     "batch_shape",
-    "calibrate",
-    "calibration_batches",
     "columns",
     "combine",
     "estimate_batch_bytes",
     "estimate_bytes",
     "estimated_sample",
-    "fit",
-    "format_coefficients",
-    "group_of_module",
-    "largest_shard_batch",
-    "largest_uniform_batch",
     "level_resolutions",
-    "main",
-    "measure",
-    "measure_saved",
     "parameter_counts",
     "predicted_saved",
     "sample_shapes",

@@ -1,6 +1,6 @@
 """The stored fit of the memory model: bytes per unit of every column
-(:func:`mwl.model.memory.estimate.columns`), as ``python -m mwl.model.memory calibrate`` prints it
-(the literal below, pasted)."""
+(:func:`mwl.model.memory.estimate.columns`), as ``python -m benchmarks.memory_calibration``
+prints it (the literal below, pasted)."""
 
 COEFFICIENTS: dict[str, dict[str, float]] = {
     "bf16": {

@@ -1,5 +1,6 @@
 """The fast predicted cost of a batch that batching packs under a memory budget
-(:class:`BatchCost`, used by ``mwl.data``): the full estimate's affine forms read off once."""
+(:class:`BatchCost`, what ``mwl.data`` takes as its ``CostModel``): the full estimate's affine
+forms read off once."""
 
 from __future__ import annotations
 

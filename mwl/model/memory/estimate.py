@@ -19,6 +19,7 @@ from mwl.model.memory.shapes import (
     level_resolutions,
     stage_resolutions,
 )
+from mwl.model.meshweaver import MeshWeaver
 
 Precision = Literal["fp32", "bf16"]
 PRECISIONS: tuple[str, ...] = ("fp32", "bf16")
@@ -165,8 +166,6 @@ class MemoryEstimate:
 
 def parameter_counts(config: ModelConfig) -> tuple[int, int]:
     """(all parameters, weights of linear layers: what autocast casts) of a model of ``config``."""
-    from mwl.model import MeshWeaver
-
     with torch.device("meta"):
         model = MeshWeaver(config)
     total = sum(p.numel() for p in model.parameters())

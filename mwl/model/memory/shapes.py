@@ -13,6 +13,9 @@ import torch
 
 from mwl.batch import MeshBatch
 from mwl.model.config import ModelConfig
+from mwl.model.grid import Grid, VoxelLevels
+from mwl.model.meshweaver import occupancy_pyramid
+from mwl.sparse import SparseTensor, window_groups
 
 # Per-sample sizes estimated from (token rows, voxels) alone, measured on the 107 shared meshes
 # (partition 16 x 8, window 8; see docs/training.md): each a high percentile, so that the
@@ -166,10 +169,6 @@ def level_resolutions(config: ModelConfig) -> list[int]:
 
 def sample_shapes(batch: MeshBatch, config: ModelConfig) -> list[SampleShape]:
     """Exact sizes of every sample of ``batch``, by the same grouping code the model runs."""
-    from mwl.model.grid import Grid, VoxelLevels
-    from mwl.model.meshweaver import occupancy_pyramid
-    from mwl.sparse import SparseTensor, window_groups
-
     b = batch.batch_size
     empty = batch.points.new_zeros(batch.voxel_coords.shape[0], 0)
     x = SparseTensor.from_coords(batch.voxel_coords, empty, config.resolution, b)

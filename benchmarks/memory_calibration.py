@@ -1,19 +1,33 @@
-"""Measurement and calibration: the bytes autograd saves in the real model on the CPU, per group
-(:func:`measure_saved`), on synthetic batches (:func:`calibration_batches`) for several configs,
-and the non-negative least-squares fit of the bytes per unit (:func:`calibrate`) that
-:mod:`mwl.model.memory.coefficients` stores."""
+"""Measurement and calibration of the memory model (``mwl.model.memory``): the bytes autograd
+saves in the real model on the CPU, per group (:func:`measure_saved`), on synthetic batches
+(:func:`calibration_batches`) for several configs, and the non-negative least-squares fit of the
+bytes per unit (:func:`calibrate`) that :mod:`mwl.model.memory.coefficients` stores.
+
+``python -m benchmarks.memory_calibration`` reruns the fit (about 8 minutes on one CPU core) and
+prints the literal to paste into ``mwl/model/memory/coefficients.py``. A tool beside the library:
+the memory model itself depends on the model config, never on this measurement.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from mwl.batch import MeshBatch
+from mwl.data import collate
+from mwl.geometry import normalize
+from mwl.model import MeshWeaver
 from mwl.model.config import ModelConfig
+from mwl.model.encoder import SparseBlock
+from mwl.model.layers import Block
 from mwl.model.memory.estimate import CHECKPOINTED_GROUPS, GROUPS, PRECISIONS, Precision, columns
 from mwl.model.memory.shapes import BatchSizes, batch_shape
+from mwl.preprocess import prepare_sample
+from mwl.sparse import SparseTensor
+from mwl.tokenizer import MeshTokenizer
 
 _GROUP_OF_MODULE: tuple[tuple[str, str], ...] = (  # first matching prefix of the innermost module's name
     ("decoder.levels", "decoder"),
@@ -46,9 +60,6 @@ def measure_saved(
     encoders' blocks as their encoder's: under checkpointing autograd saves nothing inside a
     block, but the checkpoint keeps its input (before the block runs) to recompute it. (Without
     it an encoder block's input need not be saved: under autocast its norm keeps an fp32 copy.)"""
-    from mwl.model.encoder import SparseBlock
-    from mwl.model.layers import Block
-
     names = {module: name for name, module in model.named_modules()}
     encoder = model.config.encoder_checkpointing  # without it the encoders' norms save what they save
     blocks = {
@@ -105,8 +116,6 @@ def measure_saved(
 def _block_inputs(args: tuple) -> list[torch.Tensor]:
     """The tensors a block call's arguments hold: hidden rows (a decoder block's RoPE cos/sin
     tables with them) or a sparse tensor's feature rows (its cells are the encoder's anyway)."""
-    from mwl.sparse import SparseTensor
-
     out = []
     for arg in args:
         if isinstance(arg, torch.Tensor):
@@ -152,8 +161,6 @@ class Measurement:
 
 def measure(config: ModelConfig, batch: MeshBatch, precision: Precision, seed: int = 0) -> Measurement:
     """Build a model of ``config`` and measure one training step on ``batch`` (CPU)."""
-    from mwl.model import MeshWeaver
-
     torch.manual_seed(seed)
     model = MeshWeaver(config).train()
     saved, _ = measure_saved(model, batch, precision)
@@ -182,7 +189,6 @@ def fit(measurements: Sequence[Measurement]) -> dict[str, dict[str, float]]:
 
 def _fit_groups(subset: Sequence[Measurement], groups: Sequence[str]) -> dict[str, float]:
     """The bytes per unit of the columns of ``groups`` fitted on ``subset``."""
-    import numpy as np
     from scipy.optimize import nnls
 
     out: dict[str, float] = {}
@@ -219,13 +225,7 @@ only the blocks' groups, :data:`CHECKPOINTED_GROUPS`, which are disjoint)."""
 def calibration_batches(partition: tuple[int, ...], seed: int = 0) -> list[MeshBatch]:
     """Small batches of synthetic meshes (spheres, boxes, tori…) tokenized for ``partition``:
     one to three samples, some truncated, so rows, voxels and padding vary independently."""
-    import numpy as np
     import trimesh
-
-    from mwl.data import collate
-    from mwl.geometry import normalize
-    from mwl.preprocess import prepare_sample
-    from mwl.tokenizer import MeshTokenizer
 
     tokenizer = MeshTokenizer(partition=partition)
     rng = np.random.default_rng(seed)
@@ -290,3 +290,9 @@ def format_coefficients(table: dict[str, dict[str, float]]) -> str:
         lines += [f'        "{name}": {value!r},' for name, value in values.items()]
         lines.append("    },")
     return "\n".join(lines + ["}"])
+
+
+if __name__ == "__main__":  # python -m benchmarks.memory_calibration: refit and print COEFFICIENTS
+    import sys
+
+    print(format_coefficients(calibrate(progress=lambda line: print(line, file=sys.stderr, flush=True))))

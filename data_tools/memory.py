@@ -1,18 +1,32 @@
-"""The command line ``python -m mwl.model.memory``: what the costliest batch of a training config
-costs, for meshes of a given size (``--faces``) or for the batches it packs from shards; ``calibrate``
-refits the coefficients."""
+"""Predicted peak memory of a training step: the costliest batch of a config, from shards or a face count.
+
+``mwl-data memory SHARDS --config configs/paper.yaml`` (or ``--preset paper``, ``--faces
+16000``) prints the parts in GiB and ``peak_gib=`` (docs/training.md, Memory). A tool above
+both the memory model (``mwl.model.memory``) and ``mwl.data``, which knows nothing of the
+model; the model's coefficients are refitted by ``python -m benchmarks.memory_calibration``.
+"""
 
 from __future__ import annotations
 
+import argparse
 import math
+import sys
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
+import yaml
+
+from mwl.data import ShardIndex, pack_batches, resolve_shards
 from mwl.model.config import ModelConfig
-from mwl.model.memory.calibration import calibrate, format_coefficients
-from mwl.model.memory.cost import BatchCost
-from mwl.model.memory.estimate import GIB, PRECISIONS, MemoryEstimate, Precision, estimate_bytes
-from mwl.model.memory.shapes import combine
+from mwl.model.memory import (
+    GIB,
+    PRECISIONS,
+    BatchCost,
+    MemoryEstimate,
+    Precision,
+    combine,
+    estimate_bytes,
+)
 
 ROWS_PER_FACE = 1.68
 """Token rows per face of a mesh (9 x the compression ratio): 0.173 on average, 0.186 at most
@@ -39,8 +53,6 @@ class RunConfig:
     @classmethod
     def from_yaml(cls, path: str, preset: str | None = None) -> RunConfig:
         """Read ``mwl fit`` config ``path`` (``preset``, ``model.arch``, ``data.*``, ``trainer.*``)."""
-        import yaml
-
         with open(path) as handle:
             raw = yaml.safe_load(handle) or {}
         arch = dict((raw.get("model") or {}).get("arch") or {})
@@ -77,13 +89,7 @@ def largest_uniform_batch(run: RunConfig, rows: int, voxels: int) -> tuple[int, 
     return size, estimate_bytes(sizes, run.model, run.precision, ddp=run.ddp, params=cost.params)
 
 
-def _parser():
-    import argparse
-
-    parser = argparse.ArgumentParser(
-        prog="python -m mwl.model.memory",
-        description="Predicted peak memory of a training step (mwl.model.memory). 'calibrate' refits the model.",
-    )
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "shards", nargs="*", help="train shards (folders, patterns): report their largest batch"
     )
@@ -99,19 +105,10 @@ def _parser():
         "--encoder-checkpointing", choices=("on", "off"), help="override encoder_checkpointing"
     )
     parser.add_argument("--max-memory-gb", type=float, help="override data.max_memory_gb")
-    return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``python -m mwl.model.memory``: the largest batch's predicted cost; ``calibrate``: refit."""
-    import sys
-    from dataclasses import replace
-
-    args_list = sys.argv[1:] if argv is None else list(argv)
-    if args_list[:1] == ["calibrate"]:
-        print(format_coefficients(calibrate(progress=lambda line: print(line, file=sys.stderr, flush=True))))
-        return 0
-    args = _parser().parse_args(args_list)
+def main(args: argparse.Namespace) -> int:
+    """``mwl-data memory``: the largest batch's predicted cost; 2 for contradictory arguments."""
     if args.config:
         run = RunConfig.from_yaml(args.config, args.preset)
     else:
@@ -125,11 +122,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.max_memory_gb is not None:
         run.max_memory_gb = args.max_memory_gb
     if bool(args.shards) == (args.faces is not None):
-        _parser().error("give train shards or --faces (one of them)")
+        print("mwl-data memory: give train shards or --faces (one of them)", file=sys.stderr)
+        return 2
     if args.faces is not None:
         rows = math.ceil(ROWS_PER_FACE * args.faces)
         if run.max_length is not None and rows > run.max_length:
-            _parser().error(f"{args.faces} faces ~ {rows} rows > data.max_length {run.max_length}: dropped")
+            message = f"{args.faces} faces ~ {rows} rows > data.max_length {run.max_length}: dropped"
+            print(f"mwl-data memory: {message}", file=sys.stderr)
+            return 2
         size, estimate = largest_uniform_batch(run, rows, args.voxels)
         print(
             f"{size} meshes x {args.faces} faces (~{rows} rows, {args.voxels} voxels each) per batch;"
@@ -149,8 +149,6 @@ def main(argv: list[str] | None = None) -> int:
 
 def largest_shard_batch(run: RunConfig, shards: Sequence[str]) -> MemoryEstimate:
     """The estimate of the costliest batch ``run`` packs from ``shards`` (epoch 0's plan)."""
-    from mwl.data import ShardIndex, pack_batches, resolve_shards
-
     index = ShardIndex.build(resolve_shards(list(shards), "train"), run.max_length)
     cost = run.cost()
     budget = run.max_memory_gb * GIB if run.max_memory_gb is not None else None
