@@ -8,11 +8,11 @@ torch := "2.13.0"
 
 # Create .venv from requirements.lock (the exact versions CI tested) and install mwl into it.
 # A no-op, with no network, when .venv already matches: a stamp holds the hash of the lock and of
-# the files the install builds from (pyproject.toml, setup.py, the C traversal loop).
+# the files the install builds from (pyproject.toml, setup.py, the C sources: traversal loop, voxelizer, OBJ reader).
 setup:
     #!/usr/bin/env bash
     set -euo pipefail
-    want="$(cat {{lock_file}} pyproject.toml setup.py mwl/tokenizer/_traverse.c | sha256sum | cut -d' ' -f1)"
+    want="$(cat {{lock_file}} pyproject.toml setup.py mwl/tokenizer/_traverse.c mwl/_voxels.c mwl/_obj.c | sha256sum | cut -d' ' -f1)"
     stamp="{{venv}}/mwl-setup.sha256"
     if [ -x {{python}} ] && [ "$(cat "$stamp" 2>/dev/null)" = "$want" ]; then exit 0; fi
     rm -f "$stamp"

@@ -135,15 +135,23 @@ def main() -> None:
         )
     stage_runs = runs[1]
     totals = {s: statistics.median(r["timings"]["stages"].get(s, 0.0) for r in stage_runs) for s in STAGES}
-    stage_sum = sum(totals.values())
+    # the rest of the run's CPU: records and journal in the worker, shard writing in the main
+    # process, the worker's start-up (imports on its first file land in load)
+    totals["outside the stages"] = max(
+        statistics.median(r["cpu"] for r in stage_runs) - sum(totals.values()), 0.0
+    )
+    cpu_total = sum(totals.values())
     lines += [
         "",
-        "Time split by stage (`--workers 1`, CPU seconds summed over all meshes; load includes reading, hashing, parsing):",
+        "Time split by stage (`--workers 1`, CPU seconds summed over all meshes; load: reading, sha1, parsing,",
+        "checks, normalising, orienting closed parts, and the worker's imports on its first file; quantize:",
+        "the geometry and shape hashes and prepare_sample's quantising; outside the stages: the rest of",
+        "the run's CPU seconds, records and journal in the worker and shard writing in the main process):",
         "",
         "| stage | seconds | share |",
         "| --- | --- | --- |",
     ]
-    lines += [f"| {s} | {t:.2f} | {t / stage_sum:.0%} |" for s, t in totals.items()]
+    lines += [f"| {s} | {t:.2f} | {t / cpu_total:.0%} |" for s, t in totals.items()]
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

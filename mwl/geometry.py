@@ -69,7 +69,7 @@ def validate_mesh(
 def normalization_of(vertices: np.ndarray, faces: np.ndarray | None = None) -> Normalization:
     """Bounding-box center to 0 and longest side to 1, over referenced vertices only."""
     vertices = np.asarray(vertices, dtype=np.float64)
-    used = vertices if faces is None or len(faces) == 0 else vertices[np.unique(faces)]
+    used = vertices if faces is None or len(faces) == 0 else vertices[_referenced(faces, len(vertices))]
     if len(used) == 0:
         raise ValueError("cannot normalise a mesh without vertices")
     lo, hi = used.min(axis=0), used.max(axis=0)
@@ -117,9 +117,23 @@ def clean(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarr
     collapsed = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2])
     faces = faces[~collapsed]
     if len(faces):
-        faces = faces[np.sort(_first_of_each(np.sort(faces, axis=1), len(unique_vertices)))]
-    used, remap = np.unique(faces, return_inverse=True)
-    return unique_vertices[used], remap.reshape(-1, 3).astype(np.int64)
+        faces = faces[np.sort(_first_of_each(_sorted_rows(faces), len(unique_vertices)))]
+    used = _referenced(faces, len(unique_vertices))  # np.unique(faces, return_inverse=True), without a sort
+    return unique_vertices[used], (np.cumsum(used, dtype=np.int64) - 1)[faces]
+
+
+def _referenced(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Mask ``bool [n_vertices]`` of the vertices ``faces`` uses (``np.unique(faces)`` as a mask)."""
+    used = np.zeros(n_vertices, dtype=bool)
+    used[faces] = True
+    return used
+
+
+def _sorted_rows(faces: np.ndarray) -> np.ndarray:
+    """``np.sort(faces, axis=1)`` of int ``[F, 3]`` rows, by min/max (a row-wise sort is a call per row)."""
+    a, b, c = faces[:, 0], faces[:, 1], faces[:, 2]
+    low, high = np.minimum(np.minimum(a, b), c), np.maximum(np.maximum(a, b), c)
+    return np.stack([low, a + b + c - low - high, high], axis=1)
 
 
 def _face_keys(faces: np.ndarray, n_vertices: int) -> np.ndarray | None:
@@ -134,12 +148,44 @@ def _face_keys(faces: np.ndarray, n_vertices: int) -> np.ndarray | None:
     return (faces[:, 0] * n + faces[:, 1]) * n + faces[:, 2]
 
 
+def _sort_with_order(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``keys[order]`` and ``order = np.argsort(keys, kind="stable")`` of int ``keys``.
+
+    Where ``key * 2^b + index`` (``2^b >= n``) fits int64 (keys >= 0), one plain ``np.sort``
+    of those distinct values gives the same order (equal keys by index, as the stable sort
+    keeps them), and numpy's vectorised sort is several times faster than its stable one.
+    """
+    keys = np.asarray(keys)
+    n = len(keys)
+    if n and np.issubdtype(keys.dtype, np.integer):
+        low, high, bits = int(keys.min()), int(keys.max()), n.bit_length()
+        if low >= 0 and (high + 1) << bits <= 2**63:
+            composite = np.left_shift(keys, bits, dtype=np.int64)
+            composite |= np.arange(n, dtype=np.int64)
+            composite.sort()
+            return composite >> bits, composite & ((1 << bits) - 1)
+    order = np.argsort(keys, kind="stable")
+    return keys[order], order
+
+
+def _unique_inverse(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``np.unique(keys, return_index=True, return_inverse=True)`` of 1-D int ``keys`` (first occurrences)."""
+    sorted_keys, order = _sort_with_order(keys)
+    new = np.empty(len(keys), dtype=bool)
+    new[:1] = True
+    np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=new[1:])
+    starts = np.flatnonzero(new)
+    inverse = np.empty(len(keys), dtype=np.intp)
+    inverse[order] = np.cumsum(new) - 1
+    return sorted_keys[starts], order[starts], inverse
+
+
 def _first_of_each(rows: np.ndarray, n_vertices: int) -> np.ndarray:
     """Index of the first occurrence of every distinct row of int ``rows`` (entries in ``[0, n_vertices)``)."""
     keys = _face_keys(rows, n_vertices)
     if keys is None:
         return np.unique(rows, axis=0, return_index=True)[1]
-    return np.unique(keys, return_index=True)[1]
+    return _unique_inverse(keys)[1]
 
 
 def _unique_rows(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -154,8 +200,8 @@ def _unique_rows(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if float(np.prod(span.astype(np.float64))) < 2.0**62:
             shifted = vertices.astype(np.int64) - low
             keys = (shifted[:, 0] * span[1] + shifted[:, 1]) * span[2] + shifted[:, 2]
-            _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
-            return vertices[first], inverse.reshape(-1)
+            _, first, inverse = _unique_inverse(keys)
+            return vertices[first], inverse
     unique_vertices, inverse = np.unique(vertices, axis=0, return_inverse=True)
     return unique_vertices, inverse.reshape(-1)
 
@@ -182,7 +228,7 @@ def canonical_faces(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     keys = _face_keys(rotated, n_vertices)
     if keys is None:
         return rotated[np.lexsort((rotated[:, 2], rotated[:, 1], rotated[:, 0]))]
-    return rotated[np.argsort(keys, kind="stable")]  # stable, like lexsort
+    return rotated[_sort_with_order(keys)[1]]  # stable, like lexsort
 
 
 _ROTATIONS = np.array([[0, 1, 2], [1, 2, 0], [2, 0, 1]])
@@ -195,9 +241,7 @@ def _zyx_order(vertices: np.ndarray) -> np.ndarray:
         span = vertices.max(axis=0).astype(np.int64) - low + 1
         if float(np.prod(span.astype(np.float64))) < 2.0**62:
             shifted = vertices.astype(np.int64) - low
-            return np.argsort(
-                (shifted[:, 2] * span[1] + shifted[:, 1]) * span[0] + shifted[:, 0], kind="stable"
-            )
+            return _sort_with_order((shifted[:, 2] * span[1] + shifted[:, 1]) * span[0] + shifted[:, 0])[1]
     return np.lexsort((vertices[:, 0], vertices[:, 1], vertices[:, 2]))
 
 
@@ -225,7 +269,35 @@ def quantize_mesh(
         if not normalized:
             vertices, _ = normalize(vertices, faces)
         cells = quantize(vertices, resolution)
-    return canonical_order(*clean(cells, faces))
+    return _clean_canonical(cells, faces)
+
+
+def _clean_canonical(cells: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``canonical_order(*clean(cells, faces))`` for int64 cells ``[V, 3]`` and valid faces, with one
+    vertex sort instead of two.
+
+    The distinct cells are numbered in (z, y, x) order at once (``clean`` numbers them in
+    (x, y, z) order and ``canonical_order`` renumbers them); collapsed and duplicate faces go
+    as in ``clean`` (the first of each vertex set is kept, and which one is first does not
+    depend on the numbering), and the canonical sort fixes the face order, so the kept faces'
+    order in between does not matter. Falls back to the two steps where the keys could overflow.
+    """
+    low = cells.min(axis=0)
+    span = cells.max(axis=0) - low + 1
+    if float(np.prod(span.astype(np.float64))) >= 2.0**62:
+        return canonical_order(*clean(cells, faces))
+    shifted = cells - low
+    keys, _, inverse = _unique_inverse((shifted[:, 2] * span[1] + shifted[:, 1]) * span[0] + shifted[:, 0])
+    faces = inverse[faces]
+    collapsed = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2])
+    faces = faces[~collapsed]
+    if len(faces):
+        faces = faces[_first_of_each(_sorted_rows(faces), len(keys))]
+    used = _referenced(faces, len(keys))
+    keys = keys[used]
+    x, rest = keys % span[0], keys // span[0]
+    unique = np.stack([x, rest % span[1], rest // span[1]], axis=1) + low
+    return unique, canonical_faces((np.cumsum(used, dtype=np.int64) - 1)[faces], len(unique))
 
 
 ORIENT_NEIGHBOURS = 8  # condition points whose mean normal is the surface normal at a point

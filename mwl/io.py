@@ -149,18 +149,21 @@ def load_mesh(path: str | os.PathLike, max_bytes: int | None = None) -> tuple[np
     that need an optional module that is not installed or a glTF compression
     extension trimesh cannot decode.
     """
-    import trimesh
-
     from mwl.plain_obj import read_plain_obj
 
     path = Path(path)
     suffix = _check_file(path, MESH_SUFFIXES, max_bytes)
     compression = _gltf_compression(path, suffix) if suffix in (".glb", ".gltf") else []
     _check_decoders(path, suffix, compression)
-    try:  # a plain OBJ (only v, f, # lines): mwl.plain_obj's C reader gives trimesh's mesh, ~10x faster
-        loaded = read_plain_obj(path) if suffix == ".obj" else None
-        if loaded is None:
-            loaded = trimesh.load(str(path), file_type=suffix[1:], process=False, force=None)
+    # a plain OBJ (only v, f, # lines): mwl.plain_obj's C reader, trimesh's mesh ~10x faster, no trimesh import
+    plain = read_plain_obj(path) if suffix == ".obj" else None
+    if plain is not None:
+        vertices, faces = validate_mesh(*plain, name=str(path))
+        return vertices.astype(np.float64), faces
+    import trimesh
+
+    try:
+        loaded = trimesh.load(str(path), file_type=suffix[1:], process=False, force=None)
     except Exception as error:  # trimesh raises many types for corrupt input
         raise _load_error(path, suffix, error) from error
     geometries = list(loaded.geometry.values()) if isinstance(loaded, trimesh.Scene) else [loaded]

@@ -94,8 +94,9 @@ def prepare_sample(
         raise SampleRejected("too_many_faces", f"{len(qfaces)} faces after quantisation > {max_faces}")
     if len(qfaces) == 0:
         raise SampleRejected("no_faces", "no faces left after quantisation")
-    with _timed(timings, "tokenize"):
-        tokens = tokenizer.encode(cells, qfaces)
+    with _timed(timings, "tokenize"):  # cells, qfaces are quantize_mesh's output: no second quantising
+        encode = getattr(tokenizer, "encode_quantized", tokenizer.encode)
+        tokens = encode(cells, qfaces)
     with _timed(timings, "voxelize"):
         # voxelize_surface includes every vertex's cell, hence every quantised vertex
         voxels = voxelize_surface(vertices, faces, resolution)

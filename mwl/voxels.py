@@ -15,8 +15,15 @@ candidate points are generated vectorised, assigned to the closed columns they
 lie in, reduced to a z-range per (triangle, column) and expanded to cells. The
 test suite checks it against a brute-force separating-axis triangle–box test.
 
+It runs in one of two backends with the same output (the tests check both on
+random, grid-aligned and real meshes): ``"native"``, the C of ``_voxels.c``
+(built at install; the same candidate points with the same floating-point
+operations, one triangle at a time, into an occupancy bitset; about 13 times
+faster on the shared meshes), or ``"numpy"``, :func:`_voxelize_numpy` (the reference, and the
+fallback where no compiler was available or for inputs the C leaves to it).
+
 Coordinates: vertices in the normalised cube ``[-0.5, 0.5]^3`` (floats) or integer
-grid cells (taken as the cell centers, like ``geometry.dequantize``). Pure numpy.
+grid cells (taken as the cell centers, like ``geometry.dequantize``).
 """
 
 from __future__ import annotations
@@ -24,6 +31,28 @@ from __future__ import annotations
 import numpy as np
 
 from mwl.geometry import dequantize, quantize
+
+try:
+    from mwl import _voxels as _native
+except ImportError:  # not built (no C compiler at install): the numpy path gives the same cells
+    _native = None
+
+BACKENDS = ("native", "numpy")
+
+
+def resolve_backend(backend: str | None) -> str:
+    """``backend`` checked, or for None the default: ``"native"`` where ``_voxels.c`` is built, else ``"numpy"``.
+
+    Both backends give the same cells, so the choice is about speed only.
+    ``ValueError`` for an unknown name, or for ``"native"`` where it is not built.
+    """
+    if backend is None:
+        return "numpy" if _native is None else "native"
+    if backend not in BACKENDS:
+        raise ValueError(f"voxelizer backend {backend!r} is not 'native' or 'numpy'")
+    if backend == "native" and _native is None:
+        raise ValueError("the native voxelizer backend is not built (mwl/_voxels.c); use 'numpy'")
+    return backend
 
 
 def _to_grid(vertices: np.ndarray, resolution: int) -> np.ndarray:
@@ -131,14 +160,28 @@ def unique_cells(cells: np.ndarray, resolution: int) -> np.ndarray:
     ).astype(np.int16)
 
 
-def voxelize_surface(vertices: np.ndarray, faces: np.ndarray, resolution: int) -> np.ndarray:
+def voxelize_surface(
+    vertices: np.ndarray, faces: np.ndarray, resolution: int, backend: str | None = None
+) -> np.ndarray:
     """Cells ``int16 [M, 3]`` whose closed box the surface touches, unique and sorted like ``np.unique(axis=0)``.
 
     Every referenced vertex's cell is included, so the occupancy is a superset
-    of the quantised vertex set (unreferenced vertices add nothing).
+    of the quantised vertex set (unreferenced vertices add nothing). ``backend``:
+    ``"native"`` (the C of ``_voxels.c``), ``"numpy"`` (the reference) or None for
+    :func:`resolve_backend`'s default; the same cells either way.
     """
+    backend = resolve_backend(backend)
     grid = _to_grid(vertices, resolution)
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if backend == "native" and len(faces):
+        cells = _native.voxelize(np.ascontiguousarray(grid), np.ascontiguousarray(faces), int(resolution))
+        if cells is not None:  # None: an input the numpy path decides (bad indices, NaN, off-grid)
+            return np.frombuffer(cells, dtype=np.int16).reshape(-1, 3)
+    return _voxelize_numpy(grid, faces, resolution)
+
+
+def _voxelize_numpy(grid: np.ndarray, faces: np.ndarray, resolution: int) -> np.ndarray:
+    """:func:`voxelize_surface` in numpy, from grid coordinates ``[V, 3]`` and int64 faces ``[F, 3]``."""
     triangles = grid[faces]  # (F, 3, 3)
     normal = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
     dominant = np.abs(normal).argmax(axis=1)
@@ -175,15 +218,23 @@ def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, rng: np.rand
     """
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    normals, areas = face_normals(vertices, faces)
+    # face_normals, with the unit normals of the chosen faces only
+    triangles = vertices[faces]  # (F, 3, 3)
+    cross = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])  # (F, 3)
+    norm = np.linalg.norm(cross, axis=1)
+    areas = norm / 2
     total = areas.sum()
     if not np.isfinite(total) or total <= 0:
         raise ValueError("cannot sample a surface with zero area")
     cumulative = np.cumsum(areas)
-    chosen = np.minimum(
-        np.searchsorted(cumulative, rng.random(n) * cumulative[-1], side="right"), len(faces) - 1
-    )
+    queries = rng.random(n) * cumulative[-1]
+    order = np.argsort(queries)  # answered in increasing order: the same faces, found ~3x faster
+    chosen = np.empty(n, dtype=np.intp)
+    chosen[order] = np.searchsorted(cumulative, queries[order], side="right")
+    np.minimum(chosen, len(faces) - 1, out=chosen)
     r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
     weights = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], axis=1)  # (n, 3) barycentric
-    xyz = np.einsum("nk,nkd->nd", weights, vertices[faces[chosen]])
-    return np.concatenate([xyz, normals[chosen]], axis=1)
+    xyz = np.einsum("nk,nkd->nd", weights, triangles[chosen])
+    cross, norm = cross[chosen], norm[chosen, None]
+    normals = np.divide(cross, norm, out=np.zeros_like(cross), where=norm > 0)
+    return np.concatenate([xyz, normals], axis=1)

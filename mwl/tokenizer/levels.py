@@ -35,9 +35,15 @@ def cells_to_levels(cells: np.ndarray, partition: Sequence[int]) -> np.ndarray:
     """Per-level voxel indices of grid cells: int64 ``[N, 3]`` -> int64 ``[N, n_levels]``."""
     parts = check_partition(partition)
     cells = np.asarray(cells, dtype=np.int64).reshape(-1, 3)
-    sizes = np.array(parts, dtype=np.int64)
-    digits = (cells[:, :, None] // _strides(parts)[None, None, :]) % sizes  # (N, 3, n_levels)
-    return (digits[:, 0] * sizes + digits[:, 1]) * sizes + digits[:, 2]
+    levels = np.empty((len(cells), len(parts)), dtype=np.int64)
+    binary = all(size & (size - 1) == 0 for size in parts)  # shifts and masks: the same digits, faster
+    for level, (size, stride) in enumerate(zip(parts, _strides(parts).tolist(), strict=True)):
+        if binary:  # floor division and Python modulo by powers of two, negative cells included
+            digits = (cells >> (stride.bit_length() - 1)) & (size - 1)  # (N, 3)
+        else:
+            digits = (cells // stride) % size
+        levels[:, level] = (digits[:, 0] * size + digits[:, 1]) * size + digits[:, 2]
+    return levels
 
 
 def levels_to_cells(levels: np.ndarray, partition: Sequence[int]) -> np.ndarray:

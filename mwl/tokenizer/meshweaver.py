@@ -221,7 +221,13 @@ class MeshTokenizer:
         faces all collapse in quantisation) encodes to a lone EOS row.
         ``ValueError`` for NaN/inf, bad face indices or wrong shapes.
         """
-        cells, seq = self.sequence(vertices, faces)
+        return self.encode_quantized(*quantize_mesh(vertices, faces, self.resolution, normalized=True))
+
+    def encode_quantized(self, cells: np.ndarray, faces: np.ndarray) -> np.ndarray:
+        """:meth:`encode` of a mesh that already is ``quantize_mesh``'s output (int64 cells and faces
+        in canonical order, e.g. ``prepare_sample``'s): the same tokens, without quantising again
+        (``quantize_mesh`` leaves its own output as it is). Other input gives other tokens."""
+        seq = traverse(faces, len(cells), improved=self.traversal == "mwl", backend=self.backend)
         seq = np.asarray(seq, dtype=np.int64)
         marker = seq == PATCH
         rows = np.full((len(seq) + 1, self.n_levels), PATCH, dtype=np.int64)

@@ -74,6 +74,8 @@ from bisect import bisect_left
 
 import numpy as np
 
+from mwl.geometry import _sort_with_order
+
 try:
     from mwl.tokenizer import _traverse as _native
 except ImportError:  # not built (no C compiler at install): the Python loop gives the same output
@@ -111,8 +113,7 @@ def _twins(tail: np.ndarray, head: np.ndarray, n_vertices: int) -> np.ndarray:
     faces on an edge, or two of opposite winding, make it non-manifold.
     """
     key = np.minimum(tail, head) * np.int64(n_vertices) + np.maximum(tail, head)
-    order = np.argsort(key)  # the order within one edge's half-edges does not matter
-    sorted_key = key[order]
+    sorted_key, order = _sort_with_order(key)  # the order within one edge's half-edges does not matter
     new = np.ones(len(key), dtype=bool)
     new[1:] = sorted_key[1:] != sorted_key[:-1]
     group = np.cumsum(new) - 1
@@ -137,7 +138,7 @@ def _fan_order(vertex: np.ndarray, end: np.ndarray, dist: np.ndarray) -> np.ndar
     top = np.int64(dist.max(initial=0))
     if float(vertex.max(initial=0) + 1) * float(n_corners) * float(top + 1) >= 2.0**62:
         return np.lexsort((-dist, end, vertex))
-    return np.argsort((vertex * n_corners + end) * (top + 1) + (top - dist), kind="stable")
+    return _sort_with_order((vertex * n_corners + end) * (top + 1) + (top - dist))[1]  # a stable argsort
 
 
 class _Fans:
@@ -162,8 +163,8 @@ class _Fans:
         vertex = faces.reshape(-1)
         n_corners = len(vertex)
         corner = np.arange(n_corners)
-        a = np.roll(faces, -1, axis=1).reshape(-1)
-        b = np.roll(faces, -2, axis=1).reshape(-1)
+        a = faces[:, [1, 2, 0]].reshape(-1)  # np.roll(faces, -1, axis=1), without its generic overhead
+        b = faces[:, [2, 0, 1]].reshape(-1)
         degree = np.bincount(vertex, minlength=n_vertices)
         # half-edge h = 3 f + j runs faces[f, j] -> faces[f, j + 1]; its twin runs back
         twin = _twins(vertex, a, n_vertices)
@@ -204,8 +205,8 @@ class _Fans:
         self.offsets = offsets
         self.a = a[order]
         self.b = b[order]
-        self.pos_a = np.roll(in_face_position, -1, axis=1).reshape(-1)[order]
-        self.pos_b = np.roll(in_face_position, -2, axis=1).reshape(-1)[order]
+        self.pos_a = in_face_position[:, [1, 2, 0]].reshape(-1)[order]
+        self.pos_b = in_face_position[:, [2, 0, 1]].reshape(-1)[order]
         self.first_corner = np.ascontiguousarray(in_face_position[:, 0])
         self.fan_starts = np.flatnonzero(opens[order] & several[vertex[order]])
         self.manifold = ~bad
