@@ -1,7 +1,7 @@
 """Real collections through ``mwl-data prepare``: duplicates across formats, growing a prepared
 output by one source, the main process's start-up, drop rates and disk per sample.
 
-    python -m benchmarks.bench_collections --out DIR [--sources 1000]
+    python -m benchmarks.bench_collections [--out DIR] [--sources 1000] [--quick]
 
 1. **Duplicates**: the first 30 synth meshes as OBJ (float64 text), binary STL (float32) and
    PLY, each in shuffled vertex and face order, prepared with ``--val-fraction 0.5``: how
@@ -22,18 +22,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import shutil
 import subprocess
 import sys
 import tarfile
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
 from benchmarks import shared_meshes_dir
+from benchmarks.run_all import machine
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results" / "collections.md"
@@ -168,9 +168,19 @@ def _table(title: str, rows: dict) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, required=True, help="work folder (corpora and outputs)")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="work folder for corpora and outputs (default: a temporary one)",
+    )
     parser.add_argument("--sources", type=int, default=1000, help="size of the output grown by one")
+    parser.add_argument("--quick", action="store_true", help="100 sources instead of --sources")
     args = parser.parse_args(argv)
+    if args.quick:
+        args.sources = 100
+    if args.out is None:
+        args.out = Path(tempfile.mkdtemp(prefix="mwl-collections-"))
     args.out.mkdir(parents=True, exist_ok=True)
     corpus = args.out / "synth"
     if len(list(corpus.glob("*.obj"))) < args.sources + 1:
@@ -187,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     text = (
         "# Real collections (mwl-data prepare)\n\n"
         f"Command: `python -m benchmarks.bench_collections --out DIR --sources {args.sources}`  \n"
-        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; date {stamp}\n\n"
+        f"Machine: {machine()}; date {stamp}\n\n"
         + "\n".join(_table(title, rows) for title, rows in sections.items())
     )
     RESULTS.write_text(text)

@@ -29,6 +29,7 @@ ORDER = (
     "tokenizer",
     "data",
     "prepare",
+    "collections",
     "sparse",
     "model",
     "memory",

@@ -35,6 +35,7 @@ from data_tools.prepare_worker import (
     init_worker,
     mark_dropped,
     new_entry,
+    preload,
     safe_process,
 )
 from data_tools.shards import ShardWriter, finished_shards, remove_shards, remove_temporaries
@@ -73,6 +74,7 @@ def _results(sources: list[Source], first: int, workers: int, config: dict, time
         return
     import multiprocessing
 
+    preload()
     window = 4 * workers  # bounded memory: at most this many finished-but-unwritten sources
     with multiprocessing.get_context("fork").Pool(
         workers, init_worker, (config,), maxtasksperchild=200

@@ -48,6 +48,17 @@ def classify(message: str) -> str:
 _CONFIG: dict = {}
 
 
+def preload() -> None:
+    """Import what every worker runs (numpy, scipy and the project's numpy layers; not trimesh,
+    which plain OBJ files never need) in the parent before the pool forks, so no worker pays
+    for it, nor each replacement worker after ``maxtasksperchild``."""
+    import data_tools.mesh_repair  # noqa: F401
+    import mwl.io  # noqa: F401
+    import mwl.preprocess  # noqa: F401
+    import mwl.tokenizer  # noqa: F401
+    import mwl.topology  # noqa: F401
+
+
 def init_worker(config: dict) -> None:
     """Per-process setup: the run's settings and a tokenizer (built once per worker)."""
     from mwl.tokenizer import MeshTokenizer
@@ -78,7 +89,7 @@ def _missing_companions(path: Path, content: bytes) -> list[str]:
     """Material libraries (OBJ ``mtllib``) and external buffers or images (glTF ``uri``) a text
     mesh names but that are not beside it: harmless for the geometry, reported in the stats."""
     names: list[str] = []
-    if path.suffix.lower() == ".obj":
+    if path.suffix.lower() == ".obj" and b"mtllib" in content:
         for line in content.splitlines():
             if line.startswith(b"mtllib"):
                 names += line.decode("utf-8", "replace").split()[1:]

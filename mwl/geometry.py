@@ -148,7 +148,7 @@ def _face_keys(faces: np.ndarray, n_vertices: int) -> np.ndarray | None:
     return (faces[:, 0] * n + faces[:, 1]) * n + faces[:, 2]
 
 
-def _sort_with_order(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def sort_with_order(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``keys[order]`` and ``order = np.argsort(keys, kind="stable")`` of int ``keys``.
 
     Where ``key * 2^b + index`` (``2^b >= n``) fits int64 (keys >= 0), one plain ``np.sort``
@@ -168,9 +168,9 @@ def _sort_with_order(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return keys[order], order
 
 
-def _unique_inverse(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def unique_with_inverse(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``np.unique(keys, return_index=True, return_inverse=True)`` of 1-D int ``keys`` (first occurrences)."""
-    sorted_keys, order = _sort_with_order(keys)
+    sorted_keys, order = sort_with_order(keys)
     new = np.empty(len(keys), dtype=bool)
     new[:1] = True
     np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=new[1:])
@@ -185,7 +185,7 @@ def _first_of_each(rows: np.ndarray, n_vertices: int) -> np.ndarray:
     keys = _face_keys(rows, n_vertices)
     if keys is None:
         return np.unique(rows, axis=0, return_index=True)[1]
-    return _unique_inverse(keys)[1]
+    return unique_with_inverse(keys)[1]
 
 
 def _unique_rows(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -200,7 +200,7 @@ def _unique_rows(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if float(np.prod(span.astype(np.float64))) < 2.0**62:
             shifted = vertices.astype(np.int64) - low
             keys = (shifted[:, 0] * span[1] + shifted[:, 1]) * span[2] + shifted[:, 2]
-            _, first, inverse = _unique_inverse(keys)
+            _, first, inverse = unique_with_inverse(keys)
             return vertices[first], inverse
     unique_vertices, inverse = np.unique(vertices, axis=0, return_inverse=True)
     return unique_vertices, inverse.reshape(-1)
@@ -228,7 +228,7 @@ def canonical_faces(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     keys = _face_keys(rotated, n_vertices)
     if keys is None:
         return rotated[np.lexsort((rotated[:, 2], rotated[:, 1], rotated[:, 0]))]
-    return rotated[_sort_with_order(keys)[1]]  # stable, like lexsort
+    return rotated[sort_with_order(keys)[1]]  # stable, like lexsort
 
 
 _ROTATIONS = np.array([[0, 1, 2], [1, 2, 0], [2, 0, 1]])
@@ -241,7 +241,7 @@ def _zyx_order(vertices: np.ndarray) -> np.ndarray:
         span = vertices.max(axis=0).astype(np.int64) - low + 1
         if float(np.prod(span.astype(np.float64))) < 2.0**62:
             shifted = vertices.astype(np.int64) - low
-            return _sort_with_order((shifted[:, 2] * span[1] + shifted[:, 1]) * span[0] + shifted[:, 0])[1]
+            return sort_with_order((shifted[:, 2] * span[1] + shifted[:, 1]) * span[0] + shifted[:, 0])[1]
     return np.lexsort((vertices[:, 0], vertices[:, 1], vertices[:, 2]))
 
 
@@ -287,7 +287,9 @@ def _clean_canonical(cells: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, 
     if float(np.prod(span.astype(np.float64))) >= 2.0**62:
         return canonical_order(*clean(cells, faces))
     shifted = cells - low
-    keys, _, inverse = _unique_inverse((shifted[:, 2] * span[1] + shifted[:, 1]) * span[0] + shifted[:, 0])
+    keys, _, inverse = unique_with_inverse(
+        (shifted[:, 2] * span[1] + shifted[:, 1]) * span[0] + shifted[:, 0]
+    )
     faces = inverse[faces]
     collapsed = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2])
     faces = faces[~collapsed]

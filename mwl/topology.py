@@ -32,6 +32,8 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from mwl.geometry import unique_with_inverse
+
 SLIVER_DEGREES = 5.0  # a face with an interior angle below this counts as a sliver
 MERGE_TOLERANCE = 1e-9  # coordinates are rounded to this fraction of the bounding-box diagonal
 TOPOLOGY_KEYS: tuple[str, ...] = (
@@ -87,8 +89,11 @@ def merge_coincident(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarra
         keys = np.zeros((len(points), 3), dtype=np.int64)
     else:
         keys = np.round((points - lo) / step).astype(np.int64)  # (U0, 3), each in [0, 1e9]
-    _, first, group = np.unique(keys, axis=0, return_index=True, return_inverse=True)
-    return points[first], group.reshape(-1)[local.reshape(-1)].reshape(-1, 3)
+    # np.unique(keys, axis=0) in two passes of one int64 key each (every column < 2^30): the
+    # rank of (x, y), then (rank, z); the same lexicographic order, several times faster
+    _, _, pair = unique_with_inverse(keys[:, 0] * np.int64(1 << 30) + keys[:, 1])  # (U0,)
+    _, first, group = unique_with_inverse(pair.astype(np.int64) * np.int64(1 << 30) + keys[:, 2])
+    return points[first], group[local.reshape(-1)].reshape(-1, 3)
 
 
 def _nan_metrics() -> dict[str, float | int]:
@@ -169,9 +174,10 @@ def _half_edges(faces: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndar
     runs from the lower vertex index to the higher, -1 otherwise)."""
     ends = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)  # (3M, 2) directed
     low, high = ends.min(axis=1), ends.max(axis=1)
-    _, edge_of, uses = np.unique(low * np.int64(n_vertices) + high, return_inverse=True, return_counts=True)
+    _, _, edge_of = unique_with_inverse(low * np.int64(n_vertices) + high)
+    uses = np.bincount(edge_of)
     direction = np.where(ends[:, 0] < ends[:, 1], 1, -1)
-    return edge_of.reshape(-1), uses, direction
+    return edge_of, uses, direction
 
 
 def _proper(faces: np.ndarray) -> np.ndarray:

@@ -74,7 +74,7 @@ from bisect import bisect_left
 
 import numpy as np
 
-from mwl.geometry import _sort_with_order
+from mwl.geometry import sort_with_order
 
 try:
     from mwl.tokenizer import _traverse as _native
@@ -113,7 +113,7 @@ def _twins(tail: np.ndarray, head: np.ndarray, n_vertices: int) -> np.ndarray:
     faces on an edge, or two of opposite winding, make it non-manifold.
     """
     key = np.minimum(tail, head) * np.int64(n_vertices) + np.maximum(tail, head)
-    sorted_key, order = _sort_with_order(key)  # the order within one edge's half-edges does not matter
+    sorted_key, order = sort_with_order(key)  # the order within one edge's half-edges does not matter
     new = np.ones(len(key), dtype=bool)
     new[1:] = sorted_key[1:] != sorted_key[:-1]
     group = np.cumsum(new) - 1
@@ -138,7 +138,7 @@ def _fan_order(vertex: np.ndarray, end: np.ndarray, dist: np.ndarray) -> np.ndar
     top = np.int64(dist.max(initial=0))
     if float(vertex.max(initial=0) + 1) * float(n_corners) * float(top + 1) >= 2.0**62:
         return np.lexsort((-dist, end, vertex))
-    return _sort_with_order((vertex * n_corners + end) * (top + 1) + (top - dist))[1]  # a stable argsort
+    return sort_with_order((vertex * n_corners + end) * (top + 1) + (top - dist))[1]  # a stable argsort
 
 
 class _Fans:
