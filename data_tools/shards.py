@@ -13,13 +13,14 @@ webdataset (which imports torch) into the main process of ``prepare``.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 import tarfile
 from pathlib import Path
 
 from mwl.io import write_json
-from mwl.schema import SPLITS, records_json, records_path, scan_shard, shard_name, shard_table
+from mwl.schema import RECORDS_SUFFIX, SPLITS, records_json, records_path, scan_shard, shard_name, shard_table
 
 TAR_MTIME = 946684800  # 2000-01-01T00:00:00Z, fixed so archives are reproducible
 
@@ -112,12 +113,19 @@ class ShardWriter:
         return dict(self.shards)
 
     def abort(self) -> None:
-        """Drop the unfinished shard (on errors/interrupts), leaving only whole shards behind."""
+        """Drop the unfinished shard (on errors/interrupts), leaving only whole shards behind.
+
+        Closing may fail again for the reason the run failed (a full disk fails the flush);
+        the temporary file is removed all the same."""
         if self._tar is not None:
-            self._tar.close()
-            self._file.close()
-            self._temp.unlink(missing_ok=True)
-            self._tar = None
+            try:
+                with contextlib.suppress(OSError):
+                    self._tar.close()
+                with contextlib.suppress(OSError):
+                    self._file.close()
+            finally:
+                self._temp.unlink(missing_ok=True)
+                self._tar = None
 
 
 def finished_shards(out: Path, split: str, part: int, parts: int) -> dict[str, int]:
@@ -142,8 +150,10 @@ def remove_shards(out: Path, part: int, parts: int) -> None:
 
 
 def remove_temporaries(out: Path, part: int, parts: int) -> None:
-    """Delete unfinished shards a killed run of this part left behind (other parts may be running)."""
-    for temp in Path(out).glob(".*-*.tar.tmp"):
-        number = temp.name.removesuffix(".tar.tmp").rsplit("-", 1)[-1]
+    """Delete what a killed run of this part left behind (other parts may be running): unfinished
+    shards (``.NAME.tar.tmp``) and unfinished record tables (``.NAME.tar.records.json.*.tmp``,
+    a kill between the table's temporary file and its rename)."""
+    for temp in [*Path(out).glob(".*-*.tar.tmp"), *Path(out).glob(f".*-*.tar{RECORDS_SUFFIX}.*.tmp")]:
+        number = temp.name.split(".tar", 1)[0].rsplit("-", 1)[-1]
         if number.isdigit() and int(number) % parts == part:
             temp.unlink(missing_ok=True)

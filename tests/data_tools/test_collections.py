@@ -281,3 +281,17 @@ def test_the_main_process_of_prepare_never_imports_torch(tmp_path):
     )
     result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
     assert result.stdout.split() == ["0", "False"], result.stderr
+
+
+def test_an_aborted_shard_leaves_nothing_even_when_closing_fails(tmp_path):
+    import errno
+
+    writer = ShardWriter(tmp_path, "train", 4, part=0, parts=1)
+    writer.write({"__key__": "k0", **{f: npy_bytes(np.arange(3)) for f in FIELDS}})
+
+    def full(*_):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    writer._file.close = full  # the flush of a full disk fails again while aborting
+    writer.abort()
+    assert list(tmp_path.iterdir()) == []

@@ -193,6 +193,7 @@ def test_interrupted_run_resumes_byte_identical(corpus, baseline, tmp_path, monk
     with open(out / ".prepare" / "journal.jsonl", "a") as journal:
         journal.write('{"index": 99, "torn')  # a line cut by a hard kill
     (out / ".train-000009.tar.tmp").write_bytes(b"partial")
+    (out / ".train-000001.tar.records.json.k3x9.tmp").write_text("{")  # killed before its rename
     assert _call(prepare, corpus, out, "--max-file-mb", "2", *FAST) == 0
     assert _outputs(out) == _outputs(baseline)
     assert not list(out.glob(".*.tmp"))
