@@ -246,7 +246,7 @@ def main(args: argparse.Namespace) -> int:
     begin = time.perf_counter()
     tokenizer = MeshTokenizer.from_config(records[0].tokenizer)
     suffix = _part_suffix(args)
-    remove_temporaries(args.out, args.shard_index, args.num_shards)
+    remove_temporaries(args.out, args.shard_index, args.num_shards, _part_suffix(args))
     writer = ShardWriter(args.out, "train", args.samples_per_shard, args.shard_index, args.num_shards)
     groups, written, skipped = [], 0, 0
     try:

@@ -192,7 +192,7 @@ def _open_run(settings: PrepareSettings, out: Path, current: list[Source], signa
         journal.path.unlink(missing_ok=True)
         order_path.unlink(missing_ok=True)
     write_json(signature_path, signature)
-    remove_temporaries(out, *parts)
+    remove_temporaries(out, *parts, suffix)
 
     previous = _read_order(order_path)
     done = {s: finished_shards(out, s, *parts) for s in SPLITS}

@@ -20,7 +20,15 @@ import tarfile
 from pathlib import Path
 
 from mwl.io import write_json
-from mwl.schema import RECORDS_SUFFIX, SPLITS, records_json, records_path, scan_shard, shard_name, shard_table
+from mwl.schema import (
+    RECORDS_SUFFIX,
+    SPLITS,
+    read_records,
+    records_json,
+    records_path,
+    scan_shard,
+    shard_name,
+)
 
 TAR_MTIME = 946684800  # 2000-01-01T00:00:00Z, fixed so archives are reproducible
 
@@ -129,12 +137,19 @@ class ShardWriter:
 
 
 def finished_shards(out: Path, split: str, part: int, parts: int) -> dict[str, int]:
-    """This part's finished shards of ``split`` (the leading run of final-named files) with their
-    record counts, read from the record table beside each (a scan where it is missing)."""
+    """This part's finished shards of ``split`` with their record counts: the leading run of
+    final-named files that are whole. A shard whose record table is missing or describes a
+    file of another size is scanned; a damaged one (cut short, say) ends the run, so it and
+    the shards after it are written again."""
     shards = {}
     local = 0
     while (shard := out / shard_name(split, global_shard_number(local, part, parts))).exists():
-        shards[shard.name] = len(shard_table(shard).keys)
+        table = read_records(shard)
+        if table is None:
+            table = scan_shard(shard)
+            if table.damage is not None:
+                break
+        shards[shard.name] = len(table.keys)
         local += 1
     return shards
 
@@ -149,11 +164,21 @@ def remove_shards(out: Path, part: int, parts: int) -> None:
             local += 1
 
 
-def remove_temporaries(out: Path, part: int, parts: int) -> None:
+def remove_temporaries(out: Path, part: int, parts: int, suffix: str) -> None:
     """Delete what a killed run of this part left behind (other parts may be running): unfinished
-    shards (``.NAME.tar.tmp``) and unfinished record tables (``.NAME.tar.records.json.*.tmp``,
-    a kill between the table's temporary file and its rename)."""
-    for temp in [*Path(out).glob(".*-*.tar.tmp"), *Path(out).glob(f".*-*.tar{RECORDS_SUFFIX}.*.tmp")]:
+    shards (``.NAME.tar.tmp``), record tables (``.NAME.tar.records.json.*.tmp``, a kill between
+    a table's temporary file and its rename), and the temporaries of this part's stats, index
+    and ``.prepare/`` files (``suffix``: the part's, empty for a one-part job)."""
+    out = Path(out)
+    for temp in [*out.glob(".*-*.tar.tmp"), *out.glob(f".*-*.tar{RECORDS_SUFFIX}.*.tmp")]:
         number = temp.name.split(".tar", 1)[0].rsplit("-", 1)[-1]
         if number.isdigit() and int(number) % parts == part:
             temp.unlink(missing_ok=True)
+    names = [f"stats{suffix}.json", f"index{suffix}.json"]
+    if not suffix:
+        names += [f"{split}.wids.json" for split in SPLITS]
+    for name in names:
+        for temp in out.glob(f".{name}.*.tmp"):
+            temp.unlink(missing_ok=True)
+    for temp in (out / ".prepare").glob(f".*{suffix}.*.tmp"):
+        temp.unlink(missing_ok=True)

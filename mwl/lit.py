@@ -15,16 +15,21 @@ command line, so they live on the prediction writer (``mwl.predict``).
 
 from __future__ import annotations
 
+import glob
 import math
+import os
 import time
 from dataclasses import asdict, replace
 from functools import cached_property
+from pathlib import Path
 from typing import Any
 
 import lightning as L
 import torch
+from lightning.pytorch.plugins.io import TorchCheckpointIO
 
 from mwl.batch import MeshBatch, PreferenceBatch
+from mwl.io import atomic_write
 from mwl.model import MeshWeaver, ModelConfig
 from mwl.model.config import TINY
 from mwl.model.generate import DEFAULT_SAMPLING
@@ -119,6 +124,13 @@ class MeshWeaverModule(L.LightningModule):
     def tokenizer(self):
         """The tokenizer this model reads and writes (must match the shards' ``stats.json``)."""
         return self.config.tokenizer()
+
+    def setup(self, stage: str) -> None:
+        """Write checkpoints whole or not at all (:class:`AtomicCheckpointIO`), unless the
+        trainer was given a checkpoint writer of its own."""
+        strategy = self.trainer.strategy
+        if type(strategy.checkpoint_io) is TorchCheckpointIO:
+            strategy.checkpoint_io = AtomicCheckpointIO()
 
     # ---- training and evaluation
 
@@ -274,6 +286,51 @@ class MeshWeaverModule(L.LightningModule):
                 " --ckpt_path PATH (which restores the checkpoint's model group) or the same config"
             )
         self._build(saved)
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """Lightning's checkpoint writer, whole or nothing on a local or mounted file system.
+
+    Lightning's own (``TorchCheckpointIO``) writes each checkpoint to ``$TMPDIR`` and then moves
+    it into place. Where the checkpoint folder lies on another file system than ``$TMPDIR`` (the
+    usual cluster layout: a node-local ``/tmp``, checkpoints on a shared disk) the move is a copy,
+    so a full disk or a kill during it leaves a truncated ``last.ckpt`` under its final name, which
+    ``--ckpt_path last`` then cannot read; ``$TMPDIR`` must also hold a whole checkpoint. This one
+    writes a temporary beside the final name (``.NAME.*.tmp``), flushes it to disk and renames it,
+    removes the temporary on any error, and removes the temporaries a killed run left in the folder
+    when it first writes there. URLs (``s3://`` …) still go through Lightning's writer.
+    ``MeshWeaverModule`` puts it in place of Lightning's default writer (``setup``); with a plain
+    ``lightning.Trainer`` and another module, pass ``plugins=[AtomicCheckpointIO()]``.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._swept: set[Path] = set()
+
+    def save_checkpoint(self, checkpoint: dict[str, Any], path, storage_options: Any | None = None) -> None:
+        if storage_options is not None or "://" in str(path):
+            return super().save_checkpoint(checkpoint, path, storage_options)
+        path = Path(path)
+        if path.parent not in self._swept:  # a killed run's temporaries (.NAME.ckpt.*.tmp)
+            for stale in path.parent.glob(f".*{glob.escape(path.suffix)}.*.tmp"):
+                stale.unlink(missing_ok=True)
+            self._swept.add(path.parent)
+        try:
+            with atomic_write(path) as handle:
+                torch.save(checkpoint, handle)
+                handle.flush()
+                os.fsync(handle.fileno())
+        except Exception as error:  # torch's zip writer hides a failed write behind its own error
+            cause = error
+            while cause is not None and not isinstance(cause, OSError):
+                cause = cause.__context__
+            if cause is None:
+                raise
+            raise OSError(
+                cause.errno,
+                f"{cause.strerror or cause}: cannot write the checkpoint {path} (nothing was written"
+                " under that name; an earlier file of that name is kept)",
+            ) from error
 
 
 DECAYED_LAYERS = (torch.nn.Linear, torch.nn.Embedding, torch.nn.modules.conv._ConvNd)

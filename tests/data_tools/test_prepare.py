@@ -206,6 +206,21 @@ def test_interrupted_run_resumes_byte_identical(corpus, baseline, tmp_path, monk
     assert reseeded.keys() == _outputs(baseline).keys() and reseeded != _outputs(baseline)
 
 
+def test_a_shard_cut_short_is_written_again(corpus, baseline, tmp_path):
+    import shutil
+
+    out = tmp_path / "cut"
+    shutil.copytree(baseline, out)
+    first = out / "train-000000.tar"
+    with open(first, "r+b") as handle:  # a copy cut short, its record table still beside it
+        handle.truncate(first.stat().st_size // 2)
+    (out / ".stats.json.x1y2.tmp").write_text("{")  # a kill before a rename
+    (out / ".prepare" / ".journal.jsonl.a1b2.tmp").write_text("")
+    assert _call(prepare, corpus, out, "--max-file-mb", "2", *FAST) == 0
+    assert _outputs(out) == _outputs(baseline)
+    assert not list(out.glob(".*.tmp")) and not list((out / ".prepare").glob(".*.tmp"))
+
+
 def test_a_run_of_an_earlier_mwl_is_refused_not_mixed(corpus, baseline, tmp_path, caplog):
     out = tmp_path / "old"
     assert _call(prepare, corpus, out, "--max-file-mb", "2", *FAST) == 0
