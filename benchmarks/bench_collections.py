@@ -119,13 +119,12 @@ def startup(work: Path) -> dict:
     shutil.rmtree(one, ignore_errors=True)
     one.mkdir()
     shutil.copy(sorted((work / "synth").glob("*.obj"))[0], one / "a.obj")
-    script = (
-        "import sys, time, argparse\n"
+    argv = ["prepare", str(one), str(work / "one_out"), "--quiet", "--min-faces", "1", "--workers", "1"]
+    script = (  # what `mwl-data prepare` runs, in a fresh interpreter
+        "import sys, time\n"
         "began = time.perf_counter()\n"
-        "from data_tools import prepare\n"
-        "parser = argparse.ArgumentParser(); prepare.add_arguments(parser)\n"
-        f"prepare.main(parser.parse_args([{str(one)!r}, {str(work / 'one_out')!r}, '--quiet', "
-        "'--min-faces', '1', '--workers', '1']))\n"
+        "from data_tools.cli import main\n"
+        f"main({argv!r})\n"
         "print(time.perf_counter() - began, 'torch' in sys.modules)\n"
     )
     shutil.rmtree(work / "one_out", ignore_errors=True)

@@ -13,20 +13,15 @@ import math
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import yaml
 
-from mwl.data import ShardIndex, pack_batches, resolve_shards
-from mwl.model.config import ModelConfig
-from mwl.model.memory import (
-    GIB,
-    PRECISIONS,
-    BatchCost,
-    MemoryEstimate,
-    Precision,
-    combine,
-    estimate_bytes,
-)
+if TYPE_CHECKING:
+    from mwl.model.config import ModelConfig
+    from mwl.model.memory import BatchCost, MemoryEstimate, Precision
+
+GIB = 2**30
 
 ROWS_PER_FACE = 1.68
 """Token rows per face of a mesh (9 x the compression ratio): 0.173 on average, 0.186 at most
@@ -56,6 +51,8 @@ class RunConfig:
         with open(path) as handle:
             raw = yaml.safe_load(handle) or {}
         arch = dict((raw.get("model") or {}).get("arch") or {})
+        from mwl.model.config import ModelConfig  # torch: imported when the command runs, not for --help
+
         model = ModelConfig.preset(preset or raw.get("preset") or "tiny", **arch)
         trainer, data = raw.get("trainer") or {}, raw.get("data") or {}
         devices = trainer.get("devices", 1)
@@ -74,12 +71,16 @@ class RunConfig:
         )
 
     def cost(self) -> BatchCost:
+        from mwl.model.memory import BatchCost
+
         return BatchCost(self.model, self.precision, self.num_points, self.ddp)
 
 
 def largest_uniform_batch(run: RunConfig, rows: int, voxels: int) -> tuple[int, MemoryEstimate]:
     """How many samples of ``rows`` x ``voxels`` one batch of ``run`` holds (``max_batch_size``,
     ``max_tokens`` and, when set, ``max_memory_gb``), and that batch's estimate."""
+    from mwl.model.memory import combine, estimate_bytes
+
     cost = run.cost()
     size = max(1, min(run.max_batch_size, run.max_tokens // max(rows, 1)))
     if run.max_memory_gb is not None:
@@ -99,7 +100,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--faces", type=int, help="report the largest batch of meshes of this many faces")
     parser.add_argument("--voxels", type=int, default=DEFAULT_VOXELS, help="voxels per mesh with --faces")
-    parser.add_argument("--precision", choices=PRECISIONS, help="override the config's precision")
+    parser.add_argument("--precision", help="override the config's precision (fp32 or bf16)")
     parser.add_argument("--checkpointing", choices=("on", "off"), help="override decoder grad_checkpointing")
     parser.add_argument(
         "--encoder-checkpointing", choices=("on", "off"), help="override encoder_checkpointing"
@@ -112,8 +113,15 @@ def main(args: argparse.Namespace) -> int:
     if args.config:
         run = RunConfig.from_yaml(args.config, args.preset)
     else:
+        from mwl.model.config import ModelConfig
+
         run = RunConfig(ModelConfig.preset(args.preset or "tiny"))
+    from mwl.model.memory import PRECISIONS
+
     if args.precision:
+        if args.precision not in PRECISIONS:
+            print(f"mwl-data memory: --precision must be one of {', '.join(PRECISIONS)}", file=sys.stderr)
+            return 2
         run.precision = args.precision
     if args.checkpointing:
         run.model = replace(run.model, grad_checkpointing=args.checkpointing == "on")
@@ -149,6 +157,9 @@ def main(args: argparse.Namespace) -> int:
 
 def largest_shard_batch(run: RunConfig, shards: Sequence[str]) -> MemoryEstimate:
     """The estimate of the costliest batch ``run`` packs from ``shards`` (epoch 0's plan)."""
+    from mwl.data import ShardIndex, pack_batches, resolve_shards
+    from mwl.model.memory import combine, estimate_bytes
+
     index = ShardIndex.build(resolve_shards(list(shards), "train"), run.max_length)
     cost = run.cost()
     budget = run.max_memory_gb * GIB if run.max_memory_gb is not None else None

@@ -272,11 +272,11 @@ def test_the_main_process_of_prepare_never_imports_torch(tmp_path):
     folder = tmp_path / "in"
     folder.mkdir()
     _grow_corpus(folder, 2)
-    script = (
-        "import sys, argparse\n"
-        "from data_tools import prepare\n"
-        "parser = argparse.ArgumentParser(); prepare.add_arguments(parser)\n"
-        f"code = prepare.main(parser.parse_args({[str(folder), str(tmp_path / 'out'), *FAST, '--workers', '1']!r}))\n"
+    argv = ["prepare", str(folder), str(tmp_path / "out"), *FAST, "--workers", "1"]
+    script = (  # through the mwl-data command line, which builds every sub-command's parser
+        "import sys\n"
+        "from data_tools.cli import main\n"
+        f"code = main({argv!r})\n"
         "print(code, 'torch' in sys.modules)\n"
     )
     result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
