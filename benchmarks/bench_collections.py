@@ -194,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
         sections["The 107 real meshes at the paper's settings"] = shared
     stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     text = (
-        "# Real collections (mwl-data prepare)\n\n"
+        "## Real collections (mwl-data prepare)\n\n"
         f"Command: `python -m benchmarks.bench_collections --out DIR --sources {args.sources}`  \n"
         f"Machine: {machine()}; date {stamp}\n\n"
         + "\n".join(_table(title, rows) for title, rows in sections.items())
