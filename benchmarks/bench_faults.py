@@ -30,7 +30,6 @@ import argparse
 import hashlib
 import json
 import os
-import platform
 import random
 import re
 import shutil
@@ -44,6 +43,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from benchmarks import REPO
+from benchmarks.run_all import machine
 
 RESULTS = REPO / "benchmarks" / "results" / "faults.md"
 THREADS = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
@@ -1202,17 +1202,6 @@ def run_fault(bench: Bench, name: str) -> tuple[dict, list[dict]]:
 
 
 # ----------------------------------------------------------------------------- report
-
-
-def machine() -> str:
-    model = platform.processor() or platform.machine()
-    cpuinfo = Path("/proc/cpuinfo")
-    if cpuinfo.exists():
-        for line in cpuinfo.read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    return f"{model}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, Python {platform.python_version()}"
 
 
 def markdown(rows: list[dict], command: str, seconds: float, trials: int, seed: int) -> str:
