@@ -256,3 +256,13 @@ def test_help_names_the_export_subcommand(capsys):
     with pytest.raises(SystemExit):
         main(["--help"])
     assert "mwl export CKPT DIR" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("config", CONFIGS, ids=lambda p: p.name)
+def test_a_printed_config_reads_back_as_the_same_config(config: Path, capsys, tmp_path) -> None:
+    """``--print_config`` of every shipped config, fed back with ``-c``, prints the same config:
+    what a user saves to reproduce a run is that run."""
+    printed = printed_config(capsys, "-c", str(config))
+    saved = tmp_path / "printed.yaml"
+    saved.write_text(yaml.safe_dump(printed))
+    assert printed_config(capsys, "-c", str(saved)) == printed
