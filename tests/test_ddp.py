@@ -6,6 +6,7 @@ subprocess (``python -m mwl.cli``), exactly as a user runs it.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
@@ -24,7 +25,8 @@ OVERRIDES = json.dumps({"partition": [4, 8], "cond_tokens": 4})
 
 
 class ReportEnd(L.Callback):
-    """Each rank writes how many training batches it ran and where it ended (proves both ranks finish)."""
+    """Each rank writes how many training batches it ran, where it ended and a digest of its
+    weights (proves both ranks finish, and hold the same model)."""
 
     def __init__(self, folder: str) -> None:
         self.folder = Path(folder)
@@ -34,7 +36,15 @@ class ReportEnd(L.Callback):
         self.batches += 1
 
     def on_fit_end(self, trainer, pl_module) -> None:
-        report = {"rank": trainer.global_rank, "step": trainer.global_step, "batches": self.batches}
+        weights = hashlib.sha256()
+        for name, tensor in sorted(pl_module.state_dict().items()):
+            weights.update(name.encode() + tensor.detach().cpu().contiguous().numpy().tobytes())
+        report = {
+            "rank": trainer.global_rank,
+            "step": trainer.global_step,
+            "batches": self.batches,
+            "weights": weights.hexdigest(),
+        }
         (self.folder / f"rank{trainer.global_rank}.json").write_text(json.dumps(report))
 
 
@@ -91,6 +101,7 @@ def test_ddp_fit_and_predict_on_two_cpu_processes(tmp_path: Path) -> None:
     assert fit.returncode == 0, fit.stderr[-3000:]
     reports = [json.loads((tmp_path / f"rank{r}.json").read_text()) for r in range(2)]
     assert [r["step"] for r in reports] == [5, 5] and reports[0]["batches"] == reports[1]["batches"] == 5
+    assert reports[0]["weights"] == reports[1]["weights"]  # the ranks' models agree after training
     assert [p.name for p in (tmp_path / "runs" / "tiny").iterdir()] == ["version_0"]  # logged once
     assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == ["epoch=1-step=5.ckpt", "last.ckpt"]
     assert torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=True)["global_step"] == 5
