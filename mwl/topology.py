@@ -150,21 +150,12 @@ def topology_metrics(vertices: np.ndarray, faces: np.ndarray) -> dict[str, float
     result["sliver_share"] = float(slivers.mean())
     if len(proper) == 0:
         return result
-    # Undirected edges: both ends sorted, one int64 key per edge.
-    edges = np.sort(proper[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)  # (3M, 2), face-major
-    keys = edges[:, 0] * np.int64(len(vertices)) + edges[:, 1]
-    _, edge_of, uses = np.unique(keys, return_inverse=True, return_counts=True)  # (3M,), (E,)
-    edge_of = edge_of.reshape(-1)
+    edge_of, uses, _ = _half_edges(proper, len(vertices))  # (3M,), (E,)
     n_edges = len(uses)
     result["boundary_edge_ratio"] = float(np.count_nonzero(uses == 1) / n_edges)
     result["non_manifold_edge_ratio"] = float(np.count_nonzero(uses > 2) / n_edges)
     result["watertight"] = 1.0 if bool((uses == 2).all()) else 0.0
-    # Faces and edges as the nodes of one graph, each face joined to its three edges: every
-    # edge node touches a face, so its components are exactly the edge-connected face sets.
-    m = len(proper)
-    face_of = np.repeat(np.arange(m, dtype=np.int64), 3)
-    graph = coo_matrix((np.ones(3 * m, dtype=np.int8), (face_of, m + edge_of)), shape=(m + n_edges,) * 2)
-    result["components"] = int(connected_components(graph, directed=False)[0])
+    result["components"] = int(_edge_components(edge_of, n_edges).max()) + 1
     return result
 
 
@@ -178,6 +169,17 @@ def _half_edges(faces: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndar
     uses = np.bincount(edge_of)
     direction = np.where(ends[:, 0] < ends[:, 1], 1, -1)
     return edge_of, uses, direction
+
+
+def _edge_components(edge_of: np.ndarray, n_edges: int) -> np.ndarray:
+    """Component label per face ``[M]`` of the faces behind ``edge_of`` (``_half_edges``), two
+    faces joined when they share an edge. Faces and edges are the nodes of one graph, each
+    face joined to its three edges: every edge node touches a face, so its components are
+    exactly the edge-connected face sets."""
+    m = len(edge_of) // 3
+    face_of = np.repeat(np.arange(m, dtype=np.int64), 3)
+    graph = coo_matrix((np.ones(3 * m, dtype=np.int8), (face_of, m + edge_of)), shape=(m + n_edges,) * 2)
+    return connected_components(graph, directed=False)[1][:m]
 
 
 def _proper(faces: np.ndarray) -> np.ndarray:
@@ -236,14 +238,12 @@ def orient_closed_parts(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.nda
     if len(kept) == 0:
         return faces.copy(), 0
     edge_of, uses, direction = _half_edges(kept, len(merged_vertices))
-    m, n_edges = len(kept), len(uses)
-    face_of = np.repeat(np.arange(m, dtype=np.int64), 3)
-    graph = coo_matrix((np.ones(3 * m, dtype=np.int8), (face_of, m + edge_of)), shape=(m + n_edges,) * 2)
-    part = connected_components(graph, directed=False)[1][:m]  # (M,) component label per face
+    n_edges = len(uses)
+    part = _edge_components(edge_of, n_edges)  # (M,)
     net = np.bincount(edge_of, weights=direction, minlength=n_edges)
     bad_edge = (uses != 2) | (net != 0)  # (E,)
     n_parts = int(part.max()) + 1
-    open_part = np.bincount(part[face_of], weights=bad_edge[edge_of], minlength=n_parts) > 0
+    open_part = np.bincount(np.repeat(part, 3), weights=bad_edge[edge_of], minlength=n_parts) > 0
     corners = merged_vertices[kept]  # (M, 3, 3)
     corners = corners - merged_vertices.mean(axis=0)  # fewer cancelled digits in the volume
     volume = np.einsum("ij,ij->i", corners[:, 0], np.cross(corners[:, 1], corners[:, 2]))  # 6x signed
