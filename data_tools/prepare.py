@@ -39,7 +39,7 @@ from data_tools.prepare_worker import (
     safe_process,
 )
 from data_tools.shards import ShardWriter, finished_shards, remove_shards, remove_temporaries
-from data_tools.sources import Source, list_sources, part_of
+from data_tools.sources import Source, input_root, list_sources, part_of
 from mwl.io import atomic_write, write_json
 from mwl.schema import SPLITS, WIDS_SUFFIX, records_path, wids_index
 
@@ -355,7 +355,8 @@ def main(args: argparse.Namespace) -> int:
     try:
         settings.check()
         sources = list_sources(args.input)
-        current = [s for s in sources if part_of(s.path, settings.num_shards) == settings.shard_index]
+        root = input_root(args.input)
+        current = [s for s in sources if part_of(s.path, settings.num_shards, root) == settings.shard_index]
         run_signature = signature(settings, args.input)
     except ValueError as error:
         log.error("%s", error)

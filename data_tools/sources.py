@@ -162,7 +162,21 @@ def list_sources(input_path: Path) -> list[Source]:
     return sources
 
 
-def part_of(path: str, parts: int) -> int:
-    """The part (0-based) of a ``parts``-part job that prepares ``path``: a hash of the path."""
-    digest = hashlib.sha1(path.encode("utf-8", "surrogateescape")).digest()
+def input_root(input_path: Path) -> Path:
+    """The folder that the source paths of ``input_path`` are taken relative to for parts."""
+    input_path = Path(input_path)
+    return input_path if input_path.is_dir() else input_path.parent
+
+
+def part_of(path: str, parts: int, root: Path | None = None) -> int:
+    """The part (0-based) of a ``parts``-part job that prepares ``path``: a hash of the path.
+
+    The path hashed is relative to ``root`` (the input folder, or the folder of a list
+    file or manifest) when it lies under it, so the parts do not change when a
+    collection is moved or mounted elsewhere.
+    """
+    key = Path(path)
+    if root is not None and key.is_relative_to(root):
+        key = key.relative_to(root)
+    digest = hashlib.sha1(key.as_posix().encode("utf-8", "surrogateescape")).digest()
     return int.from_bytes(digest[:8], "big") % parts

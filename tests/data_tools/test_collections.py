@@ -163,6 +163,14 @@ def test_parts_follow_the_path_so_adding_sources_moves_none():
     assert all(part_of(p, 4) == before[p] for p in paths + ["/data/new.obj"] if p in before)
 
 
+def test_parts_do_not_change_when_the_collection_moves():
+    names = [f"sub/{i:05d}.obj" for i in range(400)]
+    here = [part_of(f"/data/{n}", 4, Path("/data")) for n in names]
+    moved = [part_of(f"/mnt/other/place/{n}", 4, Path("/mnt/other/place")) for n in names]
+    assert here == moved
+    assert here != [part_of(f"/data/{n}", 4) for n in names]  # without a root the place counts
+
+
 def _grow_corpus(folder: Path, count: int) -> None:
     shapes = _shapes()
     for i in range(count):
