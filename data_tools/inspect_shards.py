@@ -16,7 +16,18 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from mwl.schema import DTYPES, FIELDS, INDEX_NAME, SPLITS, STATS_NAME, file_sha256, records_path, split_member
+from mwl.schema import (
+    DTYPES,
+    FIELDS,
+    INDEX_NAME,
+    SPLITS,
+    STATS_NAME,
+    file_sha256,
+    member_crc32,
+    read_records,
+    records_path,
+    split_member,
+)
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -54,8 +65,23 @@ def verify(out: Path, index: dict) -> list[str]:
                 f"{shard}: {shard.stat().st_size} bytes, the record table says {table.get('bytes')}"
             )
         elif table.get("sha256") != file_sha256(shard):
-            problems.append(f"{shard}: sha256 differs from the one recorded at prepare time")
+            problems.append(f"{shard}: sha256 differs from the one recorded at prepare time{_damaged(shard)}")
     return problems
+
+
+def _damaged(shard: Path) -> str:
+    """Which records of ``shard`` fail their CRC-32 (what training leaves out), as text."""
+    recorded = read_records(shard)
+    if recorded is None or recorded.crc32 is None:
+        return ""
+    now = member_crc32(recorded, shard)
+    rows = np.flatnonzero((now != recorded.crc32).any(axis=1))
+    if not len(rows):
+        return " (every record's arrays pass their CRC-32: the damage lies in tar headers or meta.json)"
+    names = ", ".join(recorded.keys[row] for row in rows[:10])
+    return f"; records failing their CRC-32 (training leaves them out): {names}" + (
+        " …" if len(rows) > 10 else ""
+    )
 
 
 def first_record(shard: Path) -> dict[str, object]:

@@ -7,8 +7,10 @@ and ``KEY.mesh_faces.npy`` (docs/data.md). A preference pair of ``mwl-data pairs
 ``KEY.rejected.npy``, the rejected sequence beside the chosen one in ``tokens.npy``
 (docs/posttraining.md). Beside it, ``prepare`` writes the shard's record
 table ``{shard}.records.json``: the shard's size and sha256, and per record its key, token
-rows, voxel count and the byte offset and size of every array member. ``shard_table`` reads it when it matches the shard's
-size and scans the tar otherwise (older shards, or a table that was not copied along).
+rows, voxel count and the byte offset, size and CRC-32 of every array member (the loader checks
+each member it reads against its CRC, so bit rot is named instead of trained on). ``shard_table``
+reads it when it matches the shard's size and scans the tar otherwise (older shards, or a table
+that was not copied along; such records are read unchecked).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import hashlib
 import io
 import json
 import re
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -132,6 +135,7 @@ class ShardTable:
     offsets: np.ndarray  # (n, len(ARRAY_FIELDS)) byte offset of each member's data; -1: absent
     sizes: np.ndarray  # (n, len(ARRAY_FIELDS)) its size in bytes; -1: absent
     damage: str | None = None  # why the scan stopped early (truncated or corrupt shard)
+    crc32: np.ndarray | None = None  # (n, len(ARRAY_FIELDS)) CRC-32 of each member's data; -1: absent
 
 
 def scan_shard(path: str | Path) -> ShardTable:
@@ -194,8 +198,19 @@ def records_path(shard: str | Path) -> str | Path:
     return f"{shard}{RECORDS_SUFFIX}" if is_url(shard) else Path(f"{shard}{RECORDS_SUFFIX}")
 
 
+def member_crc32(table: ShardTable, shard: Path) -> np.ndarray:
+    """``(n, len(ARRAY_FIELDS))`` CRC-32 of every member's data in ``shard`` (-1 where absent)."""
+    crc = np.full(table.offsets.shape, -1, dtype=np.int64)
+    with open(shard, "rb") as handle:
+        for (row, column), offset in np.ndenumerate(table.offsets):
+            if offset >= 0:
+                handle.seek(int(offset))
+                crc[row, column] = zlib.crc32(handle.read(int(table.sizes[row, column])))
+    return crc
+
+
 def records_json(table: ShardTable, shard: Path) -> dict:
-    """The record table file's content for ``shard`` (its size and sha256 included)."""
+    """The record table file's content for ``shard`` (its size, sha256 and per-member CRC-32 included)."""
     return {
         "version": RECORDS_VERSION,
         "bytes": Path(shard).stat().st_size,
@@ -206,6 +221,7 @@ def records_json(table: ShardTable, shard: Path) -> dict:
         "voxels": table.voxels.tolist(),
         "offsets": table.offsets.tolist(),
         "sizes": table.sizes.tolist(),
+        "crc32": member_crc32(table, shard).tolist(),
     }
 
 
@@ -260,6 +276,7 @@ def read_records(shard: str | Path) -> ShardTable | None:
         np.asarray(data["voxels"], dtype=np.int64),
         columns("offsets"),
         columns("sizes"),
+        crc32=columns("crc32") if "crc32" in data else None,  # tables of an earlier mwl have none
     )
 
 

@@ -50,6 +50,6 @@ def test_one_trial_of_a_killed_prepare_and_of_damaged_shards(tmp_path: Path, mon
 
     flipped = bench_faults._shard_trial(bench, "token", 0, random.Random(0), flip_a_token)
     assert flipped.facts["verify_named_it"]
-    # read by offset, the changed token reaches training: the checker must count it
-    assert flipped.facts["samples_wrong"] >= 1 or flipped.facts["loader_warned_or_stopped"]
-    assert flipped.lost == (not flipped.facts["loader_warned_or_stopped"])
+    # read by offset, the changed token fails its CRC-32: the loader names it, and delivers no wrong data
+    assert flipped.facts["loader_warned_or_stopped"] and flipped.facts["samples_wrong"] == 0
+    assert flipped.survived and not flipped.lost

@@ -296,6 +296,53 @@ def test_record_tables_spare_the_tar_scan_and_stale_ones_are_ignored(tmp_path: P
     assert np.array_equal(ShardIndex.build(shards).keys, scanned.keys)
 
 
+def test_a_flipped_bit_is_named_and_its_sample_left_out_of_the_batch(tmp_path: Path) -> None:
+    import warnings
+
+    from mwl.data.shards import DamagedRecord
+    from mwl.io import write_json
+    from mwl.schema import ARRAY_FIELDS, records_json, records_path, scan_shard
+
+    root = write_random_shards(tmp_path / "s", {"train": [4]})
+    shard = root / "train-000000.tar"
+    write_json(records_path(shard), records_json(scan_shard(shard), shard))
+    index = ShardIndex.build([shard])
+    assert (index.crc32[:, : len(ARRAY_FIELDS) - 3] >= 0).all()  # tokens, voxels and points of every record
+    data = ShardBatches(
+        index, max_tokens=10**6, max_batch_size=4, bucket_size=4, shuffle=False, seed=0, num_points=None
+    )
+    intact = [data.load(row, 0) for row in range(4)]
+    spot = int(index.offsets[2, 2]) + int(index.sizes[2, 2]) - 3  # inside record 2's points payload
+    damaged = bytearray(shard.read_bytes())
+    damaged[spot] ^= 0x10
+    shard.write_bytes(bytes(damaged))  # same size: the record table still matches the shard
+    data = ShardBatches(
+        ShardIndex.build([shard]), max_tokens=10**6, max_batch_size=4, bucket_size=4, shuffle=False, seed=0,
+        num_points=None,
+    )  # fmt: skip
+    with pytest.raises(
+        DamagedRecord, match=rf"train-000000.tar:{index.keys[2]}.points.npy: its bytes differ"
+    ):
+        data.load(2, 0)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        (batch,) = list(data)
+    assert batch.tokens.shape[0] == 3  # the damaged record left out, the batch kept
+    assert any(
+        f"{index.keys[2]}.points.npy" in str(w.message) and "left out" in str(w.message) for w in caught
+    )
+    assert all(np.array_equal(data.load(row, 0)["points"], intact[row]["points"]) for row in (0, 1, 3))
+    lone = ShardBatches(
+        ShardIndex.build([shard]).subset(np.array([2])), max_tokens=10**6, max_batch_size=1, bucket_size=1,
+        shuffle=False, seed=0, num_points=None,
+    )  # fmt: skip
+    with pytest.raises(DamagedRecord, match="every sample of a batch is damaged"), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        list(lone)
+    records_path(shard).unlink()  # no table: scanned, read unchecked (as shards of another tool)
+    assert (ShardIndex.build([shard]).crc32 == -1).all()
+
+
 class _RangeHandler:
     """An http.server handler that serves a folder with HTTP range requests (what fsspec uses)."""
 

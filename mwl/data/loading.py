@@ -13,7 +13,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from mwl.batch import MeshBatch
 from mwl.data.batching import CostModel, collate, collate_pairs, deal_batches, pack_batches
-from mwl.data.shards import ShardIndex, _load_npy, _ShardFiles
+from mwl.data.shards import DamagedRecord, ShardIndex, _load_npy, _ShardFiles, check_crc32
 from mwl.schema import ARRAY_FIELDS, FIELDS, MESH_FIELDS, PAIR_FIELDS, npy_shape
 
 # Each worker loads its own slice of this rank's batch plan, so the length Lightning warns about is exact.
@@ -175,13 +175,28 @@ class ShardBatches(IterableDataset):
         index = self.index
         name = f"{index.paths[index.shard[row]]}:{index.keys[row]}"
         columns = [ARRAY_FIELDS.index(field) for field in fields]
-        return {
-            field.split(".")[0]: _load_npy(
-                self.files.read(int(index.shard[row]), int(index.offsets[row, i]), int(index.sizes[row, i])),
-                f"{name}.{field}",
+        arrays = {}
+        for field, i in zip(fields, columns, strict=True):
+            data = self.files.read(
+                int(index.shard[row]), int(index.offsets[row, i]), int(index.sizes[row, i])
             )
-            for field, i in zip(fields, columns, strict=True)
-        }
+            check_crc32(data, int(index.crc32[row, i]), f"{name}.{field}")
+            arrays[field.split(".")[0]] = _load_npy(data, f"{name}.{field}")
+        return arrays
+
+    def _load_intact(self, rows: np.ndarray) -> list[dict[str, np.ndarray]]:
+        """The samples of ``rows``, leaving out (with a warning naming it) any whose bytes fail
+        their CRC-32; a batch whose every sample is damaged stops training, naming them."""
+        loaded, damaged = [], []
+        for row in rows:
+            try:
+                loaded.append(self.load(int(row), self.epoch))
+            except DamagedRecord as error:
+                warnings.warn(f"{error}; left out of its batch", stacklevel=2)
+                damaged.append(str(error))
+        if not loaded:
+            raise DamagedRecord(f"every sample of a batch is damaged: {'; '.join(damaged)}")
+        return loaded
 
     def __iter__(self) -> Iterator[MeshBatch]:
         batches = self.rank_batches(self.epoch)[self.skip :]
@@ -190,7 +205,7 @@ class ShardBatches(IterableDataset):
             batches = batches[worker.id :: worker.num_workers]
         stack = collate_pairs if self.pairs else collate
         for rows in batches:
-            yield stack([self.load(int(row), self.epoch) for row in rows])
+            yield stack(self._load_intact(rows))
 
 
 class _PositionedLoader(DataLoader):

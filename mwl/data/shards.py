@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import os
 import tarfile
+import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -159,6 +160,8 @@ class ShardIndex:
     lengths: (N,) int64 token rows L per sample
     keys:    (N,) str ``__key__`` per sample
     voxels:  (N,) int64 occupied voxels per sample (what the memory model needs besides L)
+    crc32:   (N, 6) int64 CRC-32 of each payload from the record table; -1 where absent or unknown
+             (a shard scanned for want of a table is read unchecked)
     """
 
     paths: list[str]
@@ -168,6 +171,7 @@ class ShardIndex:
     lengths: np.ndarray
     keys: np.ndarray
     voxels: np.ndarray
+    crc32: np.ndarray
 
     def __len__(self) -> int:
         return len(self.lengths)
@@ -196,6 +200,10 @@ class ShardIndex:
             lengths=np.concatenate([t.lengths for t in tables] or [np.zeros(0, np.int64)]),
             keys=np.asarray([k for t in tables for k in t.keys], dtype=str),
             voxels=np.concatenate([t.voxels for t in tables] or [np.zeros(0, np.int64)]),
+            crc32=np.concatenate(
+                [t.crc32 if t.crc32 is not None else np.full_like(t.offsets, -1) for t in tables]
+                or [np.zeros((0, width), np.int64)]
+            ),
         )
         if max_length is not None:
             keep = index.lengths <= max_length
@@ -215,6 +223,7 @@ class ShardIndex:
             self.lengths[rows],
             self.keys[rows],
             self.voxels[rows],
+            self.crc32[rows],
         )
 
 
@@ -240,6 +249,20 @@ class _ShardFiles:
 
     def __setstate__(self, state: dict) -> None:
         self.__init__(state["paths"])
+
+
+class DamagedRecord(ValueError):
+    """A record member whose bytes no longer match the CRC-32 its record table holds."""
+
+
+def check_crc32(data: bytes, expected: int, name: str) -> bytes:
+    """``data`` when its CRC-32 is ``expected`` (or ``expected`` is -1: unknown), else ``DamagedRecord``."""
+    if expected >= 0 and zlib.crc32(data) != expected:
+        raise DamagedRecord(
+            f"{name}: its bytes differ from the CRC-32 recorded at prepare time (a damaged copy or bit rot;"
+            " `mwl-data inspect --verify` checks every shard; restore the shard or prepare it again)"
+        )
+    return data
 
 
 def _load_npy(data: bytes, name: str) -> np.ndarray:

@@ -151,11 +151,15 @@ def test_wids_index_and_verify_catch_a_changed_shard(baseline, tmp_path, capsys)
     shutil.copytree(baseline, copy)
     assert _call(inspect_shards, copy, "--verify") == 0
     shard = copy / next(iter(index["train"]))
+    table = json.loads((copy / f"{shard.name}.records.json").read_text())
     data = bytearray(shard.read_bytes())
-    data[600] ^= 0xFF  # one flipped byte inside the first member's data, same size
+    data[table["offsets"][0][0] + table["sizes"][0][0] - 1] ^= 0xFF  # the first record's last token byte
     shard.write_bytes(bytes(data))
     assert _call(inspect_shards, copy, "--verify") == 1
-    assert "sha256 differs" in capsys.readouterr().out
+    first = table["keys"][0]
+    message = "".join(capsys.readouterr().out.split())  # rich wraps lines
+    assert "sha256differs" in message
+    assert f"recordsfailingtheirCRC-32(trainingleavesthemout):{first}" in message
 
 
 def test_only_npy_and_json_members(baseline):
