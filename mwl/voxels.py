@@ -31,13 +31,12 @@ from __future__ import annotations
 import numpy as np
 
 from mwl.geometry import dequantize, quantize
+from mwl.native import choose_backend
 
 try:
     from mwl import _voxels as _native
 except ImportError:  # not built (no C compiler at install): the numpy path gives the same cells
     _native = None
-
-BACKENDS = ("native", "numpy")
 
 
 def resolve_backend(backend: str | None) -> str:
@@ -46,13 +45,7 @@ def resolve_backend(backend: str | None) -> str:
     Both backends give the same cells, so the choice is about speed only.
     ``ValueError`` for an unknown name, or for ``"native"`` where it is not built.
     """
-    if backend is None:
-        return "numpy" if _native is None else "native"
-    if backend not in BACKENDS:
-        raise ValueError(f"voxelizer backend {backend!r} is not 'native' or 'numpy'")
-    if backend == "native" and _native is None:
-        raise ValueError("the native voxelizer backend is not built (mwl/_voxels.c); use 'numpy'")
-    return backend
+    return choose_backend(backend, native=_native, fallback="numpy", what="voxelizer", source="mwl/_voxels.c")
 
 
 def _to_grid(vertices: np.ndarray, resolution: int) -> np.ndarray:

@@ -75,13 +75,12 @@ from bisect import bisect_left
 import numpy as np
 
 from mwl.geometry import sort_with_order
+from mwl.native import choose_backend
 
 try:
     from mwl.tokenizer import _traverse as _native
 except ImportError:  # not built (no C compiler at install): the Python loop gives the same output
     _native = None
-
-BACKENDS = ("native", "python")
 
 
 def resolve_backend(backend: str | None) -> str:
@@ -90,15 +89,9 @@ def resolve_backend(backend: str | None) -> str:
     Both backends give the same sequence, so the choice is about speed only.
     ``ValueError`` for an unknown name, or for ``"native"`` where it is not built.
     """
-    if backend is None:
-        return "python" if _native is None else "native"
-    if backend not in BACKENDS:
-        raise ValueError(f"traversal backend {backend!r} is not 'native' or 'python'")
-    if backend == "native" and _native is None:
-        raise ValueError(
-            "the native traversal backend is not built (mwl/tokenizer/_traverse.c); use 'python'"
-        )
-    return backend
+    return choose_backend(
+        backend, native=_native, fallback="python", what="traversal", source="mwl/tokenizer/_traverse.c"
+    )
 
 
 PATCH = -1
