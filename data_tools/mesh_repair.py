@@ -1,8 +1,5 @@
-"""Mesh topology checks and the optional ``--repair`` step of ``mwl-data prepare``.
-
-``edge_report`` counts open-boundary edges (used by one face) and non-manifold
-edges (used by three or more) so a corpus's state of repair is visible in
-``stats.json``. ``repair`` uses manifold3d where it provably helps: assets made
+"""The optional ``--repair`` step of ``mwl-data prepare`` (the counts that show a corpus's state
+of repair in ``stats.json`` are ``mwl.topology.surface_report``'s). ``repair`` uses manifold3d where it provably helps: assets made
 of several overlapping closed parts (a very common modelling habit) are unioned
 into one watertight solid, removing the hidden interior faces that would waste
 tokens; parts that are not closed manifolds are kept as they are.
@@ -13,16 +10,6 @@ from __future__ import annotations
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-
-
-def edge_report(faces: np.ndarray) -> dict[str, int]:
-    """``boundary_edges`` (one incident face) and ``non_manifold_edges`` (three or more)."""
-    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    if len(edges) == 0:
-        return {"boundary_edges": 0, "non_manifold_edges": 0}
-    _, counts = np.unique(edges[:, 0] * (edges.max() + 1) + edges[:, 1], return_counts=True)
-    return {"boundary_edges": int((counts == 1).sum()), "non_manifold_edges": int((counts > 2).sum())}
 
 
 def _components(faces: np.ndarray, n_vertices: int) -> np.ndarray:

@@ -204,14 +204,10 @@ def _record(
     sample: dict, entry: dict, copy: int, augmentation: Augmentation, normalizations: dict, config: dict
 ):
     """The shard record of one prepared copy and its summary for the journal."""
-    from data_tools.mesh_repair import edge_report
-    from mwl.topology import orientation_report
+    from mwl.topology import surface_report
 
     key = f"{entry['hash'][:16]}_{copy:03d}"
-    topology = {
-        **edge_report(sample["faces"]),
-        **orientation_report(sample["vertices"], sample["faces"]),
-    }
+    topology = surface_report(sample["vertices"], sample["faces"])
     faces, tokens = int(len(sample["faces"])), int(len(sample["tokens"]))
     summary = {"key": key, "faces": faces, "tokens": tokens, "voxels": int(len(sample["voxels"])), **topology}
     meta = {

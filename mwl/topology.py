@@ -187,9 +187,11 @@ def _proper(faces: np.ndarray) -> np.ndarray:
     return (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 2] != faces[:, 0])
 
 
-def orientation_report(vertices: np.ndarray, faces: np.ndarray) -> dict[str, float | int]:
-    """How consistently a mesh is wound, and its faces without area (what ``prepare`` records per sample).
+def surface_report(vertices: np.ndarray, faces: np.ndarray) -> dict[str, float | int]:
+    """The state of repair of a mesh's surface, from one edge table (what ``prepare`` records per sample).
 
+    - ``boundary_edges``: edges used by one face (open boundary), ``non_manifold_edges``: by
+      three or more, counted over the faces with three distinct vertices;
     - ``winding_disagreement``: share of faces that have a neighbour across a two-face edge
       traversing that edge in the same direction (an orientable surface wound consistently
       has none; a part glued on reversed shows its seam);
@@ -199,23 +201,23 @@ def orientation_report(vertices: np.ndarray, faces: np.ndarray) -> dict[str, flo
     Vertices are taken as given (no merge): call it on a welded mesh such as a quantised one.
     """
     vertices, faces = _as_mesh(vertices, faces)
-    if len(faces) == 0:
-        return {"winding_disagreement": 0.0, "zero_area_faces": 0}
     proper = _proper(faces)
     corners = vertices[faces]  # (F, 3, 3)
     cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])  # (F, 3)
     zero_area = ~proper | ~(np.abs(cross).max(axis=1) > 0)
     kept = faces[proper]  # (M, 3)
+    report = {"boundary_edges": 0, "non_manifold_edges": 0, "winding_disagreement": 0.0}
+    report["zero_area_faces"] = int(zero_area.sum())
     if len(kept) == 0:
-        return {"winding_disagreement": 0.0, "zero_area_faces": int(zero_area.sum())}
+        return report
     edge_of, uses, direction = _half_edges(kept, len(vertices))
     net = np.bincount(edge_of, weights=direction, minlength=len(uses))  # (E,) 0 when opposed
     clash = (uses[edge_of] == 2) & (net[edge_of] != 0)  # (3M,)
     disagreeing = clash.reshape(-1, 3).any(axis=1)
-    return {
-        "winding_disagreement": float(disagreeing.sum() / len(faces)),
-        "zero_area_faces": int(zero_area.sum()),
-    }
+    report["boundary_edges"] = int(np.count_nonzero(uses == 1))
+    report["non_manifold_edges"] = int(np.count_nonzero(uses > 2))
+    report["winding_disagreement"] = float(disagreeing.sum() / len(faces))
+    return report
 
 
 def orient_closed_parts(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, int]:

@@ -263,21 +263,28 @@ def test_failed_predictions_are_nan_for_every_figure():
     assert set(TOPOLOGY_KEYS) <= set(RESULT_KEYS) and all(math.isnan(result[key]) for key in RESULT_KEYS)
 
 
-def test_orientation_report_counts_disagreeing_faces_and_zero_area_ones():
+def test_surface_report_counts_open_and_non_manifold_edges_disagreeing_and_zero_area_faces():
     import trimesh
 
-    from mwl.topology import orientation_report
+    from mwl.topology import surface_report
 
     sphere = trimesh.creation.icosphere(subdivisions=1)
-    assert orientation_report(sphere.vertices, sphere.faces) == {
+    assert surface_report(sphere.vertices, sphere.faces) == {
+        "boundary_edges": 0,
+        "non_manifold_edges": 0,
         "winding_disagreement": 0.0,
         "zero_area_faces": 0,
     }
     faces = sphere.faces.copy()
     faces[0] = faces[0, ::-1]  # one face turned: it and its three neighbours disagree
-    assert orientation_report(sphere.vertices, faces)["winding_disagreement"] == 4 / len(faces)
+    assert surface_report(sphere.vertices, faces)["winding_disagreement"] == 4 / len(faces)
+    opened = surface_report(sphere.vertices, sphere.faces[1:])  # one face removed: a three-edge hole
+    assert (opened["boundary_edges"], opened["non_manifold_edges"]) == (3, 0)
+    fin = np.concatenate([sphere.faces, [[*sphere.faces[0, :2], 0]]])  # a third face on one edge
+    fin[-1, 2] = next(v for v in range(len(sphere.vertices)) if v not in sphere.faces[0])
+    assert surface_report(sphere.vertices, fin)["non_manifold_edges"] == 1
     cells = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 1, 0]])
-    report = orientation_report(cells, np.array([[0, 1, 2], [0, 1, 3], [0, 0, 3]]))
+    report = surface_report(cells, np.array([[0, 1, 2], [0, 1, 3], [0, 0, 3]]))
     assert report["zero_area_faces"] == 2  # the collinear face and the one with a repeated vertex
 
 

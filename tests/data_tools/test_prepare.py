@@ -312,7 +312,8 @@ def test_inspect_prints_summary(baseline, capsys):
 def test_repair_unions_overlapping_closed_parts():
     import trimesh
 
-    from data_tools.mesh_repair import edge_report, repair
+    from data_tools.mesh_repair import repair
+    from mwl.topology import surface_report
 
     a = trimesh.creation.box()
     b = trimesh.creation.box()
@@ -323,10 +324,12 @@ def test_repair_unions_overlapping_closed_parts():
     assert changed
     union = trimesh.Trimesh(repaired_vertices, repaired_faces)
     assert union.is_watertight and np.isclose(union.volume, 2 - 0.125)
-    assert edge_report(repaired_faces) == {"boundary_edges": 0, "non_manifold_edges": 0}
+    report = surface_report(repaired_vertices, repaired_faces)
+    assert (report["boundary_edges"], report["non_manifold_edges"]) == (0, 0)
     single, single_faces, changed = repair(np.asarray(a.vertices), np.asarray(a.faces))
     assert not changed and np.array_equal(single_faces, a.faces)
-    assert edge_report(np.array([[0, 1, 2], [0, 1, 3], [0, 1, 4]]))["non_manifold_edges"] == 1
+    fan = surface_report(np.eye(5, 3), np.array([[0, 1, 2], [0, 1, 3], [0, 1, 4]]))
+    assert fan["non_manifold_edges"] == 1
 
 
 def test_repair_keeps_parts_that_are_not_solids():
