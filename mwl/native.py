@@ -4,7 +4,17 @@ speed only. One rule for picking: the native part where it is built, unless aske
 
 from __future__ import annotations
 
+import importlib
 from types import ModuleType
+
+
+def load_native(name: str) -> ModuleType | None:
+    """The built C module ``name`` (``"mwl._voxels"``), or None where it was not built (no C
+    compiler at install): its pure-Python fallback then gives the same results."""
+    try:
+        return importlib.import_module(name)
+    except ImportError:
+        return None
 
 
 def choose_backend(

@@ -18,10 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-try:
-    from mwl import _obj as _native
-except ImportError:  # not built (no C compiler at install): trimesh reads every file
-    _native = None
+from mwl.native import load_native
+
+_native = load_native("mwl._obj")  # None where not built: the fallback gives the same results
 
 
 def parse_plain_obj(text: bytes) -> tuple[np.ndarray, np.ndarray] | None:

@@ -31,12 +31,9 @@ from __future__ import annotations
 import numpy as np
 
 from mwl.geometry import dequantize, quantize
-from mwl.native import choose_backend
+from mwl.native import choose_backend, load_native
 
-try:
-    from mwl import _voxels as _native
-except ImportError:  # not built (no C compiler at install): the numpy path gives the same cells
-    _native = None
+_native = load_native("mwl._voxels")  # None where not built: the fallback gives the same results
 
 
 def resolve_backend(backend: str | None) -> str:

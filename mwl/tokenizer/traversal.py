@@ -75,12 +75,9 @@ from bisect import bisect_left
 import numpy as np
 
 from mwl.geometry import sort_with_order
-from mwl.native import choose_backend
+from mwl.native import choose_backend, load_native
 
-try:
-    from mwl.tokenizer import _traverse as _native
-except ImportError:  # not built (no C compiler at install): the Python loop gives the same output
-    _native = None
+_native = load_native("mwl.tokenizer._traverse")  # None where not built: the fallback gives the same results
 
 
 def resolve_backend(backend: str | None) -> str:
