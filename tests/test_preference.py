@@ -296,6 +296,7 @@ def test_record_tables_written_before_the_pair_field_are_still_read(prepared: Pa
     old = dict(data, fields=data["fields"][:-1])
     old["offsets"] = [row[:-1] for row in data["offsets"]]
     old["sizes"] = [row[:-1] for row in data["sizes"]]
+    old["crc32"] = [row[:-1] for row in data["crc32"]]
     table_path.write_text(json.dumps(old))
     monkeypatch.setattr(schema, "scan_shard", lambda path: pytest.fail("rescanned"))
     try:
@@ -304,7 +305,9 @@ def test_record_tables_written_before_the_pair_field_are_still_read(prepared: Pa
         table_path.write_text(json.dumps(data))
     assert table.offsets.shape[1] == len(schema.ARRAY_FIELDS)
     assert (table.offsets[:, -1] == -1).all() and (table.sizes[:, -1] == -1).all()
+    assert (table.crc32[:, -1] == -1).all()
     assert np.array_equal(table.offsets[:, :-1], np.asarray(data["offsets"])[:, :-1])
+    assert np.array_equal(table.crc32[:, :-1], np.asarray(data["crc32"])[:, :-1])
 
 
 def _members(shard: Path) -> dict[str, dict[str, bytes]]:
