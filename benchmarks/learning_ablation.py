@@ -15,7 +15,6 @@ between runs with the same ``scaffold_loss``.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import os
@@ -23,7 +22,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-from benchmarks.bench_learning import CONFIG, REPO, RESULTS, max_time, prepare, synth_corpus
+from benchmarks import REPO, RESULTS
+from benchmarks.bench_learning import CONFIG, max_time, prepare, synth_corpus
+from benchmarks.common import arguments, command_line, publish, table_lines
 
 BASE = {
     "partition": [4, 8],
@@ -56,7 +57,6 @@ VARIANTS: dict[str, dict] = {
         "voxel_neighbours": 8,
     },
     "+ 6 Fourier frequencies (= configs/learning.yaml)": FULL,
-    "full + locality bias": {**FULL, "locality": True},
     "full, pruning a share of 0.5": {**FULL, "prune_subvolumes": 0.5},
     "full without VF (vocab embeddings)": {**FULL, "vertex_repr": "vocab"},
     "full without CA (no cross-attention)": {**FULL, "cross_attention": False},
@@ -71,6 +71,9 @@ DATA = {
         ("--data.augment_rotation=up", "--data.augment_scale=[0.75,1.25]"),
     ),
 }
+
+
+HEADER = "variant | step | val loss | sacc l0 | sacc l1 | last step | val loss | sacc l0 | sacc l1"
 
 
 def _slug(name: str) -> str:
@@ -107,9 +110,7 @@ def val_rows(runs: Path, name: str) -> list[dict]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m benchmarks.learning_ablation", description=__doc__.splitlines()[0]
-    )
+    parser = arguments("learning_ablation", __doc__)
     parser.add_argument("--minutes", type=float, default=10.0, help="wall time per run (default 10)")
     parser.add_argument("--only", nargs="*", default=None, help="variants whose name contains one of these")
     parser.add_argument("--work", type=Path, default=REPO / "work" / "learning")
@@ -130,28 +131,25 @@ def main(argv: list[str] | None = None) -> int:
         ]
         if any(job.wait() for job in jobs):
             raise RuntimeError("an ablation run failed; see its log in " + str(runs))
+    table = []
+    for name in names:
+        rows = val_rows(runs, name)
+        cells = [
+            [r["step"], *(f"{r[key]:.3f}" for key in ("val/loss", "val/sacc_l0", "val/sacc_l1"))]
+            for r in (rows[0], rows[-1])  # the first and the last validation
+        ]
+        table.append([name, *cells[0], *cells[1]])
+    command = command_line("learning_ablation", f"--minutes {args.minutes:g}")
     lines = [
         "## Learning ablations (teacher forcing)",
         "",
-        f"`python -m benchmarks.learning_ablation --minutes {args.minutes:g}`: every run {args.minutes:g} min of wall",
+        f"`{command}`: every run {args.minutes:g} min of wall",
         "time, one torch thread, two runs at a time. First / last validation of each run.",
         "",
-        "| variant | step | val loss | sacc l0 | sacc l1 | last step | val loss | sacc l0 | sacc l1 |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        *table_lines(HEADER, table, "l" + "r" * 8),
     ]
-    for name in names:
-        rows = val_rows(runs, name)
-        first, last = rows[0], rows[-1]
-        cells = [
-            f"{r['step']} | {r['val/loss']:.3f} | {r['val/sacc_l0']:.3f} | {r['val/sacc_l1']:.3f}"
-            for r in (first, last)
-        ]
-        lines.append(f"| {name} | {cells[0]} | {cells[1]} |")
     # a subset (--only) is reported beside the runs; only the whole table replaces the committed one
-    target = runs / "report.md" if args.only else RESULTS / "learning_ablation.md"
-    target.parent.mkdir(parents=True, exist_ok=True)
-    target.write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    publish(runs / "report.md" if args.only else RESULTS / "learning_ablation.md", lines)
     return 0
 
 

@@ -24,12 +24,11 @@ what it runs on.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import resource
+import sys
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 from unittest.mock import patch
 
@@ -37,9 +36,9 @@ import numpy as np
 import torch
 
 from benchmarks import REPO, shared_meshes_dir
+from benchmarks.common import arguments, command_line, heading, table_lines, write_result
 from benchmarks.counters import count_both
 from benchmarks.gpu_check import suppress_eos
-from benchmarks.run_all import machine
 from benchmarks.wrapping import flatten_like_fsdp
 from mwl.model.grid import Grid
 
@@ -259,7 +258,7 @@ def generate_rows(model, batch, sampling, rows: int) -> dict:
     model.eval()
     # the orientation guard as on an accelerator: on the CPU it asks scipy's k-d trees instead,
     # which reads the anchors into numpy every row (faster there, but not what a GPU runs)
-    on_device = patch("mwl.model.generate._use_trees", lambda device: False)
+    on_device = patch("mwl.model.guards._use_trees", lambda device: False)
 
     def run() -> torch.Tensor:
         with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
@@ -293,14 +292,16 @@ def rehearse(config_path: Path, mesh: Path | None, rows: int) -> dict:
     from data_tools.memory import RunConfig
     from mwl.model import MeshWeaver
     from mwl.model.layers import positional_feature_error
-    from mwl.predict import MeshPredictionWriter
+    from mwl.predict import MeshPredictionWriter, SamplingConfig
 
     raw = yaml.safe_load(config_path.read_text())
     run = RunConfig.from_yaml(str(config_path))
     config = run.model
     name, vertices, faces = pick_mesh(mesh)
     batch, n_faces = prepare(config, vertices, faces, run.num_points)
-    writer = MeshPredictionWriter(**(raw.get("writer") or {}))
+    writer_args = dict(raw.get("writer") or {})
+    writer_args["sampling"] = SamplingConfig(**(writer_args.get("sampling") or {}))
+    writer = MeshPredictionWriter(**writer_args)
     model_args = raw.get("model") or {}
     settings = {
         "lr": float(model_args.get("lr", 1e-4)),
@@ -381,13 +382,16 @@ def checks(record: dict) -> list[tuple[str, float, float, bool]]:
 
 
 def report(record: dict, command: str) -> str:
+    targets = [
+        (what, f"{value:,.4g}", f"{target:,.4g}", "yes" if met else "no")
+        for what, value, target, met in checks(record)
+    ]
     lines = [
-        f"## Paper rehearsal: `{record['config']}` at full size on the CPU",
-        "",
-        f"Command: `{command}`  ",
-        f"Machine: {machine()}; torch {torch.__version__}, {torch.get_num_threads()} thread(s)  ",
-        f"Date: {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC",
-        "",
+        *heading(
+            f"Paper rehearsal: `{record['config']}` at full size on the CPU",
+            command,
+            machine_note=f"; torch {torch.__version__}, {torch.get_num_threads()} thread(s)",
+        ),
         f"Model: {record['parameters']:,} parameters ({record['config']}). Mesh: `{record['mesh']}`,"
         f" {record['faces']:,} faces after quantising at 128^3, {record['rows']:,} rows,"
         f" {record['voxels']:,} voxels (per level {record['voxels_per_level']}), {record['points']:,} points.",
@@ -397,11 +401,8 @@ def report(record: dict, command: str) -> str:
         f" ({record['sampling']} protocol, both caches): {record['rows_per_second']:.2f} rows/s."
         f" Peak RSS {record['peak_rss_bytes'] / 2**30:.1f} GiB.",
         "",
-        "| target | measured | limit | met |",
-        "| --- | ---: | ---: | --- |",
+        *table_lines("target | measured | limit | met", targets, "lrrl"),
     ]
-    for what, value, target, met in checks(record):
-        lines.append(f"| {what} | {value:,.4g} | {target:,.4g} | {'yes' if met else 'no'} |")
     lines += [
         "",
         f"FLOPs: training {record['train_flops_per_token'] / 1e9:.2f} GFLOP per token (ideal"
@@ -419,9 +420,7 @@ def report(record: dict, command: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m benchmarks.paper_rehearsal", description=__doc__.splitlines()[0]
-    )
+    parser = arguments("paper_rehearsal", __doc__)
     parser.add_argument("--out", type=Path, required=True, help="folder for rehearsal.json")
     parser.add_argument(
         "--config", type=Path, default=REPO / "configs" / "paper.yaml", help="the config to rehearse"
@@ -438,18 +437,12 @@ def main(argv: list[str] | None = None) -> int:
     begin = time.perf_counter()
     record = rehearse(args.config.resolve(), args.mesh, args.rows)
     record["seconds"] = time.perf_counter() - begin
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "rehearsal.json").write_text(json.dumps(record, indent=2))
-    command = "python -m benchmarks.paper_rehearsal " + " ".join(
-        argv if argv is not None else __import__("sys").argv[1:]
-    )
-    text = (
-        report(record, command.strip())
-        + f"\nThe whole rehearsal took {record['seconds'] / 60:.1f} minutes.\n"
-    )
+    write_result(args.out / "rehearsal.json", json.dumps(record, indent=2))
+    command = command_line("paper_rehearsal", *(sys.argv[1:] if argv is None else argv))
+    text = report(record, command) + f"\nThe whole rehearsal took {record['seconds'] / 60:.1f} minutes.\n"
     print(text)
     if args.markdown:
-        args.markdown.write_text(text)
+        write_result(args.markdown, text)
     return 0
 
 

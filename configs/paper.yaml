@@ -18,7 +18,7 @@
 #   mwl fit -c configs/paper.yaml --data.train data/shards-paper
 # Many nodes: add --trainer.num_nodes N and launch with torchrun or srun (docs/training.md).
 # Ablations (docs/training.md, "The paper's ablations"): w/o VF --model.arch.vertex_repr vocab;
-# w/o CA --model.arch.cross_attention false; w/o GS --writer.scaffold false after training (with
+# w/o CA --model.arch.cross_attention false; w/o GS --writer.sampling.scaffold false after training (with
 # --writer.protocol mwl, since the paper protocol forces the scaffold on).
 seed_everything: 0
 trainer:
@@ -47,10 +47,11 @@ trainer:
       init_args:
         num_samples: 8
         preset: 10k
-        max_steps: null
-        protocol: paper  # as the writer below: also sets these three
-        temperature: 0.5
-        orient: false
+        protocol: paper  # as the writer below: also sets these
+        sampling:
+          max_steps: null
+          temperature: 0.5
+          orient: false
         rewind: false
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args:
@@ -78,7 +79,6 @@ model:
     pointer_head: false  # the paper's head: cross-attention, then a linear layer over the classes
     scaffold_loss: false  # the paper's loss: plain cross-entropy over all classes
     voxel_neighbours: 0  # the paper's PointNet pools the points inside each voxel
-    locality: false
     scaffold: true
     # OPEN, the share: each sample's level-1 loss covers the rows of half of its parent cells. The paper
     # prunes to cut the level-1 cross-attention of training, which a share of 0.5 halves; smaller shares
@@ -114,8 +114,9 @@ checkpoint:
 writer:
   output_dir: predictions/paper
   protocol: paper  # temperature 0.5, the scaffold, one sample, no guards, no winding repair, no refinement
-  temperature: 0.5
-  scaffold: true
-  orient: false
+  sampling:
+    temperature: 0.5
+    scaffold: true
+    orient: false
+    max_faces: 16000
   rewind: false
-  max_faces: 16000

@@ -43,7 +43,8 @@ trainer:
       init_args:
         num_samples: 8
         preset: 10k
-        max_steps: null
+        sampling:
+          max_steps: null
         protocol: mwl  # the orientation guard and the winding repair (measured: NC +0.28, +0.03)
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args:
@@ -71,7 +72,6 @@ model:
     pointer_head: true  # measured: level-1 accuracy 0.056 -> 0.091 at the same step, with scaffold_loss
     scaffold_loss: true  # the loss ranks only the classes the scaffold allows
     voxel_neighbours: 8  # measured: a little better (0.091 -> 0.095), and no voxel without points
-    locality: false
     scaffold: true
     prune_subvolumes: null  # measured: pruning half the parent cells lost level-1 accuracy at equal time
     grad_checkpointing: true  # the decoder keeps block inputs only: ~39 GiB less for a 16K-face mesh
@@ -103,7 +103,8 @@ checkpoint:
 writer:
   output_dir: predictions/paper_mwl
   protocol: mwl
-  temperature: 0.5
-  orient: true  # the orientation guard (docs/model.md)
+  sampling:
+    temperature: 0.5
+    orient: true  # the orientation guard (docs/model.md)
+    max_faces: 16000
   rewind: true  # the winding repair
-  max_faces: 16000

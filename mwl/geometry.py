@@ -310,7 +310,7 @@ def surface_normals(tree, normals: np.ndarray, query: np.ndarray, k: int = ORIEN
     normals ``[P, 3]`` of the ``k`` condition points nearest to it (``tree``: a scipy
     ``cKDTree`` of those points). Not renormalised: only its direction's sign is used, and
     the mean of opposed normals (a thin part's two sides) rightly comes out short. Its torch
-    twin for generation on an accelerator, ``mwl.model.generate.nearest_normals``, is the same
+    twin for generation on an accelerator, ``mwl.model.guards.nearest_normals``, is the same
     rule to the last bit (tested)."""
     k = min(k, len(normals))
     nearest = tree.query(np.asarray(query, dtype=np.float64), k=k)[1].reshape(len(query), k)  # (N, k)

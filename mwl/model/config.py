@@ -53,9 +53,6 @@ class ModelConfig:
     """Each level head cross-attends to F[l] (within the chosen parent for l > 0); off = linear head."""
     pointer_head: bool = True
     """Each level head also scores the occupied candidate cells by query . key(F[l][cell])."""
-    locality: bool = False
-    """With the pointer head: a learned bias of each candidate from its distances to the patch
-    center and the previous vertex (not in the paper; no gain measured, see BENCHMARKS.md)."""
     scaffold_loss: bool = True
     """Training: the loss ranks only the classes the scaffold allows (occupied cells, BOS/EOS)."""
     scaffold: bool = True

@@ -16,6 +16,7 @@ from torch.utils.checkpoint import checkpoint
 
 from mwl.model.config import ModelConfig
 from mwl.model.grid import Grid
+from mwl.model.groups import HeadGroups
 from mwl.model.layers import Block, CrossAttention, KVCache, rope_tables
 from mwl.sparse import PackedGroups, SparseTensor
 
@@ -80,14 +81,7 @@ class LevelHead(nn.Module):
     """
 
     def __init__(
-        self,
-        dim: int,
-        feat_dim: int,
-        heads: int,
-        vocab: int,
-        cross_attention: bool,
-        pointer: bool = False,
-        locality: bool = False,
+        self, *, dim: int, feat_dim: int, heads: int, vocab: int, cross_attention: bool, pointer: bool = False
     ) -> None:
         super().__init__()
         self.cross = CrossAttention(dim, feat_dim, heads) if cross_attention else None
@@ -96,7 +90,6 @@ class LevelHead(nn.Module):
         self.out = nn.Linear(dim, vocab, bias=False)
         self.pointer = nn.Linear(dim, dim, bias=False) if pointer else None
         self.keys = nn.Linear(feat_dim, dim, bias=False) if pointer else None
-        self.locality = LocalityBias() if pointer and locality else None
 
     def pointer_query(self, h: Tensor, context: Tensor | None) -> Tensor:
         """Pointer queries ``[N, dim]`` of hidden rows plus their cross-attention context."""
@@ -105,6 +98,31 @@ class LevelHead(nn.Module):
     def pointer_keys(self, feats: Tensor) -> Tensor:
         """Pointer keys ``[M, dim]`` of voxel feature rows ``[M, C]``."""
         return self.keys(feats)
+
+    def logits(
+        self, h: Tensor, groups: HeadGroups, context: Tensor | None, *, key_cache: Tensor | None = None
+    ) -> Tensor:
+        """Logits ``[N, V]`` of hidden rows ``h`` ``[N, dim]`` plus their cross-attention context,
+        grouped by ``groups``. With the pointer each candidate cell of a row's group adds the
+        scaled dot product of the row's pointer query and the cell's key to the logit of its class
+        (with center_vocab at level 0 also to its center id, which points at the same cell).
+        ``key_cache``: the keys ``[M, dim]`` of the level's feature rows (:meth:`pointer_keys`)
+        projected once, else projected here."""
+        logits = self(h, context)  # (N, V)
+        if self.pointer is None:
+            return logits
+        feats = groups.voxels.feats[groups.level].feats  # (M, C)
+        keys = (self.pointer_keys(feats) if key_cache is None else key_cache)[groups.slots]  # (U, S - 1, dim)
+        query = self.pointer_query(h, context)[groups.rows.queries.clamp(min=0)]  # (U, Q, dim)
+        scores = torch.einsum("uqd,usd->uqs", query, keys) * query.shape[-1] ** -0.5
+        scores = groups.rows.flat(scores)  # (N, S - 1) in grouped order
+        columns = groups.columns  # (N, S - 1) or (N, 2 (S - 1)), V for an empty slot
+        if columns.shape[1] != scores.shape[1]:
+            scores = torch.cat([scores, scores], dim=1)
+        vocab = logits.shape[1]
+        pointer = logits.new_zeros(logits.shape[0], vocab + 1)  # column V: the empty slots
+        pointer[groups.order] = pointer[groups.order].scatter(1, columns, scores.to(logits.dtype))
+        return logits + pointer[:, :vocab]
 
     def attend(self, h: Tensor, kv: Tensor, mask: Tensor) -> Tensor:
         """Cross-attention context of grouped queries ``[G, Q, dim]`` (``kv`` ``[G, S, 2, H, hd]``,
@@ -121,22 +139,6 @@ class LevelHead(nn.Module):
         if context is not None:
             h = h + context
         return self.out(self.norm(h))
-
-
-class LocalityBias(nn.Module):
-    """A learned logit bias of a candidate cell from its distances to the patch center and to the
-    previous vertex (in cells of the level): the next vertex of a fan lies near both."""
-
-    def __init__(self, hidden: int = 16) -> None:
-        super().__init__()
-        self.mlp = nn.Sequential(nn.Linear(4, hidden), nn.GELU(), nn.Linear(hidden, 1))
-        self.gain = nn.Parameter(torch.zeros(1))  # starts neutral: an untrained model samples as before
-
-    def forward(self, distance: Tensor, present: Tensor) -> Tensor:
-        """``distance`` ``[N, S, 2]``, ``present`` ``[N, 2]`` -> bias ``[N, S]``."""
-        flags = present[:, None].expand_as(distance).to(distance.dtype)
-        x = torch.cat([torch.log1p(distance) * flags, flags], dim=-1)  # (N, S, 4)
-        return self.mlp(x)[..., 0] * self.gain
 
 
 class Decoder(nn.Module):
@@ -157,13 +159,12 @@ class Decoder(nn.Module):
         self.level_in = nn.ModuleList(nn.Linear(2 * d, d, bias=False) for _ in grid.vocab_sizes[1:])
         self.heads = nn.ModuleList(
             LevelHead(
-                d,
-                config.encoder_dim,
-                config.heads,
-                v,
-                config.cross_attention,
-                config.pointer_head,
-                config.locality,
+                dim=d,
+                feat_dim=config.encoder_dim,
+                heads=config.heads,
+                vocab=v,
+                cross_attention=config.cross_attention,
+                pointer=config.pointer_head,
             )
             for v in grid.vocab_sizes
         )

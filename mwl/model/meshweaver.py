@@ -4,7 +4,6 @@ subvolume pruning (paper §3.4), and the entry point of generation."""
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -15,10 +14,11 @@ from mwl.batch import MeshBatch
 from mwl.model.config import ModelConfig
 from mwl.model.decoder import Decoder, LevelHead, VertexEmbedding
 from mwl.model.encoder import PointCloudEncoder, SparseVoxelEncoder
-from mwl.model.generate import DEFAULT_SAMPLING, SamplingConfig
+from mwl.model.generate import DEFAULT_SAMPLING, SamplingConfig, sample
 from mwl.model.grid import PAD, Grid, VoxelLevels, read_sizes
+from mwl.model.groups import HeadGroups, QueryGroups, distinct_rank, left_packed
 from mwl.pretrained import load_state, read_pretrained
-from mwl.sparse import PackedGroups, SparseTensor, group_slots, use_packed
+from mwl.sparse import PackedGroups, SparseTensor, use_packed
 from mwl.sparse.tensor import group_counts
 
 
@@ -57,111 +57,52 @@ class MeshWeaver(nn.Module):
 
     def head_logits(
         self,
-        level: int,
+        groups: HeadGroups,
         h: Tensor,
-        group: Tensor,
-        voxels: VoxelLevels,
         kv_cache: Tensor | None = None,
-        candidates: bool = False,
-        anchors: tuple[Tensor, Tensor] | None = None,
         *,
         key_cache: Tensor | None = None,
-        per_row: bool = False,
-        group_sizes: Sequence[int] | None = None,
-    ) -> Tensor | tuple[Tensor, Tensor]:
-        """Level-``level`` logits ``[N, V_l]`` of hidden rows ``[N, D]`` whose cross-attention groups
-        (batch item at level 0, parent cell above) are ``group`` ``[N]``.
+    ) -> Tensor:
+        """Level ``groups.level``'s logits ``[N, V_l]`` of hidden rows ``h`` ``[N, D]`` grouped by
+        ``groups`` (their cross-attention groups: batch item at level 0, parent cell above).
 
         Rows of one group attend together to that group's feature rows only. ``kv_cache``
         (``[M_l + 1, 2, H, hd]``, from :meth:`project_kv`) skips re-projecting F[l]. With the
-        pointer head every occupied cell of the group adds the score ``q . k(F[l][cell])`` to
-        its class; ``key_cache`` (``[M_l, D]``, from :meth:`project_keys`) skips re-projecting
-        the keys. With the locality bias it also adds a learned function of the cell's
-        distances to the row's ``anchors``: fine cells ``[N, 2, 3]`` of the current patch center
-        and of the previous vertex, with flags ``[N, 2]`` saying whether they exist yet (see
-        :meth:`anchors`). ``candidates=True`` also returns the bool mask ``[N, V_l]`` of the
-        classes the scaffold allows: occupied cells of the group, and BOS/EOS at level 0.
-        ``per_row``: score every row as a group of its own (:meth:`QueryGroups.per_row`; what
-        generation's one row per input asks for), with no host sync. Else the rows of a group
-        attend together (:meth:`QueryGroups.of`), sized by ``group_sizes`` where the caller has
-        read them (:meth:`supervised_rows` does for every level at once), else with one host sync.
+        pointer head every occupied cell of the group adds its pointer score to its class
+        (:meth:`LevelHead.logits`); ``key_cache`` (``[M_l, D]``, from :meth:`project_keys`) skips
+        re-projecting the keys.
         """
-        head = self.decoder.heads[level]
-        vocab = self.grid.vocab_sizes[level]
-        if head.cross is None and head.pointer is None and not candidates:
-            return head(h)
-        if per_row:
-            rows = QueryGroups.per_row(group)
-        else:
-            rows = QueryGroups.of(group, voxels.masks[level].sum(1), group_sizes)
-        queries = rows.queries  # (U, Q)
-        table, mask = voxels.tables[level][rows.groups], voxels.masks[level][rows.groups]  # (U, S)
-        feats = voxels.feats[level].feats  # (M, C)
-        context = None
-        if head.cross is not None:
-            context = self.cross_context(head, h, rows, table, mask, feats, kv_cache)
-        logits = head(h, context)  # (N, V)
-        if head.pointer is None and not candidates:
-            return logits
-        # Class column of every slot; the null slot and padding go to a dummy column V.
-        m = feats.shape[0]
-        live = mask[:, 1:]  # (U, S - 1)
-        slots = table[:, 1:].clamp(max=m - 1)  # feature rows of the slots (padding on the last row, masked)
-        column = torch.where(live, voxels.classes[level][slots], vocab)  # (U, S - 1)
-        order = rows.flat(queries)  # (N,) query rows in grouped order
-        column_q = rows.per_group(column)  # (N, S - 1)
-        if level == 0 and self.grid.center_vocab:  # a center id points at the same cell
-            center = torch.where(column_q < vocab, column_q + self.grid.center_offset, vocab)
-            column_q = torch.cat([column_q, center], dim=1)
-        if head.pointer is not None:
-            keys = (head.pointer_keys(feats) if key_cache is None else key_cache)[slots]  # (U, S - 1, D)
-            query = head.pointer_query(h, context)[queries.clamp(min=0)]  # (U, Q, D)
-            scores = torch.einsum("uqd,usd->uqs", query, keys) * query.shape[-1] ** -0.5
-            scores = rows.flat(scores)  # (N, S - 1)
-            if head.locality is not None:
-                if anchors is None:  # no patch state given: as before the first vertex
-                    anchors = (
-                        h.new_zeros(h.shape[0], 2, 3, dtype=torch.long),
-                        h.new_zeros(h.shape[0], 2, dtype=torch.bool),
-                    )
-                cells = rows.per_group(voxels.feats[level].coords[slots, 1:])  # (N, S - 1, 3)
-                position, present = anchors[0][order], anchors[1][order]  # (N, 2, 3), (N, 2)
-                scale = self.grid.resolution // self.grid.resolutions[level]
-                offset = (position[:, None].to(h.dtype) + 0.5) / scale - (cells[:, :, None].to(h.dtype) + 0.5)
-                scores = scores + head.locality(offset.norm(dim=-1), present)  # (N, S - 1)
-            if column_q.shape[1] != scores.shape[1]:
-                scores = torch.cat([scores, scores], dim=1)
-            pointer = logits.new_zeros(logits.shape[0], vocab + 1)
-            pointer[order] = pointer[order].scatter(1, column_q, scores.to(logits.dtype))
-            logits = logits + pointer[:, :vocab]
-        if not candidates:
-            return logits
-        allowed = torch.zeros(logits.shape[0], vocab + 1, dtype=torch.bool, device=logits.device)
-        allowed[order] = allowed[order].scatter(1, column_q, True)
-        allowed = allowed[:, :vocab]
-        if level == 0:
+        head = self.decoder.heads[groups.level]
+        context = None if head.cross is None else self.cross_context(head, h, groups, kv_cache)
+        return head.logits(h, groups, context, key_cache=key_cache)
+
+    def allowed_cells(self, groups: HeadGroups) -> Tensor:
+        """Bool ``[N, V_l]``: the classes the scaffold allows the rows grouped by ``groups``: the
+        occupied cells of each row's group (with center_vocab also their center ids), and BOS /
+        EOS at level 0. What the scaffold-masked loss ranks."""
+        vocab = self.grid.vocab_sizes[groups.level]
+        order = groups.order  # (N,)
+        allowed = torch.zeros(order.shape[0], vocab + 1, dtype=torch.bool, device=order.device)
+        allowed[order] = allowed[order].scatter(1, groups.columns, True)
+        allowed = allowed[:, :vocab]  # the dummy column V of empty slots dropped
+        if groups.level == 0:
             allowed[:, self.grid.eos] = True
             if self.grid.bos is not None:
                 allowed[:, self.grid.bos] = True
-        return logits, allowed
+        return allowed
 
     def cross_context(
-        self,
-        head: LevelHead,
-        h: Tensor,
-        rows: QueryGroups,
-        table: Tensor,
-        mask: Tensor,
-        feats: Tensor,
-        kv_cache: Tensor | None,
+        self, head: LevelHead, h: Tensor, groups: HeadGroups, kv_cache: Tensor | None
     ) -> Tensor:
-        """Cross-attention context ``[N, D]`` of hidden rows ``h`` ``[N, D]`` grouped by ``rows``
-        to their groups' feature rows ``table`` ``[U, S]`` (valid where ``mask``; column 0 the
-        null slot) of ``feats`` ``[M, C]``, or of the projected ``kv_cache`` ``[M + 1, 2, H, hd]``.
-        Padded or packed as ``config.attention`` says, the packed layout sized by ``rows``; rows
-        grouped :meth:`QueryGroups.per_row` always padded (one query per group wastes no query
-        slot, and the packed layout's group sizes would be host syncs)."""
+        """Cross-attention context ``[N, D]`` of hidden rows ``h`` ``[N, D]`` to the feature rows
+        of their groups (``groups``: the table ``[U, S]``, valid where its mask says, column 0 the
+        null slot, of the level's features ``[M, C]``), or of the projected ``kv_cache``
+        ``[M + 1, 2, H, hd]``. Padded or packed as ``config.attention`` says, the packed layout
+        sized by the grouping; rows grouped :meth:`QueryGroups.per_row` always padded (one query
+        per group wastes no query slot, and the packed layout's group sizes would be host syncs)."""
+        rows, table, mask = groups.rows, groups.table, groups.mask
         queries = rows.queries  # (U, Q)
+        feats = groups.voxels.feats[groups.level].feats  # (M, C)
 
         def keys_values(slot: Tensor) -> Tensor:
             """Projected keys and values ``[*slot.shape, 2, H, hd]`` of slot indices (0 = null)."""
@@ -189,28 +130,6 @@ class MeshWeaver(nn.Module):
         context = grouped.new_empty(h.shape)  # (N, D)
         context[rows.flat(queries)] = rows.flat(grouped)
         return context
-
-    def anchors(self, tokens: Tensor) -> tuple[Tensor, Tensor]:
-        """What the input of each row ``t`` of ``tokens`` ``[B, T, n]`` knows of the current patch:
-        fine cells ``[B, T, 2, 3]`` of the last center and the last vertex among rows ``< t``, and
-        whether each exists ``[B, T, 2]`` (the same state generation keeps, see ``generate``)."""
-        b, t, _ = tokens.shape
-        fine = self.grid.cells(tokens)[-1]  # (B, T, 3)
-        tok0 = tokens[..., 0]
-        vertex = self.grid.is_vertex(tok0)
-        if self.grid.center_vocab:
-            center = self.grid.is_center(tok0)
-        else:
-            before = torch.cat([torch.full_like(tok0[:, :1], PAD), tok0[:, :-1]], dim=1)
-            center = vertex & (before == self.grid.bos)
-        index = torch.arange(t, device=tokens.device).expand(b, t)
-        marks = []
-        for flag in (center, vertex):
-            last = torch.cummax(torch.where(flag, index, -1), dim=1).values  # (B, T) last row <= t
-            marks.append(torch.cat([torch.full_like(last[:, :1], -1), last[:, :-1]], dim=1))  # rows < t
-        last = torch.stack(marks, dim=-1)  # (B, T, 2)
-        gathered = torch.gather(fine, 1, last.clamp(min=0).reshape(b, -1, 1).expand(-1, -1, 3))
-        return gathered.view(b, t, 2, 3), last >= 0
 
     def project_kv(self, level: int, voxels: VoxelLevels) -> Tensor | None:
         """The cross-attention KV cache of level ``level``: F[l] projected once, null slot last."""
@@ -296,7 +215,6 @@ class MeshWeaver(nn.Module):
         x = torch.cat([prefix, self.embedding.start(b), emb], dim=1)  # (B, G + T, D)
         none = torch.full((b, g), PAD, dtype=tokens.dtype, device=tokens.device)
         results = []
-        anchor_cells, anchor_present = self.anchors(tokens)  # (B, T, 2, 3), (B, T, 2)
         plan = self.supervised_rows(tokens, lengths, voxels, prune)
 
         def score(lv: int, h: Tensor) -> Tensor:
@@ -305,14 +223,9 @@ class MeshWeaver(nn.Module):
             rows, group, sizes = plan[lv]
             hidden = h[rows[:, 0], g + rows[:, 1]]  # (N, D)
             target = tokens[rows[:, 0], rows[:, 1], lv]  # (N,)
-            anchors = (anchor_cells[rows[:, 0], rows[:, 1]], anchor_present[rows[:, 0], rows[:, 1]])
-            if candidates:
-                logits, allowed = self.head_logits(
-                    lv, hidden, group, voxels, None, True, anchors, group_sizes=sizes
-                )
-            else:
-                logits = self.head_logits(lv, hidden, group, voxels, anchors=anchors, group_sizes=sizes)
-                allowed = None
+            groups = HeadGroups(level=lv, group=group, voxels=voxels, grid=self.grid, sizes=sizes)
+            logits = self.head_logits(groups, hidden)
+            allowed = self.allowed_cells(groups) if candidates else None
             results.append((logits, target, rows, allowed))
             return torch.cat([none, tokens[:, :, lv]], dim=1)  # (B, G + T)
 
@@ -386,8 +299,6 @@ class MeshWeaver(nn.Module):
         """Sample token arrays ``[L, n_levels]`` (int64), one per batch item, each ending with
         its EOS row when one was produced within ``sampling.steps_limit`` rows. See
         :func:`mwl.model.generate.sample`."""
-        from mwl.model.generate import sample
-
         out = sample(
             self,
             voxel_coords,
@@ -400,100 +311,6 @@ class MeshWeaver(nn.Module):
         )
         tokens = out.tokens.cpu().numpy()
         return [tokens[i, : int(n)] for i, n in enumerate(out.lengths.cpu())]
-
-
-@dataclass(frozen=True)
-class QueryGroups:
-    """Hidden rows ``[N]`` by cross-attention group: ``groups`` ``[U]`` the group ids and
-    ``queries`` ``[U, Q]`` the rows of each (row indices, ``-1`` padding). ``single``: one row
-    per entry, in row order (U = N, Q = 1), built without a shape that depends on the data.
-    Else ``slots`` ``[N]`` are the flat positions ``u * Q + rank`` of the filled query slots in
-    grouped order and ``owner`` ``[N]`` their groups ``u`` (gathers instead of boolean masks, so
-    no host sync), and ``query_sizes`` (the fewest and most rows of a group) and ``slot_sizes``
-    (the groups' feature slots in all, the fewest and the most of a group) size the packed layout.
-    """
-
-    groups: Tensor
-    queries: Tensor
-    single: bool
-    slots: Tensor | None = None
-    owner: Tensor | None = None
-    query_sizes: tuple[int, int] | None = None
-    slot_sizes: tuple[int, int, int] | None = None
-
-    @staticmethod
-    def sizes(counts: Tensor, slot_counts: Tensor) -> Tensor:
-        """What sizes the grouping of rows that fall ``counts`` ``[G]`` to each group id, whose
-        groups hold ``slot_counts`` ``[G]`` feature slots: ``[6]`` int64 on the device (distinct
-        groups U, the most and the fewest rows of a group, the U groups' slots in all, the most and
-        the fewest of a group; zeros without rows), for :meth:`of` once read to the host."""
-        present = counts > 0  # (G,)
-        most_rows = counts.max()
-        slots = torch.where(present, slot_counts, 0)  # (G,)
-        most_slots = slots.max()
-        fewest_rows = torch.where(present, counts, most_rows).min()
-        fewest_slots = torch.where(present, slot_counts, most_slots).min()
-        return torch.stack([present.sum(), most_rows, fewest_rows, slots.sum(), most_slots, fewest_slots])
-
-    @classmethod
-    def of(cls, group: Tensor, slot_counts: Tensor, sizes: Sequence[int] | None = None) -> QueryGroups:
-        """The rows of each distinct group of ``group`` ``[N]`` (ids in ``[0, G)``, groups of
-        ``slot_counts`` ``[G]`` feature slots) together, groups in ascending order, rows in row
-        order (training's many rows per group). ``sizes``: :meth:`sizes` of them read to the host
-        by the caller (a plan reads those of many groupings at once), else read here: one sync."""
-        counts = group_counts(group, slot_counts.shape[0])  # (G,) rows per group id
-        if sizes is None:
-            sizes = read_sizes([cls.sizes(counts, slot_counts)])[0]
-        distinct, most_rows, fewest_rows, slots, most_slots, fewest_slots = sizes
-        inverse = distinct_rank(counts)[group]  # (N,) each row's group among the distinct ones
-        unique = group.new_empty(distinct).scatter_(0, inverse, group)  # (U,) ascending
-        members = counts[unique]  # (U,) rows per group
-        queries = group_slots(inverse, distinct, members, most_rows)[0]  # (U, Q)
-        position, owner = left_packed(members, most_rows, group.shape[0])  # (N,), (N,)
-        return cls(
-            unique,
-            queries,
-            False,
-            position,
-            owner,
-            (fewest_rows, most_rows),
-            (slots, fewest_slots, most_slots),
-        )
-
-    @classmethod
-    def per_row(cls, group: Tensor) -> QueryGroups:
-        """Every row of ``group`` ``[N]`` a group of its own: rows that share a group attend to
-        it apart, to the same result. Generation's rows (one per input, each of its own input's
-        group but for BOS / EOS rows' null group above level 0) are scored so, with no host sync."""
-        return cls(group, torch.arange(group.shape[0], device=group.device)[:, None], True)
-
-    def flat(self, x: Tensor) -> Tensor:
-        """The entries ``[N, ...]`` of the filled query slots of ``x`` ``[U, Q, ...]``, in grouped
-        order (``flat(queries)``: the row of each)."""
-        return x[:, 0] if self.single else x.flatten(0, 1)[self.slots]
-
-    def per_group(self, x: Tensor) -> Tensor:
-        """The entry of each query's group of ``x`` ``[U, ...]``: ``[N, ...]`` in grouped order
-        (:meth:`flat` of ``x`` repeated over the query slots)."""
-        return x if self.single else x[self.owner]
-
-
-def distinct_rank(counts: Tensor) -> Tensor:
-    """The rank ``[G]`` of each group id among those that hold elements (``counts`` ``[G]`` > 0):
-    indexed by the elements' group ids, the ``inverse`` of ``torch.unique`` without its host sync."""
-    return torch.cumsum(counts > 0, 0) - 1
-
-
-def left_packed(counts: Tensor, width: int, total: int) -> tuple[Tensor, Tensor]:
-    """Flat positions ``[total]`` of the first ``counts[u]`` entries of each row ``u`` of a
-    ``[U, width]`` table, row by row, and the row of each ``[total]``: ``table[mask]`` as one
-    gather where ``mask`` holds those entries (a boolean mask is a host sync); ``total`` is
-    ``counts.sum()``, known to the caller."""
-    row = torch.repeat_interleave(
-        torch.arange(counts.shape[0], device=counts.device), counts, output_size=total
-    )
-    starts = torch.cumsum(counts, 0) - counts  # (U,)
-    return row * width + torch.arange(total, device=counts.device) - starts[row], row
 
 
 def true_positions(mask: Tensor, count: int) -> Tensor:

@@ -12,19 +12,16 @@ import torch
 from benchmarks.counters import count_flops, count_syncs
 from mwl.batch import MeshBatch
 from mwl.geometry import normalize, surface_normals
-from mwl.model import MeshWeaver, ModelConfig, SamplingConfig
+from mwl.model import MeshWeaver, ModelConfig, SamplingConfig, guards
 from mwl.model import generate as generation
-from mwl.model.generate import _advance, _allowed, _Grammar, sample
+from mwl.model.generate import _Grammar, sample
+from mwl.model.groups import HeadGroups
 from mwl.tokenizer import MeshTokenizer
 
 
 def tiny(**overrides) -> MeshWeaver:
     torch.manual_seed(0)
-    model = MeshWeaver(ModelConfig.preset("tiny", **overrides)).eval()
-    for head in model.decoder.heads:  # switch the (zero-initialised) locality bias on
-        if head.locality is not None:
-            head.locality.gain.data.fill_(1.0)
-    return model
+    return MeshWeaver(ModelConfig.preset("tiny", **overrides)).eval()
 
 
 def _run(model, batch, steps, return_logits=False, use_cache=True, use_cross_cache=True, **settings):
@@ -166,8 +163,7 @@ def test_bf16_autocast_forward_and_cached_generation(batch_of):
 
 def _grammar_rejections(grid, rows: torch.Tensor) -> list[tuple[int, int]]:
     """(row, level) pairs of a token sequence ``[L, n_levels]`` that the generation masks forbid."""
-    zero = torch.zeros(1, 3, dtype=torch.long)
-    state = _Grammar(torch.tensor([-2]), torch.tensor([False]), zero, zero)
+    state = _Grammar.start(1, torch.device("cpu"))
     rejected = []
     for i, row in enumerate(rows[:, None, :]):  # (1, n_levels)
         parent = torch.zeros(1, 3, dtype=torch.long)
@@ -175,12 +171,14 @@ def _grammar_rejections(grid, rows: torch.Tensor) -> list[tuple[int, int]]:
         for lv in range(grid.n_levels):
             if lv > 0 and bool(special[0]):
                 break
-            allowed = _allowed(grid, None, lv, parent, state, False, grid.is_center(row[:, 0]))
+            allowed = state.allowed(
+                grid, level=lv, parent=parent, scaffold=None, center_row=grid.is_center(row[:, 0])
+            )
             if not bool(allowed[0, row[0, lv]]):
                 rejected.append((i, lv))
             d = grid.partition[lv]
             parent = parent * d + grid.digits(row[:, lv] % grid.cells0 if lv == 0 else row[:, lv], d)
-        state = _advance(grid, state, row, parent)
+        state = state.advance(grid, row, parent)
     return rejected
 
 
@@ -231,28 +229,28 @@ def test_orientation_guard_removes_flipped_faces(batch_of):
 
 
 def test_surface_guard_scores_candidates_by_their_distance_from_the_surface():
-    from mwl.model.generate import _on_surface, _surface_distance
     from mwl.model.grid import Grid
+    from mwl.model.guards import Face, _on_surface, _surface_distance
 
     grid = Grid(MeshTokenizer(partition=(4, 8)))  # 32^3, coarse cells of 8^3
     plane = torch.tensor([[0, x, y, 10] for x in range(32) for y in range(32)])  # occupied: z = 10
     distance = _surface_distance(plane, 1, 32)
     center, prev = torch.tensor([[8, 8, 10]]), torch.tensor([[12, 8, 10]])
-    state = _Grammar(torch.tensor([1]), torch.tensor([False]), center, prev)
-    fine = _on_surface(grid, distance, torch.tensor([[1, 1, 1]]), state, 1)[0]  # coarse cell z 8..15
+    face = Face(center=center, prev=prev, closes=torch.tensor([True]))
+    fine = _on_surface(grid, distance, torch.tensor([[1, 1, 1]]), face, 1)[0]  # coarse cell z 8..15
     cells = grid.children(torch.tensor([[1, 1, 1]]), 1)[0]
     on_plane = (cells[:, 2] - 10).abs() <= 1  # probes then lie within one cell of the plane
     assert (fine[on_plane] == 0).all() and (fine[(cells[:, 2] - 10).abs() >= 4] > 0).all()
-    coarse = _on_surface(grid, distance, torch.zeros(1, 3, dtype=torch.long), state, 0)[0]
+    coarse = _on_surface(grid, distance, torch.zeros(1, 3, dtype=torch.long), face, 0)[0]
     holders = grid.children(torch.zeros(1, 3, dtype=torch.long), 0)[0][:, 2] == 1  # coarse z = 1 holds z = 10
     assert (coarse[holders] == 0).all() and (coarse[~holders] > 0).any()
     # no face yet (the ring has no previous vertex): nothing is scored
-    first = _Grammar(torch.tensor([0]), torch.tensor([False]), center, prev)
+    first = Face(center=center, prev=prev, closes=torch.tensor([False]))
     assert (_on_surface(grid, distance, torch.tensor([[1, 1, 1]]), first, 1) == 0).all()
 
 
 def test_surface_guard_keeps_faces_on_the_occupied_voxels(batch_of):
-    from mwl.model.generate import SURFACE_SLACK, _surface_distance
+    from mwl.model.guards import SURFACE_SLACK, _surface_distance
 
     model = tiny()
     batch = batch_of(model.config)
@@ -307,9 +305,9 @@ def test_coverage_guard_holds_eos_until_the_faces_reach_the_occupied_voxels(batc
     tokenizer = model.config.tokenizer()
     head_logits = model.head_logits
 
-    def eager_to_stop(level, *args, **kwargs):  # a model that asks for EOS at every chance
-        logits = head_logits(level, *args, **kwargs)
-        if level == 0:
+    def eager_to_stop(groups, *args, **kwargs):  # a model that asks for EOS at every chance
+        logits = head_logits(groups, *args, **kwargs)
+        if groups.level == 0:
             logits[:, model.grid.eos] += 8.0
         return logits
 
@@ -374,11 +372,15 @@ def test_the_pointer_key_cache_saves_the_projection_of_every_voxel(batch_of):
                 level, torch.arange(2), voxels.feats[0].coords[[0, -1], 1:] if level else None
             )
             kv, keys = model.project_kv(level, voxels), model.project_keys(level, voxels)
-            logits = partial(model.head_logits, level, h, group, voxels, kv)
-            uncached, flops = count_flops(partial(logits, per_row=True))
-            cached, flops_cached = count_flops(partial(logits, key_cache=keys, per_row=True))
+
+            def logits(per_row: bool, key_cache=None, level=level, group=group, kv=kv):
+                groups = HeadGroups(level=level, group=group, voxels=voxels, grid=model.grid, per_row=per_row)
+                return model.head_logits(groups, h, kv, key_cache=key_cache)
+
+            uncached, flops = count_flops(partial(logits, True))
+            cached, flops_cached = count_flops(partial(logits, True, keys))
             assert torch.equal(cached, uncached)
-            assert torch.equal(cached, logits())  # one group per row: the logits of the grouped rows
+            assert torch.equal(cached, logits(False))  # one group per row: the logits of the grouped rows
             m = voxels.feats[level].coords.shape[0]
             assert flops - flops_cached == 2 * m * model.config.encoder_dim * model.config.dim
 
@@ -387,7 +389,7 @@ def test_the_pointer_key_cache_saves_the_projection_of_every_voxel(batch_of):
 def test_nearest_normals_is_the_kd_tree_rule_in_torch(monkeypatch, k):
     from scipy.spatial import cKDTree
 
-    monkeypatch.setattr(generation, "NEAREST_CHUNK", 1000)  # several chunks of queries
+    monkeypatch.setattr(guards, "NEAREST_CHUNK", 1000)  # several chunks of queries
     rng = np.random.default_rng(k)
     points = rng.uniform(-0.5, 0.5, (3, 30, 3))
     normals = rng.normal(size=(3, 30, 3))
@@ -396,7 +398,7 @@ def test_nearest_normals_is_the_kd_tree_rule_in_torch(monkeypatch, k):
     reference = np.stack(
         [surface_normals(cKDTree(p), n, q, k) for p, n, q in zip(points, normals, queries, strict=True)]
     )
-    found = generation.nearest_normals(*map(torch.from_numpy, (points, normals, queries)), k)
+    found = guards.nearest_normals(*map(torch.from_numpy, (points, normals, queries)), k)
     assert found.dtype == torch.float64 and np.array_equal(found.numpy(), reference)  # to the last bit
 
 
@@ -410,8 +412,8 @@ def test_orientation_guard_on_the_device_decides_as_the_kd_trees(batch_of, monke
     def no_host(*args):
         raise AssertionError("the guard went to the host")
 
-    monkeypatch.setattr(generation, "_use_trees", lambda device: False)  # what an accelerator runs
-    monkeypatch.setattr(generation, "surface_normals", no_host)
+    monkeypatch.setattr(guards, "_use_trees", lambda device: False)  # what an accelerator runs
+    monkeypatch.setattr(guards, "surface_normals", no_host)
     on_device = _run(model, batch, 60, **settings)
     assert torch.equal(on_device.tokens, with_trees.tokens)
     assert not torch.equal(_run(model, batch, 60, orient=False).tokens, with_trees.tokens)  # the guard acted
@@ -422,7 +424,7 @@ def test_a_generated_row_makes_no_host_sync_but_the_done_check(batch_of, monkeyp
     model = tiny(attention=attention)  # packed: the CUDA default, whose group sizes were host syncs
     _endless(model)
     batch = batch_of(model.config)
-    monkeypatch.setattr(generation, "_use_trees", lambda device: False)  # the guard on the device
+    monkeypatch.setattr(guards, "_use_trees", lambda device: False)  # the guard on the device
     settings = {"temperature": 1.0, "orient": True, "surface": True}
 
     def run(n: int):

@@ -17,7 +17,7 @@ import torch
 from benchmarks.counters import SyncCounter
 from mwl.batch import MeshBatch
 from mwl.model import MeshWeaver, ModelConfig
-from mwl.model.meshweaver import QueryGroups
+from mwl.model.groups import QueryGroups
 
 CONFIGS = {
     "tiny (4, 8)": dict(partition=(4, 8)),
@@ -26,7 +26,7 @@ CONFIGS = {
         partition=(4, 8), prune_subvolumes=2, pointer_head=False, scaffold_loss=False
     ),
     "(16, 8), pruned": dict(partition=(16, 8), prune_subvolumes=0.5),
-    "(8, 4, 4), pruned, locality": dict(partition=(8, 4, 4), prune_subvolumes=0.5, locality=True),
+    "(8, 4, 4), pruned": dict(partition=(8, 4, 4), prune_subvolumes=0.5),
 }
 
 

@@ -1,5 +1,5 @@
-"""Training forward: losses, teacher-forcing causality, subvolume pruning, head locality, the
-pointer head, the scaffold-masked loss and the nearest-point voxel features."""
+"""Training forward: losses, teacher-forcing causality, subvolume pruning, what a level head
+sees, the pointer head, the scaffold-masked loss and the nearest-point voxel features."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from mwl.model import MeshWeaver, ModelConfig, SamplingConfig
+from mwl.model.groups import HeadGroups
 
 
 def tiny(**overrides) -> MeshWeaver:
@@ -64,20 +65,26 @@ def test_level_head_sees_only_the_chosen_parent(batch_of):
         group = voxels.group_of(1, parent[:1], parent[None, 1:])
         h = torch.randn(3, model.config.dim)
         groups = group.expand(3)
-        ref = model.head_logits(1, h, groups, voxels)
+
+        def level1(voxels, kv_cache=None):
+            return model.head_logits(
+                HeadGroups(level=1, group=groups, voxels=voxels, grid=model.grid), h, kv_cache
+            )
+
+        ref = level1(voxels)
         inside = (f1.coords[:, 0] == parent[0]) & (f1.coords[:, 1:] // 8 == parent[1:]).all(1)
         assert 0 < int(inside.sum()) < f1.coords.shape[0]
         noise = torch.randn_like(f1.feats) * 10
         outside = dataclasses.replace(
             voxels, feats=[voxels.feats[0], f1.replace(f1.feats + noise * ~inside[:, None])]
         )
-        torch.testing.assert_close(model.head_logits(1, h, groups, outside), ref)
+        torch.testing.assert_close(level1(outside), ref)
         cache = model.project_kv(1, outside)
-        torch.testing.assert_close(model.head_logits(1, h, groups, outside, cache), ref, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(level1(outside, cache), ref, atol=1e-5, rtol=1e-5)
         moved = dataclasses.replace(
             voxels, feats=[voxels.feats[0], f1.replace(f1.feats + noise * inside[:, None])]
         )
-        assert not torch.allclose(model.head_logits(1, h, groups, moved), ref, atol=1e-3)
+        assert not torch.allclose(level1(moved), ref, atol=1e-3)
 
 
 def test_pruning_keeps_k_parents_per_sample(batch_of):
