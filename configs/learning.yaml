@@ -43,9 +43,10 @@ checkpoint:
   dirpath: work/learning/runs/learning/checkpoints
 writer:
   output_dir: work/learning/predictions
-  temperature: 0.85  # best of 0.7, 0.85, 1.0 for the shipped model (benchmarks/results/learning_sampling.md)
-  surface: true  # the surface guard (docs/model.md); the orientation guard is on by default
+  sampling:  # mwl.model.generate.SamplingConfig (--writer.sampling.temperature ... on the command line)
+    temperature: 0.85  # best of 0.7, 0.85, 1.0 for the shipped model (benchmarks/results/learning_sampling.md)
+    surface: true  # the surface guard (docs/model.md); the orientation guard is on by default
+    candidates: 4  # best of 4: NC 0.79 -> 0.82, CD -24 % for 4x the generation (benchmarks/results/learning_sampling.md)
+    max_faces: 1000
   refine: true  # vertex refinement onto the input surface (docs/model.md); the winding repair is on by default
-  candidates: 4  # best of 4: NC 0.79 -> 0.82, CD -24 % for 4x the generation (benchmarks/results/learning_sampling.md)
   weld: true  # stitch seams one cell wide after decoding (docs/model.md): boundary edges 0.58 -> 0.49 (benchmarks/results/posttrain.md)
-  max_faces: 1000

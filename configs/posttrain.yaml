@@ -43,6 +43,7 @@ checkpoint:
   dirpath: work/posttrain/runs/dpo/checkpoints
 writer:
   output_dir: work/posttrain/predictions
-  temperature: 0.85
-  surface: true
-  max_faces: 1000
+  sampling:
+    temperature: 0.85
+    surface: true
+    max_faces: 1000

@@ -38,5 +38,6 @@ checkpoint:
   dirpath: work/demo/runs/tiny/checkpoints
 writer:
   output_dir: work/demo/predictions
-  temperature: 0.5
-  max_faces: 1000
+  sampling:
+    temperature: 0.5
+    max_faces: 1000

@@ -152,6 +152,7 @@ def sample(args: argparse.Namespace, sources: list[Path], folder: Path) -> float
     """``mwl predict`` of ``sources`` into ``folder`` with every candidate's tokens saved (resumes:
     predict skips inputs whose outputs exist; nothing runs when all are there); its wall time."""
     from mwl.predict.inputs import input_names
+    from mwl.predict.sampling import writer_flag
 
     if all((folder / f"{name}.json").is_file() for name in input_names(sources)):
         return 0.0
@@ -168,9 +169,9 @@ def sample(args: argparse.Namespace, sources: list[Path], folder: Path) -> float
         str(args.checkpoint),
     ]
     argv += [f"--data.train={args.shards}", f"--data.predict={listing}", f"--writer.output_dir={folder}"]
-    argv += [f"--writer.candidates={args.candidates}", "--writer.save_tokens=true", "--writer.metrics=false"]
-    argv += ["--writer.refine=false", f"--writer.seed={args.seed}"]
-    argv += [f"--writer.{option}" for option in args.writer]
+    argv += [f"--writer.sampling.candidates={args.candidates}", "--writer.save_tokens=true"]
+    argv += ["--writer.metrics=false", "--writer.refine=false", f"--writer.sampling.seed={args.seed}"]
+    argv += [writer_flag(option) for option in args.writer]
     env = dict(os.environ)
     if args.threads is not None:
         env.update(OMP_NUM_THREADS=str(args.threads), MKL_NUM_THREADS=str(args.threads))
@@ -202,8 +203,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--samples", type=Path, default=None, help="where the samples are or go (default OUT/samples)"
     )
     parser.add_argument("--limit", type=int, default=None, help="at most this many records (all parts)")
-    parser.add_argument("--seed", type=int, default=0, help="sampling seed (writer.seed)")
-    parser.add_argument("--writer", nargs="*", default=[], help="more writer settings, e.g. temperature=1.0")
+    parser.add_argument("--seed", type=int, default=0, help="sampling seed (writer.sampling.seed)")
+    parser.add_argument(
+        "--writer",
+        nargs="*",
+        default=[],
+        help="more writer settings as KEY=VALUE, e.g. temperature=1.0 (a sampling field) or weld=true",
+    )
     parser.add_argument("--threads", type=int, default=None, help="torch threads of the sampling")
     parser.add_argument("--samples-per-shard", type=int, default=64, help="pairs per output shard")
     parser.add_argument("--shard-index", type=int, default=0, help="this part of a multi-node job")

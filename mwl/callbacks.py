@@ -24,7 +24,7 @@ from lightning.pytorch.trainer.states import TrainerFn
 from mwl.batch import MeshBatch
 from mwl.geometry import dequantize
 from mwl.metrics import ReferenceCache, evaluate_meshes
-from mwl.model.generate import SamplingConfig
+from mwl.model.generate import DEFAULT_SAMPLING, SamplingConfig
 from mwl.predict.sampling import apply_protocol
 from mwl.predict.writer import decode_mesh
 
@@ -48,20 +48,22 @@ class GenerationEval(pl.Callback):
         num_samples: validation inputs to generate for, over all ranks together.
         preset: ``mwl.metrics`` preset (``default``, ``10k``, ``bpt``).
         normalize: ``each`` (protocol default) or ``reference``.
-        max_steps: generation limit in rows; ``None`` = twice the longest reference of the batch.
-        temperature, top_k, top_p, orient, surface: sampling settings, as ``mwl predict``'s
-            (one :class:`mwl.model.generate.SamplingConfig`; temperature 0 = greedy; the
-            orientation guard on, the surface guard off by default).
+        sampling: how to sample, as ``mwl predict``'s ``--writer.sampling`` (one
+            :class:`mwl.model.generate.SamplingConfig`; temperature 0 = greedy; the orientation
+            guard on, the surface guard off by default), with two differences: ``max_steps``
+            ``None`` (the default) bounds each batch's generation at twice its longest reference
+            rather than ``2 * max_faces``, and ``seed`` (rank added) also seeds the reference
+            samples, so runs are comparable. One sequence per input: ``candidates`` must be 1.
         rewind: flip each generated face whose normal opposes the condition's surface normal at
             its centroid, as ``mwl predict`` does by default (:func:`mwl.geometry.rewind_faces`).
         weld: stitch boundary edges whose ends lie within one grid cell before scoring, as
             ``mwl predict --writer.weld true`` (:func:`mwl.weld.weld_cells`; ours, not the
             paper's). Off by default.
-        seed: generation and sampling seed (rank added), so runs are comparable.
         prefix: metric name prefix.
         protocol: ``mwl`` (the settings above as given) or ``paper``: sample and decode as the
             MeshWeaver paper does (temperature 0.5, the scaffold, no guards, no winding repair, no weld),
-            as ``mwl predict --writer.protocol paper`` (``mwl.predict.sampling.PAPER_SETTINGS``).
+            as ``mwl predict --writer.protocol paper`` (``mwl.predict.sampling.PAPER_SETTINGS``: the
+            ``sampling`` fields and rewind, weld).
         preview: how many of rank 0's generated meshes to draw beside their references each time
             (0: none). The sheet is written to ``<log dir>/previews/<prefix>-step<N>.png`` and
             sent to the logger where it takes images (TensorBoard ``add_image``, W&B
@@ -74,15 +76,9 @@ class GenerationEval(pl.Callback):
         num_samples: int = 4,
         preset: str = "10k",
         normalize: str = "each",
-        max_steps: int | None = None,
-        temperature: float = 0.5,
-        top_k: int | None = None,
-        top_p: float | None = None,
-        orient: bool = True,
-        surface: bool = False,
+        sampling: SamplingConfig = DEFAULT_SAMPLING,
         rewind: bool = True,
         weld: bool = False,
-        seed: int = 0,
         prefix: str = "val_gen",
         preview: int = 0,
         protocol: str = "mwl",
@@ -91,23 +87,19 @@ class GenerationEval(pl.Callback):
             raise ValueError("every_n_epochs and num_samples must be at least 1, preview at least 0")
         self.every_n_epochs, self.num_samples = every_n_epochs, num_samples
         self.normalize = normalize
-        given = dict(
-            temperature=temperature,
-            top_p=top_p,
-            top_k=top_k,
-            scaffold=None,  # the model config's default, as mwl predict's
-            orient=orient,
-            surface=surface,
-            rewind=rewind,
-            weld=weld,
+        self.sampling, decoding = apply_protocol(
+            protocol, sampling, dict(rewind=rewind, weld=weld), "GenerationEval"
         )
-        settings = apply_protocol(protocol, given, "GenerationEval")
+        if self.sampling.candidates != 1:
+            raise ValueError(
+                f"GenerationEval samples one sequence per input: sampling.candidates must be 1, got "
+                f"{self.sampling.candidates}"
+            )
         self.protocol = protocol
-        self.rewind, self.weld = settings.pop("rewind"), settings.pop("weld")
-        self.sampling = SamplingConfig(seed=seed, max_steps=max_steps, **settings)
-        self.seed, self.prefix, self.preview = seed, prefix, preview
+        self.rewind, self.weld = decoding["rewind"], decoding["weld"]
+        self.seed, self.prefix, self.preview = self.sampling.seed, prefix, preview
         self.previews: list[tuple] = []  # (reference, prediction) as (vertices, faces) pairs
-        self.cache = ReferenceCache(preset=preset, seed=seed)
+        self.cache = ReferenceCache(preset=preset, seed=self.seed)
         self.results: list[dict] = []
         self._active = False
         self._generator: torch.Generator | None = None

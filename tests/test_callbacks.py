@@ -12,6 +12,7 @@ from mwl.batch import MeshBatch
 from mwl.callbacks import GenerationEval
 from mwl.geometry import dequantize
 from mwl.metrics import evaluate_meshes
+from mwl.model.generate import SamplingConfig
 from mwl.tokenizer import MeshTokenizer
 
 TOKENIZER = MeshTokenizer()
@@ -130,7 +131,9 @@ def test_generation_eval_logs_metrics_and_success_share():
 
 def test_num_samples_limits_the_generated_items():
     tokens = sample_tokens()
-    callback = GenerationEval(every_n_epochs=1, num_samples=1, preset="bpt", max_steps=7)
+    callback = GenerationEval(
+        every_n_epochs=1, num_samples=1, preset="bpt", sampling=SamplingConfig(max_steps=7)
+    )
     trainer, module = fit(callback, tokens, accelerator="cpu", devices=1)
     assert [c["items"] for c in module.model.calls] == [1, 1]
     assert module.model.calls[0]["max_steps"] == 7
@@ -200,3 +203,14 @@ def test_preview_sheet_is_written_and_sent_to_an_image_logger(tmp_path):
     assert len(sheets) == 1 and sheets[0].stat().st_size > 1000
     # one row per kept mesh (2), reference + generation of three views each (6 cells of 160 px)
     assert logger.images == [("val_gen/preview", (2 * 160 + 28, 6 * 160, 3), 1)]
+
+
+def test_sampling_is_one_nested_config():
+    """The sampling settings are one ``SamplingConfig``: its seed also seeds the reference
+    samples; GenerationEval samples one sequence per input, so best of n is refused."""
+    callback = GenerationEval(sampling=SamplingConfig(seed=5, temperature=0.0, surface=True))
+    assert callback.seed == callback.cache.seed == 5
+    assert (callback.sampling.temperature, callback.sampling.surface) == (0.0, True)
+    assert GenerationEval().sampling == SamplingConfig()
+    with pytest.raises(ValueError, match="candidates must be 1"):
+        GenerationEval(sampling=SamplingConfig(candidates=2))

@@ -113,7 +113,7 @@ def test_ddp_fit_and_predict_on_two_cpu_processes(tmp_path: Path) -> None:
         *common,
         f"--ckpt_path={tmp_path / 'ckpt' / 'last.ckpt'}",
         f"--data.predict={inputs}",
-        "--writer.max_steps=20",
+        "--writer.sampling.max_steps=20",
         "--writer.metrics=false",
     )
     assert predict.returncode == 0, predict.stderr[-3000:]

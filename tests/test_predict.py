@@ -18,6 +18,7 @@ from mwl.data import MeshDataModule
 from mwl.io import load_mesh, save_mesh
 from mwl.lit import MeshWeaverModule
 from mwl.model import ModelConfig
+from mwl.model.generate import SamplingConfig
 from mwl.predict import GenerationProgress, MeshPredictionWriter, find_inputs, input_names
 
 PARTITION = [4, 8]
@@ -120,12 +121,8 @@ def test_writer_outputs_in_input_frame_and_skips_bad_and_finished(tmp_path: Path
         module,
         tmp_path / "in",
         out,
-        temperature=0.0,
-        top_k=3,
-        seed=7,
-        max_steps=99,
+        sampling=SamplingConfig(temperature=0.0, top_k=3, seed=7, max_steps=99, surface=True),
         save_tokens=True,
-        surface=True,
     )
 
     assert sorted(p.name for p in out.glob("*.obj")) == ["part0.obj", "part1.obj", "scan.obj"]
@@ -157,7 +154,7 @@ def test_writer_outputs_in_input_frame_and_skips_bad_and_finished(tmp_path: Path
     # a second run skips finished outputs but retries the bad ones
     (out / "part1.json").unlink()
     module.calls.clear()
-    again = predict(module, tmp_path / "in", out, temperature=0.0)
+    again = predict(module, tmp_path / "in", out, sampling=SamplingConfig(temperature=0.0))
     assert [r["name"] for r in again.written] == ["part1"] and len(again.failed) == 2
 
 
@@ -173,7 +170,10 @@ def test_each_output_depends_on_the_seed_and_its_name_only(tmp_path: Path) -> No
 
     def run(out: str, batch_size: int, seed: int = 0) -> dict[str, bytes]:
         writer = MeshPredictionWriter(
-            str(tmp_path / out), temperature=1.0, seed=seed, max_steps=40, metrics=False, save_tokens=True
+            str(tmp_path / out),
+            sampling=SamplingConfig(temperature=1.0, seed=seed, max_steps=40),
+            metrics=False,
+            save_tokens=True,
         )
         trainer = L.Trainer(accelerator="cpu", callbacks=[writer], logger=False, enable_progress_bar=False)
         data = MeshDataModule(
@@ -209,7 +209,9 @@ def test_each_input_is_read_once_with_metrics_and_previews(tmp_path: Path, monke
             vertices.max(0) - vertices.min(0)
         ).max()
         module.references[name] = tokenizer.encode(normalized, faces).astype(np.int64)
-    writer = predict(module, tmp_path / "in", tmp_path / "out", temperature=0.0, preview=True)
+    writer = predict(
+        module, tmp_path / "in", tmp_path / "out", sampling=SamplingConfig(temperature=0.0), preview=True
+    )
     assert len(writer.written) == 3
     assert all(record["metrics"]["ok"] for record in writer.written if record["faces"] > 0)
     assert all(Path(record["preview"]).is_file() for record in writer.written)
@@ -323,7 +325,7 @@ def test_best_of_n_samples_each_input_n_times_and_keeps_the_candidate_nearest_it
 
     module.__class__ = BestOf
     out = tmp_path / "out"
-    predict(module, tmp_path / "in", out, candidates=3)
+    predict(module, tmp_path / "in", out, sampling=SamplingConfig(candidates=3))
     coords, points, seeds = seen[0]
     names = ["part0", "part1"]  # the first batch: the two meshes (max_batch_size 2)
     assert points.shape[0] == 6 and sorted(coords[:, 0].unique().tolist()) == list(range(6))
@@ -341,32 +343,60 @@ def test_best_of_n_samples_each_input_n_times_and_keeps_the_candidate_nearest_it
         assert record["faces"] == len(faces) and record["metrics"]["cd"] < 0.15
 
 
+def test_writer_options_go_to_their_group() -> None:
+    """The tools' ``--writer KEY=VALUE`` options: a SamplingConfig field to the nested
+    ``writer.sampling`` group, the writer's own settings (and dotted keys) as written."""
+    from mwl.predict import writer_flag
+
+    assert writer_flag("candidates=4") == "--writer.sampling.candidates=4"
+    assert writer_flag("top_p=0.9") == "--writer.sampling.top_p=0.9"
+    assert writer_flag("weld=true") == "--writer.weld=true"
+    assert writer_flag("sampling.top_k=8") == "--writer.sampling.top_k=8"
+
+
 def test_paper_protocol_samples_and_decodes_as_the_paper(caplog):
     """--writer.protocol paper: temperature 0.5, the scaffold, one candidate, no guard, no winding
-    repair, no refinement, whatever else was given (each replaced setting logged); GenerationEval
-    takes the same protocol; mwl keeps the settings as given."""
+    repair, no refinement, whatever else was given (each replaced setting logged, the sampling
+    fields as ``sampling.KEY``); the seed and the row limit stay; GenerationEval takes the same
+    protocol; mwl keeps the settings as given."""
     from mwl.callbacks import GenerationEval
-    from mwl.predict.sampling import PAPER_SETTINGS, apply_protocol
+    from mwl.predict.sampling import PAPER_SETTINGS, SAMPLING_FIELDS, apply_protocol
 
-    given = dict(
-        temperature=0.85, orient=True, surface=True, coverage=0.9, candidates=4, refine=True, top_p=0.9
+    given = SamplingConfig(
+        temperature=0.85,
+        orient=True,
+        surface=True,
+        coverage=0.9,
+        candidates=4,
+        top_p=0.9,
+        seed=3,
+        max_steps=50,
     )
     with caplog.at_level("INFO", logger="mwl.predict"):
-        writer = MeshPredictionWriter("unused", protocol="paper", **given)
+        writer = MeshPredictionWriter("unused", sampling=given, refine=True, protocol="paper")
     sampling = writer.sampling
     assert (sampling.temperature, sampling.scaffold, sampling.candidates) == (0.5, True, 1)
     assert not (sampling.orient or sampling.surface or writer.rewind or writer.refine)
     assert (sampling.coverage, sampling.top_p, sampling.top_k) == (None, None, None)
-    assert "candidates 4 -> 1" in caplog.text and "orient True -> False" in caplog.text
-    plain = MeshPredictionWriter("unused", **given)
-    assert (plain.sampling.temperature, plain.sampling.candidates, plain.rewind) == (0.85, 4, True)
-    evaluation = GenerationEval(protocol="paper", temperature=1.0)
+    assert (sampling.seed, sampling.max_steps) == (3, 50)
+    assert "sampling.candidates 4 -> 1" in caplog.text and "sampling.orient True -> False" in caplog.text
+    assert (
+        "refine True -> False" in caplog.text and "sampling.top_k" not in caplog.text
+    )  # unchanged: not logged
+    plain = MeshPredictionWriter("unused", sampling=given, refine=True)
+    assert plain.sampling == given and (plain.rewind, plain.refine) == (True, True)
+    evaluation = GenerationEval(protocol="paper", sampling=SamplingConfig(temperature=1.0))
     assert (evaluation.sampling.temperature, evaluation.sampling.orient, evaluation.rewind) == (
         0.5,
         False,
         False,
     )
     assert evaluation.sampling.scaffold is True
-    assert set(apply_protocol("paper", PAPER_SETTINGS, "test")) == set(PAPER_SETTINGS)
+    decoding = {key: value for key, value in PAPER_SETTINGS.items() if key not in SAMPLING_FIELDS}
+    paper, fixed = apply_protocol("paper", SamplingConfig(), dict.fromkeys(decoding, True), "test")
+    assert fixed == decoding == {"rewind": False, "refine": False, "weld": False}
+    assert all(
+        getattr(paper, key) == value for key, value in PAPER_SETTINGS.items() if key in SAMPLING_FIELDS
+    )
     with pytest.raises(ValueError, match="protocol must be one of"):
         MeshPredictionWriter("unused", protocol="bpt")

@@ -13,7 +13,9 @@ input's own frame and writes ``OUT/<name>.obj`` + ``OUT/<name>.json``.
   interrupted batch job is re-run with the same command.
 - A bad input (unreadable, empty, NaN) is reported with its reason and skipped.
 - Sampling settings live on the writer, never on the model: a checkpoint's
-  hyper-parameters cannot override them.
+  hyper-parameters cannot override them. They are one nested ``SamplingConfig``,
+  ``writer.sampling`` (``--writer.sampling.temperature 0.85``); the writer's own decoding
+  settings (``--writer.rewind``, ``refine``, ``weld``, ...) sit beside it.
 """
 
 from mwl.model.generate import SamplingConfig
@@ -29,7 +31,7 @@ from mwl.predict.inputs import (
     prediction_loader,
     read_input,
 )
-from mwl.predict.sampling import GenerationProgress, candidate_name, input_seed
+from mwl.predict.sampling import GenerationProgress, candidate_name, input_seed, writer_flag
 from mwl.predict.writer import MeshPredictionWriter, input_reference
 
 __all__ = [
@@ -49,4 +51,5 @@ __all__ = [
     "is_point_cloud",
     "prediction_loader",
     "read_input",
+    "writer_flag",
 ]

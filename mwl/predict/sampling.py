@@ -7,8 +7,11 @@ import hashlib
 import logging
 import time
 from collections.abc import Sequence
+from dataclasses import fields, replace
 
 import torch
+
+from mwl.model.generate import SamplingConfig
 
 log = logging.getLogger("mwl.predict")
 
@@ -65,7 +68,9 @@ def candidate_name(name: str, index: int) -> str:
 # How outputs are sampled and decoded under each named protocol. ``mwl``: the settings as given
 # (our defaults: the orientation guard and the winding repair on). ``paper``: exactly as the
 # MeshWeaver paper samples (temperature 0.5, the generation scaffold, one sample, no guard, no
-# repair, no refinement, no weld), whatever else the config says.
+# repair, no refinement, no weld), whatever else the config says. The keys that name a
+# ``SamplingConfig`` field replace the ``sampling`` group; the others (rewind, refine, weld) are
+# the owner's own decoding settings.
 PROTOCOLS = ("mwl", "paper")
 PAPER_SETTINGS = {
     "temperature": 0.5,
@@ -80,20 +85,42 @@ PAPER_SETTINGS = {
     "refine": False,
     "weld": False,
 }
+SAMPLING_FIELDS = frozenset(field.name for field in fields(SamplingConfig))
 
 
-def apply_protocol(protocol: str, settings: dict, owner: str) -> dict:
-    """``settings`` (sampling and decoding keyword arguments of ``owner``, a writer or callback)
-    under ``protocol``: unchanged for ``mwl``; for ``paper`` every key of ``PAPER_SETTINGS`` that
-    ``settings`` has takes the paper's value, and each value replaced is logged."""
+def apply_protocol(
+    protocol: str, sampling: SamplingConfig, decoding: dict, owner: str
+) -> tuple[SamplingConfig, dict]:
+    """``sampling`` and ``decoding`` (the decoding keyword arguments of ``owner``, a writer or
+    callback: rewind, refine, weld) under ``protocol``: unchanged for ``mwl``; for ``paper``
+    every ``SamplingConfig`` field of ``PAPER_SETTINGS`` and every key of it that ``decoding``
+    has take the paper's values (``dataclasses.replace``), and each value replaced is logged
+    (``sampling.temperature 0.85 -> 0.5``, ``rewind True -> False``)."""
     if protocol not in PROTOCOLS:
         raise ValueError(f"{owner}: protocol must be one of {PROTOCOLS}, got {protocol!r}")
     if protocol == "mwl":
-        return dict(settings)
-    fixed = {key: value for key, value in PAPER_SETTINGS.items() if key in settings}
+        return sampling, dict(decoding)
+    fixed_sampling = {key: value for key, value in PAPER_SETTINGS.items() if key in SAMPLING_FIELDS}
+    fixed_decoding = {key: value for key, value in PAPER_SETTINGS.items() if key in decoding}
     replaced = [
-        f"{key} {settings[key]!r} -> {value!r}" for key, value in fixed.items() if settings[key] != value
+        f"sampling.{key} {getattr(sampling, key)!r} -> {value!r}"
+        for key, value in fixed_sampling.items()
+        if getattr(sampling, key) != value
+    ]
+    replaced += [
+        f"{key} {decoding[key]!r} -> {value!r}"
+        for key, value in fixed_decoding.items()
+        if decoding[key] != value
     ]
     if replaced:
         log.info("%s: protocol paper sets %s", owner, ", ".join(replaced))
-    return {**settings, **fixed}
+    return replace(sampling, **fixed_sampling), {**decoding, **fixed_decoding}
+
+
+def writer_flag(option: str) -> str:
+    """The ``mwl predict`` flag of one writer setting given as ``KEY=VALUE`` (the ``--writer``
+    options of ``mwl-data pairs`` and the benchmarks): ``--writer.sampling.KEY=VALUE`` when
+    ``KEY`` is a ``SamplingConfig`` field (``candidates=4``), else ``--writer.KEY=VALUE``
+    (``weld=true``, or ``sampling.top_k=8`` as written)."""
+    key = option.split("=", 1)[0]
+    return f"--writer.sampling.{option}" if key in SAMPLING_FIELDS else f"--writer.{option}"

@@ -14,7 +14,7 @@ from lightning.pytorch.callbacks import BasePredictionWriter
 
 from mwl.geometry import dequantize, rewind_faces, snap_to_surface
 from mwl.io import write_json, write_npy
-from mwl.model.generate import SamplingConfig
+from mwl.model.generate import DEFAULT_SAMPLING, SamplingConfig
 from mwl.predict.inputs import PredictBatch, PredictItem
 from mwl.predict.sampling import apply_protocol, input_seed
 
@@ -104,28 +104,11 @@ class MeshPredictionWriter(BasePredictionWriter):
 
     Args:
         output_dir: Folder for the outputs (created).
-        temperature: Sampling temperature (paper: 0.5); 0 = greedy.
-        top_p: Nucleus sampling threshold (``None``: off).
-        top_k: Keep the k most likely ids per level (``None``: off).
-        seed: Sampling seed; input ``i`` of a run always gets the same stream.
-        max_faces: Bounds generation to ``2 * max_faces`` decoding rows (unless ``max_steps``).
-        max_steps: Decoding rows per mesh (overrides ``max_faces``).
-        scaffold: Mask empty voxels while sampling; ``None``: the model config's default.
-        orient: Orientation guard: mask cells that could only close a face facing against the
-            input's surface normals (mesh face normals, or the estimated normals of a point
-            cloud); on by default because the learning benchmark measured it better; ``false``
-            samples as the paper does. See docs/model.md.
-        surface: Surface guard: at the finest level, mask cells that would close a face whose
-            centroid or new edges' midpoints lie off the input's occupied voxels (dilated by one
-            cell). See docs/model.md.
-        coverage: Coverage guard: while the output's faces come within a cell of less than this
-            share of the input's occupied voxels, an EOS the model asks for opens a new patch at
-            an uncovered voxel instead (``None``: off). See docs/model.md.
-        candidates: Best of n: sample this many sequences per input (the first with the
-            input's own stream, so ``1`` is the plain output) and keep the one whose decoded
-            surface lies nearest the input's condition points (:func:`condition_distance`).
-            The n sequences run in one batch: best of 4 measured about 3x one on two CPU threads.
-            See docs/model.md.
+        sampling: Sampling settings (one :class:`mwl.model.generate.SamplingConfig`, a nested
+            group: ``--writer.sampling.temperature 0.85``, or ``sampling: {temperature: 0.85,
+            candidates: 4}`` under ``writer:`` in a config file). With ``candidates`` above 1
+            the writer keeps the candidate whose decoded surface lies nearest the input's
+            condition points (:func:`condition_distance`). See docs/model.md.
         rewind: Winding repair: after decoding, flip each face whose normal opposes the input's
             surface normal at its centroid (:func:`mwl.geometry.rewind_faces`; the orientation
             guard's rule, applied to the faces no row decides, such as implicitly closed ones).
@@ -152,24 +135,15 @@ class MeshPredictionWriter(BasePredictionWriter):
         protocol: ``mwl`` (the settings above as given) or ``paper``: sample and decode exactly
             as the MeshWeaver paper does, whatever the settings above say: temperature 0.5, no
             top-p/top-k, the generation scaffold, one candidate, no orientation, surface or
-            coverage guard, no winding repair, no refinement, no weld (``mwl.predict.sampling.PAPER_SETTINGS``;
-            each replaced setting is logged). See docs/evaluation.md.
+            coverage guard (the ``sampling`` fields), no winding repair, no refinement, no weld
+            (``mwl.predict.sampling.PAPER_SETTINGS``; each replaced setting is logged). The seed and
+            the row limit stay as given. See docs/evaluation.md.
     """
 
     def __init__(
         self,
         output_dir: str = "predictions",
-        temperature: float = 0.5,
-        top_p: float | None = None,
-        top_k: int | None = None,
-        seed: int = 0,
-        max_faces: int = 8000,
-        max_steps: int | None = None,
-        scaffold: bool | None = None,
-        orient: bool = True,
-        surface: bool = False,
-        coverage: float | None = None,
-        candidates: int = 1,
+        sampling: SamplingConfig = DEFAULT_SAMPLING,
         rewind: bool = True,
         refine: bool = False,
         weld: bool = False,
@@ -182,24 +156,11 @@ class MeshPredictionWriter(BasePredictionWriter):
     ) -> None:
         super().__init__(write_interval="batch")
         self.output_dir = Path(output_dir)
-        given = dict(
-            temperature=temperature,
-            top_p=top_p,
-            top_k=top_k,
-            scaffold=scaffold,
-            orient=orient,
-            surface=surface,
-            coverage=coverage,
-            candidates=candidates,
-            rewind=rewind,
-            refine=refine,
-            weld=weld,
+        self.sampling, decoding = apply_protocol(
+            protocol, sampling, dict(rewind=rewind, refine=refine, weld=weld), "writer"
         )
-        settings = apply_protocol(protocol, given, "writer")
         self.protocol = protocol
-        self.rewind, self.refine = settings.pop("rewind"), settings.pop("refine")
-        self.weld = settings.pop("weld")
-        self.sampling = SamplingConfig(seed=seed, max_faces=max_faces, max_steps=max_steps, **settings)
+        self.rewind, self.refine, self.weld = decoding["rewind"], decoding["refine"], decoding["weld"]
         self.metrics, self.metrics_preset, self.preview = metrics, metrics_preset, preview
         self.suffix = suffix.lstrip(".").lower()
         self.save_tokens = save_tokens
