@@ -26,13 +26,25 @@ import json
 import math
 import os
 import shutil
-import subprocess
 import sys
 import time
 from datetime import datetime, timezone
 from pathlib import Path
 
 from benchmarks.learning_diagnostics import along_sequences, markdown, teacher_forced
+from data_tools.pipeline import (
+    FRESH_PROCESS,
+    MWL,
+    MWL_DATA,
+    predicted,
+    prepare_shards,
+    render_sheet,
+    start,
+    synth_args,
+    synth_meshes,
+    synthesised,
+    write_listing,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
@@ -51,42 +63,24 @@ def _shown(path: Path) -> str:
         return str(path)
 
 
-def tool(*args: str, threads: int | None = None) -> None:
-    """Run ``mwl-data ARGS`` or ``mwl ARGS`` (first arg ``mwl``) in a fresh process; raise on failure."""
-    env = dict(os.environ)
-    if threads is not None:
-        env.update(OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
-    module = ["-m", "mwl.cli", *args[1:]] if args[0] == "mwl" else ["-m", "data_tools.cli", *args]
-    subprocess.run([sys.executable, *module], check=True, cwd=REPO, env=env)
-
-
 def synth_corpus(folder: Path, count: int, seeds: tuple[int, ...]) -> list[Path]:
     """``count`` synth meshes split over ``seeds``, each seed in its own process (in parallel)."""
     jobs = []
     for i, seed in enumerate(seeds):
         out = folder / f"seed{seed}"
         share = count // len(seeds) + (1 if i < count % len(seeds) else 0)
-        index = out / "synth.json"
-        if index.is_file() and len(json.loads(index.read_text())["meshes"]) == share:
-            continue
-        argv = ["synth", str(out), "--count", str(share), "--seed", str(seed)]
-        argv += ["--min-faces", "150", "--max-faces", "600", "--quiet"]
-        jobs.append(subprocess.Popen([sys.executable, "-m", "data_tools.cli", *argv], cwd=REPO))
+        if not synthesised(out, share):
+            jobs.append(start(MWL_DATA, *synth_args(out, share, seed), "--quiet"))
     if any(job.wait() for job in jobs):
         raise RuntimeError("mwl-data synth failed")
-    return sorted(p for seed in seeds for p in (folder / f"seed{seed}").glob("synth-*.obj"))
+    return sorted(p for seed in seeds for p in synth_meshes(folder / f"seed{seed}"))
 
 
 def prepare(work: Path, sources: list[Path], extra: tuple[str, ...] = (), name: str = "shards") -> Path:
     """``mwl-data prepare`` of ``sources`` into ``work/name`` (resumes; ``extra``: more options)."""
-    listing = work / "train.txt"
-    listing.write_text("".join(f"{p.resolve()}\n" for p in sources))
-    shards = work / name
-    argv = ["prepare", str(listing), str(shards), "--tokenizer-partition", PARTITION]
-    argv += ["--min-faces", "50", "--max-faces", "800", "--points", "4096", "--val-fraction", "0.04"]
-    argv += ["--samples-per-shard", "64", "--workers", "2", "--quiet", *extra]
-    tool(*argv)
-    return shards
+    options = ["--min-faces", "50", "--max-faces", "800", "--points", "4096", "--val-fraction", "0.04"]
+    options += ["--samples-per-shard", "64", "--workers", "2", "--quiet", *extra]
+    return prepare_shards(FRESH_PROCESS, sources, work / "train.txt", work / name, PARTITION, *options)
 
 
 def max_time(minutes: float) -> str:
@@ -103,13 +97,13 @@ def train(work: Path, shards: Path, minutes: float, threads: int, arch: str | No
         return _training_record(runs, float("nan"))
     shutil.rmtree(runs, ignore_errors=True)
     limit = max_time(minutes)
-    argv = ["mwl", "fit", "-c", str(CONFIG), f"--data.train={shards}", f"--trainer.max_time={limit}"]
+    argv = ["fit", "-c", str(CONFIG), f"--data.train={shards}", f"--trainer.max_time={limit}"]
     argv += [f"--trainer.logger.init_args.save_dir={runs}", f"--checkpoint.dirpath={runs / 'checkpoints'}"]
     if arch:
         argv.append(f"--model.arch={arch}")
-    start = time.perf_counter()
-    tool(*argv, threads=threads)
-    return _training_record(runs, time.perf_counter() - start)
+    begin = time.perf_counter()
+    FRESH_PROCESS(MWL, *argv, threads=threads)
+    return _training_record(runs, time.perf_counter() - begin)
 
 
 def _training_record(runs: Path, seconds: float, upto: int | None = None) -> dict:
@@ -154,29 +148,23 @@ def predict(
     temperature: float | None = None,
     writer: tuple[str, ...] = (),
 ) -> Path:
-    listing = out / "heldout.txt"
-    listing.write_text("".join(f"{p.resolve()}\n" for p in heldout))
+    listing = write_listing(out / "heldout.txt", heldout)
     predictions = out / "predictions"
     shutil.rmtree(predictions, ignore_errors=True)
-    argv = [
-        "mwl",
-        "predict",
-        "-c",
-        str(CONFIG),
-        "--ckpt_path",
-        str(checkpoint),
-    ]
+    argv = ["predict", "-c", str(CONFIG), "--ckpt_path", str(checkpoint)]
     argv += [f"--data.train={shards}", f"--data.predict={listing}", f"--writer.output_dir={predictions}"]
     argv += ["--writer.metrics=false", "--writer.save_tokens=true"]
     if temperature is not None:
-        argv.append(f"--writer.temperature={temperature}")
-    argv += [f"--writer.{option}" for option in writer]
-    tool(*argv, threads=threads)
+        argv.append(f"--writer.sampling.temperature={temperature}")
+    from mwl.predict.sampling import writer_flag
+
+    argv += [writer_flag(option) for option in writer]
+    FRESH_PROCESS(MWL, *argv, threads=threads)
     return predictions
 
 
 def evaluate(pred: Path, ref: Path, json_path: Path) -> dict:
-    tool("evaluate", str(pred), str(ref), "--json", str(json_path))
+    FRESH_PROCESS(MWL_DATA, "evaluate", str(pred), str(ref), "--json", str(json_path))
     return json.loads(json_path.read_text())
 
 
@@ -191,7 +179,7 @@ def baselines(heldout_dir: Path, out: Path) -> dict:
         ("qem_50", ["--method", "qem", "--faces-ratio", "0.5"]),
     ):
         folder = out / "baselines" / name
-        tool("baseline", str(heldout_dir), str(folder), *argv)
+        FRESH_PROCESS(MWL_DATA, "baseline", str(heldout_dir), str(folder), *argv)
         report = evaluate(folder, heldout_dir, out / "baselines" / f"{name}.json")
         results[name] = {
             "median": report["median"],
@@ -230,13 +218,6 @@ def output_stats(predictions: Path, report: dict) -> dict:
         if records
         else 0,
     }
-
-
-def render_sheet(predictions: Path, heldout: list[Path], path: Path, rows: int, title: str) -> None:
-    chosen = [p for p in heldout if (predictions / f"{p.stem}.obj").is_file()][:rows]
-    argv = ["render", *[str(predictions / f"{p.stem}.obj") for p in chosen], "--reference"]
-    argv += [*[str(p) for p in chosen], "--out", str(path), "--title", title, "--cell-size", "200"]
-    tool(*argv)
 
 
 def ship(checkpoint: Path, target: Path, cleared: tuple[str, ...] = ()) -> Path:
@@ -359,7 +340,8 @@ def main(argv: list[str] | None = None) -> int:
         "--writer",
         nargs="*",
         default=[],
-        help="more sampling settings for mwl predict, e.g. orient=true top_p=0.9 (as --writer.KEY=VALUE)",
+        help="more writer settings for mwl predict, e.g. orient=true top_p=0.9 (--writer.sampling.KEY=VALUE for a"
+        " sampling field, else --writer.KEY=VALUE)",
     )
     parser.add_argument("--no-train", action="store_true", help="reuse the last run's checkpoint in --work")
     parser.add_argument(
@@ -415,7 +397,8 @@ def main(argv: list[str] | None = None) -> int:
     outputs = output_stats(predictions, report)
     base = baselines(heldout_dir, out)
     sheet = out / "sheet.png"
-    render_sheet(predictions, heldout, sheet, args.sheet_rows, f"bench_learning: {training['steps']} steps")
+    shown = predicted(predictions, heldout)[: args.sheet_rows]
+    render_sheet(FRESH_PROCESS, predictions, shown, sheet, f"bench_learning: {training['steps']} steps", 200)
 
     import torch
 

@@ -158,9 +158,11 @@ def sample_job(checkpoint: Path, heldout: Path, folder: Path, seed: int, writer:
     if all((folder / f"{name}.json").is_file() for name in names):
         return None
     argv = [sys.executable, "-m", "mwl.cli", "predict", "-c", str(LEARNING), "--ckpt_path", str(checkpoint)]
-    argv += [f"--data.predict={heldout}", f"--writer.output_dir={folder}", f"--writer.seed={seed}"]
+    argv += [f"--data.predict={heldout}", f"--writer.output_dir={folder}", f"--writer.sampling.seed={seed}"]
     argv += ["--writer.metrics=false", "--writer.save_tokens=true"]
-    argv += [f"--writer.{option}" for option in writer]
+    from mwl.predict.sampling import writer_flag
+
+    argv += [writer_flag(option) for option in writer]
     return argv, folder.parent / f"{folder.name}.log"
 
 

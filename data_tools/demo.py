@@ -1,6 +1,6 @@
 """`just demo`: synth meshes -> generate meshes for them with a trained model -> render sheet + table.
 
-Every stage is the command a user would run (the same modules, called in-process):
+Every stage is the command a user would run, in this process (``data_tools.pipeline``):
 
 1. ``mwl-data synth``   procedural CAD-like meshes (150-600 faces) in ``WORK/meshes``;
 2. with ``--train`` only: ``mwl-data prepare`` all but the last ``--holdout`` meshes into
@@ -21,7 +21,6 @@ finished outputs). ``--fresh`` deletes the work folder first. Writes
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import logging
 import math
@@ -31,6 +30,19 @@ import sys
 import time
 from pathlib import Path
 
+from data_tools.pipeline import (
+    IN_PROCESS,
+    MWL,
+    MWL_DATA,
+    predicted,
+    prepare_shards,
+    render_sheet,
+    synth_args,
+    synth_meshes,
+    synthesised,
+    write_listing,
+)
+
 REPO = Path(__file__).resolve().parents[1]
 TINY = REPO / "configs" / "tiny.yaml"
 LEARNING = REPO / "configs" / "learning.yaml"
@@ -38,73 +50,24 @@ SHIPPED = REPO / "checkpoints" / "learning.ckpt"  # written by `python -m benchm
 PARTITION = "4,8"  # must match model.arch.partition in configs/tiny.yaml and configs/learning.yaml
 
 
-def run_stage(module_name: str, argv: list[str]) -> None:
-    """Run one ``mwl-data`` sub-command module with command-line arguments; raise when it fails."""
-    module = importlib.import_module(module_name)
-    parser = argparse.ArgumentParser(prog=f"mwl-data {module_name.rsplit('.', 1)[-1]}")
-    module.add_arguments(parser)
-    code = module.main(parser.parse_args(argv))
-    if code:
-        raise RuntimeError(f"{module_name} {' '.join(argv)} failed with exit code {code}")
-
-
 def synth(work: Path, count: int, seed: int) -> list[Path]:
     meshes = work / "meshes"
-    index = meshes / "synth.json"
-    if not (index.is_file() and len(json.loads(index.read_text())["meshes"]) == count):
-        run_stage(
-            "data_tools.synth",
-            [
-                str(meshes),
-                "--count",
-                str(count),
-                "--seed",
-                str(seed),
-                "--min-faces",
-                "150",
-                "--max-faces",
-                "600",
-            ],
-        )
-    return sorted(meshes.glob("synth-*.obj"))
+    if not synthesised(meshes, count):
+        IN_PROCESS(MWL_DATA, *synth_args(meshes, count, seed))
+    return synth_meshes(meshes)
 
 
 def prepare(work: Path, train_meshes: list[Path]) -> Path:
-    listing = work / "train.txt"
-    listing.write_text("".join(f"{p.resolve()}\n" for p in train_meshes))
-    shards = work / "shards"
-    run_stage(
-        "data_tools.prepare",
-        [
-            str(listing),
-            str(shards),
-            "--tokenizer-partition",
-            PARTITION,
-            "--min-faces",
-            "100",
-            "--max-faces",
-            "800",
-            "--augment",
-            "2",
-            "--points",
-            "2048",
-            "--val-fraction",
-            "0.1",
-            "--samples-per-shard",
-            "16",
-            "--quiet",
-        ],
-    )
-    return shards
+    options = ["--min-faces", "100", "--max-faces", "800", "--augment", "2", "--points", "2048"]
+    options += ["--val-fraction", "0.1", "--samples-per-shard", "16", "--quiet"]
+    return prepare_shards(IN_PROCESS, train_meshes, work / "train.txt", work / "shards", PARTITION, *options)
 
 
 def fit(work: Path, max_steps: int | None) -> dict:
-    from mwl.cli import cli
-
     args = ["fit", "-c", str(TINY), "--ckpt_path", "last", *_paths(work)]
     if max_steps is not None:
         args.append(f"--trainer.max_steps={max_steps}")
-    trainer = cli(args).trainer
+    trainer = IN_PROCESS(MWL, *args).trainer
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith(("train/", "val/"))}
     return {"steps": trainer.global_step, "metrics": metrics}
 
@@ -119,10 +82,7 @@ def predict(
     """``mwl predict`` on ``held_back`` with ``checkpoint`` (``configs/learning.yaml``), or with the
     tiny model trained in ``work`` when ``checkpoint`` is None; ``max_rows`` bounds the decoding,
     ``candidates`` the writer's best of n (``None``: the config's)."""
-    from mwl.cli import cli
-
-    listing = work / "heldout.txt"
-    listing.write_text("".join(f"{p.resolve()}\n" for p in held_back))
+    listing = write_listing(work / "heldout.txt", held_back)
     # predict skips finished outputs; the demo shows what this code and model make, so none are kept
     shutil.rmtree(work / "predictions", ignore_errors=True)
     if checkpoint is None:
@@ -137,10 +97,10 @@ def predict(
         ]
         args.append("--trainer.logger=false")
     if max_rows is not None:
-        args.append(f"--writer.max_steps={max_rows}")
+        args.append(f"--writer.sampling.max_steps={max_rows}")
     if candidates is not None:
-        args.append(f"--writer.candidates={candidates}")
-    cli(["predict", *args, f"--data.predict={listing}"])
+        args.append(f"--writer.sampling.candidates={candidates}")
+    IN_PROCESS(MWL, "predict", *args, f"--data.predict={listing}")
     records = []
     for path in held_back:
         record_path = work / "predictions" / f"{path.stem}.json"
@@ -159,15 +119,11 @@ def _paths(work: Path) -> list[str]:
 
 
 def render(work: Path, held_back: list[Path], title: str) -> Path | None:
-    """``mwl-data render`` of the outputs beside their inputs: ``WORK/sheet.png``."""
-    pairs = [(work / "predictions" / f"{p.stem}.obj", p) for p in held_back]
-    pairs = [(out, ref) for out, ref in pairs if out.is_file()]
-    if not pairs:
+    """``mwl-data render`` of the outputs beside their inputs: ``WORK/sheet.png`` (None: no outputs)."""
+    shown = predicted(work / "predictions", held_back)
+    if not shown:
         return None
-    sheet = work / "sheet.png"
-    argv = [str(out) for out, _ in pairs] + ["--reference", *[str(ref) for _, ref in pairs]]
-    run_stage("data_tools.render", [*argv, "--out", str(sheet), "--title", title, "--cell-size", "220"])
-    return sheet
+    return render_sheet(IN_PROCESS, work / "predictions", shown, work / "sheet.png", title, 220)
 
 
 def _faces_of(path: Path) -> int:

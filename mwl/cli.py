@@ -32,7 +32,7 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.cli import ArgsType, LightningArgumentParser, LightningCLI
 
 from mwl.data import MeshDataModule
-from mwl.lit import MeshWeaverModule, upgrade_hparams
+from mwl.lit import MeshWeaverModule
 from mwl.model.config import ModelConfig
 from mwl.model.memory import BatchCost
 from mwl.predict import MeshPredictionWriter
@@ -54,8 +54,23 @@ jsonargparse.set_parsing_settings(docstring_parse_attribute_docstrings=True)
 
 
 class MeshWeaverCLI(LightningCLI):
-    """LightningCLI with the checkpoint and writer groups, the ``--preset`` starting point
-    of the architecture, and checkpoints of every format version (see the module docstring)."""
+    """LightningCLI with the typed ``model.arch`` group, the checkpoint and writer groups and
+    the ``--preset`` starting point of the architecture (see the module docstring)."""
+
+    def add_core_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
+        """LightningCLI's trainer, model and data groups, ``model.arch`` added as the
+        ``ModelConfig`` group itself (every field an option, with its docstring in ``--help``;
+        default: the tiny preset), first as in the signature. The module's ``arch=None`` (the
+        tiny preset or ``init_weights``' architecture) is for Python callers: here the
+        architecture is always resolved (:meth:`parse_arguments`), and an optional group would
+        hide its fields from ``--help``."""
+        parser.add_lightning_class_args(self.trainer_class, "trainer")
+        parser.set_defaults({f"trainer.{k}": v for k, v in self.trainer_defaults.items() if k != "callbacks"})
+        parser.add_class_arguments(ModelConfig, "model.arch", default=ModelConfig.preset("tiny"))
+        parser.add_class_arguments(
+            self.model_class, "model", fail_untyped=False, sub_configs=True, skip={"arch"}
+        )
+        parser.add_lightning_class_args(self.datamodule_class, "data")
 
     def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
         parser.add_argument(
@@ -94,22 +109,6 @@ class MeshWeaverCLI(LightningCLI):
         subcommand = self.config.get("subcommand")
         init = self.config_init[subcommand] if subcommand else self.config_init
         self.datamodule.attach(self.model.config, init["writer"], cost=BatchCost)
-
-    def _parse_ckpt_path(self) -> None:
-        """Restore the ``model`` group from ``--ckpt_path``'s hyper-parameters (as LightningCLI
-        does), upgraded first when the checkpoint predates the typed ``model.arch``."""
-        import torch
-
-        subcommand = self.config.get("subcommand")
-        ckpt_path = self.config[subcommand].get("ckpt_path") if subcommand else None
-        if not ckpt_path or not Path(ckpt_path).is_file():
-            return
-        checkpoint = torch.load(ckpt_path, weights_only=True, map_location="cpu", mmap=True)  # hparams only
-        hparams = dict(checkpoint.get("hyper_parameters", {}))
-        hparams.pop("_instantiator", None)
-        if hparams:
-            hparams = upgrade_hparams(hparams, source=str(ckpt_path))
-            self.config = self.parser.parse_object({subcommand: {"model": hparams}}, self.config)
 
 
 def _starting_arch(group: jsonargparse.Namespace) -> ModelConfig | None:

@@ -20,7 +20,6 @@ import math
 import os
 import time
 from dataclasses import asdict, replace
-from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +30,6 @@ from lightning.pytorch.plugins.io import TorchCheckpointIO
 from mwl.batch import MeshBatch, PreferenceBatch
 from mwl.io import atomic_write
 from mwl.model import MeshWeaver, ModelConfig
-from mwl.model.config import TINY
 from mwl.model.generate import DEFAULT_SAMPLING
 from mwl.predict import GenerationProgress, PredictBatch, SamplingConfig, candidate_name, input_seed
 from mwl.preference import PreferenceConfig, frozen_reference, preference_loss
@@ -42,9 +40,10 @@ class MeshWeaverModule(L.LightningModule):
     """MeshWeaver with AdamW, linear warm-up and cosine decay (paper: 1e-4 -> 1e-5).
 
     Args:
-        arch: The architecture. Default: the ``tiny`` preset, or with ``init_weights`` the
-            source's architecture. From Python: ``MeshWeaverModule(ModelConfig.preset("small",
-            dim=384))``.
+        arch: The architecture; ``None``: the ``tiny`` preset, or with ``init_weights`` the
+            source's architecture (on the command line it is always resolved: ``--preset``,
+            ``--model.init_weights``, :mod:`mwl.cli`). From Python:
+            ``MeshWeaverModule(ModelConfig.preset("small", dim=384))``.
         lr: Peak learning rate, reached after ``warmup_steps``.
         min_lr: Final learning rate of the cosine decay.
         warmup_steps: Linear warm-up steps from 0 to ``lr``.
@@ -72,7 +71,7 @@ class MeshWeaverModule(L.LightningModule):
 
     def __init__(
         self,
-        arch: ModelConfig = TINY,
+        arch: ModelConfig | None = None,
         lr: float = 1e-4,
         min_lr: float = 1e-5,
         warmup_steps: int = 1000,
@@ -86,17 +85,19 @@ class MeshWeaverModule(L.LightningModule):
         super().__init__()
         if not 0 <= min_lr <= lr:
             raise ValueError(f"need 0 <= min_lr <= lr, got min_lr={min_lr}, lr={lr}")
-        if not isinstance(arch, ModelConfig):
-            raise TypeError(f"arch must be a ModelConfig, got {type(arch).__name__}")
-        if isinstance(preference, dict):  # Lightning's load_from_checkpoint passes the saved dict
+        if isinstance(arch, dict):  # Lightning's load_from_checkpoint passes the saved dicts
+            arch = ModelConfig.from_dict(arch)
+        if isinstance(preference, dict):
             preference = PreferenceConfig(**preference)
+        if arch is not None and not isinstance(arch, ModelConfig):
+            raise TypeError(f"arch must be a ModelConfig, got {type(arch).__name__}")
         if preference is not None and (preference.reference or init_weights) is None:
             raise ValueError(
                 "model.preference needs a reference model: set preference.reference or init_weights"
             )
         start = read_pretrained(init_weights) if init_weights else None
-        if start is not None and arch is TINY:  # not given: the source's architecture
-            arch = ModelConfig.from_dict(start.model)
+        if arch is None:
+            arch = ModelConfig.from_dict(start.model) if start is not None else ModelConfig.preset("tiny")
         self.save_hyperparameters()
         self.hparams["init_weights"] = None  # the weights travel in the checkpoint itself
         if preference is not None and preference.reference is None:  # a resumed run finds it again
@@ -106,24 +107,14 @@ class MeshWeaverModule(L.LightningModule):
         self._reference: list[torch.nn.Module] = []  # the frozen reference, built on first use
         self.init_weights_steps = start.steps if start is not None else 0
         self.sampling: SamplingConfig = DEFAULT_SAMPLING  # predict_step's; the writer hands its own over
-        self._build(replace(arch))  # a copy: the default is shared
+        self.config = replace(arch)  # a copy: later changes to the caller's do not reach the model
+        self.hparams["arch"] = self.config.to_dict()  # plain values: checkpoints load with weights_only
+        self.tokenizer = self.config.tokenizer()  # what the model reads and writes (= the shards' stats.json)
+        self.model = MeshWeaver(self.config)
+        if compile:
+            compile_blocks(self.model)
         if start is not None:
             load_state(self.model, start)
-
-    def _build(self, config: ModelConfig) -> None:
-        """Make ``config`` this module's architecture: its hyper-parameter (plain values, so
-        checkpoints load with ``weights_only=True``), tokenizer and freshly built model."""
-        self.config = config
-        self.hparams["arch"] = config.to_dict()
-        self.__dict__.pop("tokenizer", None)  # the cached property follows the config
-        self.model = MeshWeaver(config)
-        if self.hparams.get("compile"):
-            compile_blocks(self.model)
-
-    @cached_property
-    def tokenizer(self):
-        """The tokenizer this model reads and writes (must match the shards' ``stats.json``)."""
-        return self.config.tokenizer()
 
     def setup(self, stage: str) -> None:
         """Write checkpoints whole or not at all (:class:`AtomicCheckpointIO`), unless the
@@ -269,23 +260,21 @@ class MeshWeaverModule(L.LightningModule):
         checkpoint["init_weights_steps"] = self.init_weights_steps
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Before the weights are loaded: take the step count behind the run's start, and the
-        checkpoint's architecture when this module was built without it (Lightning's
-        ``load_from_checkpoint`` of a checkpoint written before the typed ``arch``, whose
-        hyper-parameters it cannot pass on)."""
-        # a checkpoint from before this key keeps what __init__ read from its init_weights
-        if "init_weights_steps" in checkpoint:
-            self.init_weights_steps = int(checkpoint["init_weights_steps"])
-        saved = checkpoint.get("model_config")
-        saved = ModelConfig.from_dict(saved) if saved is not None else self.config
-        if saved == self.config:
-            return
-        if self._trainer is not None:  # the optimizer already holds this model's parameters
+        """Before the weights are loaded: take the step count behind the run's start, and check
+        that the checkpoint holds this module's architecture (a clear error instead of a list of
+        mismatched tensor shapes)."""
+        self.init_weights_steps = int(checkpoint.get("init_weights_steps", 0))
+        hparams = checkpoint.get("hyper_parameters", {})
+        if "arch" not in hparams:
+            raise ValueError(
+                "the checkpoint's hyper-parameters hold no model arch (a checkpoint written before"
+                " the typed architecture, which this version does not read)"
+            )
+        if ModelConfig.from_dict(checkpoint.get("model_config", hparams["arch"])) != self.config:
             raise ValueError(
                 "the checkpoint's architecture differs from the configured model.arch; resume with"
                 " --ckpt_path PATH (which restores the checkpoint's model group) or the same config"
             )
-        self._build(saved)
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
@@ -382,20 +371,6 @@ def compile_blocks(model: torch.nn.Module) -> int:
     for block in blocks:
         block.compile(dynamic=True)
     return len(blocks)
-
-
-def upgrade_hparams(hparams: dict[str, Any], source: str = "checkpoint") -> dict[str, Any]:
-    """A checkpoint's hyper-parameters in today's form: those written before the typed
-    ``arch`` (a ``preset`` name plus an ``overrides`` dict) become one resolved ``arch``."""
-    if "arch" in hparams:
-        return hparams
-    upgraded = dict(hparams)
-    preset, overrides = upgraded.pop("preset", "tiny"), upgraded.pop("overrides", None) or {}
-    try:
-        upgraded["arch"] = ModelConfig.preset(preset, **overrides).to_dict()
-    except (TypeError, ValueError) as error:
-        raise ValueError(f"{source}: cannot read its model hyper-parameters ({error})") from error
-    return upgraded
 
 
 def lr_factor(step: int, warmup_steps: int, decay_steps: int, floor: float) -> float:

@@ -81,8 +81,7 @@ def _load_checkpoint(path: Path, mmap: bool = False) -> dict:
 
 
 def _checkpoint_model(checkpoint: dict, path: Path) -> dict[str, Any]:
-    hparams = checkpoint.get("hyper_parameters", {})
-    model = checkpoint.get("model_config") or hparams.get("arch") or hparams.get("overrides")
+    model = checkpoint.get("model_config") or checkpoint.get("hyper_parameters", {}).get("arch")
     if not model:
         raise ValueError(f"{path}: the checkpoint holds no resolved model config")
     return dict(model)
@@ -96,16 +95,9 @@ def _read_checkpoint(path: Path) -> Pretrained:
         for key, value in checkpoint["state_dict"].items()
         if key.startswith(LIGHTNING_PREFIX)
     }
-    steps = int(checkpoint.get("global_step", 0)) + _steps_before(checkpoint)
+    # the steps of the run's own starting point (init_weights) count too: 0 from scratch
+    steps = int(checkpoint.get("global_step", 0)) + int(checkpoint.get("init_weights_steps", 0))
     return Pretrained(model, checkpoint.get("tokenizer"), state, steps, str(path))
-
-
-def _steps_before(checkpoint: dict) -> int:
-    """Steps of the starting point a checkpoint's run began from (0 when it began from scratch)."""
-    if "init_weights_steps" in checkpoint:
-        return int(checkpoint["init_weights_steps"])
-    start = checkpoint.get("hyper_parameters", {}).get("init_weights")
-    return read_pretrained(start).steps if start and Path(start).exists() else 0
 
 
 def _folder_config(folder: Path, source: str) -> dict[str, Any]:

@@ -77,12 +77,13 @@ def test_every_shipped_config_loads(config: Path, capsys) -> None:
     # the paper's temperature, except the small learning model (and its post-training), measured
     # best at 0.85 with the guards
     learning = config.name in ("learning.yaml", "posttrain.yaml")
-    assert printed["writer"]["temperature"] == (0.85 if learning else 0.5)
+    sampling = printed["writer"]["sampling"]  # one nested SamplingConfig
+    assert sampling["temperature"] == (0.85 if learning else 0.5)
     # the paper config samples under the paper's protocol (no guard, no repair); the others guard
     paper = config.name == "paper.yaml"
     assert printed["writer"]["protocol"] == ("paper" if paper else "mwl")
-    assert printed["writer"]["orient"] is not paper and printed["writer"]["rewind"] is not paper
-    assert printed["writer"]["surface"] == learning
+    assert sampling["orient"] is not paper and printed["writer"]["rewind"] is not paper
+    assert sampling["surface"] == learning
     if config.name == "posttrain.yaml":  # DPO on pairs against the frozen learning model
         assert printed["model"]["preference"]["beta"] > 0 and printed["data"]["pairs"] is True
         assert printed["model"]["init_weights"] == "checkpoints/learning_pretrained.ckpt"
@@ -101,7 +102,7 @@ def test_every_shipped_config_loads(config: Path, capsys) -> None:
         assert (printed["model"]["lr"], printed["model"]["min_lr"]) == (1e-4, 1e-5)
         evaluation = [c for c in trainer["callbacks"] if c["class_path"].endswith("GenerationEval")][0]
         assert evaluation["init_args"]["protocol"] == printed["writer"]["protocol"]
-        assert evaluation["init_args"]["max_steps"] is None  # twice each reference: 16K faces fit
+        assert evaluation["init_args"]["sampling"]["max_steps"] is None  # twice each reference: 16K faces fit
         # the paper as published: its head, loss, pooling, traversal and pruning
         published = (False, False, 0, "paper", 0.5)
         chosen = (
@@ -116,9 +117,36 @@ def test_every_shipped_config_loads(config: Path, capsys) -> None:
 
 def test_command_line_overrides_the_config(capsys) -> None:
     printed = printed_config(
-        capsys, "-c", str(REPO / "configs" / "tiny.yaml"), "--writer.temperature", "0.2", "--model.lr", "0.01"
+        capsys,
+        "-c",
+        str(REPO / "configs" / "tiny.yaml"),
+        "--writer.sampling.temperature",
+        "0.2",
+        "--writer.sampling.candidates=3",
+        "--model.lr",
+        "0.01",
     )
-    assert printed["writer"]["temperature"] == 0.2 and printed["model"]["lr"] == 0.01
+    sampling = printed["writer"]["sampling"]
+    assert (sampling["temperature"], sampling["candidates"], printed["model"]["lr"]) == (0.2, 3, 0.01)
+    assert sampling["max_faces"] == 1000  # the config's other sampling fields stay
+
+
+def test_sampling_group_merges_over_configs(capsys, tmp_path: Path) -> None:
+    """A config that sets a few sampling fields under ``writer:`` (or under a GenerationEval's
+    ``init_args``) changes only those: the rest of the nested group keeps the earlier config's."""
+    overlay = tmp_path / "overlay.yaml"
+    overlay.write_text("writer:\n  sampling: {temperature: 0.7, top_k: 8}\n")
+    printed = printed_config(capsys, "-c", str(REPO / "configs" / "learning.yaml"), "-c", str(overlay))
+    sampling = printed["writer"]["sampling"]
+    assert (sampling["temperature"], sampling["top_k"], sampling["candidates"], sampling["surface"]) == (
+        0.7,
+        8,
+        4,
+        True,
+    )
+    printed = printed_config(capsys, "-c", str(REPO / "configs" / "paper.yaml"))
+    evaluation = [c for c in printed["trainer"]["callbacks"] if c["class_path"].endswith("GenerationEval")][0]
+    assert evaluation["init_args"]["sampling"]["orient"] is False
 
 
 def test_help_documents_every_architecture_field(capsys) -> None:
@@ -161,6 +189,57 @@ def test_init_weights_starts_the_architecture(tmp_path: Path, capsys) -> None:
     assert arch == dataclasses.replace(source.config, prune_subvolumes=0.5)
 
 
+def _saved(path: Path, hparams: dict, module) -> Path:
+    """A checkpoint as far as ``--ckpt_path``'s restoring of the model group reads it."""
+    checkpoint = {"state_dict": module.state_dict(), "hyper_parameters": hparams}
+    module.on_save_checkpoint(checkpoint)
+    torch.save(checkpoint, path)
+    return path
+
+
+def _parsed(monkeypatch, *args: str):
+    """The config ``cli(args)`` would instantiate (after ``--ckpt_path`` restored the model group)."""
+    from mwl.cli import MeshWeaverCLI
+
+    class Parsed(Exception):
+        pass
+
+    def stop(self) -> None:
+        raise Parsed(self.config)
+
+    monkeypatch.setattr(MeshWeaverCLI, "before_instantiate_classes", stop)
+    with pytest.raises(Parsed) as parsed:
+        cli(list(args))
+    return parsed.value.args[0]
+
+
+def test_ckpt_path_restores_the_model_group(tmp_path: Path, monkeypatch) -> None:
+    """LightningCLI restores the checkpoint's hyper-parameters over the config: the typed
+    ``model.arch`` (not the config's preset) and the optimiser settings."""
+    from mwl.lit import MeshWeaverModule
+
+    source = MeshWeaverModule(ModelConfig.preset("tiny", dim=96, partition=(4, 8)), lr=3e-4)
+    path = _saved(tmp_path / "a.ckpt", dict(source.hparams), source)
+    config = _parsed(monkeypatch, "predict", "-c", str(REPO / "configs" / "tiny.yaml"), f"--ckpt_path={path}")
+    model = config["predict"]["model"]
+    assert ModelConfig.from_dict(model["arch"].as_dict()) == source.config and model["lr"] == 3e-4
+
+
+def test_a_checkpoint_without_the_typed_architecture_is_refused_clearly(tmp_path: Path, capsys) -> None:
+    """A checkpoint from before the typed ``model.arch`` (a ``preset`` plus ``overrides``) is not
+    read: the error names the checkpoint's hyper-parameters and the key it does not know."""
+    from mwl.lit import MeshWeaverModule
+
+    source = MeshWeaverModule(ModelConfig.preset("tiny", partition=(4, 8)))
+    old = {"preset": "tiny", "overrides": source.config.to_dict(), "lr": 1e-4}
+    path = _saved(tmp_path / "old.ckpt", old, source)
+    with pytest.raises(SystemExit) as done:
+        cli(["predict", f"--ckpt_path={path}"])
+    err = capsys.readouterr().err
+    assert done.value.code != 0
+    assert "Parsing of ckpt_path hyperparameters failed" in err and "model.overrides" in err
+
+
 @pytest.mark.slow
 def test_fit_validate_test_predict_through_the_cli(tmp_path: Path) -> None:
     meshes = small_meshes(6)
@@ -178,7 +257,7 @@ def test_fit_validate_test_predict_through_the_cli(tmp_path: Path) -> None:
         f"--trainer.logger.init_args.save_dir={tmp_path / 'runs'}",
         f"--checkpoint.dirpath={tmp_path / 'ckpt'}",
         f"--writer.output_dir={tmp_path / 'out'}",
-        "--writer.max_steps=40",
+        "--writer.sampling.max_steps=40",
         "--writer.metrics_preset=bpt",
         "--trainer.enable_progress_bar=false",
     ]
@@ -198,7 +277,15 @@ def test_fit_validate_test_predict_through_the_cli(tmp_path: Path) -> None:
     test = cli(["test", *common, f"--ckpt_path={last}"])
     assert "test/acc_l0" in test.trainer.callback_metrics
 
-    cli(["predict", *common, f"--ckpt_path={last}", f"--data.predict={inputs}", "--writer.temperature=0"])
+    cli(
+        [
+            "predict",
+            *common,
+            f"--ckpt_path={last}",
+            f"--data.predict={inputs}",
+            "--writer.sampling.temperature=0",
+        ]
+    )
     written = sorted(p.stem for p in (tmp_path / "out").glob("*.json"))
     assert written == ["part0", "part1", "scan"]
     record = json.loads((tmp_path / "out" / "part0.json").read_text())
@@ -215,7 +302,7 @@ def test_fit_validate_test_predict_through_the_cli(tmp_path: Path) -> None:
             *common_exported,
             f"--model.init_weights={tmp_path / 'export'}",
             f"--data.predict={inputs}",
-            "--writer.temperature=0",
+            "--writer.sampling.temperature=0",
             "--writer.save_tokens=true",
         ]
     )
@@ -225,7 +312,7 @@ def test_fit_validate_test_predict_through_the_cli(tmp_path: Path) -> None:
             *common,
             f"--ckpt_path={last}",
             f"--data.predict={inputs}",
-            "--writer.temperature=0",
+            "--writer.sampling.temperature=0",
             f"--writer.output_dir={tmp_path / 'out-ckpt'}",
             "--writer.save_tokens=true",
         ]
@@ -233,21 +320,6 @@ def test_fit_validate_test_predict_through_the_cli(tmp_path: Path) -> None:
     for name in ("part0", "part1", "scan"):
         exported = np.load(tmp_path / "out-exported" / f"{name}.tokens.npy")
         assert np.array_equal(exported, np.load(tmp_path / "out-ckpt" / f"{name}.tokens.npy")), name
-
-    # a checkpoint from before the typed architecture (preset + overrides) still predicts the same
-    legacy = torch.load(last, weights_only=True)
-    hparams = legacy["hyper_parameters"]
-    hparams["preset"], hparams["overrides"] = "tiny", hparams.pop("arch")
-    torch.save(legacy, tmp_path / "legacy.ckpt")
-    out_legacy = tmp_path / "out-legacy"
-    argv = [a for a in common if not a.startswith("--writer.output_dir")] + [
-        f"--writer.output_dir={out_legacy}"
-    ]
-    argv += [f"--ckpt_path={tmp_path / 'legacy.ckpt'}", f"--data.predict={inputs}", "--writer.temperature=0"]
-    cli(["predict", *argv, "--writer.save_tokens=true"])
-    for name in ("part0", "part1", "scan"):
-        tokens = np.load(out_legacy / f"{name}.tokens.npy")
-        assert np.array_equal(tokens, np.load(tmp_path / "out-ckpt" / f"{name}.tokens.npy")), name
 
 
 def test_help_names_the_export_subcommand(capsys):

@@ -1,8 +1,11 @@
-"""`just demo` on the shipped checkpoint: synth -> predict -> render sheet -> summary (small and bounded)."""
+"""`just demo` on the shipped checkpoint: synth -> predict -> render sheet -> summary (small and bounded),
+and the stage runner it shares with the learning benchmark (``data_tools.pipeline``)."""
 
 from __future__ import annotations
 
 import json
+
+import pytest
 
 from data_tools.demo import SHIPPED, main
 
@@ -25,3 +28,31 @@ def test_demo_generates_with_the_shipped_checkpoint_and_renders_a_sheet(tmp_path
     height, width = imread(summary["sheet"]).shape[:2]
     assert width == 2 * 3 * 220  # input and output, three views each
     assert height >= 2 * 220  # one row per held-back mesh
+
+
+def test_the_pipeline_runs_a_stage_in_this_process_or_a_fresh_one(tmp_path, monkeypatch):
+    """One runner for the demo (in this process) and the learning benchmark (a fresh process per
+    stage, its threads pinned): the same command line either way."""
+    import subprocess
+    import sys
+
+    from data_tools import pipeline
+
+    folder = tmp_path / "meshes"
+    pipeline.IN_PROCESS(pipeline.MWL_DATA, *pipeline.synth_args(folder, 1, 3), "--quiet")
+    assert pipeline.synthesised(folder, 1) and not pipeline.synthesised(folder, 2)
+    assert [p.name for p in pipeline.synth_meshes(folder)] == ["synth-0003-00000.obj"]
+    with pytest.raises(ValueError, match="fresh process"):
+        pipeline.IN_PROCESS(pipeline.MWL_DATA, "synth", "--help", threads=2)
+    with pytest.raises(ValueError, match="unknown tool"):
+        pipeline.command("mwl-dat", ["synth"])
+    runs = []
+    monkeypatch.setattr(subprocess, "run", lambda argv, **kwargs: runs.append((argv, kwargs)))
+    pipeline.FRESH_PROCESS(pipeline.MWL, "fit", "-c", "x.yaml", threads=2)
+    pipeline.FRESH_PROCESS(pipeline.MWL_DATA, "evaluate", "a", "b")
+    (fit, fit_options), (evaluate, evaluate_options) = runs
+    assert fit == [sys.executable, "-m", "mwl.cli", "fit", "-c", "x.yaml"]
+    assert evaluate == [sys.executable, "-m", "data_tools.cli", "evaluate", "a", "b"]
+    assert fit_options["env"]["OMP_NUM_THREADS"] == fit_options["env"]["MKL_NUM_THREADS"] == "2"
+    assert evaluate_options["env"] is None and fit_options["cwd"] == evaluate_options["cwd"] == pipeline.REPO
+    assert fit_options["check"] and evaluate_options["check"]

@@ -14,7 +14,7 @@ from torch import nn
 
 from benchmarks.wrapping import flatten_like_fsdp
 from mwl.data import MeshDataModule
-from mwl.lit import MeshWeaverModule, decay_groups, lr_factor, upgrade_hparams
+from mwl.lit import MeshWeaverModule, decay_groups, lr_factor
 from mwl.model import ModelConfig
 
 TINY = ModelConfig.preset("tiny", partition=(4, 8), cond_tokens=4)
@@ -36,8 +36,9 @@ def test_the_typed_architecture_builds_the_model() -> None:
     assert module.tokenizer.config()["partition"] == [8, 8]
     assert module.hparams.arch["dim"] == 32
     assert MeshWeaverModule().config == ModelConfig.preset("tiny")  # the default architecture
+    assert MeshWeaverModule({"dim": 32, "heads": 2}).config.dim == 32  # as load_from_checkpoint passes it
     with pytest.raises(TypeError, match="ModelConfig"):
-        MeshWeaverModule({"dim": 32})
+        MeshWeaverModule("small")
     with pytest.raises(ValueError, match="min_lr"):
         MeshWeaverModule(lr=1e-5, min_lr=1e-4)
 
@@ -50,39 +51,45 @@ def test_checkpoint_hyper_parameters_hold_the_resolved_architecture(monkeypatch)
     assert saved["arch"] == module.config.to_dict()  # every field, as plain values
     # a later version changes the preset: the checkpoint still rebuilds the same model
     monkeypatch.setitem(model_config.PRESETS, "tiny", {**model_config.PRESETS["tiny"], "cond_layers": 3})
-    kwargs = upgrade_hparams({k: v for k, v in saved.items() if not k.startswith("_")})
-    rebuilt = MeshWeaverModule(**{**kwargs, "arch": ModelConfig.from_dict(kwargs["arch"])})
+    rebuilt = MeshWeaverModule(**{k: v for k, v in saved.items() if not k.startswith("_")})
     assert rebuilt.config == module.config
     assert ModelConfig.preset("tiny", dim=32, heads=2) != module.config
 
 
-def test_load_from_checkpoint_reads_a_checkpoint_from_before_the_typed_architecture(tmp_path: Path) -> None:
+def _checkpoint(path: Path, module: MeshWeaverModule, hparams: dict) -> Path:
     import lightning
 
-    module = MeshWeaverModule(ModelConfig.preset("tiny", dim=32, heads=2, partition=(4, 8)))
     checkpoint = {
         "state_dict": module.state_dict(),
-        "hyper_parameters": {"preset": "tiny", "overrides": module.config.to_dict(), "lr": 1e-4},
+        "hyper_parameters": hparams,
         "pytorch-lightning_version": lightning.__version__,
     }
     module.on_save_checkpoint(checkpoint)
-    torch.save(checkpoint, tmp_path / "old.ckpt")
-    loaded = MeshWeaverModule.load_from_checkpoint(
-        tmp_path / "old.ckpt", map_location="cpu", weights_only=True
-    )
+    torch.save(checkpoint, path)
+    return path
+
+
+def test_load_from_checkpoint_restores_the_architecture_and_the_weights(tmp_path: Path) -> None:
+    module = MeshWeaverModule(ModelConfig.preset("tiny", dim=32, heads=2, partition=(4, 8)), lr=3e-4)
+    path = _checkpoint(tmp_path / "run.ckpt", module, dict(module.hparams))
+    loaded = MeshWeaverModule.load_from_checkpoint(path, map_location="cpu", weights_only=True)
     assert loaded.config == module.config and loaded.tokenizer.resolution == 32
+    assert loaded.hparams.lr == 3e-4
     for key, value in module.state_dict().items():
         assert torch.equal(loaded.state_dict()[key], value), key
 
 
-def test_checkpoints_from_before_the_typed_architecture_are_upgraded() -> None:
-    legacy = {"preset": "tiny", "overrides": {"dim": 32, "heads": 2}, "lr": 1e-3}
-    upgraded = upgrade_hparams(legacy)
-    assert "preset" not in upgraded and "overrides" not in upgraded and upgraded["lr"] == 1e-3
-    assert upgraded["arch"] == ModelConfig.preset("tiny", dim=32, heads=2).to_dict()
-    assert upgrade_hparams(upgraded) == upgraded  # today's form passes through
-    with pytest.raises(ValueError, match="old.ckpt.*dimm"):
-        upgrade_hparams({"preset": "tiny", "overrides": {"dimm": 3}}, source="old.ckpt")
+def test_a_checkpoint_without_the_typed_architecture_is_refused_clearly(tmp_path: Path) -> None:
+    """The format before the typed ``arch`` (a ``preset`` name plus ``overrides``) is not read."""
+    module = MeshWeaverModule(ModelConfig.preset("tiny", dim=32, heads=2, partition=(4, 8)))
+    old = {"preset": "tiny", "overrides": module.config.to_dict(), "lr": 1e-4}
+    path = _checkpoint(tmp_path / "old.ckpt", module, old)
+    with pytest.raises(ValueError, match="hold no model arch"):
+        MeshWeaverModule.load_from_checkpoint(path, map_location="cpu", weights_only=True)
+    # another architecture than the module's: named as such, not as mismatched tensor shapes
+    path = _checkpoint(tmp_path / "other.ckpt", module, dict(module.hparams))
+    with pytest.raises(ValueError, match="architecture differs"):
+        MeshWeaverModule.load_from_checkpoint(path, map_location="cpu", weights_only=True, arch=TINY)
 
 
 def test_optimizer_groups_and_schedule() -> None:
