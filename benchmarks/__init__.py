@@ -1,4 +1,8 @@
-"""Benchmarks of mwl (``just bench``); results in ``benchmarks/results/`` and BENCHMARKS.md."""
+"""Benchmarks of mwl (``just bench``); results in ``benchmarks/results/`` and BENCHMARKS.md.
+
+Where they run and write is here (``REPO``, ``RESULTS``, :func:`shared_meshes_dir`); what their
+reports share (the machine line, the heading, Markdown tables, timing, result files) is in
+:mod:`benchmarks.common`."""
 
 from __future__ import annotations
 
@@ -6,6 +10,7 @@ import os
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "benchmarks" / "results"  # every benchmark's Markdown section (and its figures)
 
 
 def shared_meshes_dir() -> Path:

@@ -10,19 +10,16 @@ batch of ``B`` meshes needs ``B / (t * rate)`` workers to be fed.
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import sys
 import time
-from pathlib import Path
+from functools import partial
 
 import numpy as np
 
-from benchmarks import shared_meshes_dir
-from benchmarks.run_all import machine
+from benchmarks import RESULTS, shared_meshes_dir
+from benchmarks.common import arguments, command_line, machine, publish, table_lines, time_calls
 
-REPO = Path(__file__).resolve().parents[1]
-RESULTS = REPO / "benchmarks" / "results"
 TARGETS = (1000, 4000, 16000)
 
 
@@ -54,11 +51,7 @@ def meshes() -> list[tuple[str, np.ndarray, np.ndarray]]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m benchmarks.bench_augment", description=__doc__.splitlines()[0]
-    )
-    parser.add_argument("--quick", action="store_true", help="fewer repeats")
-    args = parser.parse_args(argv)
+    args = arguments("bench_augment", __doc__, quick="fewer repeats").parse_args(argv)
     import torch
 
     torch.set_num_threads(1)
@@ -70,29 +63,21 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for name, vertices, faces in meshes():
         rng = np.random.default_rng(0)
-        augmentation.sample(vertices, faces, 8192, rng)  # warm-up
-        seconds = []
-        for _ in range(repeats):
-            start = time.process_time()
-            sample = augmentation.sample(vertices, faces, 8192, rng)
-            seconds.append(time.process_time() - start)
+        call = partial(augmentation.sample, vertices, faces, 8192, rng)
+        seconds, sample = time_calls(call, repeats, warmup=1, clock=time.process_time)
         median = statistics.median(seconds)
-        rows.append((name, len(faces), len(sample["tokens"]) if sample else 0, median))
+        n_rows = len(sample["tokens"]) if sample else 0
+        rows.append((name, f"{len(faces):,}", f"{n_rows:,}", f"{1000 * median:.1f}", f"{1 / median:.1f}"))
     lines = [
         "## Online augmentation (DataModule workers)",
         "",
-        f"`python -m benchmarks.bench_augment{' --quick' if args.quick else ''}` on {machine()}: CPU time of one",
+        f"`{command_line('bench_augment', quick=args.quick)}` on {machine()}: CPU time of one",
         "`OnlineAugmentation.sample` (rotation about y, scale 0.75-1.25 per axis, 16x8 partition, 8,192 points),",
         f"median of {repeats}.",
         "",
-        "| mesh | faces | token rows | ms / sample | samples / s per worker |",
-        "| --- | ---: | ---: | ---: | ---: |",
+        *table_lines("mesh | faces | token rows | ms / sample | samples / s per worker", rows, "lrrrr"),
     ]
-    for name, n_faces, n_rows, median in rows:
-        lines.append(f"| {name} | {n_faces:,} | {n_rows:,} | {1000 * median:.1f} | {1 / median:.1f} |")
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "augment.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    publish(RESULTS / "augment.md", lines)
     return 0
 
 

@@ -20,7 +20,6 @@ Writes ``benchmarks/results/collections.md``.
 
 from __future__ import annotations
 
-import argparse
 import json
 import shutil
 import subprocess
@@ -32,11 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks import shared_meshes_dir
-from benchmarks.run_all import machine
-
-REPO = Path(__file__).resolve().parents[1]
-RESULTS = REPO / "benchmarks" / "results" / "collections.md"
+from benchmarks import RESULTS, shared_meshes_dir
+from benchmarks.common import arguments, command_line, machine, markdown_table, utc_stamp, write_result
 
 
 def _mwl_data(*argv) -> float:
@@ -160,13 +156,11 @@ def real_meshes(work: Path) -> dict | None:
 
 
 def _table(title: str, rows: dict) -> str:
-    return f"### {title}\n\n| figure | value |\n| --- | ---: |\n" + "".join(
-        f"| {k} | {v} |\n" for k, v in rows.items()
-    )
+    return f"### {title}\n\n" + markdown_table("figure | value", rows.items(), "lr") + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = arguments("bench_collections", __doc__, quick="100 sources instead of --sources")
     parser.add_argument(
         "--out",
         type=Path,
@@ -174,7 +168,6 @@ def main(argv: list[str] | None = None) -> int:
         help="work folder for corpora and outputs (default: a temporary one)",
     )
     parser.add_argument("--sources", type=int, default=1000, help="size of the output grown by one")
-    parser.add_argument("--quick", action="store_true", help="100 sources instead of --sources")
     args = parser.parse_args(argv)
     if args.quick:
         args.sources = 100
@@ -192,14 +185,14 @@ def main(argv: list[str] | None = None) -> int:
     shared = real_meshes(args.out)
     if shared is not None:
         sections["The 107 real meshes at the paper's settings"] = shared
-    stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    command = command_line("bench_collections", "--out DIR", f"--sources {args.sources}")
     text = (
         "## Real collections (mwl-data prepare)\n\n"
-        f"Command: `python -m benchmarks.bench_collections --out DIR --sources {args.sources}`  \n"
-        f"Machine: {machine()}; date {stamp}\n\n"
+        f"Command: `{command}`  \n"
+        f"Machine: {machine()}; date {utc_stamp()}\n\n"
         + "\n".join(_table(title, rows) for title, rows in sections.items())
     )
-    RESULTS.write_text(text)
+    write_result(RESULTS / "collections.md", text)
     print(text)
     return 0
 

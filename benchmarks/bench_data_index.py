@@ -17,15 +17,17 @@ Writes ``benchmarks/results/data_index.md``.
 
 from __future__ import annotations
 
-import argparse
+import statistics
 import tarfile
 import tempfile
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
-RESULTS = Path(__file__).resolve().parent / "results"
+from benchmarks import RESULTS
+from benchmarks.common import arguments, command_line, machine, table_lines, time_calls, write_result
 
 
 def write_shard(folder: Path, count: int) -> Path:
@@ -56,27 +58,21 @@ def _npy(array: np.ndarray) -> bytes:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = arguments("bench_data_index", __doc__, quick="100 x 1,000 samples")
     parser.add_argument("--shards", type=int, default=1000)
     parser.add_argument("--per-shard", type=int, default=1000)
-    parser.add_argument("--quick", action="store_true", help="100 x 1,000 samples")
     args = parser.parse_args(argv)
     if args.quick:
         args.shards = min(args.shards, 100)
 
-    from benchmarks.run_all import machine
     from mwl.data import ShardIndex
     from mwl.schema import records_path, scan_shard
 
     with tempfile.TemporaryDirectory() as temp:
         root = Path(temp)
         shard = write_shard(root / "real", args.per_shard)
-        scan_shard(shard)  # warm the page cache
-        start = time.perf_counter()
-        repeats = 3
-        for _ in range(repeats):
-            scan_shard(shard)
-        scan_per_sample = (time.perf_counter() - start) / repeats / args.per_shard
+        scans, _ = time_calls(partial(scan_shard, shard), 3, warmup=1)  # the warm-up fills the page cache
+        scan_per_sample = statistics.fmean(scans) / args.per_shard
 
         table = records_path(shard).read_text()
         size = shard.stat().st_size
@@ -111,24 +107,27 @@ def main(argv: list[str] | None = None) -> int:
     lines = [
         "## Training index start-up",
         "",
-        f"`python -m benchmarks.bench_data_index{' --quick' if args.quick else ''}` — {machine()}.",
+        f"`{command_line('bench_data_index', quick=args.quick)}` — {machine()}.",
         "",
         f"Every rank indexes the shards before its first step. Scanning a {args.per_shard}-record shard"
         " (tar headers plus two `.npy` headers per record, warm page cache, local disk) against"
         f" reading the `.records.json` tables of a synthetic {samples:,}-sample index ({args.shards:,}"
         " shards; no tar was opened):",
         "",
-        "| index from | per sample | per million samples |",
-        "| --- | ---: | ---: |",
-        f"| tar scan | {scan_per_sample * 1e6:.1f} µs | {per_million_scan:.0f} s |",
-        f"| record tables | {table_seconds / samples * 1e6:.2f} µs | {per_million_table:.1f} s |",
+        *table_lines(
+            "index from | per sample | per million samples",
+            [
+                ("tar scan", f"{scan_per_sample * 1e6:.1f} µs", f"{per_million_scan:.0f} s"),
+                ("record tables", f"{table_seconds / samples * 1e6:.2f} µs", f"{per_million_table:.1f} s"),
+            ],
+            "lrr",
+        ),
         "",
         "A cold cache or a network file system makes the scan slower still (it seeks through every"
         " shard); the tables are read sequentially, one small JSON file per shard.",
         "",
     ]
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "data_index.md").write_text("\n".join(lines))
+    write_result(RESULTS / "data_index.md", "\n".join(lines))
     print("\n".join(lines))
     return 0
 

@@ -26,7 +26,6 @@ could not be mounted), grown back before the re-run.
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import os
@@ -42,10 +41,10 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from benchmarks import REPO
-from benchmarks.run_all import machine
+from benchmarks import REPO, RESULTS
+from benchmarks.common import arguments, heading, table_lines, write_result
 
-RESULTS = REPO / "benchmarks" / "results" / "faults.md"
+REPORT = RESULTS / "faults.md"
 THREADS = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
 POLL = 0.005  # seconds between looks at a running command's progress
 PAGE = 4096
@@ -207,7 +206,10 @@ def line_count(path: Path) -> int:
 
 def outputs_of_prepare(out: Path) -> dict[str, str]:
     """sha256 of every file a prepare run leaves in OUT itself (shards, record tables, index.json,
-    stats.json, wids indexes); ``.prepare/`` holds the journal and timings, not outputs."""
+    stats.json, wids indexes); ``.prepare/`` holds the journal and timings, not outputs. Empty
+    when OUT is absent."""
+    if not out.exists():
+        return {}
     return {p.name: sha256(p) for p in sorted(out.iterdir()) if p.is_file() and not p.name.endswith(".tmp")}
 
 
@@ -292,6 +294,18 @@ class Trial:
         return {"survived": self.survived, "lost": self.lost, **self.facts}
 
 
+@dataclass(frozen=True)
+class OutputJob:
+    """A job whose outputs are the files of one folder and whose documented recovery is the same
+    command again (``mwl-data prepare``, ``mwl predict``), as the faults that share a trial run it."""
+
+    name: str  # the uninterrupted run's log (setup/NAME.log)
+    folder: str  # and its OUT (setup/FOLDER)
+    command: Callable[[Path], list[str]]  # OUT -> the command writing there
+    progress: Callable[[Path], Callable[[], int]]  # OUT -> its progress, as the kill waits for it
+    outputs: Callable[[Path], dict[str, str]]  # OUT -> its outputs, by name, as compared
+
+
 class Bench:
     """The uninterrupted runs every fault compares against, made once per DIR, and the trials."""
 
@@ -324,68 +338,57 @@ class Bench:
 
     # -- corpus and shards
 
-    def meshes(self) -> Path:
-        def make() -> Path:
-            folder = self.setup / "meshes"
-            if not (folder / "synth.json").is_file():
-                synth = ["-m", "data_tools", "synth", str(folder), "--count", str(CORPUS["count"])]
-                synth += [
-                    "--seed",
-                    str(CORPUS["seed"]),
-                    "--min-faces",
-                    "150",
-                    "--max-faces",
-                    "600",
-                    "--quiet",
-                ]
-                run = launch(python(*synth), self.setup / "synth.log", self.env(self.setup))
-                if run.code != 0:
-                    raise RuntimeError(f"synth failed:\n{run.log[-2000:]}")
-            return folder
+    def _synth(self, folder: Path, spec: dict[str, int], log: str) -> Path:
+        """``spec["count"]`` synth meshes of 150-600 faces (seed ``spec["seed"]``) in ``folder``,
+        unless an earlier run of this DIR made them."""
+        if not (folder / "synth.json").is_file():
+            synth = ["-m", "data_tools", "synth", str(folder), "--count", str(spec["count"])]
+            synth += ["--seed", str(spec["seed"]), "--min-faces", "150", "--max-faces", "600", "--quiet"]
+            run = launch(python(*synth), self.setup / log, self.env(self.setup))
+            if run.code != 0:
+                raise RuntimeError(f"synth failed:\n{run.log[-2000:]}")
+        return folder
 
-        return self.once("meshes", make)
+    def meshes(self) -> Path:
+        return self.once("meshes", lambda: self._synth(self.setup / "meshes", CORPUS, "synth.log"))
 
     def inputs(self) -> Path:
         """The prediction inputs: 6 more synth meshes (their synth.json is no prediction input)."""
+        return self.once("inputs", lambda: self._synth(self.setup / "inputs", INPUTS, "inputs.log"))
 
-        def make() -> Path:
-            folder = self.setup / "inputs"
-            if not (folder / "synth.json").is_file():
-                synth = ["-m", "data_tools", "synth", str(folder), "--count", str(INPUTS["count"])]
-                synth += [
-                    "--seed",
-                    str(INPUTS["seed"]),
-                    "--min-faces",
-                    "150",
-                    "--max-faces",
-                    "600",
-                    "--quiet",
-                ]
-                run = launch(python(*synth), self.setup / "inputs.log", self.env(self.setup))
-                if run.code != 0:
-                    raise RuntimeError(f"synth failed:\n{run.log[-2000:]}")
-            return folder
-
-        return self.once("inputs", make)
+    def _uninterrupted(self, what: str, command: list[str], log: Path, progress: Callable[[], int]) -> Run:
+        """The run every trial of ``what`` compares against (its timeline too), in the folder of its
+        ``log`` (its TMPDIR there): it must succeed."""
+        run = launch(command, log, self.env(log.parent), progress=progress)
+        if run.code != 0:
+            raise RuntimeError(f"the uninterrupted {what} failed:\n{run.log[-3000:]}")
+        return run
 
     def prepare_command(self, out: Path) -> list[str]:
         return python("-m", "data_tools", "prepare", str(self.meshes()), str(out), *PREPARE_FLAGS)
 
-    def prepare_baseline(self) -> tuple[Path, Run, dict[str, str]]:
-        def make():
-            out = self.setup / "shards"
-            shutil.rmtree(out, ignore_errors=True)
-            run = launch(
-                self.prepare_command(out),
-                self.setup / "prepare.log",
-                self.env(self.setup),
-                progress=lambda: line_count(out / ".prepare" / "journal.jsonl"),
-            )
-            if run.code != 0:
-                raise RuntimeError(f"the uninterrupted prepare failed:\n{run.log[-3000:]}")
-            return out, run, outputs_of_prepare(out)
+    @staticmethod
+    def prepare_progress(out: Path) -> Callable[[], int]:
+        """Sources done: the lines of the prepare journal."""
+        return lambda: line_count(out / ".prepare" / "journal.jsonl")
 
-        return self.once("prepare", make)
+    def baseline(self, job: OutputJob) -> tuple[Path, Run, dict[str, str]]:
+        """(OUT, run, outputs) of ``job``'s uninterrupted run, made once."""
+
+        def make():
+            out = self.setup / job.folder
+            shutil.rmtree(out, ignore_errors=True)
+            command = job.command(out)
+            run = self._uninterrupted(job.name, command, self.setup / f"{job.name}.log", job.progress(out))
+            return out, run, job.outputs(out)
+
+        return self.once(job.name, make)
+
+    def prepare_job(self) -> OutputJob:
+        return OutputJob("prepare", "shards", self.prepare_command, self.prepare_progress, outputs_of_prepare)
+
+    def prepare_baseline(self) -> tuple[Path, Run, dict[str, str]]:
+        return self.baseline(self.prepare_job())
 
     # -- training
 
@@ -425,14 +428,8 @@ class Bench:
         def make():
             folder = self.setup / f"fit{devices}"
             shutil.rmtree(folder, ignore_errors=True)
-            run = launch(
-                self.fit_command(folder, devices),
-                folder / "fit.log",
-                self.env(folder),
-                progress=self.fit_progress(folder / "ckpt"),
-            )
-            if run.code != 0:
-                raise RuntimeError(f"the uninterrupted fit failed:\n{run.log[-3000:]}")
+            command = self.fit_command(folder, devices)
+            run = self._uninterrupted("fit", command, folder / "fit.log", self.fit_progress(folder / "ckpt"))
             return run, load_checkpoint(folder / "ckpt" / "last.ckpt")
 
         return self.once(f"fit{devices}", make)
@@ -444,7 +441,7 @@ class Bench:
             "-m", "mwl", "predict", "-c", str(REPO / "configs" / "learning.yaml"),
             f"--ckpt_path={REPO / 'checkpoints' / 'learning.ckpt'}", f"--data.predict={self.inputs()}",
             f"--data.max_batch_size={PREDICT_BATCH}", "--data.num_workers=0", f"--writer.output_dir={out}",
-            "--writer.candidates=1", "--writer.max_steps=160", "--writer.metrics=false",
+            "--writer.sampling.candidates=1", "--writer.sampling.max_steps=160", "--writer.metrics=false",
             "--trainer.enable_progress_bar=false", "--trainer.logger=false",
         )  # fmt: skip
 
@@ -458,21 +455,13 @@ class Bench:
 
         return progress
 
-    def predict_baseline(self) -> tuple[Path, Run, dict[str, str]]:
-        def make():
-            out = self.setup / "predictions"
-            shutil.rmtree(out, ignore_errors=True)
-            run = launch(
-                self.predict_command(out),
-                self.setup / "predict.log",
-                self.env(self.setup),
-                progress=self.predict_progress(out),
-            )
-            if run.code != 0:
-                raise RuntimeError(f"the uninterrupted predict failed:\n{run.log[-3000:]}")
-            return out, run, outputs_of_predict(out)
+    def predict_job(self) -> OutputJob:
+        return OutputJob(
+            "predict", "predictions", self.predict_command, self.predict_progress, outputs_of_predict
+        )
 
-        return self.once("predict", make)
+    def predict_baseline(self) -> tuple[Path, Run, dict[str, str]]:
+        return self.baseline(self.predict_job())
 
     # -- a kill at a random moment
 
@@ -543,37 +532,74 @@ def readable_checkpoints(folder: Path) -> tuple[list[str], list[str]]:
 # ----------------------------------------------------------------------------- the faults
 
 
-def fault_prepare_kill(bench: Bench, index: int, rng: random.Random) -> Trial:
-    """kill -9 of ``mwl-data prepare --workers 2`` (main process and workers), then the same command."""
-    base_out, base_run, expected = bench.prepare_baseline()
-    folder = bench.fresh(f"prepare_kill9/{index}")
+def _differing(got: dict[str, str], expected: dict[str, str]) -> list:
+    """The first outputs (name, digest) in which ``got`` and ``expected`` differ."""
+    return sorted(set(got.items()) ^ set(expected.items()))[:6]
+
+
+def _as_expected(found: dict[str, str], expected: dict[str, str]) -> bool:
+    """Every output ``found`` is the uninterrupted run's output of its name (none half-written)."""
+    return all(expected.get(name) == digest for name, digest in found.items())
+
+
+@dataclass
+class Interrupted:
+    """A kill -9 trial of an :class:`OutputJob`: the killed run, what was there at the kill, the
+    re-run, and what it left (outputs, half-written files)."""
+
+    out: Path
+    killed: Run
+    at_kill: dict
+    rerun: Run
+    outputs: dict[str, str]
+    leftovers: list[str]
+
+
+def _kill_and_rerun(
+    bench: Bench, job: OutputJob, fault: str, index: int, rng: random.Random, at_kill: Callable[[Path], dict]
+) -> Interrupted:
+    """SIGKILL ``job`` (its process group) at a random moment of its work, note ``at_kill(OUT)``, then
+    run the same command again."""
+    _, base_run, _ = bench.baseline(job)
+    folder = bench.fresh(f"{fault}/{index}")
     out, env = folder / "out", bench.env(folder)
-    command = bench.prepare_command(out)
-    progress = lambda: line_count(out / ".prepare" / "journal.jsonl")  # noqa: E731
+    command = job.command(out)
 
     def reset() -> None:
         shutil.rmtree(out, ignore_errors=True)
 
-    killed = bench.kill(command, folder / "killed.log", env, progress, base_run, rng, reset)
-    finished = {p.name: p.stat().st_ino for p in out.glob("*.tar")} if out.exists() else {}
-    whole = all(sha256(out / n) == expected.get(n) for n in finished)  # final names are whole files
+    killed = bench.kill(command, folder / "killed.log", env, job.progress(out), base_run, rng, reset)
+    seen = at_kill(out)
     rerun = launch(command, folder / "rerun.log", env)
-    got = outputs_of_prepare(out) if out.exists() else {}
+    outputs = job.outputs(out)
+    return Interrupted(out, killed, seen, rerun, outputs, leftovers(out, folder / "tmp"))
+
+
+def fault_prepare_kill(bench: Bench, index: int, rng: random.Random) -> Trial:
+    """kill -9 of ``mwl-data prepare --workers 2`` (main process and workers), then the same command."""
+    _, _, expected = bench.prepare_baseline()
+
+    def at_kill(out: Path) -> dict:
+        finished = {p.name: p.stat().st_ino for p in out.glob("*.tar")} if out.exists() else {}
+        whole = all(sha256(out / n) == expected.get(n) for n in finished)  # final names are whole files
+        return {"finished": finished, "whole": whole}
+
+    trial = _kill_and_rerun(bench, bench.prepare_job(), "prepare_kill9", index, rng, at_kill)
+    out, finished, whole = trial.out, trial.at_kill["finished"], trial.at_kill["whole"]
     kept = all((out / n).exists() and (out / n).stat().st_ino == ino for n, ino in finished.items())
-    left = leftovers(out, folder / "tmp")
-    identical = got == expected
+    identical = trial.outputs == expected
     return Trial(
-        rerun.code == 0 and identical and not left and whole,
+        trial.rerun.code == 0 and identical and not trial.leftovers and whole,
         not identical or not whole,
         {
-            "sources_at_kill": killed.progress_at_kill,
+            "sources_at_kill": trial.killed.progress_at_kill,
             "shards_at_kill": len(finished),
-            "killed_after_s": round(killed.killed_at, 3),
-            "rerun_code": rerun.code,
+            "killed_after_s": round(trial.killed.killed_at, 3),
+            "rerun_code": trial.rerun.code,
             "identical": identical,
-            "differing": sorted(set(got.items()) ^ set(expected.items()))[:6],
+            "differing": _differing(trial.outputs, expected),
             "finished_shards_kept": kept,
-            "leftovers": left,
+            "leftovers": trial.leftovers,
         },
     )
 
@@ -621,39 +647,31 @@ def fault_fit_kill(bench: Bench, index: int, rng: random.Random) -> Trial:
 
 def fault_predict_kill(bench: Bench, index: int, rng: random.Random) -> Trial:
     """kill -9 of ``mwl predict`` at a random moment (mostly mid-batch), then the same command."""
-    _, base_run, expected = bench.predict_baseline()
-    folder = bench.fresh(f"predict_kill9/{index}")
-    out, env = folder / "out", bench.env(folder)
-    command = bench.predict_command(out)
+    _, _, expected = bench.predict_baseline()
 
-    def reset() -> None:
-        shutil.rmtree(out, ignore_errors=True)
+    def at_kill(out: Path) -> dict:
+        before = outputs_of_predict(out)
+        stamps = {name: (out / name).stat().st_mtime_ns for name in before}
+        return {"before": before, "stamps": stamps, "leftovers": leftovers(out, out.parent / "tmp")}
 
-    killed = bench.kill(
-        command, folder / "killed.log", env, bench.predict_progress(out), base_run, rng, reset
-    )
-    before = outputs_of_predict(out)
-    whole = all(expected.get(name) == digest for name, digest in before.items())
-    stamps = {name: (out / name).stat().st_mtime_ns for name in before}
-    left_after_kill = leftovers(out, folder / "tmp")
-    rerun = launch(command, folder / "rerun.log", env)
-    after = outputs_of_predict(out)
+    trial = _kill_and_rerun(bench, bench.predict_job(), "predict_kill9", index, rng, at_kill)
+    out, before, stamps = trial.out, trial.at_kill["before"], trial.at_kill["stamps"]
+    whole = _as_expected(before, expected)
     kept = all((out / n).exists() and (out / n).stat().st_mtime_ns == t for n, t in stamps.items())
-    left = leftovers(out, folder / "tmp")
-    identical = after == expected
+    identical = trial.outputs == expected
     return Trial(
-        rerun.code == 0 and identical and kept and whole and not left,
+        trial.rerun.code == 0 and identical and kept and whole and not trial.leftovers,
         not identical or not kept or not whole,
         {
             "outputs_at_kill": sum(name.endswith(".json") for name in before),
-            "killed_after_s": round(killed.killed_at, 3),
+            "killed_after_s": round(trial.killed.killed_at, 3),
             "finished_outputs_whole": whole,
             "finished_outputs_kept": kept,
-            "rerun_code": rerun.code,
+            "rerun_code": trial.rerun.code,
             "identical": identical,
-            "differing": sorted(set(after.items()) ^ set(expected.items()))[:6],
-            "leftovers_after_kill": left_after_kill,
-            "leftovers": left,
+            "differing": _differing(trial.outputs, expected),
+            "leftovers_after_kill": trial.at_kill["leftovers"],
+            "leftovers": trial.leftovers,
         },
     )
 
@@ -668,20 +686,19 @@ def _last_error(log: str) -> str:
 
 def _disk_trial(
     bench: Bench,
-    name: str,
-    index: int,
     rng: random.Random,
+    folder: Path,
     mount: Path,
     needed_pages: int,
-    first: list[str],
-    second: list[str],
-    folder: Path,
+    commands: tuple[list[str], list[str]],
     check_after_error: Callable[[], dict],
     check_after_rerun: Callable[[], dict],
 ) -> Trial:
-    """Fill the disk: ``first`` runs with ``mount`` a tmpfs of a random size below what the job
-    needs; it must fail naming ENOSPC and leave nothing half-written. Then space returns (the
-    tmpfs grows) and ``second`` (the documented re-run) must finish with the uninterrupted outputs."""
+    """Fill the disk: the first of ``commands`` runs with ``mount`` a tmpfs of a random size below
+    what the job needs; it must fail naming ENOSPC and leave nothing half-written. Then space
+    returns (the tmpfs grows) and the second (the documented re-run) must finish with the
+    uninterrupted outputs."""
+    first, second = commands
     size = rng.randint(1, max(1, needed_pages - 1)) * PAGE
     env = bench.env(folder)
     disk = Tmpfs(mount, size)
@@ -720,30 +737,27 @@ def _disk_trial(
     )
 
 
-def fault_prepare_enospc(bench: Bench, index: int, rng: random.Random) -> Trial:
-    """The disk fills up during ``mwl-data prepare``; then space returns and the same command runs."""
-    base_out, _, expected = bench.prepare_baseline()
-    folder = bench.fresh(f"prepare_enospc/{index}")
+def _output_disk_trial(bench: Bench, job: OutputJob, fault: str, index: int, rng: random.Random) -> Trial:
+    """The disk of ``job``'s output folder fills up; then space returns and the same command runs."""
+    base_out, _, expected = bench.baseline(job)
+    folder = bench.fresh(f"{fault}/{index}")
     out = folder / "out"
-    command = bench.prepare_command(out)
+    command = job.command(out)
 
     def after_error() -> dict:
-        present = outputs_of_prepare(out)
-        return {
-            "whole": all(expected.get(n) == d for n, d in present.items()),
-            "files_after_error": len(present),
-        }
+        present = job.outputs(out)
+        return {"whole": _as_expected(present, expected), "files_after_error": len(present)}
 
     def after_rerun() -> dict:
-        got = outputs_of_prepare(out)
-        return {
-            "identical": got == expected,
-            "differing": sorted(set(got.items()) ^ set(expected.items()))[:6],
-        }
+        got = job.outputs(out)
+        return {"identical": got == expected, "differing": _differing(got, expected)}
 
-    return _disk_trial(
-        bench, "prepare", index, rng, out, pages(base_out), command, command, folder, after_error, after_rerun
-    )
+    return _disk_trial(bench, rng, folder, out, pages(base_out), (command, command), after_error, after_rerun)
+
+
+def fault_prepare_enospc(bench: Bench, index: int, rng: random.Random) -> Trial:
+    """The disk fills up during ``mwl-data prepare``; then space returns and the same command runs."""
+    return _output_disk_trial(bench, bench.prepare_job(), "prepare_enospc", index, rng)
 
 
 def fault_checkpoint_enospc(bench: Bench, index: int, rng: random.Random) -> Trial:
@@ -768,45 +782,13 @@ def fault_checkpoint_enospc(bench: Bench, index: int, rng: random.Random) -> Tri
         exact, close, worst = compare_weights(final, expected)
         return {"identical": close, "weights_bit_exact": exact, "max_abs_diff": worst}
 
-    return _disk_trial(
-        bench,
-        "checkpoint",
-        index,
-        rng,
-        ckpt,
-        needed,
-        bench.fit_command(folder, 1),
-        bench.fit_command(folder, 1, resume=True),
-        folder,
-        after_error,
-        after_rerun,
-    )
+    commands = bench.fit_command(folder, 1), bench.fit_command(folder, 1, resume=True)
+    return _disk_trial(bench, rng, folder, ckpt, needed, commands, after_error, after_rerun)
 
 
 def fault_predict_enospc(bench: Bench, index: int, rng: random.Random) -> Trial:
     """The disk fills up during ``mwl predict``; then space returns and the same command runs."""
-    base_out, _, expected = bench.predict_baseline()
-    folder = bench.fresh(f"predict_enospc/{index}")
-    out = folder / "out"
-    command = bench.predict_command(out)
-
-    def after_error() -> dict:
-        present = outputs_of_predict(out)
-        return {
-            "whole": all(expected.get(n) == d for n, d in present.items()),
-            "files_after_error": len(present),
-        }
-
-    def after_rerun() -> dict:
-        got = outputs_of_predict(out)
-        return {
-            "identical": got == expected,
-            "differing": sorted(set(got.items()) ^ set(expected.items()))[:6],
-        }
-
-    return _disk_trial(
-        bench, "predict", index, rng, out, pages(base_out), command, command, folder, after_error, after_rerun
-    )
+    return _output_disk_trial(bench, bench.predict_job(), "predict_enospc", index, rng)
 
 
 SHARD_CHECK = r"""
@@ -1046,6 +1028,23 @@ def _common(trials: list[dict]) -> list[str]:
     return notes
 
 
+def _joined(notes: list[str]) -> str:
+    """A row's note: its non-empty notes, one after the other."""
+    return "; ".join(note for note in notes if note)
+
+
+def _some_files(trials: list[dict], key: str, what: str) -> str:
+    """``what: a, b, c``, the first three files the trials list under ``key`` ("" when none)."""
+    files = sorted({name for t in trials for name in t[key]})
+    return f"{what}: {', '.join(files[:3])}" if files else ""
+
+
+def _first_error(trials: list[dict], key: str, what: str) -> str:
+    """``what failed: ERROR``, the first error (by sort order) the trials hold under ``key`` ("" when none)."""
+    errors = sorted({t[key] for t in trials if t[key]})
+    return f"{what} failed: {errors[0]}" if errors else ""
+
+
 def summary_prepare_kill(trials: list[dict]) -> str:
     notes = [_note_kill(trials, "sources_at_kill", "sources done")]
     notes.append(f"shards finished at the kill {sorted(t['shards_at_kill'] for t in trials)}")
@@ -1053,7 +1052,7 @@ def summary_prepare_kill(trials: list[dict]) -> str:
     notes.append(
         f"re-run byte-identical (shards, record tables, index, stats, wids) in {identical}/{len(trials)}"
     )
-    return "; ".join(n for n in notes + _common(trials) if n)
+    return _joined(notes + _common(trials))
 
 
 def summary_fit_kill(trials: list[dict]) -> str:
@@ -1067,19 +1066,15 @@ def summary_fit_kill(trials: list[dict]) -> str:
     bad = [t["unreadable_checkpoints"] for t in trials if t["unreadable_checkpoints"]]
     if bad:
         notes.append(f"unreadable checkpoints after the kill: {bad}")
-    errors = {t["resume_error"] for t in trials if t["resume_error"]}
-    if errors:
-        notes.append(f"resume failed: {sorted(errors)[0]}")
-    return "; ".join(n for n in notes + _common(trials) if n)
+    notes.append(_first_error(trials, "resume_error", "resume"))
+    return _joined(notes + _common(trials))
 
 
 def summary_predict_kill(trials: list[dict]) -> str:
     notes = [_note_kill(trials, "outputs_at_kill", "outputs written")]
     notes.append(f"outputs compared byte for byte (records less {', '.join(VOLATILE)})")
-    left = sorted({n for t in trials for n in t["leftovers_after_kill"]})
-    if left:
-        notes.append(f"temp files the kill left: {', '.join(left[:3])}")
-    return "; ".join(n for n in notes + _common(trials) if n)
+    notes.append(_some_files(trials, "leftovers_after_kill", "temp files the kill left"))
+    return _joined(notes + _common(trials))
 
 
 def summary_disk(trials: list[dict]) -> str:
@@ -1092,13 +1087,9 @@ def summary_disk(trials: list[dict]) -> str:
     half = [t for t in trials if t["half_written_after_error"]]
     if half:
         notes.append(f"half-written files after the error in {len(half)}/{len(trials)}")
-    left = sorted({n for t in trials for n in t["leftovers_after_error"]})
-    if left:
-        notes.append(f"temp files after the error: {', '.join(left[:3])}")
-    errors = {t["rerun_error"] for t in trials if t["rerun_error"]}
-    if errors:
-        notes.append(f"re-run failed: {sorted(errors)[0]}")
-    return "; ".join(n for n in notes + _common(trials) if n)
+    notes.append(_some_files(trials, "leftovers_after_error", "temp files after the error"))
+    notes.append(_first_error(trials, "rerun_error", "re-run"))
+    return _joined(notes + _common(trials))
 
 
 def summary_shards(trials: list[dict]) -> str:
@@ -1117,7 +1108,7 @@ def summary_shards(trials: list[dict]) -> str:
         notes.append(f"read exactly the intact samples in {same}/{len(trials)}")
     dropped = sum(t["samples_dropped"] for t in trials if t["loader_warned_or_stopped"])
     if dropped:
-        notes.append(f"{dropped} samples at or after the damage left out, with the warning")
+        notes.append(f"{dropped} damaged samples left out in all, with the warning")
     return "; ".join(notes)
 
 
@@ -1205,14 +1196,16 @@ def run_fault(bench: Bench, name: str) -> tuple[dict, list[dict]]:
 
 
 def markdown(rows: list[dict], command: str, seconds: float, trials: int, seed: int) -> str:
-    stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    table = []
+    for row in rows:
+        fault = f"{DESCRIPTIONS.get(row['fault'], row['fault'])} (`{row['fault']}`)"
+        table.append([fault, row["trials"], row["survived"], row["lost"], row["note"].replace("|", "\\|")])
     lines = [
-        "## Faults: kill -9, a full disk, damaged shards, junk inputs",
-        "",
-        f"Command: `{command}` ({trials} trials per fault, seed {seed}, {seconds / 60:.1f} minutes in all)  ",
-        f"Machine: {machine()}  ",
-        f"Date: {stamp}",
-        "",
+        *heading(
+            "Faults: kill -9, a full disk, damaged shards, junk inputs",
+            command,
+            command_note=f" ({trials} trials per fault, seed {seed}, {seconds / 60:.1f} minutes in all)",
+        ),
         "Each fault is injected at a random moment of a small job (40 synth meshes prepared with 2 workers;"
         f" {FIT_STEPS} steps of the tiny model on 2 gloo processes, a checkpoint every step; 6 predictions"
         " of the shipped model) and the documented recovery is run: the same command (`--ckpt_path last`"
@@ -1222,15 +1215,8 @@ def markdown(rows: list[dict], command: str, seconds: float, trials: int, seed: 
         " uninterrupted run's working part; a full disk is a tmpfs of random size mounted over the output"
         " folder. What each guarantee means for a user: [docs/faults.md](../../docs/faults.md).",
         "",
-        "| fault | trials | survived | lost | note |",
-        "| --- | ---: | ---: | ---: | --- |",
+        *table_lines("fault | trials | survived | lost | note", table, "lrrrl"),
     ]
-    for row in rows:
-        note = row["note"].replace("|", "\\|")
-        lines.append(
-            f"| {DESCRIPTIONS.get(row['fault'], row['fault'])} (`{row['fault']}`) | {row['trials']} |"
-            f" {row['survived']} | {row['lost']} | {note} |"
-        )
     missed = [r for r in rows if r["survived"] < r["trials"] or r["lost"]]
     explained = [r for r in missed if r["fault"] in MISSES]
     if explained:
@@ -1245,7 +1231,7 @@ def markdown(rows: list[dict], command: str, seconds: float, trials: int, seed: 
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = arguments("bench_faults", __doc__, quick="one trial per fault (what `just bench --quick` runs)")
     parser.add_argument(
         "--out", type=Path, default=REPO / "work" / "faults", help="work folder and faults.json"
     )
@@ -1253,13 +1239,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="seed of the random moments and damage")
     parser.add_argument("--only", nargs="+", choices=sorted(FAULTS), help="run only these faults")
     parser.add_argument(
-        "--quick", action="store_true", help="one trial per fault (what `just bench --quick` runs)"
-    )
-    parser.add_argument(
         "--results",
         type=Path,
         default=None,
-        help=f"markdown table (default {RESULTS.relative_to(REPO)} for a full run)",
+        help=f"markdown table (default {REPORT.relative_to(REPO)} for a full run)",
     )
     args = parser.parse_args(argv)
     trials = 1 if args.quick else args.trials
@@ -1276,19 +1259,17 @@ def main(argv: list[str] | None = None) -> int:
         row, trial_rows = run_fault(bench, name)
         rows.append(row)
         details[name] = {"seconds": round(time.perf_counter() - began, 1), "trials": trial_rows}
-        (args.out / "faults.json").write_text(json.dumps(rows, indent=1) + "\n")
-        (args.out / "trials.json").write_text(json.dumps(details, indent=1, default=str) + "\n")
+        write_result(args.out / "faults.json", json.dumps(rows, indent=1) + "\n")
+        write_result(args.out / "trials.json", json.dumps(details, indent=1, default=str) + "\n")
     seconds = time.perf_counter() - started
-    (args.out / "run.json").write_text(
-        json.dumps({"seconds": seconds, "trials": trials, "seed": args.seed}) + "\n"
-    )
+    run = {"seconds": seconds, "trials": trials, "seed": args.seed}
+    write_result(args.out / "run.json", json.dumps(run) + "\n")
     command = "python -m benchmarks.bench_faults --out DIR" + (f" --trials {trials}" if trials != 5 else "")
     command += f" --seed {args.seed}" if args.seed else ""
     text = markdown(rows, command, seconds, trials, args.seed)
-    results = args.results or (RESULTS if trials >= 5 and not args.only else None)
+    results = args.results or (REPORT if trials >= 5 and not args.only else None)
     if results is not None:
-        results.parent.mkdir(parents=True, exist_ok=True)
-        results.write_text(text)
+        write_result(results, text)
     print(text)
     print(f"{seconds:.0f} s; wrote {args.out / 'faults.json'}" + (f" and {results}" if results else ""))
     return 0

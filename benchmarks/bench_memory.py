@@ -10,23 +10,28 @@ One torch thread; fp32 and bf16 autocast on the CPU.
 
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from benchmarks import REPO, shared_meshes_dir
-from benchmarks.run_all import machine
+from benchmarks import REPO, RESULTS, shared_meshes_dir
+from benchmarks.common import (
+    arguments,
+    command_line,
+    heading,
+    table_lines,
+    table_row,
+    time_calls,
+    write_result,
+)
 
-RESULTS = REPO / "benchmarks" / "results"
 HELD_OUT = (  # (preset, partition, samples, precision, decoder checkpointing)
     ("tiny", (16, 8), 1, "fp32", False),
     ("tiny", (16, 8), 2, "bf16", True),
@@ -45,10 +50,7 @@ def held_out(quick: bool) -> list[str]:
     from benchmarks.memory_calibration import measure
     from mwl.model import ModelConfig, memory
 
-    lines = [
-        "| preset | partition | samples | rows | voxels | precision | ckpt | measured MiB | predicted MiB | error | worst part |",
-        "| --- | --- | ---: | ---: | ---: | --- | --- | ---: | ---: | ---: | --- |",
-    ]
+    rows = []
     for preset, partition, count, precision, ckpt in HELD_OUT[:2] if quick else HELD_OUT:
         config = ModelConfig.preset(preset, partition=partition, grad_checkpointing=ckpt)
         batch = unseen_batch(partition, count, seed=len(partition) + count)
@@ -57,13 +59,13 @@ def held_out(quick: bool) -> list[str]:
         total, guess = sum(measured.saved.values()), sum(predicted.values())
         errors = {g: predicted[g] / measured.saved[g] - 1 for g in memory.GROUPS if measured.saved[g]}
         worst = max(errors, key=lambda g: abs(errors[g]))
-        lines.append(
-            f"| {preset} | {'x'.join(map(str, partition))} | {count} | {int(batch.lengths.sum())} |"
-            f" {batch.voxel_coords.shape[0]} | {precision} | {'on' if ckpt else 'off'} | {total / 2**20:.1f} |"
-            f" {guess / 2**20:.1f} | {100 * (guess / total - 1):+.2f} % | {worst} {100 * errors[worst]:+.1f} % |"
-        )
-        print(lines[-1], flush=True)
-    return lines
+        cells = [preset, "x".join(map(str, partition)), count, int(batch.lengths.sum())]
+        cells += [batch.voxel_coords.shape[0], precision, "on" if ckpt else "off", f"{total / 2**20:.1f}"]
+        cells += [f"{guess / 2**20:.1f}", f"{100 * (guess / total - 1):+.2f} %"]
+        rows.append([*cells, f"{worst} {100 * errors[worst]:+.1f} %"])
+        print(table_row(rows[-1]), flush=True)
+    header = "preset | partition | samples | rows | voxels | precision | ckpt | measured MiB | predicted MiB"
+    return table_lines(header + " | error | worst part", rows, "llrrrllrrrl")
 
 
 def shared_samples() -> list[tuple[str, dict]]:
@@ -107,13 +109,11 @@ def estimates(samples: list[tuple[str, dict]]) -> list[str]:
         )
         saved = [sum(memory.predicted_saved(z, config, "bf16").values()) for z in (estimated, exact)]
         ratios[len(pick)].append(saved[0] / saved[1])
-    lines = [
-        "| batch | batches | min | 10 % | median | 90 % | max |",
-        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    rows = [
+        (size, len(values), *(f"{v:.2f}" for v in np.percentile(values, [0, 10, 50, 90, 100])))
+        for size, values in ratios.items()
     ]
-    for size, values in ratios.items():
-        q = np.percentile(values, [0, 10, 50, 90, 100])
-        lines.append(f"| {size} | {len(values)} | " + " | ".join(f"{v:.2f}" for v in q) + " |")
+    lines = table_lines("batch | batches | min | 10 % | median | 90 % | max", rows, "rrrrrrr")
     voxels = np.array([len(s["voxels"]) for _, s in samples])
     lines += [
         "",
@@ -131,10 +131,7 @@ def paper_budget() -> list[str]:
     from mwl.model import memory
 
     run = RunConfig.from_yaml(str(REPO / "configs" / "paper.yaml"))
-    lines = [
-        "| faces | rows | voxels | ckpt off GiB | decoder ckpt GiB | + encoder ckpt GiB | fits 70 GiB (config) |",
-        "| ---: | ---: | ---: | ---: | ---: | ---: | --- |",
-    ]
+    table = []
     for faces in (1000, 4000, 16000):
         rows = int(np.ceil(ROWS_PER_FACE * faces))
         for voxels in (50_000, 160_000, 225_000):
@@ -147,10 +144,19 @@ def paper_budget() -> list[str]:
                     ).total
                     / 2**30
                 )
-            lines.append(
-                f"| {faces} | {rows} | {voxels:,} | {costs[0]:.1f} | {costs[1]:.1f} | {costs[2]:.1f} |"
-                f" {'yes' if costs[2] <= 70 else 'no'} |"
+            table.append(
+                (
+                    faces,
+                    rows,
+                    f"{voxels:,}",
+                    *(f"{cost:.1f}" for cost in costs),
+                    "yes" if costs[2] <= 70 else "no",
+                )
             )
+    header = (
+        "faces | rows | voxels | ckpt off GiB | decoder ckpt GiB | + encoder ckpt GiB | fits 70 GiB (config)"
+    )
+    lines = table_lines(header, table, "rrrrrrl")
     cost = memory.BatchCost(run.model, run.precision, run.num_points, run.ddp)
     rng = np.random.default_rng(0)
     batches = [
@@ -191,20 +197,17 @@ def compile_cpu(quick: bool) -> list[str]:
     from mwl.model import MeshWeaver, ModelConfig
 
     batch = calibration_batches((4, 8))[1]
-    lines = ["| blocks | first step s | median step s |", "| --- | ---: | ---: |"]
+    rows = []
     for compiled in (False, True):
         torch.manual_seed(0)
         model = MeshWeaver(ModelConfig.preset("tiny", partition=(4, 8))).train()
         if compiled:
             compile_blocks(model)
-        times = []
-        for _ in range(3 if quick else 6):
-            start = time.perf_counter()
-            model(batch)["loss"].backward()
-            times.append(time.perf_counter() - start)
-        lines.append(
-            f"| {'compiled' if compiled else 'eager'} | {times[0]:.2f} | {statistics.median(times[1:]):.3f} |"
+        times, _ = time_calls(lambda m=model: m(batch)["loss"].backward(), 3 if quick else 6)
+        rows.append(
+            ("compiled" if compiled else "eager", f"{times[0]:.2f}", f"{statistics.median(times[1:]):.3f}")
         )
+    lines = table_lines("blocks | first step s | median step s", rows, "lrr")
     lines += [
         "",
         f"One batch of {int(batch.lengths.sum())} rows and {batch.voxel_coords.shape[0]} voxels (partition 4 x 8),",
@@ -241,17 +244,15 @@ def gpu_check_cpu() -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="two held-out cases, fewer timed steps")
+    parser = arguments("bench_memory", __doc__, quick="two held-out cases, fewer timed steps")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     lines = [
-        "## Memory model of a training step, the paper config's budget, compile on CPU",
-        "",
-        f"Command: `python -m benchmarks.bench_memory{' --quick' if args.quick else ''}`  ",
-        f"Machine: {machine()}; one torch thread  ",
-        f"Date: {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC",
-        "",
+        *heading(
+            "Memory model of a training step, the paper config's budget, compile on CPU",
+            command_line("bench_memory", quick=args.quick),
+            machine_note="; one torch thread",
+        ),
         "### Predicted vs measured saved bytes (meshes, partitions and batches the fit never saw)",
         "",
         "Measured = distinct storages autograd saves for backward (saved-tensor hooks) plus the inputs",
@@ -293,8 +294,7 @@ def main(argv: list[str] | None = None) -> int:
         "",
         *gpu_check_cpu(),
     ]
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "memory.md").write_text("\n".join(lines) + "\n")
+    write_result(RESULTS / "memory.md", "\n".join(lines) + "\n")
     print(json.dumps({"written": str(RESULTS / "memory.md")}))
     return 0
 

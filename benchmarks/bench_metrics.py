@@ -9,25 +9,21 @@ when absent), as means and medians over meshes, per mesh group.
 
 from __future__ import annotations
 
-import argparse
 import os
 import statistics
 import sys
 import time
 from collections.abc import Callable
-from datetime import datetime, timezone
-from pathlib import Path
+from functools import partial
 
 import numpy as np
 
-from benchmarks import shared_meshes_dir
-from benchmarks.run_all import machine
+from benchmarks import REPO, RESULTS, shared_meshes_dir
+from benchmarks.common import arguments, command_line, heading, table_lines, time_calls, write_result
 from data_tools.baseline import qem, quantization_floor
 from mwl.io import load_mesh
 from mwl.metrics import evaluate_meshes, protocol_name, reference_samples
 
-REPO = Path(__file__).resolve().parents[1]
-RESULTS = REPO / "benchmarks" / "results"
 METRICS = ("cd", "hd", "nc", "abs_nc")
 
 VARIANTS: dict[str, Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]] = {
@@ -94,10 +90,7 @@ def timings(meshes, repeats: int) -> list[tuple[str, float, float]]:
     runs = []
     for ref_v, ref_f, pred_v, pred_f in pairs:
         cached = reference_samples(ref_v, ref_f, "10k")
-        for _ in range(5 * repeats):
-            start = time.perf_counter()
-            evaluate_meshes(pred_v, pred_f, reference=cached)
-            runs.append(time.perf_counter() - start)
+        runs += time_calls(partial(evaluate_meshes, pred_v, pred_f, reference=cached), 5 * repeats)[0]
     cases.append(("10K samples (`10k`), reference cached", statistics.median(runs), len(runs)))
     start = time.perf_counter()
     for ref_v, ref_f, _, _ in pairs:
@@ -133,21 +126,19 @@ def fmt(values: list[float], cd: bool) -> str:
 
 def report(meshes, source: str, cases, load: float, results, command: str) -> str:
     groups = sorted({group for group, *_ in meshes})
+    protocol = f"protocol `{protocol_name('default', 'each', 0)}`"
     lines = [
-        "## Metrics (mwl-eval-v1)",
-        "",
-        f"Command: `{command}`  ",
-        f"Machine: {machine()}; timed on one core (process pinned)  ",
-        f"Date: {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC  ",
-        f"Meshes: {source}; protocol `{protocol_name('default', 'each', 0)}` (100,000 samples, each mesh normalised to [-0.95, 0.95]).",
-        "",
+        *heading(
+            "Metrics (mwl-eval-v1)",
+            command,
+            [f"Meshes: {source}; {protocol} (100,000 samples, each mesh normalised to [-0.95, 0.95])."],
+            machine_note="; timed on one core (process pinned)",
+        ),
         "### Cost of one evaluation (one core)",
         "",
         f"Load average of the machine while timing: {load:.1f} (shared machines make these slower).",
         "",
-        "| case | median seconds | runs |",
-        "| --- | ---: | ---: |",
-        *[f"| {case} | {seconds:.3f} | {n} |" for case, seconds, n in cases],
+        *table_lines("case | median seconds | runs", [(c, f"{t:.3f}", n) for c, t, n in cases], "lrr"),
         "",
         "### Reference figures (mean / median over meshes; CD shown ×10)",
         "",
@@ -155,29 +146,28 @@ def report(meshes, source: str, cases, load: float, results, command: str) -> st
         '"EVALUATION.md" column is the documented mean for the nearest comparable set',
         "(classic → its 10 classic test meshes, artist → its 31 low-poly artist meshes).",
         "",
-        "| variant | meshes | ok | CD×10 | HD | NC | \\|NC\\| | EVALUATION.md (means) |",
-        "| --- | --- | ---: | ---: | ---: | ---: | ---: | --- |",
     ]
+    table = []
     for name in VARIANTS:
         for group in groups:
             rows = results[name].get(group, [])
             ok = [row for row in rows if row["ok"]]
             if not ok:
-                lines.append(f"| {name} | {group} | 0/{len(rows)} | — | — | — | — | |")
+                table.append((name, group, f"0/{len(rows)}", "—", "—", "—", "—", None))
                 continue
             cells = [fmt([row[key] for row in ok], key == "cd") for key in METRICS]
             documented = ""
             if group != "synth corpus":
                 doc = DOCUMENTED[name][0 if group.startswith("classic") else 1]
                 documented = " / ".join(f"{x:.3f}" for x in doc)
-            lines.append(f"| {name} | {group} | {len(ok)}/{len(rows)} | {' | '.join(cells)} | {documented} |")
-    lines.append("")
+            table.append((name, group, f"{len(ok)}/{len(rows)}", *cells, documented))
+    header = "variant | meshes | ok | CD×10 | HD | NC | \\|NC\\| | EVALUATION.md (means)"
+    lines += [*table_lines(header, table, "llrrrrrl"), ""]
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="6 meshes (3 per group), fewer timing repeats")
+    parser = arguments("bench_metrics", __doc__, quick="6 meshes (3 per group), fewer timing repeats")
     args = parser.parse_args(argv)
     if hasattr(os, "sched_setaffinity"):  # the protocol's cost is quoted for one core
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
@@ -188,9 +178,8 @@ def main(argv: list[str] | None = None) -> int:
     cases = timings(meshes, repeats=1 if args.quick else 3)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     results = figures(meshes)
-    command = "python -m benchmarks.bench_metrics" + (" --quick" if args.quick else "")
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "metrics.md").write_text(report(meshes, source, cases, load, results, command))
+    command = command_line("bench_metrics", quick=args.quick)
+    write_result(RESULTS / "metrics.md", report(meshes, source, cases, load, results, command))
     print(f"wrote {RESULTS / 'metrics.md'}")
     return 0
 

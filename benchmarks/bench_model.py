@@ -9,7 +9,6 @@ suppressed during generation benchmarks so every run reaches its step count.
 
 from __future__ import annotations
 
-import argparse
 import json
 import multiprocessing as mp
 import os
@@ -17,16 +16,12 @@ import resource
 import statistics
 import sys
 import time
-from datetime import datetime, timezone
-from pathlib import Path
 
 import numpy as np
 
-from benchmarks import shared_meshes_dir
-from benchmarks.run_all import machine
+from benchmarks import RESULTS, shared_meshes_dir
+from benchmarks.common import arguments, command_line, heading, median_seconds, publish, table_lines
 
-REPO = Path(__file__).resolve().parents[1]
-RESULTS = REPO / "benchmarks" / "results"
 TRAIN_MESH = "igl__truck.obj"  # 4,155 faces after 7-bit quantisation
 WINDOWS = ((1, 250), (250, 500), (500, 1000), (1000, 2000))
 
@@ -170,13 +165,13 @@ def _train_worker(args: tuple[str, int | None, dict, int]) -> dict:
     base = _rss_now()
     saved = saved_activation_bytes(model, lambda: model(batch)["loss"])
     model.zero_grad(set_to_none=True)
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
+
+    def step() -> None:
         model(batch)["loss"].backward()
         model.zero_grad(set_to_none=True)
-        times.append(time.perf_counter() - start)
-    return {"seconds": statistics.median(times), "peak_bytes": _rss_peak() - base, "saved_bytes": saved}
+
+    seconds = median_seconds(step, repeats)
+    return {"seconds": seconds, "peak_bytes": _rss_peak() - base, "saved_bytes": saved}
 
 
 def in_subprocess(fn, args):
@@ -185,10 +180,35 @@ def in_subprocess(fn, args):
 
 
 # ---------------------------------------------------------------- report
+CACHE_MODES = (("none", "none"), ("self", "self-attention"), ("both", "self + cross-attention"))
+
+
+def generation_rows(
+    preset: str, runs: dict[str, list[float]], steps: int
+) -> tuple[list[list[str]], list[str]]:
+    """The generation table's rows of ``preset`` (one per cache mode: steps/s per window of positions
+    and in all, extrapolated where a run stopped at its budget) and its row of the speed-up table."""
+    rows, totals = [], {}
+    for mode, label in CACHE_MODES:
+        times = runs[mode]
+        cells = []
+        for lo, hi in WINDOWS:
+            rate = window_rate(times, lo, min(hi, steps))
+            cells.append(f"{rate:.1f}" if rate is not None else "–")
+        if len(times) >= steps:
+            totals[mode] = steps / sum(times)
+            total = f"{totals[mode]:.1f}"
+        else:
+            totals[mode] = steps / extrapolated_total(times, steps)
+            total = f"{totals[mode]:.2f}*"
+        rows.append([preset, label, *cells, total])
+    cross = totals["both"] / totals["self"]
+    ratio = [preset, f"{totals['self'] / totals['none']:.1f}x", f"{cross:.3f}x ({100 * (cross - 1):+.1f} %)"]
+    return rows, [*ratio, f"{totals['both'] / totals['none']:.1f}x"]
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="fewer steps and repeats (smoke run)")
-    args = parser.parse_args(argv)
+    args = arguments("bench_model", __doc__, quick="fewer steps and repeats (smoke run)").parse_args(argv)
     import torch
 
     torch.set_num_threads(1)
@@ -197,15 +217,35 @@ def main(argv: list[str] | None = None) -> int:
     repeats = {"tiny": 1 if args.quick else 3, "small": 1}
     gen_repeats = {"tiny": 1 if args.quick else 3, "small": 1 if args.quick else 2}
     name4k, sample4k = load_sample()
+    head = heading(
+        "Model (generation caches, subvolume pruning, memory)",
+        command_line("bench_model", quick=args.quick),
+        [
+            f"Condition: `{name4k}` ({len(sample4k['faces'])} faces, {len(sample4k['tokens'])} token rows, "
+            f"{len(sample4k['voxels'])} voxels at 128^3, 8192 points); partition (16, 8), BOS form."
+        ],
+        machine_note="; one torch thread, fp32, random weights",
+    )
+    generated, ratios = [], []
+    for preset in ("tiny", "small"):
+        print(f"generation {preset}", flush=True)
+        budgets = {"none": nocache_budget[preset], "self": steps, "both": steps}
+        rows, ratio = generation_rows(
+            preset, generation(preset, sample4k, steps, budgets, gen_repeats[preset]), steps
+        )
+        generated += rows
+        ratios.append(ratio)
+    trained = []
+    for preset in ("tiny", "small"):
+        for prune in (None, 8):
+            print(f"training {preset} prune={prune}", flush=True)
+            r = in_subprocess(_train_worker, (preset, prune, sample4k, repeats[preset]))
+            memory = [f"{r['saved_bytes'] / 2**20:.0f}", f"{r['peak_bytes'] / 2**20:.0f}"]
+            trained.append([preset, "off" if prune is None else prune, f"{r['seconds']:.2f}", *memory])
+    print("memory components", flush=True)
+    windows = [f"steps {lo}-{hi}" for lo, hi in WINDOWS]
     lines = [
-        "## Model (generation caches, subvolume pruning, memory)",
-        "",
-        f"Command: `python -m benchmarks.bench_model{' --quick' if args.quick else ''}`  ",
-        f"Machine: {machine()}; one torch thread, fp32, random weights  ",
-        f"Date: {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC  ",
-        f"Condition: `{name4k}` ({len(sample4k['faces'])} faces, {len(sample4k['tokens'])} token rows, "
-        f"{len(sample4k['voxels'])} voxels at 128^3, 8192 points); partition (16, 8), BOS form.",
-        "",
+        *head,
         f"### Generation of {steps} steps (batch 1, scaffold on, EOS suppressed)",
         "",
         "steps/s = 1 / median step time in each window of positions; `total` = steps / wall time;",
@@ -214,37 +254,15 @@ def main(argv: list[str] | None = None) -> int:
         "No-cache runs beyond their budget are extrapolated from a linear fit of step time vs. position",
         "(marked *).",
         "",
-        "| preset | caches | " + " | ".join(f"steps {lo}-{hi}" for lo, hi in WINDOWS) + " | total steps/s |",
-        "| --- | --- | " + " | ".join("---:" for _ in WINDOWS) + " | ---: |",
-    ]
-    ratios = []
-    for preset in ("tiny", "small"):
-        print(f"generation {preset}", flush=True)
-        budgets = {"none": nocache_budget[preset], "self": steps, "both": steps}
-        runs = generation(preset, sample4k, steps, budgets, gen_repeats[preset])
-        totals = {}
-        for mode, label in (("none", "none"), ("self", "self-attention"), ("both", "self + cross-attention")):
-            times = runs[mode]
-            cells = []
-            for lo, hi in WINDOWS:
-                rate = window_rate(times, lo, min(hi, steps))
-                cells.append(f"{rate:.1f}" if rate is not None else "–")
-            if len(times) >= steps:
-                totals[mode] = steps / sum(times)
-                total = f"{totals[mode]:.1f}"
-            else:
-                totals[mode] = steps / extrapolated_total(times, steps)
-                total = f"{totals[mode]:.2f}*"
-            lines.append(f"| {preset} | {label} | " + " | ".join(cells) + f" | {total} |")
-        ratios.append(
-            f"| {preset} | {totals['self'] / totals['none']:.1f}x | {totals['both'] / totals['self']:.3f}x "
-            f"({100 * (totals['both'] / totals['self'] - 1):+.1f} %) | {totals['both'] / totals['none']:.1f}x |"
-        )
-    lines += [
+        *table_lines(
+            ("preset", "caches", *windows, "total steps/s"), generated, "ll" + "r" * len(windows) + "r"
+        ),
         "",
-        "| preset | self cache vs none | cross cache on top (paper: +14.5 %) | both vs none |",
-        "| --- | ---: | ---: | ---: |",
-        *ratios,
+        *table_lines(
+            "preset | self cache vs none | cross cache on top (paper: +14.5 %) | both vs none",
+            ratios,
+            "lrrr",
+        ),
         "",
         "With the self-attention cache the per-step rate stays flat as the sequence grows (linear",
         "total cost); without it every step re-runs the whole sequence (quadratic total cost).",
@@ -255,25 +273,15 @@ def main(argv: list[str] | None = None) -> int:
         "increase of the process's peak resident memory during the steps (activations, gradients,",
         "allocator slack), each configuration in a fresh process.",
         "",
-        "| preset | prune_subvolumes | seconds / step | saved activations (MiB) | peak RSS (MiB) |",
-        "| --- | --- | ---: | ---: | ---: |",
-    ]
-    for preset in ("tiny", "small"):
-        for prune in (None, 8):
-            print(f"training {preset} prune={prune}", flush=True)
-            r = in_subprocess(_train_worker, (preset, prune, sample4k, repeats[preset]))
-            lines.append(
-                f"| {preset} | {'off' if prune is None else prune} | {r['seconds']:.2f} | "
-                f"{r['saved_bytes'] / 2**20:.0f} | {r['peak_bytes'] / 2**20:.0f} |"
-            )
-    print("memory components", flush=True)
-    lines += [
+        *table_lines(
+            "preset | prune_subvolumes | seconds / step | saved activations (MiB) | peak RSS (MiB)",
+            trained,
+            "llrrr",
+        ),
         "",
         "Training memory of larger models and GPUs: the memory model, `benchmarks/results/memory.md`.",
     ]
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "model.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    publish(RESULTS / "model.md", lines)
     print(json.dumps({"written": str(RESULTS / "model.md")}))
     return 0
 

@@ -15,7 +15,6 @@ mesh. Counting only (no model runs), on CPU.
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import sys
 from pathlib import Path
@@ -24,14 +23,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from benchmarks import shared_meshes_dir
-from benchmarks.run_all import machine
+from benchmarks import RESULTS, shared_meshes_dir
+from benchmarks.common import arguments, command_line, heading, table_lines, write_result
 from mwl.model import ModelConfig
 from mwl.model.grid import Grid, VoxelLevels
 from mwl.sparse import PackedGroups, SparseTensor, pack_groups, window_groups
 
-REPO = Path(__file__).resolve().parents[1]
-RESULTS = REPO / "benchmarks" / "results"
 TARGET = 0.90
 
 
@@ -159,14 +156,19 @@ def summary(rows: list[dict[str, float]], kind: str) -> tuple[float, float, floa
 
 def report(results: dict[int, list[dict[str, float]]], command: str, n_meshes: int) -> str:
     kinds = [k for k in results[1][0] if not k.endswith("padding removed")]
-    lines = [
-        "## Packed attention rows: padded slots removed",
-        "",
-        f"Command: `{command}`  ",
-        f"Machine: {machine()}  ",
+    meshes = (
         f"Meshes: {n_meshes} shared meshes as `paper` training records (128^3 voxels, window 8, "
-        "stages 128-64-32-16, 2 window layers each, shifted second).",
-        "",
+        "stages 128-64-32-16, 2 window layers each, shifted second)."
+    )
+    table = []
+    for size, batches in results.items():
+        for kind in kinds:
+            median, mean, low = summary(batches, kind)
+            gone = summary(batches, f"{kind} padding removed")[0]
+            table.append((size, kind, *(f"{100 * share:.1f} %" for share in (gone, median, mean, low))))
+    header = "batch | what | padding removed (median) | slots saved: median | mean | min"
+    lines = [
+        *heading("Packed attention rows: padded slots removed", command, [meshes], dated=False),
         "Padded = the `group_table` layout (groups x largest group, what the CPU path allocates);",
         "real = occupied rows; packed = the rows the packed layout (`mwl.sparse.packed`) allocates.",
         "*Padding removed* = (padded - packed) / (padded - real): the share of padding slots the",
@@ -175,16 +177,8 @@ def report(results: dict[int, list[dict[str, float]]], command: str, n_meshes: i
         "median / mean / minimum over batches. Rows: query / key rows; scores: attention-score",
         "entries (groups x largest^2 vs the sum of squared group sizes; cross: queries x keys).",
         "",
-        "| batch | what | padding removed (median) | slots saved: median | mean | min |",
-        "| ---: | --- | ---: | ---: | ---: | ---: |",
+        *table_lines(header, table, "rlrrrr"),
     ]
-    for size, rows in results.items():
-        for kind in kinds:
-            median, mean, low = summary(rows, kind)
-            gone = summary(rows, f"{kind} padding removed")[0]
-            lines.append(
-                f"| {size} | {kind} | {100 * gone:.1f} % | {100 * median:.1f} % | {100 * mean:.1f} % | {100 * low:.1f} % |"
-            )
     gone = min(summary(rows, "window rows padding removed")[2] for rows in results.values())
     verdict = "met" if gone >= TARGET else "NOT met"
     saved = ", ".join(f"{100 * summary(rows, 'window rows')[0]:.1f} %" for rows in results.values())
@@ -199,11 +193,7 @@ def report(results: dict[int, list[dict[str, float]]], command: str, n_meshes: i
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m benchmarks.bench_packing", description=__doc__.splitlines()[0]
-    )
-    parser.add_argument("--quick", action="store_true", help="every fourth mesh")
-    args = parser.parse_args(argv)
+    args = arguments("bench_packing", __doc__, quick="every fourth mesh").parse_args(argv)
     torch.set_num_threads(1)
     folder = shared_meshes_dir()
     paths = sorted(folder.glob("*.obj")) if folder.is_dir() else []
@@ -216,10 +206,8 @@ def main(argv: list[str] | None = None) -> int:
     data = records(paths, config)
     shuffled = [data[i] for i in np.random.default_rng(0).permutation(len(data))]
     results = {size: measure(shuffled, config, size) for size in (1, 4)}
-    command = "python -m benchmarks.bench_packing" + (" --quick" if args.quick else "")
-    text = report(results, command, len(data))
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "packing.md").write_text(text)
+    text = report(results, command_line("bench_packing", quick=args.quick), len(data))
+    write_result(RESULTS / "packing.md", text)
     print(text)
     return 0
 

@@ -18,25 +18,16 @@ import platform
 import resource
 import shutil
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
 
-from benchmarks import shared_meshes_dir
+from benchmarks import RESULTS, shared_meshes_dir
+from benchmarks.common import arguments, command_line, cpu_model, publish, table_lines, utc_stamp
 
-REPO = Path(__file__).resolve().parents[1]
-RESULTS = REPO / "benchmarks" / "results" / "prepare.md"
 STAGES = ("load", "quantize", "tokenize", "voxelize", "sample")
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
+RUNS_HEADER = "workers | wall s | CPU s | faces/s wall | faces/CPU-s (per core) | meshes/s wall | peak RSS per worker MiB"
 
 
 def _corpus(quick: bool, scratch: Path) -> tuple[Path, str]:
@@ -84,11 +75,10 @@ def _warm_up(source: Path, scratch: Path) -> None:
     _run(listing, scratch / "warm", 1)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="a quarter of the meshes, one repeat")
+def main(argv: list[str] | None = None) -> int:
+    parser = arguments("bench_prepare", __doc__, quick="a quarter of the meshes, one repeat")
     parser.add_argument("--repeats", type=int, default=None, help="runs per setting (default 2, --quick 1)")
-    options = parser.parse_args()
+    options = parser.parse_args(argv)
     repeats = options.repeats or (1 if options.quick else 2)
     scratch = Path(tempfile.mkdtemp(prefix="bench_prepare_"))
     try:
@@ -106,14 +96,23 @@ def main() -> None:
     first = runs[1][0]
     faces = first["timings"]["faces"]
     kept = first["stats"]["samples"]["total"]
+    sources = first["stats"]["sources"]["total"]
+    table = []
+    for workers, results in runs.items():
+        wall = statistics.median(r["wall"] for r in results)
+        cpu = statistics.median(r["cpu"] for r in results)
+        rss = max(r["timings"]["peak_rss_mib"] for r in results)
+        cells = [workers, f"{wall:.1f}", f"{cpu:.1f}", f"{faces / wall:,.0f}", f"{faces / cpu:,.0f}"]
+        table.append([*cells, f"{sources / wall:.2f}", f"{rss:.0f}"])
+    model = cpu_model() or platform.processor() or "unknown"
     lines = [
         "## prepare (mwl-data prepare)",
         "",
-        f"Command: `python -m benchmarks.bench_prepare{' --quick' if options.quick else ''}` — runs "
+        f"Command: `{command_line('bench_prepare', quick=options.quick)}` — runs "
         "`mwl-data prepare IN OUT --augment 1 --workers W` (defaults otherwise: 7-bit, partition (16, 8), "
         "8192 points, 1K–16K faces).",
         "",
-        f"Machine: {_cpu_model()}, {os.cpu_count()} cores; date {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; "
+        f"Machine: {model}, {os.cpu_count()} cores; date {utc_stamp()}; "
         f"1-minute load average {load_before:.1f} before, {load_after:.1f} after (wall-time scaling needs idle cores).",
         f"Input: {description}; {first['stats']['sources']['total']} sources, {kept} samples kept, "
         f"{faces:,} faces written. Medians over {repeats} run(s).",
@@ -121,18 +120,8 @@ def main() -> None:
         "faces/CPU-s is the per-core throughput (CPU seconds of the process and its workers, so it does",
         "not depend on other load on a shared machine); faces/s wall is what a user waits for.",
         "",
-        "| workers | wall s | CPU s | faces/s wall | faces/CPU-s (per core) | meshes/s wall | peak RSS per worker MiB |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        *table_lines(RUNS_HEADER, table),
     ]
-    for workers, results in runs.items():
-        wall = statistics.median(r["wall"] for r in results)
-        cpu = statistics.median(r["cpu"] for r in results)
-        rss = max(r["timings"]["peak_rss_mib"] for r in results)
-        sources = first["stats"]["sources"]["total"]
-        lines.append(
-            f"| {workers} | {wall:.1f} | {cpu:.1f} | {faces / wall:,.0f} | {faces / cpu:,.0f} | "
-            f"{sources / wall:.2f} | {rss:.0f} |"
-        )
     stage_runs = runs[1]
     totals = {s: statistics.median(r["timings"]["stages"].get(s, 0.0) for r in stage_runs) for s in STAGES}
     # the rest of the run's CPU: records and journal in the worker, shard writing in the main
@@ -148,14 +137,14 @@ def main() -> None:
         "the geometry and shape hashes and prepare_sample's quantising; outside the stages: the rest of",
         "the run's CPU seconds, records and journal in the worker and shard writing in the main process):",
         "",
-        "| stage | seconds | share |",
-        "| --- | --- | --- |",
+        *table_lines(
+            "stage | seconds | share",
+            [(s, f"{t:.2f}", f"{t / cpu_total:.0%}") for s, t in totals.items()],
+        ),
     ]
-    lines += [f"| {s} | {t:.2f} | {t / cpu_total:.0%} |" for s, t in totals.items()]
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    publish(RESULTS / "prepare.md", lines)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -10,7 +10,6 @@ Training samples come from ../shared/meshes (meshes with <= 2,000 faces, partiti
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import statistics
@@ -18,18 +17,15 @@ import subprocess
 import sys
 import tempfile
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 
 import lightning as L
 import numpy as np
 import torch
 
-from benchmarks import shared_meshes_dir
-from benchmarks.run_all import machine
+from benchmarks import REPO, RESULTS, shared_meshes_dir
+from benchmarks.common import arguments, command_line, heading, publish, table_lines, time_calls
 
-REPO = Path(__file__).resolve().parents[1]
-RESULTS = REPO / "benchmarks" / "results"
 WORK = REPO / "work" / "bench"
 PARTITION = (4, 8)
 
@@ -172,7 +168,7 @@ def gpu_paper(steps: int) -> dict | None:
     """The paper preset on one ~16K-face sample, bf16 autocast: tokens/s and peak GPU memory."""
     if not torch.cuda.is_available():
         return None
-    from data_tools.demo import run_stage
+    from data_tools.pipeline import IN_PROCESS, MWL_DATA
     from mwl.data import collate
     from mwl.geometry import normalize
     from mwl.io import load_mesh
@@ -183,8 +179,8 @@ def gpu_paper(steps: int) -> dict | None:
 
     big = WORK / "big"
     if not list(big.glob("synth-*.obj")):
-        run_stage(
-            "data_tools.synth", [str(big), "--count", "1", "--min-faces", "15000", "--max-faces", "16000"]
+        IN_PROCESS(
+            MWL_DATA, "synth", str(big), "--count", "1", "--min-faces", "15000", "--max-faces", "16000"
         )
     vertices, faces = load_mesh(sorted(big.glob("synth-*.obj"))[0])
     vertices = normalize(vertices, faces)[0]
@@ -193,31 +189,29 @@ def gpu_paper(steps: int) -> dict | None:
     module = MeshWeaverModule(ModelConfig.preset("paper")).cuda()
     optimizer = module.configure_optimizers()["optimizer"]
     torch.cuda.reset_peak_memory_stats()
-    times = []
-    for _ in range(steps + 1):
-        torch.cuda.synchronize()
-        start = time.perf_counter()
+
+    def step() -> None:
         with torch.autocast("cuda", dtype=torch.bfloat16):
             loss = module.model(batch)["loss"]
         loss.backward()
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
-        torch.cuda.synchronize()
-        times.append(time.perf_counter() - start)
+        torch.cuda.synchronize()  # the step is timed until the GPU has finished it
+
+    torch.cuda.synchronize()
+    times, _ = time_calls(step, steps, warmup=1)
     return {
         "faces": len(sample["faces"]),
         "tokens": batch.num_tokens(),
         "voxels": len(sample["voxels"]),
-        "tokens_per_s": batch.num_tokens() / statistics.median(times[1:]),
+        "tokens_per_s": batch.num_tokens() / statistics.median(times),
         "peak_gib": torch.cuda.max_memory_allocated() / 2**30,
         "device": torch.cuda.get_device_name(0),
     }
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="fewer steps and repeats, no demo run")
-    args = parser.parse_args(argv)
+    args = arguments("bench_training", __doc__, quick="fewer steps and repeats, no demo run").parse_args(argv)
     repeats, steps = (1, 4) if args.quick else (3, 8)
     source, meshes = corpus(8 if args.quick else 16)
     batches = make_batches(meshes, max_tokens=3000)
@@ -236,35 +230,35 @@ def main(argv: list[str] | None = None) -> int:
     demo = None if args.quick else demo_seconds()
     gpu = gpu_paper(3 if args.quick else 10)
 
-    command = "python -m benchmarks.bench_training" + (" --quick" if args.quick else "")
     median = {prune: statistics.median(r) for prune, r in rates.items()}
+    pruning = [
+        (
+            "off (every row)" if prune is None else f"on, K = {prune} parent cells per sample",
+            f"{rate:,.0f}",
+            f"{rate / median[None]:.2f}x",
+        )
+        for prune, rate in median.items()
+    ]
+    scaling = f"{double['tokens_per_s'] / single['tokens_per_s']:.2f}"
+    ddp = [
+        (1, single["threads"], f"{single['tokens_per_s']:,.0f}", "1.00"),
+        ("2 (ddp)", double["threads"], f"{double['tokens_per_s']:,.0f}", scaling),
+    ]
     lines = [
-        "## Training throughput (`tiny` on CPU, DDP, demo)",
-        "",
-        f"Command: `{command}`  ",
-        f"Machine: {machine()}  ",
-        f"Date: {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}  ",
-        f"Load average at the end (other jobs on the machine): {os.getloadavg()[0]:.1f}",
-        "",
+        *heading(
+            "Training throughput (`tiny` on CPU, DDP, demo)",
+            command_line("bench_training", quick=args.quick),
+            [f"Load average at the end (other jobs on the machine): {os.getloadavg()[0]:.1f}"],
+        ),
         f"### `tiny` training tokens/s ({source}; partition 4x8, batches of <= 3,000 padded rows, "
         f"{len(batches)} batches; median of {repeats} runs of {steps} steps after 2 warm-up steps; "
         f"{torch.get_num_threads()} intra-op thread(s))",
         "",
-        "| subvolume pruning | tokens/s | vs. off |",
-        "| --- | ---: | ---: |",
-    ]
-    for prune, rate in median.items():
-        label = "off (every row)" if prune is None else f"on, K = {prune} parent cells per sample"
-        lines.append(f"| {label} | {rate:,.0f} | {rate / median[None]:.2f}x |")
-    lines += [
+        *table_lines("subvolume pruning | tokens/s | vs. off", pruning, "lrr"),
         "",
         f"### DDP on CPU: `mwl fit -c configs/tiny.yaml` ({ddp_steps} steps, synth demo shards, gloo)",
         "",
-        "| processes | threads each | global tokens/s | ratio |",
-        "| ---: | ---: | ---: | ---: |",
-        f"| 1 | {single['threads']} | {single['tokens_per_s']:,.0f} | 1.00 |",
-        f"| 2 (ddp) | {double['threads']} | {double['tokens_per_s']:,.0f} | "
-        f"{double['tokens_per_s'] / single['tokens_per_s']:.2f} |",
+        *table_lines("processes | threads each | global tokens/s | ratio", ddp, "rrrr"),
         "",
         "One intra-op thread per process, so 2 processes use 2 cores where 1 uses one: the ratio is the "
         "DDP scaling on this machine (ideal 2.00) including gloo all-reduce and loader overhead.",
@@ -279,15 +273,10 @@ def main(argv: list[str] | None = None) -> int:
     if gpu is None:
         lines.append("not measured: no CUDA device on this machine.")
     else:
-        lines += [
-            "| device | faces | token rows | voxels | tokens/s | peak memory |",
-            "| --- | ---: | ---: | ---: | ---: | ---: |",
-            f"| {gpu['device']} | {gpu['faces']:,} | {gpu['tokens']:,} | {gpu['voxels']:,} | "
-            f"{gpu['tokens_per_s']:,.0f} | {gpu['peak_gib']:.1f} GiB |",
-        ]
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "training.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+        row = (gpu["device"], f"{gpu['faces']:,}", f"{gpu['tokens']:,}", f"{gpu['voxels']:,}")
+        row += (f"{gpu['tokens_per_s']:,.0f}", f"{gpu['peak_gib']:.1f} GiB")
+        lines += table_lines("device | faces | token rows | voxels | tokens/s | peak memory", [row], "lrrrrr")
+    publish(RESULTS / "training.md", lines)
     return 0
 
 

@@ -25,23 +25,20 @@ with both caches.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
 from dataclasses import dataclass
-from datetime import datetime, timezone
 from functools import partial
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from benchmarks import REPO, shared_meshes_dir
+from benchmarks import RESULTS, shared_meshes_dir
+from benchmarks.common import arguments, command_line, heading, machine, table_lines, write_result
 from benchmarks.counters import count_both
-from benchmarks.run_all import machine
 
-RESULTS = REPO / "benchmarks" / "results"
 FACE_TOLERANCE = 0.3  # a mesh stands for a size when its face count is within 30 % of it
 H100_BF16_FLOPS = 989e12  # dense bf16 tensor-core peak of an H100 SXM (for the MFU column)
 
@@ -299,72 +296,76 @@ def generation(
     return rows
 
 
+TRAIN_HEADER = (
+    "preset | faces | mesh | rows | voxels | ckpt | compile | attention | first step s | s/step | tokens/s"
+    " | peak GiB | predicted GiB | peak / predicted | MFU | MFU counted | syncs/step"
+)
+GENERATION_HEADER = (
+    "caches | batch | steps | s | tokens/s per sequence | tokens/s batch | syncs/row | GFLOP/row"
+)
+
+
+def train_cells(r: dict) -> list:
+    """A training row of gpu.md (:data:`TRAIN_HEADER`); a skipped one says why, its measures blank."""
+    flags = ["on" if r["checkpointing"] else "off", "on" if r["compile"] else "off", r.get("attention", "")]
+    if "skipped" in r:
+        return [r["preset"], r["faces"], r["mesh"], None, None, *flags, r["skipped"], *[None] * 8]
+    gib = 2**30
+    times = [f"{r['first_step_seconds']:.1f}", f"{r['step_seconds']:.3f}"]
+    measured = [*times, f"{r['tokens_per_second']:,.0f}", f"{r['peak_bytes'] / gib:.2f}"]
+    measured += [f"{r['predicted_bytes'] / gib:.2f}", f"{r['peak_bytes'] / r['predicted_bytes']:.2f}"]
+    mfu = f"{100 * r['mfu']:.0f} %" if "mfu" in r else ""
+    counted = f"{100 * r['mfu_counted']:.0f} %" if "mfu_counted" in r else ""
+    head = [r["preset"], r["faces"], r["mesh"], r["rows"], r["voxels"]]
+    return [*head, *flags, *measured, mfu, counted, r["syncs_per_step"]]
+
+
+def generation_cells(r: dict) -> list:
+    """A generation row of gpu.md (:data:`GENERATION_HEADER`); counters only where they ran (batch 1)."""
+    if "skipped" in r:
+        return [r["caches"], r["batch"], r["skipped"], *[None] * 5]
+    counted = [None, None]
+    if "syncs_per_row" in r:
+        counted = [f"{r['syncs_per_row']:.2f}", f"{r['flops_per_row'] / 1e9:.2f}"]
+    speed = [f"{r['seconds']:.1f}", f"{r['tokens_per_second']:.1f}", f"{r['batch_tokens_per_second']:.1f}"]
+    return [r["caches"], r["batch"], r["steps"], *speed, *counted]
+
+
 def report(rows: list[dict], generated: list[dict], device: str, command: str, seconds: float) -> str:
     """gpu.md: the training table (measured vs predicted peak) and the generation table."""
-    gib = 2**30
     peak = (
         "`torch.cuda.max_memory_allocated`" if device == "cuda" else "saved tensors + parameters/grads/AdamW"
     )
-    lines = [
-        "## GPU check (training step memory and speed, generation with caches)",
-        "",
-        f"Command: `{command}`  ",
-        f"Machine: {machine()}; device {device}  ",
-        f"Date: {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC; wall time {seconds:.0f} s  ",
+    about = [
         f"Random weights, batch 1 of one real mesh per size; peak = {peak}; predicted = `mwl.model.memory`",
         "for the batch's exact sizes; first step = warm-up (compilation included); MFU counts",
         "6 x parameters x decoder positions per step against 989 TFLOP/s (H100 bf16 dense); MFU counted",
         "the FLOPs the step's ops ran (`benchmarks/counters.py`, one more step with the counters on), which",
         "also counts the recomputation of checkpointing; syncs = host syncs of that step.",
-        "",
-        "| preset | faces | mesh | rows | voxels | ckpt | compile | attention | first step s | s/step"
-        " | tokens/s | peak GiB | predicted GiB | peak / predicted | MFU | MFU counted | syncs/step |",
-        "| --- | ---: | --- | ---: | ---: | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
-    for r in rows:
-        head = f"| {r['preset']} | {r['faces']} | {r['mesh']} |"
-        flags = f" {'on' if r['checkpointing'] else 'off'} | {'on' if r['compile'] else 'off'} |"
-        flags += f" {r.get('attention', '')} |"
-        if "skipped" in r:
-            lines.append(head + " | |" + flags + f" {r['skipped']} | | | | | | | | |")
-            continue
-        mfu = f"{100 * r['mfu']:.0f} %" if "mfu" in r else ""
-        counted = f"{100 * r['mfu_counted']:.0f} %" if "mfu_counted" in r else ""
-        lines.append(
-            head
-            + f" {r['rows']} | {r['voxels']} |"
-            + flags
-            + f" {r['first_step_seconds']:.1f} | {r['step_seconds']:.3f} | {r['tokens_per_second']:,.0f} |"
-            + f" {r['peak_bytes'] / gib:.2f} | {r['predicted_bytes'] / gib:.2f} |"
-            + f" {r['peak_bytes'] / r['predicted_bytes']:.2f} | {mfu} | {counted} | {r['syncs_per_step']} |"
-        )
+    lines = [
+        *heading(
+            "GPU check (training step memory and speed, generation with caches)",
+            command,
+            about,
+            machine_note=f"; device {device}",
+            date_note=f"; wall time {seconds:.0f} s",
+        ),
+        *table_lines(TRAIN_HEADER, map(train_cells, rows), "lrlrrlll" + "r" * 9),
+    ]
     if generated:
         lines += [
             "",
             f"Generation, `{generated[0]['preset']}` (EOS suppressed, temperature 1): tokens/s per sequence"
             " and for the whole batch.",
             "",
-            "| caches | batch | steps | s | tokens/s per sequence | tokens/s batch | syncs/row | GFLOP/row |",
-            "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+            *table_lines(GENERATION_HEADER, map(generation_cells, generated), "lrrrrrrr"),
         ]
-        for r in generated:
-            if "skipped" in r:
-                lines.append(f"| {r['caches']} | {r['batch']} | {r['skipped']} | | | | | |")
-            else:
-                per_row = (
-                    f" {r['syncs_per_row']:.2f} | {r['flops_per_row'] / 1e9:.2f} |"
-                    if "syncs_per_row" in r
-                    else " | |"
-                )
-                lines.append(
-                    f"| {r['caches']} | {r['batch']} | {r['steps']} | {r['seconds']:.1f} |"
-                    f" {r['tokens_per_second']:.1f} | {r['batch_tokens_per_second']:.1f} |" + per_row
-                )
     return "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = arguments("gpu_check", __doc__)
     parser.add_argument(
         "--device", choices=("cuda", "cpu"), default="cuda" if torch.cuda.is_available() else "cpu"
     )
@@ -411,10 +412,9 @@ def main(argv: list[str] | None = None) -> int:
         "rows": rows,
         "generation": generated,
     }
-    (out / "gpu.json").write_text(json.dumps(result, indent=1))
-    given = sys.argv[1:] if argv is None else argv
-    command = " ".join(["python -m benchmarks.gpu_check", *given])
-    (out / "gpu.md").write_text(report(rows, generated, args.device, command, seconds))
+    write_result(out / "gpu.json", json.dumps(result, indent=1))
+    command = command_line("gpu_check", *(sys.argv[1:] if argv is None else argv))
+    write_result(out / "gpu.md", report(rows, generated, args.device, command, seconds))
     print(f"wrote {out / 'gpu.json'} and {out / 'gpu.md'} in {seconds:.0f} s")
     return 0
 

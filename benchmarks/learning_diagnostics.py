@@ -20,13 +20,14 @@ Writes ``--out`` (default ``work/learning/diagnostics.json``) and prints a Markd
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
+from benchmarks import REPO
+from benchmarks.common import arguments, table_lines
+
 KINDS = ("BOS", "center", "ring", "separator", "EOS")
 TENTHS = 10
 
@@ -177,39 +178,49 @@ def markdown(result: dict) -> str:
     if "kinds" in result:
         kinds = result["kinds"]
         levels = sorted(k for k in next(iter(kinds.values())) if k.startswith("acc_l"))
-        lines += [
-            f"Teacher-forced, scaffold-masked accuracy per token kind (`{result['checkpoint']}`, val shards):",
-            "",
-            "| kind | rows | share | " + " | ".join(levels) + " | whole row |",
-            "| --- | ---: | ---: | " + " | ".join("---:" for _ in levels) + " | ---: |",
-        ]
 
         def fmt(value):
             return "—" if value is None else f"{value:.3f}"
 
-        for name, row in kinds.items():
-            cells = " | ".join(fmt(row[level]) for level in levels)
-            lines.append(
-                f"| {name} | {row['rows']} | {row['share']:.3f} | {cells} | {fmt(row['row_accuracy'])} |"
-            )
-        lines.append("")
+        rows = [
+            [
+                name,
+                row["rows"],
+                f"{row['share']:.3f}",
+                *map(fmt, (row[lv] for lv in levels)),
+                fmt(row["row_accuracy"]),
+            ]
+            for name, row in kinds.items()
+        ]
+        lines += [
+            f"Teacher-forced, scaffold-masked accuracy per token kind (`{result['checkpoint']}`, val shards):",
+            "",
+            *table_lines(
+                ("kind", "rows", "share", *levels, "whole row"), rows, "l" + "r" * (len(levels) + 3)
+            ),
+            "",
+        ]
     if "sequences" in result:
         seq = result["sequences"]
         lines += [
             f"Along {seq['sequences']} sampled sequences (faces by the tenth of the sequence they appear in; "
             f"off surface = centroid more than {seq['off_cells']} cells from the reference):",
             "",
-            "| tenth | " + " | ".join(str(i + 1) for i in range(TENTHS)) + " |",
-            "| --- | " + " | ".join("---:" for _ in range(TENTHS)) + " |",
-            "| faces | " + " | ".join(f"{int(x)}" for x in seq["faces"]) + " |",
-            "| off surface | " + " | ".join(f"{x:.2f}" for x in seq["off_surface_share"]) + " |",
-            "| flipped (on surface) | " + " | ".join(f"{x:.2f}" for x in seq["flipped_share"]) + " |",
+            *table_lines(
+                ("tenth", *(str(i + 1) for i in range(TENTHS))),
+                [
+                    ("faces", *(f"{int(x)}" for x in seq["faces"])),
+                    ("off surface", *(f"{x:.2f}" for x in seq["off_surface_share"])),
+                    ("flipped (on surface)", *(f"{x:.2f}" for x in seq["flipped_share"])),
+                ],
+                "l" + "r" * TENTHS,
+            ),
         ]
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = arguments("learning_diagnostics", __doc__)
     parser.add_argument("--checkpoint", type=Path, default=REPO / "checkpoints" / "learning.ckpt")
     parser.add_argument("--shards", default=str(REPO / "work" / "learning" / "shards"))
     parser.add_argument("--predictions", type=Path, default=None, help="predict output with tokens")

@@ -11,19 +11,17 @@ the root.
 
 from __future__ import annotations
 
-import argparse
-import os
-import platform
 import re
 import subprocess
 import sys
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+from benchmarks import REPO, RESULTS
+from benchmarks.common import arguments, table_lines, utc_stamp, write_result
+from benchmarks.common import machine as machine  # re-exported: bench_learning and bench_posttrain use it
+
 BENCHMARKS = REPO / "benchmarks"
-RESULTS = BENCHMARKS / "results"
 # Pipeline order: data first, then the model, then what comes out of it; anything else follows by name.
 ORDER = (
     "tokenizer",
@@ -57,26 +55,6 @@ def benchmark_names() -> list[str]:
     return sorted(names, key=rank)
 
 
-def machine() -> str:
-    """CPU model, core count, GPU (when torch sees one), OS and Python: the line every report carries."""
-    model = platform.processor() or platform.machine()
-    cpuinfo = Path("/proc/cpuinfo")
-    if cpuinfo.exists():
-        for line in cpuinfo.read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    gpu = ""
-    try:
-        import torch
-
-        if torch.cuda.is_available():
-            gpu = f", GPU {torch.cuda.get_device_name(0)} x{torch.cuda.device_count()}"
-    except ImportError:
-        pass
-    return f"{model}, {os.cpu_count()} cores{gpu}, {platform.system()} {platform.release()}, Python {platform.python_version()}"
-
-
 def run(name: str, quick: bool) -> tuple[int, float]:
     """Run one benchmark module in its own process; (exit code, seconds)."""
     command = [sys.executable, "-m", f"benchmarks.bench_{name}"] + (["--quick"] if quick else [])
@@ -108,19 +86,18 @@ def compose(statuses: dict[str, tuple[int, float]], command: str) -> str:
     lines = [
         "# Benchmarks",
         "",
-        f"Composed by `{command}` on {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC from the results in"
+        f"Composed by `{command}` on {utc_stamp()} from the results in"
         " `benchmarks/results/` (every benchmark it runs runs in its own process).",
         f"The sections were measured on different dates and {len(machines)} machine(s) ({'; '.join(machines)}):"
         " each names its own command, machine and date. Tables report medians over repeated runs.",
         "",
     ]
     if statuses:
-        lines += ["| benchmark | status | seconds |", "| --- | --- | ---: |"]
-        for name, (code, seconds) in statuses.items():
-            lines.append(
-                f"| `bench_{name}` | {'ok' if code == 0 else f'failed (exit {code})'} | {seconds:.0f} |"
-            )
-        lines.append("")
+        rows = [
+            (f"`bench_{name}`", "ok" if code == 0 else f"failed (exit {code})", f"{seconds:.0f}")
+            for name, (code, seconds) in statuses.items()
+        ]
+        lines += [*table_lines("benchmark | status | seconds", rows, "llr"), ""]
     linked: set[str] = set()
     for path in files:
         text = relink(path.read_text().strip())
@@ -136,8 +113,7 @@ def compose(statuses: dict[str, tuple[int, float]], command: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="pass --quick to every benchmark")
+    parser = arguments("run_all", __doc__, quick="pass --quick to every benchmark")
     parser.add_argument(
         "--only", nargs="+", default=None, metavar="NAME", help="run only these (e.g. metrics tokenizer)"
     )
@@ -161,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
         + " --no-run" * args.no_run
     )
     command = f"python -m benchmarks.run_all{flags}" if flags else "just bench"
-    args.out.write_text(compose(statuses, command))
+    write_result(args.out, compose(statuses, command))
     failed = [name for name, (code, _) in statuses.items() if code]
     print(f"wrote {args.out}" + (f"; failed: {', '.join(failed)}" if failed else ""))
     return 1 if failed else 0

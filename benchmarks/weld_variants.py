@@ -10,13 +10,13 @@ were sampled from. The winding repair is redone with the writer's own condition 
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
 
 import numpy as np
 
+from benchmarks.common import arguments
 from mwl.geometry import dequantize, rewind_faces
 from mwl.io import load_mesh
 from mwl.metrics import evaluate_meshes, reference_samples
@@ -131,9 +131,7 @@ def report(rows: list[dict]) -> None:
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(
-        prog="python -m benchmarks.weld_variants", description=__doc__.splitlines()[0]
-    )
+    parser = arguments("weld_variants", __doc__)
     parser.add_argument("folders", type=Path, nargs="+", help="prediction folders with saved tokens")
     parser.add_argument("--heldout", type=Path, required=True, help="the reference meshes, by stem")
     parser.add_argument("--json", type=Path, default=None, help="write one row per mesh and variant here")
