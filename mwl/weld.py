@@ -89,31 +89,12 @@ class _Welder:
 
     def merge(self, a: int, b: int) -> list | None:
         """Merge the groups of ``a`` and ``b`` if allowed; an undo log, or None when refused."""
-        keep, gone = self.find(a), self.find(b)
+        keep, gone = sorted((self.find(a), self.find(b)))
         if keep == gone:
             return []
-        if gone < keep:
-            keep, gone = gone, keep
-        if np.abs(self.cells[keep] - self.cells[gone]).max() > self.reach or self.count(keep, gone):
+        if not self._may_join(keep, gone):
             return None
-        if not (self.on_boundary(keep) and self.on_boundary(gone)):
-            return None
-        kept = {tuple(sorted(self.faces[f])) for f in self.vertex_faces.get(keep, ())}
-        delta: dict[tuple[int, int], int] = {}
-        dropped, moved = [], []
-        for f in sorted(self.vertex_faces.get(gone, ())):
-            row = self.faces[f]
-            new = [keep if u == gone else u for u in row]
-            for i, j in _EDGES:
-                key = _key(row[i], row[j])
-                delta[key] = delta.get(key, 0) - 1
-            if tuple(sorted(new)) in kept:  # the same vertex set as a face of keep: dropped
-                dropped.append(f)
-                continue
-            moved.append((f, new))
-            for i, j in _EDGES:
-                key = _key(new[i], new[j])
-                delta[key] = delta.get(key, 0) + 1
+        dropped, moved, delta = self._plan(keep, gone)
         if self.manifold and any(self.edge_count.get(k, 0) + d > 2 for k, d in delta.items() if d > 0):
             return None
         log = [("edges", {k: self.edge_count.get(k, 0) for k in delta})]
@@ -134,6 +115,33 @@ class _Welder:
         self.parent[gone] = keep
         self.merged += 1
         return log
+
+    def _may_join(self, keep: int, gone: int) -> bool:
+        """Two group roots may merge when within ``reach`` cells, joined by no edge, both on a boundary."""
+        if np.abs(self.cells[keep] - self.cells[gone]).max() > self.reach or self.count(keep, gone):
+            return False
+        return self.on_boundary(keep) and self.on_boundary(gone)
+
+    def _plan(self, keep: int, gone: int) -> tuple[list[int], list[tuple[int, list[int]]], dict]:
+        """What merging ``gone`` into ``keep`` does: the faces dropped (they would repeat a face of
+        ``keep``), the faces moved with their new rows, and each edge's change of face count."""
+        kept = {tuple(sorted(self.faces[f])) for f in self.vertex_faces.get(keep, ())}
+        delta: dict[tuple[int, int], int] = {}
+        dropped, moved = [], []
+        for f in sorted(self.vertex_faces.get(gone, ())):
+            row = self.faces[f]
+            new = [keep if u == gone else u for u in row]
+            for i, j in _EDGES:
+                key = _key(row[i], row[j])
+                delta[key] = delta.get(key, 0) - 1
+            if tuple(sorted(new)) in kept:  # the same vertex set as a face of keep: dropped
+                dropped.append(f)
+                continue
+            moved.append((f, new))
+            for i, j in _EDGES:
+                key = _key(new[i], new[j])
+                delta[key] = delta.get(key, 0) + 1
+        return dropped, moved, delta
 
     def undo(self, log: list) -> None:
         for entry in reversed(log):
