@@ -31,11 +31,14 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
+from benchmarks import REPO, RESULTS
 from benchmarks.learning_diagnostics import along_sequences, markdown, teacher_forced
 from data_tools.pipeline import (
     FRESH_PROCESS,
+    LEARNING_CONFIG,
     MWL,
     MWL_DATA,
+    PARTITION,
     predicted,
     prepare_shards,
     render_sheet,
@@ -46,10 +49,7 @@ from data_tools.pipeline import (
     write_listing,
 )
 
-REPO = Path(__file__).resolve().parents[1]
-RESULTS = REPO / "benchmarks" / "results"
-CONFIG = REPO / "configs" / "learning.yaml"
-PARTITION = "4,8"  # must match model.arch.partition in configs/learning.yaml
+CONFIG = LEARNING_CONFIG
 RESOLUTION = 32
 HELDOUT_SEED = 99
 SHOWN_SAMPLING = ("temperature", "top_p", "top_k", "scaffold", "orient", "surface", "coverage", "candidates")

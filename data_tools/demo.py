@@ -32,8 +32,11 @@ from pathlib import Path
 
 from data_tools.pipeline import (
     IN_PROCESS,
+    LEARNING_CONFIG,
     MWL,
     MWL_DATA,
+    PARTITION,
+    REPO,
     predicted,
     prepare_shards,
     render_sheet,
@@ -43,11 +46,9 @@ from data_tools.pipeline import (
     write_listing,
 )
 
-REPO = Path(__file__).resolve().parents[1]
 TINY = REPO / "configs" / "tiny.yaml"
-LEARNING = REPO / "configs" / "learning.yaml"
+LEARNING = LEARNING_CONFIG
 SHIPPED = REPO / "checkpoints" / "learning.ckpt"  # written by `python -m benchmarks.bench_learning --ship`
-PARTITION = "4,8"  # must match model.arch.partition in configs/tiny.yaml and configs/learning.yaml
 
 
 def synth(work: Path, count: int, seed: int) -> list[Path]:

@@ -21,6 +21,10 @@ from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
+LEARNING_CONFIG = REPO / "configs" / "learning.yaml"
+PARTITION = (
+    "4,8"  # the shards' partition: model.arch.partition of configs/tiny.yaml and configs/learning.yaml
+)
 MWL, MWL_DATA = "mwl", "mwl-data"
 ENTRY_MODULES = {MWL: "mwl.cli", MWL_DATA: "data_tools.cli"}
 """The module each console script runs (``python -m MODULE`` is the script)."""
