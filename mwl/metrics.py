@@ -37,7 +37,7 @@ from scipy.spatial import cKDTree
 
 from mwl.geometry import Normalization, normalization_of, validate_mesh
 from mwl.topology import MESH_KEYS, SLIVER_DEGREES, TOPOLOGY_KEYS, topology_metrics
-from mwl.voxels import sample_surface as voxel_sample_surface
+from mwl.voxels import surface_samples
 
 PROTOCOL_VERSION = "mwl-eval-v1"
 HALF_EXTENT = 0.95  # normalised meshes span [-0.95, 0.95] along their longest side
@@ -135,14 +135,14 @@ def sample_surface(
     """``n`` area-uniform points on the triangles and their faces' signed unit normals.
 
     Returns ``(points [n, 3], normals [n, 3])`` float64, drawn by the same sampler
-    as preprocessing (``mwl.voxels.sample_surface``), so a seed fixes the result.
+    as preprocessing (``mwl.voxels.surface_samples``), so a seed fixes the result.
     The samples come sorted by a coarse grid cell: the order carries no meaning,
     but spatially coherent queries make the k-d tree look-ups ~40 % faster.
     Raises ``ValueError`` when the mesh has no faces or zero total area.
     """
     if len(faces) == 0:
         raise ValueError("mesh has no faces")
-    samples = voxel_sample_surface(vertices, faces, n, rng)  # (n, 6)
+    samples = surface_samples(vertices, faces, n, rng)  # (n, 6)
     samples = samples[_grid_order(samples[:, :3])]
     return samples[:, :3], samples[:, 3:]
 

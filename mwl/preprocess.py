@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mwl.geometry import Normalization, normalize, quantize_mesh, validate_mesh
-from mwl.voxels import sample_surface, voxelize_points, voxelize_surface
+from mwl.voxels import surface_samples, voxelize_points, voxelize_surface
 
 NORMAL_NEIGHBOURS = 16
 
@@ -101,7 +101,7 @@ def prepare_sample(
         # voxelize_surface includes every vertex's cell, hence every quantised vertex
         voxels = voxelize_surface(vertices, faces, resolution)
     with _timed(timings, "sample"):
-        points = sample_surface(vertices, faces, n_points, rng).astype(np.float16)
+        points = surface_samples(vertices, faces, n_points, rng).astype(np.float16)
     return {"tokens": tokens, "voxels": voxels, "points": points, "vertices": cells, "faces": qfaces}
 
 
@@ -114,7 +114,7 @@ def condition_from_mesh(
         raise ValueError("cannot condition on a mesh without faces")
     normalized, transform = normalize(vertices, faces)
     voxels = voxelize_surface(normalized, faces, resolution)
-    points = sample_surface(normalized, faces, n_points, rng).astype(np.float32)
+    points = surface_samples(normalized, faces, n_points, rng).astype(np.float32)
     return Condition(voxels=voxels, points=points, normalization=transform)
 
 

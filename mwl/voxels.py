@@ -201,7 +201,7 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, n
     return normals, norm / 2
 
 
-def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+def surface_samples(vertices: np.ndarray, faces: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
     """``n`` area-uniform surface samples ``float64 [n, 6]``: xyz and the unit normal of their face.
 
     Raises ``ValueError`` when the surface has zero area (nothing to sample).

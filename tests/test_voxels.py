@@ -10,7 +10,7 @@ import trimesh
 from mwl import voxels
 from mwl.geometry import normalize, quantize
 from mwl.io import load_mesh
-from mwl.voxels import resolve_backend, sample_surface, voxelize_points, voxelize_surface
+from mwl.voxels import resolve_backend, surface_samples, voxelize_points, voxelize_surface
 
 native = pytest.mark.skipif(voxels._native is None, reason="the C voxelizer is not built")
 
@@ -94,13 +94,13 @@ def test_output_is_sorted_unique_int16_and_holds_vertex_cells(rng, backend):
     assert all(tuple(c) in integer_occupied for c in quantize(vertices, 128).tolist())
 
 
-def test_sample_surface_area_uniform_with_unit_face_normals(rng):
+def test_surface_samples_are_area_uniform_with_unit_face_normals(rng):
     # two faces: a unit square split in two (area 1) and a far triangle of area 0.02
     vertices = np.array(
         [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [5, 0, 0], [5.2, 0, 0], [5, 0, 0.2]], float
     )
     faces = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6]])
-    samples = sample_surface(vertices, faces, 20000, rng)
+    samples = surface_samples(vertices, faces, 20000, rng)
     assert samples.shape == (20000, 6)
     far = samples[:, 0] > 2
     assert abs(far.mean() - 0.02 / 1.02) < 0.005
@@ -108,7 +108,7 @@ def test_sample_surface_area_uniform_with_unit_face_normals(rng):
     assert np.allclose(samples[~far, 5], 1) and np.allclose(samples[far, 4], -1)
     assert (samples[~far, :2] >= 0).all() and (samples[~far, :2] <= 1).all()
     with pytest.raises(ValueError, match="zero area"):
-        sample_surface(vertices[:3] * 0, faces[:1], 10, rng)
+        surface_samples(vertices[:3] * 0, faces[:1], 10, rng)
 
 
 def test_voxelize_points():

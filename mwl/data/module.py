@@ -219,7 +219,7 @@ class MeshDataModule(L.LightningDataModule):
             return torch.distributed.get_world_size(), torch.distributed.get_rank()
         return 1, 0
 
-    def batches(self, split: str) -> ShardBatches | None:
+    def batches(self, split: str) -> ShardBatches | StreamBatches | None:
         """This rank's batch stream of ``split`` (training shuffles, evaluation does not)."""
         if split == "train" and self.stream:
             return self._stream()
@@ -291,27 +291,23 @@ class MeshDataModule(L.LightningDataModule):
         return OnlineAugmentation(tokenizer, self.augment_rotation, self.augment_scale, self.up_axis)
 
     def _budget(self) -> CostModel | None:
-        """The memory model that prices batches, when ``max_memory_gb`` is set or one is attached."""
-        cost = self._memory_model()
-        if self.max_memory_gb is not None and cost is None:
-            raise ValueError(
-                "max_memory_gb needs the model's architecture and memory model: call"
-                " attach(model.config, cost=mwl.model.memory.BatchCost) first (mwl fit does)"
-            )
-        return cost
-
-    def _precision(self) -> str:
-        trainer = self.trainer
-        return "bf16" if trainer is not None and str(trainer.precision).startswith("bf16") else "fp32"
-
-    def _memory_model(self) -> CostModel | None:
-        """The attached memory model of the architecture, at the trainer's precision and world size."""
+        """The attached memory model of the architecture, at the trainer's precision and world size,
+        that prices batches (None when none is attached; an error when ``max_memory_gb`` needs one)."""
         if self.model_config is None or self.cost is None:
+            if self.max_memory_gb is not None:
+                raise ValueError(
+                    "max_memory_gb needs the model's architecture and memory model: call"
+                    " attach(model.config, cost=mwl.model.memory.BatchCost) first (mwl fit does)"
+                )
             return None
         world_size, _ = self._distributed()
         return self.cost(
             self.model_config, self._precision(), self.num_points or DEFAULT_PREDICT_POINTS, world_size > 1
         )
+
+    def _precision(self) -> str:
+        trainer = self.trainer
+        return "bf16" if trainer is not None and str(trainer.precision).startswith("bf16") else "fp32"
 
     def _report_memory(self, dataset: ShardBatches, cost: CostModel) -> None:
         """Log what the costliest batch of epoch 0 will take (and warn when it exceeds the budget)."""

@@ -253,13 +253,13 @@ class MeshPredictionWriter(BasePredictionWriter):
 
     def snap(self, item: PredictItem, vertices: np.ndarray, resolution: int) -> tuple[np.ndarray, int]:
         """The vertex refinement (``refine``) of one output in the input's frame."""
-        from mwl.voxels import sample_surface
+        from mwl.voxels import surface_samples
 
         if item.source_faces is None:
             surface = item.source[:, :3]  # a point cloud: its own points
         else:
             rng = np.random.default_rng(input_seed(self.sampling.seed + 1, item.name))
-            surface = sample_surface(item.source, item.source_faces, REFINE_SAMPLES, rng)[:, :3]
+            surface = surface_samples(item.source, item.source_faces, REFINE_SAMPLES, rng)[:, :3]
         return snap_to_surface(vertices, surface, reach=item.normalization.scale / resolution)
 
     def score(self, item: PredictItem, vertices: np.ndarray, faces: np.ndarray) -> dict[str, Any]:
