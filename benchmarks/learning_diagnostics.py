@@ -14,6 +14,11 @@
    ``--off`` grid cells) and share of on-surface faces whose normal opposes the reference's
    (flipped winding). Errors that grow along the sequence point to drift (exposure bias); errors
    flat from the first tenth point to the per-step accuracy.
+3. **What the boundary edges are** (``--predictions`` again): each decoded output's boundary
+   edges (used by one face), the share of them that another boundary edge, sharing no vertex
+   with it, runs beside with both ends at most 1 (or 2) cells away (a seam a weld can close: the row missed a vertex its
+   neighbour placed), and the share that lie in small boundary loops of 3-4 edges (one or two
+   missing triangles, what a hole filler closes), 5-12 edges, or longer (a patch's whole border).
 
 Writes ``--out`` (default ``work/learning/diagnostics.json``) and prints a Markdown table.
 """
@@ -168,6 +173,71 @@ def along_sequences(predictions: Path, heldout: Path, off: float, seed: int = 0)
     }
 
 
+LOOP_BINS = ((3, 4), (5, 12), (13, None))  # boundary loop lengths in edges: small, middle, long
+
+
+def boundary_kinds(predictions: Path, weld: bool = False) -> dict:
+    """Per output (and in all): boundary edges, the shares beside another within 1 and 2 cells,
+    and the shares in boundary loops of each ``LOOP_BINS`` length (see module doc, item 3);
+    with ``weld``, of the outputs after ``mwl.weld.weld_cells`` (what ``--writer.weld`` does)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    from mwl.tokenizer import MeshTokenizer
+    from mwl.weld import weld_cells
+
+    totals = {"edges": 0, "boundary": 0, "beside_1": 0, "beside_2": 0, **{_bin(b): 0 for b in LOOP_BINS}}
+    ratios = []
+    for record_path in sorted(predictions.glob("*.json")):
+        record = json.loads(record_path.read_text())
+        token_path = predictions / f"{record['name']}.tokens.npy"
+        if not token_path.is_file():
+            continue
+        cells, faces = MeshTokenizer.from_config(record["tokenizer"]).decode(np.load(token_path))
+        if weld:
+            cells, faces, _ = weld_cells(cells, faces)
+        if len(faces) == 0:
+            continue
+        edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)  # (3F, 2)
+        unique, uses = np.unique(edges, axis=0, return_counts=True)
+        boundary = unique[uses == 1]  # (B, 2)
+        totals["edges"] += len(unique)
+        totals["boundary"] += len(boundary)
+        ratios.append(len(boundary) / len(unique))
+        if len(boundary) == 0:
+            continue
+        ends = cells[boundary].reshape(len(boundary), 6).astype(np.float64)  # (B, 6) both ends' cells
+        tree = cKDTree(np.concatenate([ends, ends[:, [3, 4, 5, 0, 1, 2]]]))  # each edge both ways
+        for reach in (1, 2):
+            pairs = tree.query_ball_point(ends, r=reach, p=np.inf)
+            beside = [  # another boundary edge, sharing no vertex with this one (not its own loop's next)
+                any(not set(boundary[j % len(boundary)]) & set(boundary[i]) for j in near)
+                for i, near in enumerate(pairs)
+            ]
+            totals[f"beside_{reach}"] += int(np.sum(beside))
+        vertices, inverse = np.unique(boundary.reshape(-1), return_inverse=True)
+        pairs = inverse.reshape(-1, 2)
+        graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(vertices),) * 2)
+        _, labels = connected_components(graph, directed=False)
+        loop_edges = np.bincount(labels[pairs[:, 0]])  # edges per boundary component
+        lengths = loop_edges[labels[pairs[:, 0]]]  # (B,) the length of each edge's loop
+        for low, high in LOOP_BINS:
+            totals[_bin((low, high))] += int(((lengths >= low) & ((lengths <= high) if high else True)).sum())
+    share = {k: v / max(totals["boundary"], 1) for k, v in totals.items() if k not in ("edges", "boundary")}
+    return {
+        "outputs": len(ratios),
+        "boundary_edge_ratio_median": float(np.median(ratios)) if ratios else None,
+        **totals,
+        "shares_of_boundary_edges": share,
+    }
+
+
+def _bin(bounds: tuple[int, int | None]) -> str:
+    low, high = bounds
+    return f"loop_{low}_{high}" if high else f"loop_{low}_up"
+
+
 def _corner_keys(cells: np.ndarray, faces: np.ndarray) -> list[tuple]:
     """One hashable key per face: its three corner cells, sorted (winding and row order ignored)."""
     return [tuple(sorted(map(tuple, cells[face].tolist()))) for face in faces]
@@ -216,6 +286,22 @@ def markdown(result: dict) -> str:
                 "l" + "r" * TENTHS,
             ),
         ]
+    for key, after in (("boundary", ""), ("boundary_welded", " after the weld (`--writer.weld`)")):
+        if key not in result:
+            continue
+        bnd = result[key]
+        shares = bnd["shares_of_boundary_edges"]
+        lines += [
+            "",
+            f"The boundary edges of {bnd['outputs']} outputs{after} ({bnd['boundary']} of {bnd['edges']} edges;"
+            f" median ratio {bnd['boundary_edge_ratio_median']:.3f}), as shares of the boundary edges:",
+            "",
+            *table_lines(
+                ("beside another ≤ 1 cell", "≤ 2 cells", "in loops of 3-4 edges", "5-12", "13 or more"),
+                [[f"{shares[k]:.3f}" for k in ("beside_1", "beside_2", *map(_bin, LOOP_BINS))]],
+                "rrrrr",
+            ),
+        ]
     return "\n".join(lines)
 
 
@@ -234,6 +320,8 @@ def main(argv: list[str] | None = None) -> int:
         result["kinds"] = teacher_forced(args.checkpoint, args.shards, args.threads)
     if args.predictions is not None:
         result["sequences"] = along_sequences(args.predictions, args.heldout, args.off)
+        result["boundary"] = boundary_kinds(args.predictions)
+        result["boundary_welded"] = boundary_kinds(args.predictions, weld=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1) + "\n")
     print(markdown(result))

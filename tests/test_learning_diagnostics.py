@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 from test_data import small_meshes
 
-from benchmarks.learning_diagnostics import KINDS, along_sequences, token_kinds
-from mwl.geometry import normalization_of
+from benchmarks.learning_diagnostics import KINDS, along_sequences, boundary_kinds, token_kinds
+from mwl.geometry import dequantize, normalization_of
 from mwl.io import save_mesh
 from mwl.tokenizer import MeshTokenizer
 
@@ -62,3 +62,34 @@ def test_a_sequence_that_is_its_reference_has_no_off_surface_or_flipped_faces(tm
         np.save(path, moved)
     broken = along_sequences(predictions, heldout, off=1.5)
     assert max(broken["off_surface_share"]) > 0.2 and broken["first_off_surface_tenth_median"] < 0.5
+
+
+def _saved(predictions: Path, name: str, cells: np.ndarray, faces: np.ndarray) -> None:
+    """``cells``/``faces`` written as a prediction's tokens and record (what boundary_kinds reads)."""
+    tokenizer = MeshTokenizer(partition=(4, 8))
+    np.save(predictions / f"{name}.tokens.npy", tokenizer.encode(dequantize(cells, 32), faces))
+    (predictions / f"{name}.json").write_text(json.dumps({"name": name, "tokenizer": tokenizer.config()}))
+
+
+def test_boundary_kinds_tell_seams_beside_each_other_from_holes(tmp_path: Path) -> None:
+    import trimesh
+
+    predictions = tmp_path / "predictions"
+    predictions.mkdir()
+    box = trimesh.creation.box(extents=(8, 8, 8))
+    cells = np.rint(box.vertices + 12).astype(np.int64)
+    _saved(predictions, "closed", cells, box.faces)
+    only = boundary_kinds(predictions)
+    assert (only["outputs"], only["boundary"], only["edges"]) == (1, 0, 18)
+    _saved(predictions, "holed", cells, box.faces[1:])  # one missing triangle: a loop of 3 edges
+    square = np.array([[0, 0, 0], [4, 0, 0], [4, 4, 0], [0, 4, 0]]) + [2, 2, 20]
+    two = np.concatenate([square, square + [5, 0, 0]])  # side by side, one cell apart
+    _saved(predictions, "squares", two, np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]]))
+    tiny = np.array([[5, 5, 5], [6, 5, 5], [5, 6, 5]])  # edges a cell long, each beside its loop's next
+    _saved(predictions, "tiny", tiny, np.array([[0, 1, 2]]))
+    result = boundary_kinds(predictions)
+    assert result["outputs"] == 4 and result["boundary"] == 3 + 8 + 3
+    shares = result["shares_of_boundary_edges"]
+    assert shares["beside_1"] == 2 / 14  # the squares' facing sides; edges sharing a vertex do not count
+    assert shares["beside_2"] == 2 / 14
+    assert shares["loop_3_4"] == 1.0 and shares["loop_5_12"] == shares["loop_13_up"] == 0
