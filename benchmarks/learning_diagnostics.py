@@ -16,7 +16,7 @@
    flat from the first tenth point to the per-step accuracy.
 3. **What the boundary edges are** (``--predictions`` again): each decoded output's boundary
    edges (used by one face), the share of them that another boundary edge, sharing no vertex
-   with it, runs beside with both ends at most 1 (or 2) cells away (a seam a weld can close: the row missed a vertex its
+   with it and joined to it by no edge, runs beside with both ends at most 1 (or 2) cells away (a seam a weld can close: the row missed a vertex its
    neighbour placed), and the share that lie in small boundary loops of 3-4 edges (one or two
    missing triangles, what a hole filler closes), 5-12 edges, or longer (a patch's whole border).
 
@@ -209,11 +209,12 @@ def boundary_kinds(predictions: Path, weld: bool = False) -> dict:
             continue
         ends = cells[boundary].reshape(len(boundary), 6).astype(np.float64)  # (B, 6) both ends' cells
         tree = cKDTree(np.concatenate([ends, ends[:, [3, 4, 5, 0, 1, 2]]]))  # each edge both ways
+        both_ways = np.concatenate([boundary, boundary[:, ::-1]])  # (2B, 2) row j: edge j % B, matched
+        joined = set(map(tuple, unique.tolist()))  # every edge of the output (lower index first)
         for reach in (1, 2):
             pairs = tree.query_ball_point(ends, r=reach, p=np.inf)
-            beside = [  # another boundary edge, sharing no vertex with this one (not its own loop's next)
-                any(not set(boundary[j % len(boundary)]) & set(boundary[i]) for j in near)
-                for i, near in enumerate(pairs)
+            beside = [
+                _beside(boundary[i], [both_ways[j] for j in near], joined) for i, near in enumerate(pairs)
             ]
             totals[f"beside_{reach}"] += int(np.sum(beside))
         vertices, inverse = np.unique(boundary.reshape(-1), return_inverse=True)
@@ -231,6 +232,19 @@ def boundary_kinds(predictions: Path, weld: bool = False) -> dict:
         **totals,
         "shares_of_boundary_edges": share,
     }
+
+
+def _beside(edge: np.ndarray, partners: list[np.ndarray], joined: set[tuple[int, int]]) -> bool:
+    """Whether one of ``partners`` (boundary edges, ends matched to ``edge``'s) shares no vertex
+    with ``edge`` and no output edge joins matched ends: a seam a merge of vertices could close,
+    not the far side of a strip of faces one cell wide."""
+    u, v = int(edge[0]), int(edge[1])
+    for a, b in partners:
+        a, b = int(a), int(b)
+        if {a, b} & {u, v} or (min(u, a), max(u, a)) in joined or (min(v, b), max(v, b)) in joined:
+            continue
+        return True
+    return False
 
 
 def _bin(bounds: tuple[int, int | None]) -> str:

@@ -87,9 +87,12 @@ def test_boundary_kinds_tell_seams_beside_each_other_from_holes(tmp_path: Path) 
     _saved(predictions, "squares", two, np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]]))
     tiny = np.array([[5, 5, 5], [6, 5, 5], [5, 6, 5]])  # edges a cell long, each beside its loop's next
     _saved(predictions, "tiny", tiny, np.array([[0, 1, 2]]))
+    strip = np.array([[0, 0, 0], [6, 0, 0], [6, 1, 0], [0, 1, 0]]) + [2, 20, 2]  # a cell wide
+    _saved(predictions, "strip", strip, np.array([[0, 1, 2], [0, 2, 3]]))
     result = boundary_kinds(predictions)
-    assert result["outputs"] == 4 and result["boundary"] == 3 + 8 + 3
+    assert result["outputs"] == 5 and result["boundary"] == 3 + 8 + 3 + 4
     shares = result["shares_of_boundary_edges"]
-    assert shares["beside_1"] == 2 / 14  # the squares' facing sides; edges sharing a vertex do not count
-    assert shares["beside_2"] == 2 / 14
+    # the squares' facing sides; not edges sharing a vertex, nor the two sides of the strip (edges join them)
+    assert shares["beside_1"] == 2 / 18
+    assert shares["beside_2"] == 2 / 18
     assert shares["loop_3_4"] == 1.0 and shares["loop_5_12"] == shares["loop_13_up"] == 0
