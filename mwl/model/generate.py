@@ -36,7 +36,7 @@ from mwl.model.config import ModelConfig
 from mwl.model.decoder import Decoder, VertexEmbedding
 from mwl.model.grid import PAD, Grid, VoxelLevels
 from mwl.model.groups import HeadGroups
-from mwl.model.guards import Face, Guards
+from mwl.model.guards import Face, Guards, Snap
 
 NEG_INF = float("-inf")
 DONE_CHECK_ROWS = 8  # rows between the checks whether every input is done (each a host sync)
@@ -77,6 +77,9 @@ class SamplingConfig:
     coverage: float | None = None
     """Coverage guard: while the output's faces reach less than this share of the input's occupied
     voxels, an EOS the model asks for opens a new patch at an uncovered voxel instead (None: off)."""
+    snap: int = 0
+    """Vertex snap: a ring vertex written within this many cells of a vertex already written is
+    written as that vertex (0: off; ours, an experiment)."""
     candidates: int = 1
     """Best of n in ``mwl predict``: sample this many sequences per input (the first with the input's
     own stream, so 1 is the plain output) and keep the one whose surface lies nearest the condition's
@@ -85,6 +88,8 @@ class SamplingConfig:
     def __post_init__(self) -> None:
         if self.candidates < 1:
             raise ValueError(f"candidates must be >= 1, got {self.candidates}")
+        if self.snap < 0:
+            raise ValueError(f"snap must be >= 0, got {self.snap}")
         if self.coverage is not None and not 0 < self.coverage <= 1:
             raise ValueError(f"coverage must be in (0, 1], got {self.coverage}")
         if self.temperature < 0:
@@ -227,10 +232,17 @@ def sample(
     draws = _row_draws(generator, sampling=sampling, batch=b, columns=n + 1, device=device)
     state = _Grammar.start(b, device)
     x = model.embedding.start(b)  # (B, 1, D)
+    snapper = (
+        Snap(batch=b, max_steps=max_steps, reach=sampling.snap, device=device) if sampling.snap else None
+    )
     for step in range(max_steps):
         picker.begin(state, draws(step))
         dec.cascade(x, picker, partial(run, start=g + step))
         row, parent = picker.row, picker.parent
+        if snapper is not None:
+            ring = grid.is_vertex(row[:, 0]) & ~state.opens(grid, row) & (state.ring >= 0)
+            row, parent = snapper.apply(grid, row=row, fine=parent, face=state.face(), ring=ring)
+            snapper.add(parent, grid.is_vertex(row[:, 0]))
         live = ~done
         tokens[:, step] = torch.where(live[:, None], row, PAD)
         lengths = torch.where(live, step + 1, lengths)

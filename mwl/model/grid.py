@@ -85,6 +85,15 @@ class Grid:
             out.append(xyz)
         return out
 
+    def vertex_row(self, fine: Tensor) -> Tensor:
+        """The ring-vertex row ``[..., n_levels]`` that writes the fine cell ``fine`` ``[..., 3]``
+        (the inverse of :meth:`cells` for ring vertices)."""
+        levels = []
+        for lv, d in enumerate(self.partition):
+            xyz = fine // (self.resolution // self.resolutions[lv])  # (..., 3) at level resolution
+            levels.append(self.index(xyz if lv == 0 else xyz % d, d))
+        return torch.stack(levels, dim=-1)
+
     def children(self, parent: Tensor, level: int) -> Tensor:
         """All level-``level`` cells ``[..., D^3, 3]`` inside parent cells ``[..., 3]`` (level - 1).
 

@@ -219,6 +219,45 @@ class Coverage:
         return allowed & (penalty <= best)
 
 
+class Snap:
+    """The vertex snap (``snap``; ours, not the paper's): a ring vertex written within ``reach``
+    cells (Chebyshev) of a vertex the sequence already wrote, but on neither, is written as that
+    vertex instead (the nearest, the earliest on a tie), so the patch reuses its neighbour's vertex
+    where the model would place a near-duplicate a cell away and leave a seam open. Never onto the
+    current face's center or previous vertex (a face without area). The rows that follow read the
+    snapped row. Tensors ``[B, max_steps, 3]`` of the fine cells written, on the model's device."""
+
+    def __init__(self, *, batch: int, max_steps: int, reach: int, device: torch.device) -> None:
+        self.cells = torch.zeros(batch, max_steps, 3, dtype=torch.long, device=device)
+        self.written = torch.zeros(batch, max_steps, dtype=torch.bool, device=device)
+        self.reach, self.count = reach, 0
+
+    def apply(
+        self, grid: Grid, *, row: Tensor, fine: Tensor, face: Face, ring: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """``row`` ``[B, n_levels]`` and its fine cell ``[B, 3]``, snapped where ``ring`` ``[B]``
+        (a ring vertex row) allows and an earlier vertex lies within reach."""
+        if self.count == 0:
+            return row, fine
+        past, written = self.cells[:, : self.count], self.written[:, : self.count]  # (B, S, 3), (B, S)
+        offset = past - fine[:, None]  # (B, S, 3)
+        distance = offset.abs().amax(-1)  # (B, S) Chebyshev, in cells
+        reused = (written & (distance == 0)).any(1)  # the row already writes an earlier vertex
+        ok = written & (distance <= self.reach)
+        ok &= ~(past == face.center[:, None]).all(-1) & ~(past == face.prev[:, None]).all(-1)
+        snap = ring & ok.any(1) & ~reused  # (B,)
+        order = torch.where(ok, (offset * offset).sum(-1), torch.iinfo(torch.long).max)  # (B, S)
+        target = past[torch.arange(len(fine), device=fine.device), order.argmin(1)]  # (B, 3)
+        fine = torch.where(snap[:, None], target, fine)
+        return torch.where(snap[:, None], grid.vertex_row(fine), row), fine
+
+    def add(self, fine: Tensor, vertex: Tensor) -> None:
+        """Record the row just written: its fine cell ``[B, 3]`` where ``vertex`` ``[B]``."""
+        self.cells[:, self.count] = fine
+        self.written[:, self.count] = vertex
+        self.count += 1
+
+
 def _raster(corners: Tensor, resolution: int) -> Tensor:
     """Long ``[N, 3]``: the cells within ``COVER_REACH`` of points spaced at most half a cell
     apart over the triangle ``corners`` ``[3, 3]`` (cell coordinates)."""

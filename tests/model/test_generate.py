@@ -425,7 +425,7 @@ def test_a_generated_row_makes_no_host_sync_but_the_done_check(batch_of, monkeyp
     _endless(model)
     batch = batch_of(model.config)
     monkeypatch.setattr(guards, "_use_trees", lambda device: False)  # the guard on the device
-    settings = {"temperature": 1.0, "orient": True, "surface": True}
+    settings = {"temperature": 1.0, "orient": True, "surface": True, "snap": 1}
 
     def run(n: int):
         generator = (
@@ -449,6 +449,68 @@ def test_a_generated_row_makes_no_host_sync_but_the_done_check(batch_of, monkeyp
     extra.subtract(counts[10].by_op)
     checks = 42 // generation.DONE_CHECK_ROWS - 10 // generation.DONE_CHECK_ROWS
     assert +extra == {"_local_scalar_dense": checks}  # 32 rows, 4 syncs: whether every input is done
+
+
+def test_vertex_row_writes_the_cell_it_is_given():
+    grid = tiny().grid
+    fine = torch.randint(0, grid.resolution, (500, 3))
+    assert torch.equal(grid.cells(grid.vertex_row(fine))[-1], fine)
+
+
+def test_snap_writes_the_earlier_vertex_a_cell_away_but_never_the_face_s_own():
+    grid = tiny().grid
+    snap = guards.Snap(batch=4, max_steps=8, reach=1, device=torch.device("cpu"))
+    earlier = torch.tensor([[5, 5, 5], [5, 5, 5], [5, 5, 5], [5, 5, 5]])
+    snap.add(earlier, torch.tensor([True, True, True, False]))  # input 3 wrote no vertex
+    fine = torch.tensor([[6, 5, 4], [6, 5, 4], [7, 5, 5], [6, 5, 5]])  # 1, 1, 2 and 1 cells away
+    center = torch.tensor([[0, 0, 0], [5, 5, 5], [0, 0, 0], [0, 0, 0]])  # input 1: it is the center
+    face = guards.Face(
+        center=center, prev=torch.zeros(4, 3, dtype=torch.long), closes=torch.ones(4, dtype=bool)
+    )
+    row, snapped = snap.apply(
+        grid, row=grid.vertex_row(fine), fine=fine, face=face, ring=torch.ones(4, dtype=bool)
+    )
+    assert snapped.tolist() == [[5, 5, 5], [6, 5, 4], [7, 5, 5], [6, 5, 5]]
+    assert torch.equal(row, grid.vertex_row(snapped))
+    unchanged, _ = snap.apply(
+        grid, row=grid.vertex_row(fine), fine=fine, face=face, ring=torch.zeros(4, dtype=bool)
+    )
+    assert torch.equal(unchanged, grid.vertex_row(fine))  # not a ring vertex: never snapped
+
+
+def test_sampling_with_the_snap_leaves_no_vertex_a_cell_from_an_earlier_one(batch_of):
+    model = tiny()
+    _endless(model)
+    batch = batch_of(model.config)
+    grid = model.grid
+
+    def near_duplicates(snap: int) -> int:
+        out = _run(model, batch, 60, snap=snap)
+        state, seen, count = _Grammar.start(out.tokens.shape[0], out.tokens.device), [], 0
+        for step in range(out.tokens.shape[1]):
+            row = out.tokens[:, step]
+            fine = grid.cells(row)[-1]
+            ring = grid.is_vertex(row[:, 0]) & ~state.opens(grid, row) & (state.ring >= 0)
+            face = state.face()
+            for b in torch.nonzero(ring).flatten().tolist():
+                cells = [c for c in seen if c[0] == b]
+                own = {tuple(face.center[b].tolist()), tuple(face.prev[b].tolist())}
+                near = [
+                    c[1]
+                    for c in cells
+                    if 0 < max(abs(x - y) for x, y in zip(c[1], fine[b].tolist(), strict=True)) <= 1
+                ]
+                repeat = any(c[1] == tuple(fine[b].tolist()) for c in cells)
+                count += bool(not repeat and [c for c in near if c not in own])
+            seen += [
+                (b, tuple(fine[b].tolist()))
+                for b in torch.nonzero(grid.is_vertex(row[:, 0])).flatten().tolist()
+            ]
+            state = state.advance(grid, row, fine)
+        return count
+
+    assert near_duplicates(0) > 0  # the untrained model places vertices a cell from earlier ones
+    assert near_duplicates(1) == 0
 
 
 def _alone(batch: MeshBatch, b: int) -> tuple[torch.Tensor, torch.Tensor]:
