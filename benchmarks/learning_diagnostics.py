@@ -16,9 +16,10 @@
    flat from the first tenth point to the per-step accuracy.
 3. **What the boundary edges are** (``--predictions`` again): each decoded output's boundary
    edges (used by one face), the share of them that another boundary edge, sharing no vertex
-   with it and joined to it by no edge, runs beside with both ends at most 1 (or 2) cells away (a seam a weld can close: the row missed a vertex its
-   neighbour placed), and the share that lie in small boundary loops of 3-4 edges (one or two
-   missing triangles, what a hole filler closes), 5-12 edges, or longer (a patch's whole border).
+   with it and joined to it by no edge, runs beside with both ends at most 1 (or 2) cells away
+   (a seam a weld can close: the row missed a vertex its neighbour placed), and the share that
+   lie in small boundary loops of 3-4 edges (one or two missing triangles, what a hole filler
+   closes), 5-12 edges, or longer (a patch's whole border). Also after the weld.
 
 Writes ``--out`` (default ``work/learning/diagnostics.json``) and prints a Markdown table.
 """
@@ -185,7 +186,7 @@ def boundary_kinds(predictions: Path, weld: bool = False) -> dict:
     from scipy.spatial import cKDTree
 
     from mwl.tokenizer import MeshTokenizer
-    from mwl.weld import weld_cells
+    from mwl.weld import edge_uses, weld_cells
 
     totals = {"edges": 0, "boundary": 0, "beside_1": 0, "beside_2": 0, **{_bin(b): 0 for b in LOOP_BINS}}
     ratios = []
@@ -199,8 +200,7 @@ def boundary_kinds(predictions: Path, weld: bool = False) -> dict:
             cells, faces, _ = weld_cells(cells, faces)
         if len(faces) == 0:
             continue
-        edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)  # (3F, 2)
-        unique, uses = np.unique(edges, axis=0, return_counts=True)
+        unique, uses = edge_uses(faces)
         boundary = unique[uses == 1]  # (B, 2)
         totals["edges"] += len(unique)
         totals["boundary"] += len(boundary)

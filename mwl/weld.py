@@ -52,6 +52,13 @@ _EDGES = ((0, 1), (1, 2), (2, 0))
 _EDGE_COLUMNS = np.array(_EDGES)
 
 
+def edge_uses(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The undirected edges ``[E, 2]`` of ``faces`` ``[F, 3]`` (lower index first, rows sorted)
+    and how many faces use each ``[E]`` (1: a boundary edge)."""
+    edges = np.sort(np.asarray(faces, dtype=np.int64)[:, _EDGE_COLUMNS].reshape(-1, 2), axis=1)  # (3F, 2)
+    return np.unique(edges, axis=0, return_counts=True)
+
+
 def _key(a: int, b: int) -> tuple[int, int]:
     return (a, b) if a < b else (b, a)
 
@@ -252,8 +259,7 @@ def weld_cells(
         raise ValueError(f"rule must be 'edges' or 'vertices', got {rule!r}")
     if reach == 0 or len(faces) == 0:
         return cells.copy(), faces.copy(), 0
-    edges = np.sort(faces[:, _EDGE_COLUMNS].reshape(-1, 2), axis=1)  # (3F, 2) undirected
-    unique, counts = np.unique(edges, axis=0, return_counts=True)
+    unique, counts = edge_uses(faces)
     boundary = unique[counts == 1]  # (B, 2), sorted rows in sorted order
     near = _near_pairs(cells, np.unique(boundary), unique, reach)
     if len(near) == 0:

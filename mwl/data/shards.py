@@ -255,14 +255,13 @@ class DamagedRecord(ValueError):
     """A record member whose bytes no longer match the CRC-32 its record table holds."""
 
 
-def check_crc32(data: bytes, expected: int, name: str) -> bytes:
-    """``data`` when its CRC-32 is ``expected`` (or ``expected`` is -1: unknown), else ``DamagedRecord``."""
+def check_crc32(data: bytes, expected: int, name: str) -> None:
+    """Raise ``DamagedRecord`` naming ``name`` unless the CRC-32 of ``data`` is ``expected`` (-1: unknown)."""
     if expected >= 0 and zlib.crc32(data) != expected:
         raise DamagedRecord(
             f"{name}: its bytes differ from the CRC-32 recorded at prepare time (a damaged copy or bit rot;"
             " `mwl-data inspect --verify` checks every shard; restore the shard or prepare it again)"
         )
-    return data
 
 
 def _load_npy(data: bytes, name: str) -> np.ndarray:

@@ -240,7 +240,7 @@ def sample(
         dec.cascade(x, picker, partial(run, start=g + step))
         row, parent = picker.row, picker.parent
         if snapper is not None:
-            ring = grid.is_vertex(row[:, 0]) & ~state.opens(grid, row) & (state.ring >= 0)
+            ring = state.in_ring(grid, row)
             row, parent = snapper.apply(grid, row=row, fine=parent, face=state.face(), ring=ring)
             snapper.add(parent, grid.is_vertex(row[:, 0]))
         live = ~done
@@ -378,12 +378,17 @@ class _Grammar:
         parts.append(patch_end)  # EOS
         return torch.cat(parts, dim=1)
 
+    def in_ring(self, grid: Grid, row: Tensor) -> Tensor:
+        """Bool ``[B]``: ``row`` ``[B, n_levels]`` places a ring vertex of the open patch (a
+        vertex that is not the patch's center)."""
+        return grid.is_vertex(row[:, 0]) & ~self.opens(grid, row) & (self.ring >= 0)
+
     def advance(self, grid: Grid, row: Tensor, fine: Tensor) -> _Grammar:
         """Patch state after emitting ``row`` ``[B, n_levels]`` whose finest cell is ``fine`` ``[B, 3]``."""
         tok0 = row[:, 0]
         vertex = grid.is_vertex(tok0)
         center = self.opens(grid, row)
-        in_ring = vertex & ~center & (self.ring >= 0)
+        in_ring = self.in_ring(grid, row)
         separator = in_ring & (fine == self.center).all(-1)
         ring = torch.where(in_ring, self.ring + 1, self.ring)
         ring = torch.where(center | separator, 0, ring)

@@ -221,7 +221,7 @@ class Coverage:
 
 class Snap:
     """The vertex snap (``snap``; ours, not the paper's): a ring vertex written within ``reach``
-    cells (Chebyshev) of a vertex the sequence already wrote, but on neither, is written as that
+    cells (Chebyshev) of a vertex the sequence already wrote, without being one, is written as that
     vertex instead (the nearest, the earliest on a tie), so the patch reuses its neighbour's vertex
     where the model would place a near-duplicate a cell away and leave a seam open. Never onto the
     current face's center or previous vertex (a face without area). The rows that follow read the

@@ -490,7 +490,7 @@ def test_sampling_with_the_snap_leaves_no_vertex_a_cell_from_an_earlier_one(batc
         for step in range(out.tokens.shape[1]):
             row = out.tokens[:, step]
             fine = grid.cells(row)[-1]
-            ring = grid.is_vertex(row[:, 0]) & ~state.opens(grid, row) & (state.ring >= 0)
+            ring = state.in_ring(grid, row)
             face = state.face()
             for b in torch.nonzero(ring).flatten().tolist():
                 cells = [c for c in seen if c[0] == b]
