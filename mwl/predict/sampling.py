@@ -68,7 +68,7 @@ def candidate_name(name: str, index: int) -> str:
 # How outputs are sampled and decoded under each named protocol. ``mwl``: the settings as given
 # (our defaults: the orientation guard and the winding repair on). ``paper``: exactly as the
 # MeshWeaver paper samples (temperature 0.5, the generation scaffold, one sample, no guard, no
-# repair, no refinement, no weld), whatever else the config says. The keys that name a
+# snap, no repair, no refinement, no weld), whatever else the config says. The keys that name a
 # ``SamplingConfig`` field replace the ``sampling`` group; the others (rewind, refine, weld) are
 # the owner's own decoding settings.
 PROTOCOLS = ("mwl", "paper")
@@ -80,6 +80,7 @@ PAPER_SETTINGS = {
     "orient": False,
     "surface": False,
     "coverage": None,
+    "snap": 0,
     "candidates": 1,
     "rewind": False,
     "refine": False,
