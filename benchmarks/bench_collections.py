@@ -7,8 +7,8 @@ output by one source, the main process's start-up, drop rates and disk per sampl
    PLY, each in shuffled vertex and face order, prepared with ``--val-fraction 0.5``: how
    many shapes are kept, and how many lie in both splits (the target is 0).
 2. **Growth**: ``--sources`` synth meshes (1K-16K faces, the paper's range) prepared
-   (``--workers 2``), then one more added and the same command run again: its wall time
-   against the full run's. Most of the second run is fixed: the interpreter, and about a
+   (``--workers 2``), then one more added and the same command run again (three times, one
+   new source each): the median wall time against the full run's. Most of the second run is fixed: the interpreter, and about a
    second of imports (trimesh and scipy) in each worker.
 3. **Start-up**: a one-mesh prepare in a fresh interpreter, and whether its main process
    imported torch.
@@ -86,6 +86,9 @@ def duplicates(work: Path) -> dict:
     }
 
 
+GROWTH_REPEATS = 3  # sources added one at a time after the full run
+
+
 def growth(work: Path, sources: int) -> dict:
     corpus = work / "synth"
     folder = work / "growing"
@@ -98,15 +101,18 @@ def growth(work: Path, sources: int) -> dict:
     shutil.rmtree(out, ignore_errors=True)
     command = ("prepare", folder, out, "--workers", "2", "--quiet")
     full = _mwl_data(*command)
-    shutil.copy(meshes[sources], folder / meshes[sources].name)
-    grown = _mwl_data(*command)
-    timings = json.loads((out / ".prepare" / "timings.json").read_text())
+    grown, processed = [], []
+    for extra in meshes[sources : sources + GROWTH_REPEATS]:  # one new source per run
+        shutil.copy(extra, folder / extra.name)
+        grown.append(_mwl_data(*command))
+        processed.append(json.loads((out / ".prepare" / "timings.json").read_text())["sources_processed"])
+    median = float(np.median(grown))
     return {
         "sources": sources,
         "full run s": round(full, 1),
-        "adding 1 source s": round(grown, 2),
-        "share of the full run": f"{grown / full:.1%}",
-        "sources processed by the second run": timings["sources_processed"],
+        f"adding 1 source s (median of {len(grown)} runs)": round(median, 2),
+        "share of the full run": f"{median / full:.1%}",
+        "sources processed by each later run": ", ".join(map(str, processed)),
     }
 
 
@@ -175,8 +181,8 @@ def main(argv: list[str] | None = None) -> int:
         args.out = Path(tempfile.mkdtemp(prefix="mwl-collections-"))
     args.out.mkdir(parents=True, exist_ok=True)
     corpus = args.out / "synth"
-    if len(list(corpus.glob("*.obj"))) < args.sources + 1:
-        _mwl_data("synth", corpus, "--count", args.sources + 1, "--quiet")
+    if len(list(corpus.glob("*.obj"))) < args.sources + GROWTH_REPEATS:
+        _mwl_data("synth", corpus, "--count", args.sources + GROWTH_REPEATS, "--quiet")
     sections = {
         "Duplicates across formats, orders and float widths": duplicates(args.out),
         f"Growing a {args.sources}-source output by one source": growth(args.out, args.sources),

@@ -72,8 +72,11 @@ def _results(sources: list[Source], first: int, workers: int, config: dict, time
         for index in range(first, len(sources)):
             yield safe_process(index, sources[index])
         return
+    if first >= len(sources):
+        return  # nothing to do: no pool, and no worker imports for a run that only re-reads
     import multiprocessing
 
+    workers = min(workers, len(sources) - first)
     preload()
     window = 4 * workers  # bounded memory: at most this many finished-but-unwritten sources
     with multiprocessing.get_context("fork").Pool(

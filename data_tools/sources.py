@@ -175,6 +175,8 @@ def part_of(path: str, parts: int, root: Path | None = None) -> int:
     file or manifest) when it lies under it, so the parts do not change when a
     collection is moved or mounted elsewhere.
     """
+    if parts == 1:
+        return 0
     key = Path(path)
     if root is not None and key.is_relative_to(root):
         key = key.relative_to(root)
