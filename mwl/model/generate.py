@@ -80,9 +80,6 @@ class SamplingConfig:
     snap: int = 0
     """Vertex snap: a ring vertex written within this many cells of a vertex already written is
     written as that vertex (0: off; ours, an experiment)."""
-    snap_border: bool = False
-    """With ``snap``: snap only onto vertices on an open border of the faces written so far (or in
-    no face yet), never into a closed fan (ours, an experiment)."""
     candidates: int = 1
     """Best of n in ``mwl predict``: sample this many sequences per input (the first with the input's
     own stream, so 1 is the plain output) and keep the one whose surface lies nearest the condition's
@@ -236,18 +233,16 @@ def sample(
     state = _Grammar.start(b, device)
     x = model.embedding.start(b)  # (B, 1, D)
     snapper = (
-        Snap(batch=b, max_steps=max_steps, reach=sampling.snap, device=device, border=sampling.snap_border)
-        if sampling.snap
-        else None
+        Snap(batch=b, max_steps=max_steps, reach=sampling.snap, device=device) if sampling.snap else None
     )
     for step in range(max_steps):
         picker.begin(state, draws(step))
         dec.cascade(x, picker, partial(run, start=g + step))
         row, parent = picker.row, picker.parent
         if snapper is not None:
-            ring, face = state.in_ring(grid, row), state.face()
-            row, parent = snapper.apply(grid, row=row, fine=parent, face=face, ring=ring)
-            snapper.add(parent, grid.is_vertex(row[:, 0]), face=face, ring=ring)
+            ring = state.in_ring(grid, row)
+            row, parent = snapper.apply(grid, row=row, fine=parent, face=state.face(), ring=ring)
+            snapper.add(parent, grid.is_vertex(row[:, 0]))
         live = ~done
         tokens[:, step] = torch.where(live[:, None], row, PAD)
         lengths = torch.where(live, step + 1, lengths)

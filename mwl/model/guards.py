@@ -225,26 +225,12 @@ class Snap:
     vertex instead (the nearest, the earliest on a tie), so the patch reuses its neighbour's vertex
     where the model would place a near-duplicate a cell away and leave a seam open. Never onto the
     current face's center or previous vertex (a face without area). The rows that follow read the
-    snapped row. Tensors ``[B, max_steps, 3]`` of the fine cells written, on the model's device.
+    snapped row. Tensors ``[B, max_steps, 3]`` of the fine cells written, on the model's device."""
 
-    ``border``: snap only onto a vertex on an open border of the faces written so far (or in
-    none yet), never into a closed fan, where a snap makes edges non-manifold. A vertex is
-    closed when its faces' directed edges cancel: each face ``(a, b, c)`` adds ``w(b) - w(c)``
-    to ``a``'s balance (and likewise round the face), with ``w`` a hash of the vertex, so the
-    balance is 0 once every neighbour follows and precedes the vertex as often, i.e. its
-    consistently wound fan is closed. The decoder's implicit closing faces are not counted, so
-    a few closed vertices count as open (the snap then behaves as without ``border``)."""
-
-    def __init__(
-        self, *, batch: int, max_steps: int, reach: int, device: torch.device, border: bool = False
-    ) -> None:
+    def __init__(self, *, batch: int, max_steps: int, reach: int, device: torch.device) -> None:
         self.cells = torch.zeros(batch, max_steps, 3, dtype=torch.long, device=device)
         self.written = torch.zeros(batch, max_steps, dtype=torch.bool, device=device)
-        self.reach, self.count, self.border = reach, 0, border
-        if border:  # per row: its vertex (the first row that wrote the cell); per vertex: its fan
-            self.vertex = torch.zeros(batch, max_steps, dtype=torch.long, device=device)
-            self.balance = torch.zeros(batch, max_steps, dtype=torch.long, device=device)
-            self.faces = torch.zeros(batch, max_steps, dtype=torch.long, device=device)
+        self.reach, self.count = reach, 0
 
     def apply(
         self, grid: Grid, *, row: Tensor, fine: Tensor, face: Face, ring: Tensor
@@ -259,52 +245,17 @@ class Snap:
         reused = (written & (distance == 0)).any(1)  # the row already writes an earlier vertex
         ok = written & (distance <= self.reach)
         ok &= ~(past == face.center[:, None]).all(-1) & ~(past == face.prev[:, None]).all(-1)
-        if self.border:
-            vertex = self.vertex[:, : self.count]  # (B, S)
-            ok &= (self.faces.gather(1, vertex) == 0) | (self.balance.gather(1, vertex) != 0)
         snap = ring & ok.any(1) & ~reused  # (B,)
         order = torch.where(ok, (offset * offset).sum(-1), torch.iinfo(torch.long).max)  # (B, S)
         target = past[torch.arange(len(fine), device=fine.device), order.argmin(1)]  # (B, 3)
         fine = torch.where(snap[:, None], target, fine)
         return torch.where(snap[:, None], grid.vertex_row(fine), row), fine
 
-    def add(self, fine: Tensor, vertex: Tensor, *, face: Face, ring: Tensor) -> None:
-        """Record the row just written: its fine cell ``[B, 3]`` where ``vertex`` ``[B]``; with
-        ``border``, the face ``face`` it closes where ``ring`` ``[B]`` (a ring vertex row)."""
-        if self.border:
-            own = self._vertex_of(fine)
-            self._count_face(face, own, vertex & ring & face.closes & ~(fine == face.center).all(-1))
-            self.vertex[:, self.count] = own
+    def add(self, fine: Tensor, vertex: Tensor) -> None:
+        """Record the row just written: its fine cell ``[B, 3]`` where ``vertex`` ``[B]``."""
         self.cells[:, self.count] = fine
         self.written[:, self.count] = vertex
         self.count += 1
-
-    def _vertex_of(self, fine: Tensor) -> Tensor:
-        """Long ``[B]``: the first row that wrote the vertex at ``fine`` ``[B, 3]`` (this row
-        where none did)."""
-        match = self.written[:, : self.count] & (self.cells[:, : self.count] == fine[:, None]).all(-1)
-        rows = torch.where(match, torch.arange(self.count, device=fine.device), self.count)  # (B, S)
-        none = torch.full((len(fine), 1), self.count, dtype=torch.long, device=fine.device)
-        return torch.cat([rows, none], 1).amin(1)
-
-    def _count_face(self, face: Face, q: Tensor, formed: Tensor) -> None:
-        """Add the face ``(center, prev, q)`` (vertices ``[B]``) to its vertices' fans where
-        ``formed`` ``[B]``."""
-        a, b = self._vertex_of(face.center), self._vertex_of(face.prev)
-        on = formed.long()
-        corners = torch.stack([a, b, q], 1)  # (B, 3)
-        following = torch.stack([b, q, a], 1)
-        preceding = torch.stack([q, a, b], 1)
-        self.balance.scatter_add_(
-            1, corners, on[:, None] * (_vertex_hash(following) - _vertex_hash(preceding))
-        )
-        self.faces.scatter_add_(1, corners, on[:, None].expand(-1, 3))
-
-
-def _vertex_hash(vertex: Tensor) -> Tensor:
-    """A 40-bit hash of vertex ids (rows), so that unequal neighbour sets rarely balance (the
-    sums stay far below int64's range for any sequence length)."""
-    return (vertex * 0x9E3779B1 + 0x7F4A7C15) & ((1 << 40) - 1)
 
 
 def _raster(corners: Tensor, resolution: int) -> Tensor:

@@ -425,7 +425,7 @@ def test_a_generated_row_makes_no_host_sync_but_the_done_check(batch_of, monkeyp
     _endless(model)
     batch = batch_of(model.config)
     monkeypatch.setattr(guards, "_use_trees", lambda device: False)  # the guard on the device
-    settings = {"temperature": 1.0, "orient": True, "surface": True, "snap": 1, "snap_border": True}
+    settings = {"temperature": 1.0, "orient": True, "surface": True, "snap": 1}
 
     def run(n: int):
         generator = (
@@ -461,9 +461,7 @@ def test_snap_writes_the_earlier_vertex_a_cell_away_but_never_the_face_s_own():
     grid = tiny().grid
     snap = guards.Snap(batch=4, max_steps=8, reach=1, device=torch.device("cpu"))
     earlier = torch.tensor([[5, 5, 5], [5, 5, 5], [5, 5, 5], [5, 5, 5]])
-    no_face = guards.Face(center=earlier, prev=earlier, closes=torch.zeros(4, dtype=bool))
-    snap.add(earlier, torch.tensor([True, True, True, False]), face=no_face, ring=torch.zeros(4, dtype=bool))
-    # input 3 wrote no vertex
+    snap.add(earlier, torch.tensor([True, True, True, False]))  # input 3 wrote no vertex
     fine = torch.tensor([[6, 5, 4], [6, 5, 4], [7, 5, 5], [6, 5, 5]])  # 1, 1, 2 and 1 cells away
     center = torch.tensor([[0, 0, 0], [5, 5, 5], [0, 0, 0], [0, 0, 0]])  # input 1: it is the center
     face = guards.Face(
@@ -478,47 +476,6 @@ def test_snap_writes_the_earlier_vertex_a_cell_away_but_never_the_face_s_own():
         grid, row=grid.vertex_row(fine), fine=fine, face=face, ring=torch.zeros(4, dtype=bool)
     )
     assert torch.equal(unchanged, grid.vertex_row(fine))  # not a ring vertex: never snapped
-
-
-def test_the_border_snap_refuses_a_vertex_whose_fan_is_closed_and_takes_one_on_a_border():
-    grid = tiny().grid
-    c, p0, p1, p2, p3 = ([10, 10, 10], [13, 10, 10], [10, 13, 10], [7, 10, 10], [10, 7, 10])
-    fan = [(c, None, None), (p0, c, None), (p1, c, p0), (p2, c, p1), (p3, c, p2), (p0, c, p3)]
-
-    def written(border: bool) -> guards.Snap:
-        """A patch around ``c`` whose ring returns to ``p0``: four faces, ``c``'s fan closed."""
-        snap = guards.Snap(batch=1, max_steps=8, reach=1, device=torch.device("cpu"), border=border)
-        for vertex, center, prev in fan:
-            face = guards.Face(
-                center=torch.tensor([center or vertex]),
-                prev=torch.tensor([prev or vertex]),
-                closes=torch.tensor([prev is not None]),
-            )
-            snap.add(
-                torch.tensor([vertex]),
-                torch.tensor([True]),
-                face=face,
-                ring=torch.tensor([center is not None]),
-            )
-        return snap
-
-    def snapped(snap: guards.Snap, fine: list[int]) -> list[int]:
-        elsewhere = guards.Face(
-            center=torch.tensor([[30, 30, 30]]),
-            prev=torch.tensor([[29, 29, 29]]),
-            closes=torch.tensor([True]),
-        )
-        query = torch.tensor([fine])
-        return snap.apply(
-            grid, row=grid.vertex_row(query), fine=query, face=elsewhere, ring=torch.tensor([True])
-        )[1][0].tolist()
-
-    border = written(border=True)
-    assert border.faces[0, :5].tolist() == [4, 2, 2, 2, 2]  # rows 0-4 are the five vertices; row 5 is p0's
-    assert border.balance[0, 0] == 0 and (border.balance[0, 1:5] != 0).all()  # c closed, the ring open
-    assert snapped(written(border=False), [11, 10, 11]) == c  # a cell from c: the plain snap takes it
-    assert snapped(border, [11, 10, 11]) == [11, 10, 11]  # c's fan is closed: left where it was
-    assert snapped(border, [14, 10, 11]) == p0  # p0 lies on the patch's border
 
 
 def test_sampling_with_the_snap_leaves_no_vertex_a_cell_from_an_earlier_one(batch_of):
