@@ -32,7 +32,7 @@ from mwl.io import atomic_write
 from mwl.model import MeshWeaver, ModelConfig
 from mwl.model.generate import DEFAULT_SAMPLING
 from mwl.predict import GenerationProgress, PredictBatch, SamplingConfig, candidate_name, input_seed
-from mwl.preference import PreferenceConfig, frozen_reference, preference_loss
+from mwl.preference import PreferenceConfig, focus_rows, frozen_reference, preference_loss
 from mwl.pretrained import load_state, read_pretrained
 
 
@@ -160,9 +160,10 @@ class MeshWeaverModule(L.LightningModule):
     def _preference_step(self, batch: PreferenceBatch) -> torch.Tensor:
         """DPO on a batch of pairs: both halves scored by the policy and the frozen reference."""
         both = batch.both
-        policy = self.model.sequence_logprobs(both)  # (2B,)
+        focus = focus_rows(self.model.grid, both.tokens, both.lengths) if self.preference.mask else None
+        policy = self.model.sequence_logprobs(both, focus)  # (2B,)
         with torch.no_grad():
-            reference = self.reference_model().sequence_logprobs(both)  # (2B,)
+            reference = self.reference_model().sequence_logprobs(both, focus)  # (2B,)
         out = preference_loss(policy, reference, both.lengths, self.preference)
         for name, value in out.items():
             self.log(

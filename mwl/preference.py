@@ -11,11 +11,16 @@ cannot drift far from what it learned.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+
+if TYPE_CHECKING:
+    from mwl.model.grid import Grid
 
 
 @dataclass(frozen=True)
@@ -31,11 +36,17 @@ class PreferenceConfig:
             from). Kept in the checkpoint's hyper-parameters, so a resumed run finds it again.
         sft_weight: Weight of an added negative log-likelihood of the chosen sequences (per row),
             which keeps their probability from falling while the margin grows; 0: plain DPO.
+        mask: Masked DPO (after Mesh-RFT's masked DPO, with our own mask): a rejected sequence
+            counts only its seam rows (:func:`seam_rows`: a new vertex written a cell from one an
+            earlier row wrote, where a vertex should have been reused), so the loss lowers what
+            leaves seams open rather than the whole rejected mesh; the chosen sequence counts
+            every row.
     """
 
     beta: float = 0.1
     reference: str | None = None
     sft_weight: float = 0.0
+    mask: bool = False
 
     def __post_init__(self) -> None:
         if self.beta <= 0:
@@ -71,6 +82,45 @@ def preference_loss(
         "rejected": (config.beta * rejected).mean().detach(),
         "nll": nll.detach(),
     }
+
+
+def seam_rows(grid: Grid, tokens: Tensor, lengths: Tensor) -> Tensor:
+    """Bool ``[B, T]``: the rows of ``tokens`` ``[B, T, n_levels]`` (``lengths`` ``[B]`` rows
+    each) that write a vertex no earlier row wrote, within one cell (Chebyshev) of a vertex an
+    earlier row did: the near-duplicates that leave a seam one cell wide open (a third of the
+    learning model's boundary edges, BENCHMARKS.md). Sorts and binary searches, so no host sync
+    and ``O(T log T)`` per sequence."""
+    b, t, _ = tokens.shape
+    steps = torch.arange(t, device=tokens.device)  # (T,)
+    vertex = grid.is_vertex(tokens[..., 0]) & (steps < lengths[:, None])  # (B, T)
+    cells = grid.cells(tokens)[-1]  # (B, T, 3)
+    r = grid.resolution
+
+    def key(xyz: Tensor) -> Tensor:
+        return (xyz[..., 0] * r + xyz[..., 1]) * r + xyz[..., 2]
+
+    own = torch.where(vertex, key(cells), r**3 + steps)  # rows without a vertex never match
+    entries = (own * t + steps).sort(1).values  # (B, T): (key, row) in order, one per row
+    first = entries.gather(1, torch.searchsorted(entries, own * t))  # first row of the same key
+    new = first == own * t + steps
+    near = torch.zeros_like(vertex)
+    around = [step for step in itertools.product((-1, 0, 1), repeat=3) if any(step)]
+    for offset in torch.tensor(around, device=tokens.device):  # the 26 cells around
+        neighbour = cells + offset  # (B, T, 3)
+        inside = ((neighbour >= 0) & (neighbour < r)).all(-1)
+        low = key(neighbour) * t  # the neighbour's entries lie in [low, low + T)
+        hit = entries.gather(1, torch.searchsorted(entries, low).clamp(max=t - 1))
+        near |= inside & (hit >= low) & (hit < low + steps)  # an earlier row wrote the neighbour
+    return vertex & new & near
+
+
+def focus_rows(grid: Grid, tokens: Tensor, lengths: Tensor) -> Tensor:
+    """Bool ``[2B, T]``: the rows masked DPO counts in a pair batch (chosen sequences first):
+    every row of a chosen sequence, the :func:`seam_rows` of a rejected one."""
+    pairs = tokens.shape[0] // 2
+    focus = seam_rows(grid, tokens, lengths)
+    focus[:pairs] = True
+    return focus
 
 
 def frozen_reference(source: str, config, device: torch.device) -> torch.nn.Module:

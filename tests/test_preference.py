@@ -15,13 +15,15 @@ import pytest
 import torch
 from test_data import small_meshes
 
+from benchmarks.counters import count_syncs
 from data_tools import pairs as pairs_tool
-from mwl.batch import PreferenceBatch
+from mwl.batch import PAD, PreferenceBatch
 from mwl.data import MeshDataModule
 from mwl.lit import MeshWeaverModule
 from mwl.model import ModelConfig
+from mwl.model.grid import Grid
 from mwl.predict.writer import read_candidates, stack_candidates
-from mwl.preference import PreferenceConfig, preference_loss
+from mwl.preference import PreferenceConfig, focus_rows, preference_loss, seam_rows
 
 PARTITION = [4, 8]
 
@@ -208,6 +210,69 @@ def test_sequence_logprobs_sum_to_the_teacher_forced_loss(pair_shards: Path) -> 
     assert single.item() == pytest.approx(logprobs[1].item(), rel=1e-4, abs=1e-3)
 
 
+def _seams_by_hand(grid, tokens: torch.Tensor, length: int) -> list[bool]:
+    """The rows of one sequence that write a new vertex a cell from an earlier one, row by row."""
+    seen, out = [], []
+    for step in range(tokens.shape[0]):
+        row = tokens[step]
+        fine = tuple(grid.cells(row)[-1].tolist())
+        vertex = step < length and bool(grid.is_vertex(row[0]))
+        near = any(max(abs(a - b) for a, b in zip(fine, c, strict=True)) == 1 for c in seen)
+        out.append(vertex and fine not in seen and near)
+        if vertex:
+            seen.append(fine)
+    return out
+
+
+def test_seam_rows_are_the_new_vertices_a_cell_from_earlier_ones():
+    grid = Grid(ModelConfig.preset("tiny").tokenizer())
+    cells = torch.tensor([[5, 5, 5], [8, 5, 5], [6, 5, 5], [5, 5, 5], [9, 9, 9], [6, 6, 6], [9, 8, 9]])
+    rows = grid.vertex_row(cells)
+    eos = torch.full((1, grid.n_levels), PAD)
+    eos[0, 0] = grid.eos
+    tokens = torch.cat([rows, eos])[None]  # (1, 8, n_levels)
+    seams = seam_rows(grid, tokens, torch.tensor([7]))
+    # [6,5,5] is a cell from [5,5,5]; the repeat of [5,5,5] reuses it; [6,6,6] is a cell from
+    # [6,5,5] and [5,5,5]; [9,8,9] a cell from [9,9,9]; the EOS row writes no vertex
+    assert seams[0].tolist() == [False, False, True, False, False, True, True, False]
+    assert seam_rows(grid, tokens, torch.tensor([5]))[0].tolist() == [False, False, True] + [False] * 5
+
+    generator = torch.Generator().manual_seed(3)
+    batch = torch.randint(0, 6, (4, 60, 3), generator=generator) + 10  # crowded: many repeats and seams
+    tokens = grid.vertex_row(batch)
+    tokens[:, ::9, 0] = grid.bos  # some rows write no vertex
+    lengths = torch.tensor([60, 41, 7, 0])
+    seams, syncs = count_syncs(lambda: seam_rows(grid, tokens, lengths))
+    assert syncs.total == 0  # tensor ops only: it runs in the training step
+    for b in range(4):
+        assert seams[b].tolist() == _seams_by_hand(grid, tokens[b], int(lengths[b]))
+    assert seams.sum() > 10
+
+
+def test_focus_rows_count_a_rejected_sequence_s_seams_only(pair_shards: Path) -> None:
+    torch.manual_seed(0)
+    module = MeshWeaverModule(ModelConfig.preset("tiny", partition=PARTITION, cond_tokens=4)).eval()
+    data = MeshDataModule(
+        train=str(pair_shards), pairs=True, num_workers=0, max_batch_size=4, max_tokens=10**6
+    )
+    data.setup("fit")
+    both = next(iter(data.train_dataloader())).both
+    grid, pairs = module.model.grid, both.batch_size // 2
+    focus = focus_rows(grid, both.tokens, both.lengths)
+    assert focus[:pairs].all() and torch.equal(
+        focus[pairs:], seam_rows(grid, both.tokens, both.lengths)[pairs:]
+    )
+    with torch.no_grad():
+        whole = module.model.sequence_logprobs(both)
+        everything = module.model.sequence_logprobs(both, torch.ones_like(focus))
+        masked = module.model.sequence_logprobs(both, focus)
+    torch.testing.assert_close(everything, whole)
+    torch.testing.assert_close(masked[:pairs], whole[:pairs])
+    seams = focus[pairs:].sum(1)
+    assert torch.all(masked[pairs:][seams == 0] == 0)  # no seam row: nothing counted
+    assert torch.all(masked[pairs:] >= whole[pairs:] - 1e-4)  # a part of a sum of log-probabilities
+
+
 def _item(batch, i: int) -> dict:
     voxels = batch.voxel_coords[batch.voxel_coords[:, 0] == i, 1:].numpy()
     return {
@@ -231,12 +296,16 @@ def _checkpoint(tmp_path: Path, prepared: Path) -> Path:
     return path
 
 
+@pytest.mark.parametrize("mask", [False, True])
 def test_dpo_training_moves_the_policy_toward_the_chosen_and_keeps_the_reference(
-    tmp_path: Path, prepared: Path, pair_shards: Path
+    tmp_path: Path, prepared: Path, pair_shards: Path, mask: bool
 ) -> None:
     reference_path = _checkpoint(tmp_path, prepared)
     module = MeshWeaverModule(
-        init_weights=str(reference_path), preference=PreferenceConfig(beta=0.1), lr=3e-3, warmup_steps=1
+        init_weights=str(reference_path),
+        preference=PreferenceConfig(beta=0.1, mask=mask),
+        lr=3e-3,
+        warmup_steps=1,
     )
     assert module.preference.reference == str(reference_path)  # resolved from init_weights, saved
     data = MeshDataModule(
@@ -269,7 +338,12 @@ def test_dpo_training_moves_the_policy_toward_the_chosen_and_keeps_the_reference
     saved = tmp_path / "dpo.ckpt"
     trainer.save_checkpoint(saved)
     hparams = torch.load(saved, weights_only=True)["hyper_parameters"]
-    assert hparams["preference"] == {"beta": 0.1, "reference": str(reference_path), "sft_weight": 0.0}
+    assert hparams["preference"] == {
+        "beta": 0.1,
+        "reference": str(reference_path),
+        "sft_weight": 0.0,
+        "mask": mask,
+    }
     again = MeshWeaverModule(init_weights=str(saved), preference=PreferenceConfig(**hparams["preference"]))
     assert again.preference == module.preference
 

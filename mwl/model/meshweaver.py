@@ -181,16 +181,19 @@ class MeshWeaver(nn.Module):
         out["loss"] = total
         return out
 
-    def sequence_logprobs(self, batch: MeshBatch) -> Tensor:
+    def sequence_logprobs(self, batch: MeshBatch, focus: Tensor | None = None) -> Tensor:
         """Log-probability ``[B]`` of each whole sequence under teacher forcing: the sum over its
         rows and levels of ``log p(token)``, every row counted (no pruning), with the logits the
         loss sees (scaffold-masked with ``scaffold_loss``). What preference optimisation compares
-        between the policy and its reference (``mwl.lit.preference_loss``)."""
+        between the policy and its reference (``mwl.lit.preference_loss``). ``focus`` (bool
+        ``[B, T]``): count only these rows (masked DPO)."""
         total = batch.points.new_zeros(batch.batch_size, dtype=torch.float32)  # (B,)
         for logits, target, rows, allowed in self.level_logits(batch, None, self.config.scaffold_loss):
             if allowed is not None:
                 logits = scaffold_masked(logits, allowed, target)
             picked = torch.log_softmax(logits.float(), -1).gather(1, target[:, None])[:, 0]  # (N_l,)
+            if focus is not None:
+                picked = picked * focus[rows[:, 0], rows[:, 1]]
             total = total.index_add(0, rows[:, 0], picked)
         return total
 
