@@ -17,7 +17,7 @@ from test_data import small_meshes
 
 from benchmarks.counters import count_syncs
 from data_tools import pairs as pairs_tool
-from mwl.batch import PAD, PreferenceBatch
+from mwl.batch import PAD, MeshBatch, PreferenceBatch
 from mwl.data import MeshDataModule
 from mwl.lit import MeshWeaverModule
 from mwl.model import ModelConfig
@@ -188,14 +188,19 @@ def test_pairs_mode_refuses_plain_shards(prepared: Path) -> None:
         data.train_dataloader()
 
 
-def test_sequence_logprobs_sum_to_the_teacher_forced_loss(pair_shards: Path) -> None:
+def _untrained_on_pairs(pair_shards: Path) -> tuple[MeshWeaverModule, MeshBatch]:
+    """A tiny untrained module (seed 0, eval mode) and the first pair batch's sequences."""
     torch.manual_seed(0)
     module = MeshWeaverModule(ModelConfig.preset("tiny", partition=PARTITION, cond_tokens=4)).eval()
     data = MeshDataModule(
         train=str(pair_shards), pairs=True, num_workers=0, max_batch_size=4, max_tokens=10**6
     )
     data.setup("fit")
-    both = next(iter(data.train_dataloader())).both
+    return module, next(iter(data.train_dataloader())).both
+
+
+def test_sequence_logprobs_sum_to_the_teacher_forced_loss(pair_shards: Path) -> None:
+    module, both = _untrained_on_pairs(pair_shards)
     with torch.no_grad():
         logprobs = module.model.sequence_logprobs(both)
         levels = module.model.level_logits(both, None, candidates=True)
@@ -250,13 +255,7 @@ def test_seam_rows_are_the_new_vertices_a_cell_from_earlier_ones():
 
 
 def test_focus_rows_count_a_rejected_sequence_s_seams_only(pair_shards: Path) -> None:
-    torch.manual_seed(0)
-    module = MeshWeaverModule(ModelConfig.preset("tiny", partition=PARTITION, cond_tokens=4)).eval()
-    data = MeshDataModule(
-        train=str(pair_shards), pairs=True, num_workers=0, max_batch_size=4, max_tokens=10**6
-    )
-    data.setup("fit")
-    both = next(iter(data.train_dataloader())).both
+    module, both = _untrained_on_pairs(pair_shards)
     grid, pairs = module.model.grid, both.batch_size // 2
     focus = focus_rows(grid, both.tokens, both.lengths)
     assert focus[:pairs].all() and torch.equal(
