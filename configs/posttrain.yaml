@@ -31,6 +31,7 @@ model:
   preference:
     beta: 0.1
     sft_weight: 0.0
+    mask: false  # masked DPO: a rejected sequence counts only its seam rows (docs/posttraining.md)
 data:
   train: work/posttrain/pairs
   val: work/learning/shards  # the pre-training validation split: teacher-forced loss on real meshes
