@@ -11,7 +11,6 @@ cannot drift far from what it learned.
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -104,8 +103,8 @@ def seam_rows(grid: Grid, tokens: Tensor, lengths: Tensor) -> Tensor:
     first = entries.gather(1, torch.searchsorted(entries, own * t))  # first row of the same key
     new = first == own * t + steps
     near = torch.zeros_like(vertex)
-    around = [step for step in itertools.product((-1, 0, 1), repeat=3) if any(step)]
-    for offset in torch.tensor(around, device=tokens.device):  # the 26 cells around
+    block = grid.digits(torch.arange(27, device=tokens.device), 3) - 1  # (27, 3) offsets; 13 is 0
+    for offset in torch.cat([block[:13], block[14:]]):  # the 26 cells around (made on the device)
         neighbour = cells + offset  # (B, T, 3)
         inside = ((neighbour >= 0) & (neighbour < r)).all(-1)
         low = key(neighbour) * t  # the neighbour's entries lie in [low, low + T)

@@ -357,7 +357,9 @@ def _on_surface(grid: Grid, distance: Tensor, parent: Tensor, face: Face, level:
     batch = torch.arange(cells.shape[0], device=cells.device)[:, None, None].expand(index.shape[:3])
     found = distance[batch, index[..., 0], index[..., 1], index[..., 2]]  # (B, D^3, 3)
     reach = (scale - 1) / 2 * 3**0.5  # farthest fine cell from the center
-    slack = SURFACE_SLACK + torch.tensor([reach / 3, reach / 2, reach / 2], device=cells.device)
+    per_probe = torch.full((3,), reach / 2, device=cells.device)  # filled on the device: no copy
+    per_probe[0] = reach / 3
+    slack = SURFACE_SLACK + per_probe
     if scale > 1:
         slack = slack + 3**0.5 / 2  # the coarse probe was rounded to a cell
     excess = (found - slack).amax(-1).clamp(min=0)  # (B, D^3) cells beyond the slack
