@@ -37,9 +37,9 @@ class PreferenceConfig:
             which keeps their probability from falling while the margin grows; 0: plain DPO.
         mask: Masked DPO (after Mesh-RFT's masked DPO, with our own mask): a rejected sequence
             counts only its seam rows (:func:`seam_rows`: a new vertex written a cell from one an
-            earlier row wrote, where a vertex should have been reused), so the loss lowers what
-            leaves seams open rather than the whole rejected mesh; the chosen sequence counts
-            every row.
+            earlier row wrote, where a vertex should have been reused), a chosen one only its
+            other rows (:func:`focus_rows`), so the loss lowers what leaves seams open rather
+            than the whole rejected mesh, and raises the chosen mesh without its seams.
     """
 
     beta: float = 0.1
@@ -115,10 +115,13 @@ def seam_rows(grid: Grid, tokens: Tensor, lengths: Tensor) -> Tensor:
 
 def focus_rows(grid: Grid, tokens: Tensor, lengths: Tensor) -> Tensor:
     """Bool ``[2B, T]``: the rows masked DPO counts in a pair batch (chosen sequences first):
-    every row of a chosen sequence, the :func:`seam_rows` of a rejected one."""
+    the rows of a chosen sequence that are no :func:`seam_rows`, the seam rows of a rejected
+    one. The chosen samples leave about as many seams as the rejected ones (a third of their
+    rows in the learning model's samples), so counting all of a chosen sequence's rows would
+    raise its seams too."""
     pairs = tokens.shape[0] // 2
     focus = seam_rows(grid, tokens, lengths)
-    focus[:pairs] = True
+    focus[:pairs] = ~focus[:pairs]
     return focus
 
 

@@ -254,22 +254,23 @@ def test_seam_rows_are_the_new_vertices_a_cell_from_earlier_ones():
     assert seams.sum() > 10
 
 
-def test_focus_rows_count_a_rejected_sequence_s_seams_only(pair_shards: Path) -> None:
+def test_focus_rows_count_a_rejected_sequence_s_seams_and_a_chosen_one_s_other_rows(
+    pair_shards: Path,
+) -> None:
     module, both = _untrained_on_pairs(pair_shards)
     grid, pairs = module.model.grid, both.batch_size // 2
     focus = focus_rows(grid, both.tokens, both.lengths)
-    assert focus[:pairs].all() and torch.equal(
-        focus[pairs:], seam_rows(grid, both.tokens, both.lengths)[pairs:]
-    )
+    seams = seam_rows(grid, both.tokens, both.lengths)
+    assert torch.equal(focus[pairs:], seams[pairs:]) and torch.equal(focus[:pairs], ~seams[:pairs])
     with torch.no_grad():
         whole = module.model.sequence_logprobs(both)
         everything = module.model.sequence_logprobs(both, torch.ones_like(focus))
         masked = module.model.sequence_logprobs(both, focus)
+        complement = module.model.sequence_logprobs(both, ~focus)
     torch.testing.assert_close(everything, whole)
-    torch.testing.assert_close(masked[:pairs], whole[:pairs])
-    seams = focus[pairs:].sum(1)
-    assert torch.all(masked[pairs:][seams == 0] == 0)  # no seam row: nothing counted
-    assert torch.all(masked[pairs:] >= whole[pairs:] - 1e-4)  # a part of a sum of log-probabilities
+    torch.testing.assert_close(masked + complement, whole)  # the two masks split every sum
+    assert torch.all(masked[pairs:][seams[pairs:].sum(1) == 0] == 0)  # no seam row: nothing counted
+    assert torch.all(masked >= whole - 1e-4)  # a part of a sum of log-probabilities
 
 
 def _item(batch, i: int) -> dict:
