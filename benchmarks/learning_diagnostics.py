@@ -186,7 +186,8 @@ def boundary_kinds(predictions: Path, weld: bool = False) -> dict:
     from scipy.spatial import cKDTree
 
     from mwl.tokenizer import MeshTokenizer
-    from mwl.weld import edge_uses, weld_cells
+    from mwl.topology import edge_uses
+    from mwl.weld import weld_cells
 
     totals = {"edges": 0, "boundary": 0, "beside_1": 0, "beside_2": 0, **{_bin(b): 0 for b in LOOP_BINS}}
     ratios = []

@@ -159,13 +159,31 @@ def topology_metrics(vertices: np.ndarray, faces: np.ndarray) -> dict[str, float
     return result
 
 
+def _edge_table(faces: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The half-edges of faces ``[M, 3]`` (directed, face-major ``[3M, 2]``), the first half-edge
+    of each undirected edge ``[E]`` (edges in order of (lower, higher) vertex index) and the
+    undirected edge of each half-edge ``[3M]``."""
+    ends = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)  # (3M, 2) directed
+    low, high = ends.min(axis=1), ends.max(axis=1)
+    _, first, edge_of = unique_with_inverse(low * np.int64(n_vertices) + high)
+    return ends, first, edge_of
+
+
+def edge_uses(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The undirected edges ``[E, 2]`` of faces ``[F, 3]`` (lower index first, rows sorted) and how
+    many faces use each ``[E]`` (1: a boundary edge); what the weld and the boundary diagnostic read."""
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if len(faces) == 0:
+        return np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.int64)
+    ends, first, edge_of = _edge_table(faces, int(faces.max()) + 1)
+    return np.sort(ends[first], axis=1), np.bincount(edge_of)
+
+
 def _half_edges(faces: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For proper faces ``[M, 3]``: the undirected edge of each half-edge ``[3M]`` (face-major),
     each undirected edge's use count ``[E]``, and each half-edge's direction ``[3M]`` (+1 when it
     runs from the lower vertex index to the higher, -1 otherwise)."""
-    ends = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)  # (3M, 2) directed
-    low, high = ends.min(axis=1), ends.max(axis=1)
-    _, _, edge_of = unique_with_inverse(low * np.int64(n_vertices) + high)
+    ends, _, edge_of = _edge_table(faces, n_vertices)
     uses = np.bincount(edge_of)
     direction = np.where(ends[:, 0] < ends[:, 1], 1, -1)
     return edge_of, uses, direction

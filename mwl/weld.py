@@ -48,15 +48,9 @@ from typing import Literal
 import numpy as np
 from scipy.spatial import cKDTree
 
+from mwl.topology import edge_uses
+
 _EDGES = ((0, 1), (1, 2), (2, 0))
-_EDGE_COLUMNS = np.array(_EDGES)
-
-
-def edge_uses(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The undirected edges ``[E, 2]`` of ``faces`` ``[F, 3]`` (lower index first, rows sorted)
-    and how many faces use each ``[E]`` (1: a boundary edge)."""
-    edges = np.sort(np.asarray(faces, dtype=np.int64)[:, _EDGE_COLUMNS].reshape(-1, 2), axis=1)  # (3F, 2)
-    return np.unique(edges, axis=0, return_counts=True)
 
 
 def _key(a: int, b: int) -> tuple[int, int]:

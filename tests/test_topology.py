@@ -14,6 +14,7 @@ from mwl.topology import (
     MESH_KEYS,
     SLIVER_DEGREES,
     TOPOLOGY_KEYS,
+    edge_uses,
     merge_coincident,
     min_angles,
     topology_metrics,
@@ -313,3 +314,15 @@ def test_orient_closed_parts_turns_only_closed_parts_that_are_inside_out():
     np.testing.assert_array_equal(oriented[n_box:], faces[n_box:])  # the sphere and the open cap kept
     soup = box.triangles.reshape(-1, 3)  # unwelded, as an STL stores it: merged before the test
     assert orient_closed_parts(soup, np.arange(len(soup)).reshape(-1, 3)[:, ::-1])[1] == 1
+
+
+def test_edge_uses_is_numpy_s_unique_of_the_sorted_edges() -> None:
+    rng = np.random.default_rng(5)
+    faces = rng.integers(0, 12, size=(200, 3))  # repeats, shared edges, degenerate faces
+    edges, uses = edge_uses(faces)
+    expected, counts = np.unique(
+        np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0, return_counts=True
+    )
+    np.testing.assert_array_equal(edges, expected)
+    np.testing.assert_array_equal(uses, counts)
+    assert edge_uses(np.zeros((0, 3), dtype=np.int64))[0].shape == (0, 2)
