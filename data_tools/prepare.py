@@ -67,13 +67,13 @@ def _results(sources: list[Source], first: int, workers: int, config: dict, time
     costs that file only: it is dropped with reason ``timeout`` after ``timeout``
     seconds, like a file that takes too long, and the pool replaces the worker.
     """
+    if first >= len(sources):
+        return  # nothing to do: no pool, no tokenizer, no worker imports for a run that only re-reads
     if workers == 0:
         init_worker(config)
         for index in range(first, len(sources)):
             yield safe_process(index, sources[index])
         return
-    if first >= len(sources):
-        return  # nothing to do: no pool, and no worker imports for a run that only re-reads
     import multiprocessing
 
     workers = min(workers, len(sources) - first)
