@@ -4,7 +4,8 @@
 
 1. **Per token kind** (teacher forcing on the validation shards of ``--shards``): every target
    row is a BOS, a patch center (the row after a BOS), a ring vertex, a separator (a ring row
-   back on the center's own cell, rule 5 of docs/tokenizer.md) or the EOS. For each kind: rows,
+   back on the center's own cell, rule 5 of docs/tokenizer.md) or the EOS; ring rows split into
+   those that write a new vertex (``ring``) and those that write one an earlier row wrote (``reuse``). For each kind: rows,
    scaffold-masked accuracy per level (what sampling sees) and whole-row accuracy (every level
    right: the vertex lands in the right cell).
 2. **Along sampled sequences** (``--predictions``: a ``mwl predict`` output folder written with
@@ -34,7 +35,9 @@ import numpy as np
 from benchmarks import REPO
 from benchmarks.common import arguments, table_lines
 
-KINDS = ("BOS", "center", "ring", "separator", "EOS")
+KINDS = ("BOS", "center", "ring", "reuse", "separator", "EOS")
+"""Row kinds: ``ring`` a ring row that writes a new vertex, ``reuse`` one that writes a vertex an
+earlier row wrote (what closes a surface: where such a row misses, a seam opens)."""
 TENTHS = 10
 
 
@@ -51,6 +54,9 @@ def token_kinds(tokens: np.ndarray, length: int, bos: int, eos: int) -> np.ndarr
     # separator: a ring row equal to its patch's center row
     center_of = np.maximum.accumulate(np.where(after_bos & vertex, np.arange(length), 0))
     same = (tokens[:length] == tokens[center_of]).all(axis=1)
+    _, first, inverse = np.unique(tokens[:length], axis=0, return_index=True, return_inverse=True)
+    seen = first[inverse.reshape(-1)] < np.arange(length)  # the same row was written before
+    kinds[vertex & ~after_bos & seen & ~same] = KINDS.index("reuse")
     kinds[vertex & ~after_bos & same & (center_of > 0)] = KINDS.index("separator")
     return kinds
 

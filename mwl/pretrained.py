@@ -130,13 +130,23 @@ def _read_folder(folder: Path, source: str) -> Pretrained:
     return Pretrained(config["model"], config.get("tokenizer"), state, int(config.get("steps", 0)), source)
 
 
+NEW_MODULES = {"vertex_pointer": "reuse."}
+"""Architecture switches that only add a module (parameter-name prefix): weights without it
+load into a model with it, which starts that module from its initialisation (fine-tuning)."""
+
+
 def load_state(model: torch.nn.Module, pretrained: Pretrained) -> None:
     """Copy ``pretrained``'s weights into ``model`` (cast to its dtypes); a ValueError naming the
-    source when the architecture differs."""
+    source when the architecture differs. A module that a switch of :data:`NEW_MODULES` adds and
+    the source was written without keeps its initial weights; every other weight must match."""
     own = model.state_dict()
     state = {
         key: value.to(own[key].dtype) if key in own else value for key, value in pretrained.state.items()
     }
+    config = getattr(model, "config", None)
+    for switch, prefix in NEW_MODULES.items():
+        if getattr(config, switch, False) and not pretrained.model.get(switch, False):
+            state.update({key: value for key, value in own.items() if key.startswith(prefix)})
     try:
         model.load_state_dict(state, strict=True)
     except RuntimeError as error:

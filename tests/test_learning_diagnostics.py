@@ -30,6 +30,11 @@ def test_token_kinds_follow_the_patch_grammar() -> None:
         assert np.array_equal(
             repeats[: len(names)] & (names != "BOS") & (names != "EOS"), names == "separator"
         )
+        # a reuse row writes a vertex an earlier row wrote, a ring row a new one
+        for row in np.flatnonzero((names == "ring") | (names == "reuse")):
+            written = (tokens[:row] == tokens[row]).all(axis=1).any()
+            assert written == (names[row] == "reuse"), row
+        assert (names == "reuse").any() and (names == "ring").any()
 
 
 def test_a_sequence_that_is_its_reference_has_no_off_surface_or_flipped_faces(tmp_path: Path) -> None:

@@ -321,6 +321,8 @@ class MeshDataModule(L.LightningDataModule):
             f"device ({self._precision()}, grad_checkpointing {_on(config.grad_checkpointing)}, "
             f"encoder_checkpointing {_on(config.encoder_checkpointing)}; mwl.model.memory)"
         )
+        if config.vertex_pointer:
+            message += "; the vertex pointer's scores (samples x rows^2 per level) are not counted"
         rank_zero_info(message)
         if self.max_memory_gb is not None and costs[worst] > self.max_memory_gb * GIB:
             over = sum(c > self.max_memory_gb * GIB for c in costs)

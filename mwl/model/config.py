@@ -53,6 +53,10 @@ class ModelConfig:
     """Each level head cross-attends to F[l] (within the chosen parent for l > 0); off = linear head."""
     pointer_head: bool = True
     """Each level head also scores the occupied candidate cells by query . key(F[l][cell])."""
+    vertex_pointer: bool = False
+    """Ours (not the paper's): every level's distribution mixes the head with a pointer at the
+    vertex rows already written, so a row can reuse an earlier vertex by pointing at it
+    (:mod:`mwl.model.reuse`; O(T^2) per sequence in training)."""
     scaffold_loss: bool = True
     """Training: the loss ranks only the classes the scaffold allows (occupied cells, BOS/EOS)."""
     scaffold: bool = True

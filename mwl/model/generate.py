@@ -37,6 +37,7 @@ from mwl.model.decoder import Decoder, VertexEmbedding
 from mwl.model.grid import PAD, Grid, VoxelLevels
 from mwl.model.groups import HeadGroups
 from mwl.model.guards import Face, Guards, Snap
+from mwl.model.reuse import VertexPointer, WrittenKeys
 
 NEG_INF = float("-inf")
 DONE_CHECK_ROWS = 8  # rows between the checks whether every input is done (each a host sync)
@@ -132,6 +133,7 @@ class SamplingModel(Protocol):
     grid: Grid
     decoder: Decoder
     embedding: VertexEmbedding
+    reuse: VertexPointer | None
 
     def encode(self, voxel_coords: Tensor, points: Tensor) -> tuple[VoxelLevels, Tensor]: ...
 
@@ -216,6 +218,9 @@ def sample(
         coverage=sampling.coverage,
     )
     scaffold = model.config.scaffold if sampling.scaffold is None else sampling.scaffold
+    written = None
+    if model.reuse is not None:
+        written = WrittenKeys(model.reuse, batch=b, max_steps=max_steps, dim=model.config.dim, device=device)
     picker = _RowPicker(
         _Setup(
             model=model,
@@ -226,6 +231,8 @@ def sample(
             sampling=sampling,
             batch=arange_b,
             logits_out=logits_out,
+            tokens=tokens,
+            written=written,
         )
     )
     # a column of uniforms per level, one for the coverage guard's EOS re-draw
@@ -236,7 +243,7 @@ def sample(
         Snap(batch=b, max_steps=max_steps, reach=sampling.snap, device=device) if sampling.snap else None
     )
     for step in range(max_steps):
-        picker.begin(state, draws(step))
+        picker.begin(state, draws(step), step)
         dec.cascade(x, picker, partial(run, start=g + step))
         row, parent = picker.row, picker.parent
         if snapper is not None:
@@ -408,8 +415,10 @@ class _Setup:
     """What every row of one generation reads: the model, the voxel hierarchy of the conditions,
     each level's cached projections (``projected[l]``: F[l]'s cross-attention keys / values and
     pointer keys, ``None`` where not cached), whether the scaffold masks, the guards, the
-    sampling settings, ``batch`` ``[B]`` (``0 .. B - 1``) and, when asked for, the list of each
-    level's raw logits ``[B, V_l]`` per row."""
+    sampling settings, ``batch`` ``[B]`` (``0 .. B - 1``), when asked for, the list of each
+    level's raw logits ``[B, V_l]`` per row (the vertex pointer's mixture where the model has
+    one), the rows written so far ``tokens`` ``[B, max_steps, n_levels]`` and, with the vertex
+    pointer, the keys of those rows (``written``)."""
 
     model: SamplingModel
     voxels: VoxelLevels
@@ -419,6 +428,8 @@ class _Setup:
     sampling: SamplingConfig
     batch: Tensor
     logits_out: list[list[Tensor]] | None
+    tokens: Tensor
+    written: WrittenKeys | None
 
 
 class _RowPicker:
@@ -432,10 +443,10 @@ class _RowPicker:
         self.setup = setup
         self.grid = setup.model.grid
 
-    def begin(self, state: _Grammar, draw: Draw) -> None:
-        """Start a row whose grammar state before it is ``state``, drawing from ``draw``."""
+    def begin(self, state: _Grammar, draw: Draw, step: int) -> None:
+        """Start row ``step``, whose grammar state before it is ``state``, drawing from ``draw``."""
         b, device = state.ring.shape[0], state.ring.device
-        self.state, self.draw, self.face = state, draw, state.face()
+        self.state, self.draw, self.face, self.step = state, draw, state.face(), step
         self.row = torch.full((b, self.grid.n_levels), PAD, dtype=torch.long, device=device)
         self.special = self.center_row = torch.zeros(b, dtype=torch.bool, device=device)
         self.parent = torch.zeros(b, 3, dtype=torch.long, device=device)  # root for level 0
@@ -449,6 +460,19 @@ class _RowPicker:
         kv, keys = setup.projected[level]
         groups = HeadGroups(level=level, group=group, voxels=voxels, grid=grid, per_row=True)
         logits = setup.model.head_logits(groups, h[:, 0], kv, key_cache=keys)  # (B, V_l)
+        written = setup.written
+        if written is not None:
+            if level == 0:
+                written.add(self.step, h[:, 0])
+            logits = written.mix(
+                grid,
+                level=level,
+                step=self.step,
+                logits=logits,
+                h=h[:, 0],
+                tokens=setup.tokens,
+                parent=self.parent,
+            )
         if setup.logits_out is not None:
             setup.logits_out[level].append(logits)
         allowed = self.choices(level)

@@ -17,6 +17,7 @@ from mwl.model.encoder import PointCloudEncoder, SparseVoxelEncoder
 from mwl.model.generate import DEFAULT_SAMPLING, SamplingConfig, sample
 from mwl.model.grid import PAD, Grid, VoxelLevels, read_sizes
 from mwl.model.groups import HeadGroups, QueryGroups, distinct_rank, left_packed
+from mwl.model.reuse import VertexPointer, teacher_log_mass
 from mwl.pretrained import load_state, read_pretrained
 from mwl.sparse import PackedGroups, SparseTensor, use_packed
 from mwl.sparse.tensor import group_counts
@@ -35,7 +36,10 @@ class MeshWeaver(nn.Module):
         self.point_encoder = PointCloudEncoder(config)
         self.embedding = VertexEmbedding(config, self.grid)
         self.decoder = Decoder(config, self.grid)
+        self.reuse = VertexPointer(config.dim, config.n_levels) if config.vertex_pointer else None
         self.apply(_init_weights)
+        if self.reuse is not None:
+            self.reuse.reset_gates()
 
     # ------------------------------------------------------------------ conditions
     @classmethod
@@ -219,6 +223,7 @@ class MeshWeaver(nn.Module):
         none = torch.full((b, g), PAD, dtype=tokens.dtype, device=tokens.device)
         results = []
         plan = self.supervised_rows(tokens, lengths, voxels, prune)
+        row_keys: list[Tensor] = []  # with the vertex pointer: per level the keys of rows 0 .. T-2
 
         def score(lv: int, h: Tensor) -> Tensor:
             """Level ``lv``'s logits of every row it supervises (``h``: ``[B, G + T, D]``); the
@@ -228,6 +233,15 @@ class MeshWeaver(nn.Module):
             target = tokens[rows[:, 0], rows[:, 1], lv]  # (N,)
             groups = HeadGroups(level=lv, group=group, voxels=voxels, grid=self.grid, sizes=sizes)
             logits = self.head_logits(groups, hidden)
+            if self.reuse is not None:
+                if lv == 0:  # position g + s + 1 reads row s
+                    row_keys.extend(self.reuse.row_keys(h[:, g + 1 :]))
+                mass = teacher_log_mass(
+                    self.reuse, self.grid, level=lv, h=h[:, g:], keys=row_keys[lv], tokens=tokens
+                )  # (B, T, V)
+                logits = self.reuse.combine(
+                    lv, logits=logits, h=hidden, log_mass=mass[rows[:, 0], rows[:, 1]]
+                )
             allowed = self.allowed_cells(groups) if candidates else None
             results.append((logits, target, rows, allowed))
             return torch.cat([none, tokens[:, :, lv]], dim=1)  # (B, G + T)

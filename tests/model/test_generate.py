@@ -41,7 +41,15 @@ def _run(model, batch, steps, return_logits=False, use_cache=True, use_cross_cac
     )
 
 
-@pytest.mark.parametrize("config", [{}, {"partition": (8, 4, 4), "center_vocab": True}])
+@pytest.mark.parametrize(
+    "config",
+    [
+        {},
+        {"partition": (8, 4, 4), "center_vocab": True},
+        {"vertex_pointer": True},
+        {"partition": (8, 4, 4), "center_vocab": True, "vertex_pointer": True},
+    ],
+)
 def test_cached_generation_logits_equal_the_full_forward(batch_of, config):
     model = tiny(**config)
     batch = batch_of(model.config)
@@ -419,9 +427,15 @@ def test_orientation_guard_on_the_device_decides_as_the_kd_trees(batch_of, monke
     assert not torch.equal(_run(model, batch, 60, orient=False).tokens, with_trees.tokens)  # the guard acted
 
 
-@pytest.mark.parametrize(("attention", "per_input"), [("padded", False), ("packed", True)])
-def test_a_generated_row_makes_no_host_sync_but_the_done_check(batch_of, monkeypatch, attention, per_input):
-    model = tiny(attention=attention)  # packed: the CUDA default, whose group sizes were host syncs
+@pytest.mark.parametrize(
+    ("attention", "per_input", "pointer"),
+    [("padded", False, False), ("packed", True, False), ("padded", True, True)],
+)
+def test_a_generated_row_makes_no_host_sync_but_the_done_check(
+    batch_of, monkeypatch, attention, per_input, pointer
+):
+    # packed: the CUDA default, whose group sizes were host syncs; pointer: the vertex pointer's keys and mixture
+    model = tiny(attention=attention, vertex_pointer=pointer)
     _endless(model)
     batch = batch_of(model.config)
     monkeypatch.setattr(guards, "_use_trees", lambda device: False)  # the guard on the device
