@@ -1,9 +1,6 @@
 # The learning benchmark's model (`just bench-learning`, benchmarks/bench_learning.py): a small
 # MeshWeaver on a 32^3 grid (partition 4x8) that a 2-core CPU trains in about 40 minutes.
 # The shards must be prepared with the same partition (`--tokenizer-partition 4,8`).
-# The shipped checkpoints/learning.ckpt was fine-tuned from this model with
-# `--model.arch.vertex_pointer=true` and post-trained (docs/posttraining.md, section 5); its
-# checkpoint carries that architecture, so `--ckpt_path` needs no flag for it.
 seed_everything: 0
 trainer:
   accelerator: cpu
