@@ -220,7 +220,7 @@ def sample(
     scaffold = model.config.scaffold if sampling.scaffold is None else sampling.scaffold
     written = None
     if model.reuse is not None:
-        written = WrittenKeys(model.reuse, batch=b, max_steps=max_steps, dim=model.config.dim, device=device)
+        written = WrittenKeys(model.reuse, batch=b, max_steps=max_steps, device=device)
     picker = _RowPicker(
         _Setup(
             model=model,

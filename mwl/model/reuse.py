@@ -117,6 +117,33 @@ def cell_code(grid: Grid, cell: Tensor, level: int) -> Tensor:
     return (cell[..., 0] * r + cell[..., 1]) * r + cell[..., 2]
 
 
+def candidate_log_mass(
+    pointer: VertexPointer,
+    grid: Grid,
+    *,
+    level: int,
+    h: Tensor,
+    keys: Tensor,
+    written: Tensor,
+    code: Tensor,
+    earlier: Tensor | None = None,
+) -> Tensor:
+    """The pointer's class log-probabilities ``[B, n, V_level]`` for the hidden states ``h``
+    ``[B, n, D]`` against the rows ``written`` ``[B, S, n_levels]`` (their keys ``[B, S, D]``).
+    The one rule of what a row may point at: the vertex rows whose cell above ``level`` is the
+    one the row is in (``code`` ``[B, n]``, :func:`prefix_code`), and with ``earlier`` (bool
+    ``[n, S]``) only those."""
+    written_code = prefix_code(grid, written, level)  # (B, S)
+    valid = grid.is_vertex(written[..., 0])[:, None] & (
+        code[:, :, None] == written_code[:, None]
+    )  # (B, n, S)
+    if earlier is not None:
+        valid = valid & earlier
+    classes = row_classes(grid, written, level)  # (B, S)
+    vocab = grid.vocab_sizes[level]
+    return pointer.log_mass(level, h=h, keys=keys, valid=valid, classes=classes, vocab=vocab)
+
+
 def teacher_log_mass(
     pointer: VertexPointer, grid: Grid, *, level: int, h: Tensor, keys: Tensor, tokens: Tensor
 ) -> Tensor:
@@ -125,13 +152,17 @@ def teacher_log_mass(
     that predict each row, ``keys`` ``[B, T - 1, D]`` those of rows ``0 .. T - 2``. Row ``t``'s
     candidates are the vertex rows ``s < t`` in the cell of row ``t``'s target above ``level``."""
     t = tokens.shape[1]
-    written = tokens[:, : t - 1]  # (B, S) the rows that keys describe
     earlier = torch.ones(t, t - 1, dtype=torch.bool, device=tokens.device).tril(-1)  # (T, S): s < t
-    code = prefix_code(grid, tokens, level)  # (B, T)
-    valid = earlier & grid.is_vertex(written[..., 0])[:, None] & (code[:, :, None] == code[:, None, : t - 1])
-    classes = row_classes(grid, written, level)  # (B, S)
-    vocab = grid.vocab_sizes[level]
-    return pointer.log_mass(level, h=h, keys=keys, valid=valid, classes=classes, vocab=vocab)
+    return candidate_log_mass(
+        pointer,
+        grid,
+        level=level,
+        h=h,
+        keys=keys,
+        written=tokens[:, : t - 1],
+        code=prefix_code(grid, tokens, level),
+        earlier=earlier,
+    )
 
 
 class WrittenKeys:
@@ -139,11 +170,9 @@ class WrittenKeys:
     far, filled one row a step (the key of row ``t - 1`` comes with row ``t``'s level-0 hidden
     state), read against the rows themselves (the sampler's ``tokens``)."""
 
-    def __init__(
-        self, pointer: VertexPointer, *, batch: int, max_steps: int, dim: int, device: torch.device
-    ) -> None:
+    def __init__(self, pointer: VertexPointer, *, batch: int, max_steps: int, device: torch.device) -> None:
         self.pointer = pointer
-        self.keys = [torch.zeros(batch, max_steps, dim, device=device) for _ in pointer.keys]
+        self.keys = [torch.zeros(batch, max_steps, key.out_features, device=device) for key in pointer.keys]
 
     def add(self, step: int, h0: Tensor) -> None:
         """Keep the keys of row ``step - 1``, read by the level-0 hidden state ``h0`` ``[B, D]`` of
@@ -163,16 +192,13 @@ class WrittenKeys:
         if step == 0:
             log_mass = torch.full(logits.shape, NO_MASS, device=logits.device)
             return self.pointer.combine(level, logits=logits, h=h, log_mass=log_mass)
-        written = tokens[:, :step]  # (B, S)
-        code = cell_code(grid, parent, level)  # (B,)
-        valid = grid.is_vertex(written[..., 0]) & (prefix_code(grid, written, level) == code[:, None])
-        classes = row_classes(grid, written, level)  # (B, S)
-        log_mass = self.pointer.log_mass(
-            level,
+        log_mass = candidate_log_mass(
+            self.pointer,
+            grid,
+            level=level,
             h=h[:, None],
             keys=self.keys[level][:, :step],
-            valid=valid[:, None],
-            classes=classes,
-            vocab=logits.shape[1],
+            written=tokens[:, :step],
+            code=cell_code(grid, parent, level)[:, None],
         )[:, 0]  # (B, V)
         return self.pointer.combine(level, logits=logits, h=h, log_mass=log_mass)
