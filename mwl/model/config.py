@@ -57,6 +57,9 @@ class ModelConfig:
     """Ours (not the paper's): every level's distribution mixes the head with a pointer at the
     vertex rows already written, so a row can reuse an earlier vertex by pointing at it
     (:mod:`mwl.model.reuse`; O(T^2) per sequence in training)."""
+    pointer_recency: bool = False
+    """Ours, with ``vertex_pointer``: the pointer's scores gain a learned bias per level and
+    power of two of how many rows back the candidate was written (:mod:`mwl.model.reuse`)."""
     scaffold_loss: bool = True
     """Training: the loss ranks only the classes the scaffold allows (occupied cells, BOS/EOS)."""
     scaffold: bool = True
@@ -107,6 +110,8 @@ class ModelConfig:
             raise ValueError(f"voxel_neighbours must be >= 0, got {self.voxel_neighbours}")
         if self.cond_tokens < 1:
             raise ValueError("cond_tokens must be >= 1")
+        if self.pointer_recency and not self.vertex_pointer:
+            raise ValueError("pointer_recency biases the vertex pointer: it needs vertex_pointer true")
 
     @property
     def resolution(self) -> int:

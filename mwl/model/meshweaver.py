@@ -36,7 +36,11 @@ class MeshWeaver(nn.Module):
         self.point_encoder = PointCloudEncoder(config)
         self.embedding = VertexEmbedding(config, self.grid)
         self.decoder = Decoder(config, self.grid)
-        self.reuse = VertexPointer(config.dim, config.n_levels) if config.vertex_pointer else None
+        self.reuse = (
+            VertexPointer(config.dim, config.n_levels, recency=config.pointer_recency)
+            if config.vertex_pointer
+            else None
+        )
         self.apply(_init_weights)
         if self.reuse is not None:
             self.reuse.reset_gates()

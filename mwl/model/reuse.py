@@ -12,7 +12,9 @@ becomes the mixture
 
 with a gate ``g = sigmoid(w . h)`` from the row's level-``l`` hidden state and ``a`` a softmax
 over the earlier vertex rows whose cells above level ``l`` are the row's own (at level 0 every
-earlier vertex row), scored by ``query(h_l) . key(row s)``. A row's key is the level-0 hidden
+earlier vertex row), scored by ``query(h_l) . key(row s)``, plus with ``pointer_recency`` a
+learned bias per level and power of two of the gap ``t - s`` (rows back; an earlier pointer
+reached far back twice as often as the references, docs/model.md). A row's key is the level-0 hidden
 state at the position that reads it, so training (all rows at once) and generation (one row a
 step, keys kept) see the same keys. The mixture is a distribution over the same classes, so
 the grammar, the scaffold and the guards mask it as they mask the head, the loss and DPO read
@@ -31,20 +33,26 @@ from mwl.model.grid import Grid
 GATE_BIAS = -3.0
 """Initial gate logit: a new pointer starts at sigmoid(-3) = 5 % of the mass, so switching it on
 over trained weights (``init_weights``) starts near the trained model's distribution."""
+RECENCY_BUCKETS = 16
+"""Gap buckets of the recency bias: ``floor(log2(t - s))``, the last one holding every gap of
+``2**15`` rows and more."""
 NO_MASS = -1e4
 """Log-mass of a class no candidate row names (finite: no NaN in the gradients)."""
 
 
 class VertexPointer(nn.Module):
-    """Per level a gate, a query and a key projection (see the module docstring)."""
+    """Per level a gate, a query and a key projection, and with ``recency`` a bias per gap
+    bucket ``[n_levels, RECENCY_BUCKETS]`` (zero at first: the scores alone; see the module
+    docstring)."""
 
-    def __init__(self, dim: int, n_levels: int) -> None:
+    def __init__(self, dim: int, n_levels: int, *, recency: bool = False) -> None:
         super().__init__()
         self.key_norm = nn.RMSNorm(dim)
         self.query_norm = nn.ModuleList(nn.RMSNorm(dim) for _ in range(n_levels))
         self.keys = nn.ModuleList(nn.Linear(dim, dim, bias=False) for _ in range(n_levels))
         self.queries = nn.ModuleList(nn.Linear(dim, dim, bias=False) for _ in range(n_levels))
         self.gates = nn.ModuleList(nn.Linear(dim, 1) for _ in range(n_levels))
+        self.recency = nn.Parameter(torch.zeros(n_levels, RECENCY_BUCKETS)) if recency else None
 
     def reset_gates(self) -> None:
         """The gates' initial bias (:data:`GATE_BIAS`); the model's weight init zeroes biases."""
@@ -58,15 +66,26 @@ class VertexPointer(nn.Module):
         return [key(normed) for key in self.keys]
 
     def log_mass(
-        self, level: int, *, h: Tensor, keys: Tensor, valid: Tensor, classes: Tensor, vocab: int
+        self,
+        level: int,
+        *,
+        h: Tensor,
+        keys: Tensor,
+        valid: Tensor,
+        classes: Tensor,
+        gaps: Tensor,
+        vocab: int,
     ) -> Tensor:
         """The pointer's log-probability of each class ``[B, n, V]`` (float32) for the hidden
         states ``h`` ``[B, n, D]`` against their sequence's candidate rows: ``keys`` ``[B, S, D]``,
-        ``valid`` bool ``[B, n, S]`` (an earlier vertex row in the same cell above ``level``) and
-        ``classes`` ``[B, S]`` (each candidate's level-``level`` class). One score per pair of
-        rows, by batched matmul."""
+        ``valid`` bool ``[B, n, S]`` (an earlier vertex row in the same cell above ``level``),
+        ``classes`` ``[B, S]`` (each candidate's level-``level`` class) and ``gaps`` ``[n, S]``
+        (rows from the candidate to the row, >= 1 where valid). One score per pair of rows, by
+        batched matmul."""
         query = self.queries[level](self.query_norm[level](h).float())  # (B, n, D)
         scores = query @ keys.transpose(1, 2) * query.shape[-1] ** -0.5  # (B, n, S)
+        if self.recency is not None:
+            scores = scores + self.recency[level][gap_bucket(gaps)]  # (n, S) broadcast over B
         return class_log_mass(scores, valid, classes[:, None].expand_as(scores), vocab)
 
     def combine(self, level: int, *, logits: Tensor, h: Tensor, log_mass: Tensor) -> Tensor:
@@ -89,6 +108,12 @@ def class_log_mass(scores: Tensor, valid: Tensor, classes: Tensor, vocab: int) -
     total = mass.sum(-1, keepdim=True)
     found = mass > 0
     return torch.where(found, torch.log(torch.where(found, mass / total.clamp_min(1e-30), 1.0)), NO_MASS)
+
+
+def gap_bucket(gaps: Tensor) -> Tensor:
+    """The recency bucket ``floor(log2(gap))`` ``[...]`` of row gaps ``[...]`` (a gap below 1,
+    never a candidate, falls in bucket 0)."""
+    return torch.log2(gaps.clamp(min=1).float()).floor().long().clamp(max=RECENCY_BUCKETS - 1)
 
 
 def row_classes(grid: Grid, rows: Tensor, level: int) -> Tensor:
@@ -126,13 +151,14 @@ def candidate_log_mass(
     keys: Tensor,
     written: Tensor,
     code: Tensor,
+    gaps: Tensor,
     earlier: Tensor | None = None,
 ) -> Tensor:
     """The pointer's class log-probabilities ``[B, n, V_level]`` for the hidden states ``h``
-    ``[B, n, D]`` against the rows ``written`` ``[B, S, n_levels]`` (their keys ``[B, S, D]``).
-    The one rule of what a row may point at: the vertex rows whose cell above ``level`` is the
-    one the row is in (``code`` ``[B, n]``, :func:`prefix_code`), and with ``earlier`` (bool
-    ``[n, S]``) only those."""
+    ``[B, n, D]`` against the rows ``written`` ``[B, S, n_levels]`` (their keys ``[B, S, D]``,
+    ``gaps`` ``[n, S]`` rows back from each row). The one rule of what a row may point at: the
+    vertex rows whose cell above ``level`` is the one the row is in (``code`` ``[B, n]``,
+    :func:`prefix_code`), and with ``earlier`` (bool ``[n, S]``) only those."""
     written_code = prefix_code(grid, written, level)  # (B, S)
     valid = grid.is_vertex(written[..., 0])[:, None] & (
         code[:, :, None] == written_code[:, None]
@@ -141,7 +167,7 @@ def candidate_log_mass(
         valid = valid & earlier
     classes = row_classes(grid, written, level)  # (B, S)
     vocab = grid.vocab_sizes[level]
-    return pointer.log_mass(level, h=h, keys=keys, valid=valid, classes=classes, vocab=vocab)
+    return pointer.log_mass(level, h=h, keys=keys, valid=valid, classes=classes, gaps=gaps, vocab=vocab)
 
 
 def teacher_log_mass(
@@ -152,7 +178,9 @@ def teacher_log_mass(
     that predict each row, ``keys`` ``[B, T - 1, D]`` those of rows ``0 .. T - 2``. Row ``t``'s
     candidates are the vertex rows ``s < t`` in the cell of row ``t``'s target above ``level``."""
     t = tokens.shape[1]
-    earlier = torch.ones(t, t - 1, dtype=torch.bool, device=tokens.device).tril(-1)  # (T, S): s < t
+    positions = torch.arange(t, device=tokens.device)
+    gaps = positions[:, None] - positions[None, : t - 1]  # (T, S): t - s
+    earlier = gaps > 0
     return candidate_log_mass(
         pointer,
         grid,
@@ -161,6 +189,7 @@ def teacher_log_mass(
         keys=keys,
         written=tokens[:, : t - 1],
         code=prefix_code(grid, tokens, level),
+        gaps=gaps,
         earlier=earlier,
     )
 
@@ -200,5 +229,6 @@ class WrittenKeys:
             keys=self.keys[level][:, :step],
             written=tokens[:, :step],
             code=cell_code(grid, parent, level)[:, None],
+            gaps=step - torch.arange(step, device=logits.device)[None],  # (1, S)
         )[:, 0]  # (B, V)
         return self.pointer.combine(level, logits=logits, h=h, log_mass=log_mass)

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from mwl.model import MeshWeaver, ModelConfig
-from mwl.model.reuse import NO_MASS, class_log_mass, teacher_log_mass
+from mwl.model.reuse import NO_MASS, RECENCY_BUCKETS, class_log_mass, gap_bucket, teacher_log_mass
 from mwl.pretrained import Pretrained, load_state
 
 
@@ -48,11 +48,21 @@ def _tokens(grid, cells: list[list[int] | str]) -> torch.Tensor:
     return torch.tensor(rows)[None]
 
 
-def test_teacher_candidates_are_the_earlier_vertex_rows_in_the_target_s_parent_cell():
-    model = tiny(vertex_pointer=True)
+def test_gap_buckets_are_powers_of_two_of_the_rows_back():
+    gaps = torch.tensor([1, 2, 3, 4, 7, 8, 100, 2**15 - 1, 2**15, 10**6])
+    assert gap_bucket(gaps).tolist() == [0, 1, 1, 2, 2, 3, 6, 14, 15, 15]
+    assert RECENCY_BUCKETS == 16
+
+
+@pytest.mark.parametrize("recency", [False, True])
+def test_teacher_candidates_are_the_earlier_vertex_rows_in_the_target_s_parent_cell(recency):
+    model = tiny(vertex_pointer=True, pointer_recency=recency)
     grid, reuse = model.grid, model.reuse
     for query in reuse.queries:  # every score 0: the pointer spreads its mass evenly over the candidates
         torch.nn.init.zeros_(query.weight)
+    if recency:  # ... weighted by exp(bias of the gap's bucket)
+        with torch.no_grad():
+            reuse.recency.copy_(torch.randn(grid.n_levels, RECENCY_BUCKETS))
     # 32^3 grid, partition (4, 8): level-0 cells of 8 fine cells; (0,0,0)-(7,7,7) share one
     cells = ["BOS", [1, 1, 1], [2, 2, 2], [9, 1, 1], [1, 1, 1], "BOS", [2, 2, 2], [3, 3, 3], "EOS"]
     tokens = _tokens(grid, cells)
@@ -71,10 +81,15 @@ def test_teacher_candidates_are_the_earlier_vertex_rows_in_the_target_s_parent_c
                     continue
                 same_parent = level == 0 or torch.equal(tokens[0, earlier, :level], target[:level])
                 if same_parent:
+                    weight = (
+                        math.exp(float(reuse.recency[level, int(math.log2(row - earlier))]))
+                        if recency
+                        else 1.0
+                    )
                     counts[
                         tokens[0, earlier, level] % grid.cells0 if level == 0 else tokens[0, earlier, level]
-                    ] += 1
-            expected = torch.where(counts > 0, torch.log(counts / counts.sum().clamp(min=1)), NO_MASS)
+                    ] += weight
+            expected = torch.where(counts > 0, torch.log(counts / counts.sum().clamp(min=1e-30)), NO_MASS)
             torch.testing.assert_close(mass[row], expected, msg=f"level {level}, row {row}")
 
 
@@ -128,3 +143,20 @@ def test_weights_without_the_pointer_load_into_a_model_with_it_and_not_the_other
     )
     with pytest.raises(ValueError, match="pointed: the architecture differs"):
         load_state(tiny(), pointed)
+
+
+def test_pointer_weights_without_the_recency_bias_load_with_it_at_zero():
+    pointer = tiny(vertex_pointer=True)
+    source = Pretrained(
+        model=pointer.config.to_dict(), tokenizer=None, state=pointer.state_dict(), steps=0, source="pointer"
+    )
+    recent = tiny(vertex_pointer=True, pointer_recency=True)
+    load_state(recent, source)
+    for key, value in pointer.state_dict().items():
+        assert torch.equal(recent.state_dict()[key], value), key
+    assert torch.equal(recent.reuse.recency, torch.zeros(recent.grid.n_levels, RECENCY_BUCKETS))
+
+
+def test_the_recency_bias_needs_the_pointer():
+    with pytest.raises(ValueError, match="pointer_recency .* needs vertex_pointer"):
+        ModelConfig.preset("tiny", pointer_recency=True)
