@@ -21,6 +21,11 @@
    (a seam a weld can close: the row missed a vertex its neighbour placed), and the share that
    lie in small boundary loops of 3-4 edges (one or two missing triangles, what a hole filler
    closes), 5-12 edges, or longer (a patch's whole border). Also after the weld.
+4. **How far back reuses point** (``--predictions`` again, and the references found by name in
+   ``--heldout``, encoded): the share of rows that are ``reuse`` rows (item 1's kinds) and, for
+   those, how many rows back the same row was last written: median, 90th percentile, and the
+   share more than :data:`FAR` rows back. A model that reuses far more often than the
+   references point back, reuses wrong vertices (non-manifold edges) rather than a neighbour's.
 
 Writes ``--out`` (default ``work/learning/diagnostics.json``) and prints a Markdown table.
 """
@@ -39,6 +44,8 @@ KINDS = ("BOS", "center", "ring", "reuse", "separator", "EOS")
 """Row kinds: ``ring`` a ring row that writes a new vertex, ``reuse`` one that writes a vertex an
 earlier row wrote (what closes a surface: where such a row misses, a seam opens)."""
 TENTHS = 10
+FAR = 100
+"""Item 4: a reuse more than this many rows back counts as far."""
 
 
 def token_kinds(tokens: np.ndarray, length: int, bos: int, eos: int) -> np.ndarray:
@@ -59,6 +66,60 @@ def token_kinds(tokens: np.ndarray, length: int, bos: int, eos: int) -> np.ndarr
     kinds[vertex & ~after_bos & seen & ~same] = KINDS.index("reuse")
     kinds[vertex & ~after_bos & same & (center_of > 0)] = KINDS.index("separator")
     return kinds
+
+
+def reuse_gaps(tokens: np.ndarray, length: int, bos: int, eos: int) -> np.ndarray:
+    """Rows back ``[R]`` from each ``reuse`` row (:func:`token_kinds`) of the first ``length`` rows
+    of ``tokens[T, n_levels]`` to the last earlier row equal to it."""
+    rows = tokens[:length]
+    _, inverse = np.unique(rows, axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    order = np.lexsort((np.arange(length), inverse))  # rows grouped by value, in sequence order
+    same = np.zeros(length, dtype=bool)
+    same[1:] = inverse[order[1:]] == inverse[order[:-1]]
+    previous = np.full(length, -1)
+    previous[order[same]] = order[np.flatnonzero(same) - 1]  # the last earlier equal row
+    reuse = token_kinds(tokens, length, bos, eos) == KINDS.index("reuse")
+    return (np.arange(length) - previous)[reuse]
+
+
+def gap_summary(gaps: list[np.ndarray], rows: int) -> dict:
+    """Item 4's figures of the reuse ``gaps`` of sequences holding ``rows`` rows in all."""
+    every = np.concatenate(gaps) if gaps else np.zeros(0, dtype=np.int64)
+    found = len(every) > 0
+    return {
+        "sequences": len(gaps),
+        "rows": rows,
+        "reuse_share": len(every) / max(rows, 1),
+        "gap_median": float(np.median(every)) if found else None,
+        "gap_p90": float(np.percentile(every, 90)) if found else None,
+        "far_share": float(np.mean(every > FAR)) if found else None,
+    }
+
+
+def reuse_distances(predictions: Path, heldout: Path) -> dict:
+    """Item 4 for the sampled sequences of ``predictions`` and their references in ``heldout``."""
+    from mwl.geometry import normalize
+    from mwl.io import load_mesh
+    from mwl.tokenizer import MeshTokenizer
+
+    found: dict[str, tuple[list[np.ndarray], list[int]]] = {"sampled": ([], []), "references": ([], [])}
+    for record_path in sorted(predictions.glob("*.json")):
+        record = json.loads(record_path.read_text())
+        token_path = predictions / f"{record['name']}.tokens.npy"
+        if not token_path.is_file():
+            continue
+        tokenizer = MeshTokenizer.from_config(record["tokenizer"])
+        sequences = {"sampled": np.load(token_path, allow_pickle=False)}
+        reference = heldout / Path(record.get("input", "")).name
+        if reference.is_file():
+            vertices, faces = load_mesh(reference)
+            sequences["references"] = tokenizer.encode(normalize(vertices, faces)[0], faces)
+        for name, tokens in sequences.items():
+            gaps, rows = found[name]
+            gaps.append(reuse_gaps(tokens, len(tokens), tokenizer.bos, tokenizer.eos))
+            rows.append(len(tokens))
+    return {name: gap_summary(gaps, sum(rows)) for name, (gaps, rows) in found.items()}
 
 
 def teacher_forced(checkpoint: Path, shards: str, threads: int) -> dict:
@@ -323,6 +384,32 @@ def markdown(result: dict) -> str:
                 "rrrrr",
             ),
         ]
+    if "reuse_gaps" in result:
+        gaps = result["reuse_gaps"]
+
+        def figure(value, pattern):
+            return "—" if value is None else format(value, pattern)
+
+        lines += [
+            "",
+            f"How far back reuse rows point (rows back to the last equal row; far: more than {FAR}):",
+            "",
+            *table_lines(
+                ("", "sequences", "reuse rows", "median gap", "90th percentile", "far"),
+                [
+                    (
+                        name,
+                        row["sequences"],
+                        f"{row['reuse_share']:.3f}",
+                        figure(row["gap_median"], ".0f"),
+                        figure(row["gap_p90"], ".0f"),
+                        figure(row["far_share"], ".3f"),
+                    )
+                    for name, row in gaps.items()
+                ],
+                "lrrrrr",
+            ),
+        ]
     return "\n".join(lines)
 
 
@@ -343,6 +430,7 @@ def main(argv: list[str] | None = None) -> int:
         result["sequences"] = along_sequences(args.predictions, args.heldout, args.off)
         result["boundary"] = boundary_kinds(args.predictions)
         result["boundary_welded"] = boundary_kinds(args.predictions, weld=True)
+        result["reuse_gaps"] = reuse_distances(args.predictions, args.heldout)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1) + "\n")
     print(markdown(result))

@@ -8,7 +8,16 @@ from pathlib import Path
 import numpy as np
 from test_data import small_meshes
 
-from benchmarks.learning_diagnostics import KINDS, along_sequences, boundary_kinds, token_kinds
+from benchmarks.learning_diagnostics import (
+    FAR,
+    KINDS,
+    along_sequences,
+    boundary_kinds,
+    markdown,
+    reuse_distances,
+    reuse_gaps,
+    token_kinds,
+)
 from mwl.geometry import dequantize, normalization_of
 from mwl.io import save_mesh
 from mwl.tokenizer import MeshTokenizer
@@ -37,6 +46,18 @@ def test_token_kinds_follow_the_patch_grammar() -> None:
         assert (names == "reuse").any() and (names == "ring").any()
 
 
+def test_reuse_gaps_count_rows_back_to_the_last_equal_row_of_reuse_rows_only() -> None:
+    tokenizer = MeshTokenizer(partition=(4, 8))
+    bos, eos = [tokenizer.bos, -1], [tokenizer.eos, -1]
+    a, b, c, d, e = [1, 2], [3, 4], [5, 6], [7, 0], [9, 1]
+    # patch 1: A (center) B C A (separator); patch 2: D (center) C B E C
+    rows = [bos, a, b, c, a, bos, d, c, b, e, c, eos]
+    tokens = np.array(rows + [[-1, -1]] * 3)  # padding past the length
+    kinds = np.array(KINDS)[token_kinds(tokens, len(rows), tokenizer.bos, tokenizer.eos)]
+    assert kinds.tolist()[4] == "separator" and (kinds == "reuse").sum() == 3
+    assert reuse_gaps(tokens, len(rows), tokenizer.bos, tokenizer.eos).tolist() == [7 - 3, 8 - 2, 10 - 7]
+
+
 def test_a_sequence_that_is_its_reference_has_no_off_surface_or_flipped_faces(tmp_path: Path) -> None:
     tokenizer = MeshTokenizer(partition=(4, 8))
     heldout, predictions = tmp_path / "heldout", tmp_path / "predictions"
@@ -55,6 +76,10 @@ def test_a_sequence_that_is_its_reference_has_no_off_surface_or_flipped_faces(tm
         (predictions / f"m{i}.json").write_text(json.dumps(record))
     result = along_sequences(predictions, heldout, off=1.5)
     assert result["sequences"] == 3 and sum(result["faces"]) > 0
+    gaps = reuse_distances(predictions, heldout)  # sequences that are their references point back alike
+    assert gaps["sampled"] == gaps["references"] and gaps["sampled"]["sequences"] == 3
+    assert 0 < gaps["sampled"]["reuse_share"] < 1 and gaps["sampled"]["gap_median"] >= 1
+    assert f"more than {FAR}" in markdown({"reuse_gaps": gaps})
     assert max(result["off_surface_share"]) == 0 and max(result["flipped_share"]) == 0
     assert result["first_off_surface_tenth_median"] == 1.0
 

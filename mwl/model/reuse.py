@@ -13,8 +13,8 @@ becomes the mixture
 with a gate ``g = sigmoid(w . h)`` from the row's level-``l`` hidden state and ``a`` a softmax
 over the earlier vertex rows whose cells above level ``l`` are the row's own (at level 0 every
 earlier vertex row), scored by ``query(h_l) . key(row s)``, plus with ``pointer_recency`` a
-learned bias per level and power of two of the gap ``t - s`` (rows back; an earlier pointer
-reached far back twice as often as the references, docs/model.md). A row's key is the level-0 hidden
+learned bias per level and power of two of the gap ``t - s`` (rows back: the scores alone
+say nothing of distance, docs/model.md). A row's key is the level-0 hidden
 state at the position that reads it, so training (all rows at once) and generation (one row a
 step, keys kept) see the same keys. The mixture is a distribution over the same classes, so
 the grammar, the scaffold and the guards mask it as they mask the head, the loss and DPO read
