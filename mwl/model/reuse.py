@@ -36,14 +36,18 @@ over trained weights (``init_weights``) starts near the trained model's distribu
 RECENCY_BUCKETS = 16
 """Gap buckets of the recency bias: ``floor(log2(t - s))``, the last one holding every gap of
 ``2**15`` rows and more."""
+RECENCY_GAIN = 20.0
+"""The recency bias is read as ``RECENCY_GAIN * parameter``: AdamW moves a parameter by about
+the learning rate a step, so an unscaled bias moved by at most ~0.15 over a 369-step fine-tune at
+lr 6e-4 (measured: +-0.13, still growing); the gain lets it reach a few nats in as many steps."""
 NO_MASS = -1e4
 """Log-mass of a class no candidate row names (finite: no NaN in the gradients)."""
 
 
 class VertexPointer(nn.Module):
     """Per level a gate, a query and a key projection, and with ``recency`` a bias per gap
-    bucket ``[n_levels, RECENCY_BUCKETS]`` (zero at first: the scores alone; see the module
-    docstring)."""
+    bucket ``[n_levels, RECENCY_BUCKETS]`` (times :data:`RECENCY_GAIN`; zero at first: the
+    scores alone; see the module docstring)."""
 
     def __init__(self, dim: int, n_levels: int, *, recency: bool = False) -> None:
         super().__init__()
@@ -85,7 +89,7 @@ class VertexPointer(nn.Module):
         query = self.queries[level](self.query_norm[level](h).float())  # (B, n, D)
         scores = query @ keys.transpose(1, 2) * query.shape[-1] ** -0.5  # (B, n, S)
         if self.recency is not None:
-            scores = scores + self.recency[level][gap_bucket(gaps)]  # (n, S) broadcast over B
+            scores = scores + RECENCY_GAIN * self.recency[level][gap_bucket(gaps)]  # (n, S) over B
         return class_log_mass(scores, valid, classes[:, None].expand_as(scores), vocab)
 
     def combine(self, level: int, *, logits: Tensor, h: Tensor, log_mass: Tensor) -> Tensor:

@@ -55,7 +55,7 @@ def test_cached_generation_logits_equal_the_full_forward(batch_of, config):
     model = tiny(**config)
     if config.get("pointer_recency"):  # a bias per gap bucket that generation must reproduce
         with torch.no_grad():
-            model.reuse.recency.normal_(std=2.0)
+            model.reuse.recency.normal_(std=0.1)
     batch = batch_of(model.config)
     out = _run(model, batch, 25, return_logits=True, use_cache=True, use_cross_cache=True)
     generated = MeshBatch(out.tokens, out.lengths, batch.voxel_coords, batch.points)

@@ -9,7 +9,14 @@ import pytest
 import torch
 
 from mwl.model import MeshWeaver, ModelConfig
-from mwl.model.reuse import NO_MASS, RECENCY_BUCKETS, class_log_mass, gap_bucket, teacher_log_mass
+from mwl.model.reuse import (
+    NO_MASS,
+    RECENCY_BUCKETS,
+    RECENCY_GAIN,
+    class_log_mass,
+    gap_bucket,
+    teacher_log_mass,
+)
 from mwl.pretrained import Pretrained, load_state
 
 
@@ -62,7 +69,7 @@ def test_teacher_candidates_are_the_earlier_vertex_rows_in_the_target_s_parent_c
         torch.nn.init.zeros_(query.weight)
     if recency:  # ... weighted by exp(bias of the gap's bucket)
         with torch.no_grad():
-            reuse.recency.copy_(torch.randn(grid.n_levels, RECENCY_BUCKETS))
+            reuse.recency.copy_(torch.randn(grid.n_levels, RECENCY_BUCKETS) / RECENCY_GAIN)
     # 32^3 grid, partition (4, 8): level-0 cells of 8 fine cells; (0,0,0)-(7,7,7) share one
     cells = ["BOS", [1, 1, 1], [2, 2, 2], [9, 1, 1], [1, 1, 1], "BOS", [2, 2, 2], [3, 3, 3], "EOS"]
     tokens = _tokens(grid, cells)
@@ -82,7 +89,7 @@ def test_teacher_candidates_are_the_earlier_vertex_rows_in_the_target_s_parent_c
                 same_parent = level == 0 or torch.equal(tokens[0, earlier, :level], target[:level])
                 if same_parent:
                     weight = (
-                        math.exp(float(reuse.recency[level, int(math.log2(row - earlier))]))
+                        math.exp(RECENCY_GAIN * float(reuse.recency[level, int(math.log2(row - earlier))]))
                         if recency
                         else 1.0
                     )
