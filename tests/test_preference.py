@@ -160,6 +160,25 @@ def test_pairs_command_writes_the_better_candidate_as_chosen(prepared: Path, pai
     assert seen == 4
 
 
+def test_the_sampling_list_finds_sources_stored_relative_to_the_working_directory(
+    prepared: Path, tmp_path: Path, monkeypatch
+) -> None:
+    """``prepare work/corpus ...`` stores ``work/corpus/x.obj``; ``mwl predict`` reads a list's
+    relative lines against the list's folder, so the list ``pairs`` writes under OUT must hold
+    absolute paths (written relative, every source was "not a file" and no pair was made)."""
+    from mwl.predict.inputs import find_inputs
+
+    sources = sorted(p.resolve() for p in (prepared.parent / "sources").glob("*.obj"))
+    monkeypatch.chdir(prepared.parent)
+    relative = [source.relative_to(prepared.parent) for source in sources]
+    out = tmp_path / "out"
+    out.mkdir()
+    listing = pairs_tool.write_listing(out / ".pairs.txt", relative)
+    found = find_inputs(str(listing))
+    assert found == sources
+    assert all(source.is_file() for source in found)
+
+
 def test_pair_batches_hold_chosen_then_rejected_with_one_condition(pair_shards: Path) -> None:
     data = MeshDataModule(
         train=str(pair_shards), pairs=True, num_workers=0, max_batch_size=2, max_tokens=10**6
