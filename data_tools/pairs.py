@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from data_tools.pipeline import write_listing
 from mwl.io import write_json
 
 log = logging.getLogger("mwl.pairs")
@@ -148,14 +149,6 @@ def select_pairs(scores: list[dict], pairs: int, margin: float) -> list[tuple[in
     return out
 
 
-def write_listing(path: Path, sources: list[Path]) -> Path:
-    """A ``.txt`` list of ``sources`` for ``mwl predict``, which reads a list's relative lines
-    against the list's own folder: so every line is made absolute here, and a source stored
-    relative to the working directory (``prepare work/corpus ...``) is found."""
-    path.write_text("".join(f"{source.resolve()}\n" for source in sources))
-    return path
-
-
 def sample(args: argparse.Namespace, sources: list[Path], folder: Path) -> float:
     """``mwl predict`` of ``sources`` into ``folder`` with every candidate's tokens saved (resumes:
     predict skips inputs whose outputs exist; nothing runs when all are there); its wall time."""
@@ -164,6 +157,8 @@ def sample(args: argparse.Namespace, sources: list[Path], folder: Path) -> float
 
     if all((folder / f"{name}.json").is_file() for name in input_names(sources)):
         return 0.0
+    # absolute lines: predict reads a list's relative lines against the list's folder, and the
+    # shards may store sources relative to the working directory (prepare work/corpus ...)
     listing = write_listing(args.out / f".pairs{_part_suffix(args)}.txt", sources)
     argv = [
         sys.executable,
