@@ -101,18 +101,11 @@ def reuse_distances(predictions: Path, heldout: Path) -> dict:
     """Item 4 for the sampled sequences of ``predictions`` and their references in ``heldout``."""
     from mwl.geometry import normalize
     from mwl.io import load_mesh
-    from mwl.tokenizer import MeshTokenizer
 
     found: dict[str, tuple[list[np.ndarray], list[int]]] = {"sampled": ([], []), "references": ([], [])}
-    for record_path in sorted(predictions.glob("*.json")):
-        record = json.loads(record_path.read_text())
-        token_path = predictions / f"{record['name']}.tokens.npy"
-        if not token_path.is_file():
-            continue
-        tokenizer = MeshTokenizer.from_config(record["tokenizer"])
-        sequences = {"sampled": np.load(token_path, allow_pickle=False)}
-        reference = heldout / Path(record.get("input", "")).name
-        if reference.is_file():
+    for _, tokens, tokenizer, reference in sampled_records(predictions, heldout):
+        sequences = {"sampled": tokens}
+        if reference is not None:
             vertices, faces = load_mesh(reference)
             sequences["references"] = tokenizer.encode(normalize(vertices, faces)[0], faces)
         for name, tokens in sequences.items():
@@ -175,6 +168,23 @@ def teacher_forced(checkpoint: Path, shards: str, threads: int) -> dict:
     return table
 
 
+def sampled_records(predictions: Path, heldout: Path | None = None):
+    """Every output of ``predictions`` with saved tokens: ``(record, tokens, tokenizer, reference)``,
+    the reference the held-out file of the input's name, ``None`` where ``heldout`` lacks it (or
+    none is given)."""
+    from mwl.tokenizer import MeshTokenizer
+
+    for record_path in sorted(predictions.glob("*.json")):
+        record = json.loads(record_path.read_text())
+        token_path = predictions / f"{record['name']}.tokens.npy"
+        if not token_path.is_file():
+            continue
+        reference = heldout / Path(record.get("input", "")).name if heldout is not None else None
+        tokens = np.load(token_path, allow_pickle=False)
+        tokenizer = MeshTokenizer.from_config(record["tokenizer"])
+        yield record, tokens, tokenizer, reference if reference is not None and reference.is_file() else None
+
+
 def along_sequences(predictions: Path, heldout: Path, off: float, seed: int = 0) -> dict:
     """Per tenth of each sampled sequence: faces, off-surface share, flipped share (see module doc)."""
     import trimesh
@@ -182,7 +192,6 @@ def along_sequences(predictions: Path, heldout: Path, off: float, seed: int = 0)
 
     from mwl.geometry import Normalization, dequantize
     from mwl.io import load_mesh
-    from mwl.tokenizer import MeshTokenizer
 
     faces = np.zeros(TENTHS)
     off_surface = np.zeros(TENTHS)
@@ -190,14 +199,9 @@ def along_sequences(predictions: Path, heldout: Path, off: float, seed: int = 0)
     on_surface = np.zeros(TENTHS)
     first_off = []
     rng = np.random.default_rng(seed)
-    for record_path in sorted(predictions.glob("*.json")):
-        record = json.loads(record_path.read_text())
-        token_path = predictions / f"{record['name']}.tokens.npy"
-        reference = heldout / Path(record["input"]).name
-        if not token_path.is_file() or not reference.is_file():
+    for record, tokens, tokenizer, reference in sampled_records(predictions, heldout):
+        if reference is None:
             continue
-        tokens = np.load(token_path, allow_pickle=False)
-        tokenizer = MeshTokenizer.from_config(record["tokenizer"])
         norm = Normalization(tuple(record["normalization"]["center"]), record["normalization"]["scale"])
         ref_vertices, ref_faces = load_mesh(reference)
         ref = trimesh.Trimesh(norm.apply(ref_vertices), ref_faces, process=False)
@@ -252,18 +256,13 @@ def boundary_kinds(predictions: Path, weld: bool = False) -> dict:
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
-    from mwl.tokenizer import MeshTokenizer
     from mwl.topology import edge_uses
     from mwl.weld import weld_cells
 
     totals = {"edges": 0, "boundary": 0, "beside_1": 0, "beside_2": 0, **{_bin(b): 0 for b in LOOP_BINS}}
     ratios = []
-    for record_path in sorted(predictions.glob("*.json")):
-        record = json.loads(record_path.read_text())
-        token_path = predictions / f"{record['name']}.tokens.npy"
-        if not token_path.is_file():
-            continue
-        cells, faces = MeshTokenizer.from_config(record["tokenizer"]).decode(np.load(token_path))
+    for _, tokens, tokenizer, _ in sampled_records(predictions):
+        cells, faces = tokenizer.decode(tokens)
         if weld:
             cells, faces, _ = weld_cells(cells, faces)
         if len(faces) == 0:
