@@ -26,6 +26,10 @@
    those, how many rows back the same row was last written: median, 90th percentile, and the
    share more than :data:`FAR` rows back. A model that reuses far more often than the
    references point back, reuses wrong vertices (non-manifold edges) rather than a neighbour's.
+5. **Faces laid on earlier faces** (``--predictions`` again, and the encoded references): the share
+   of the faces a sequence writes that lie on a face an earlier row wrote, a second layer of
+   surface (the overlap guard's rule, :func:`mwl.model.generate.lying_faces`; docs/model.md),
+   over all faces and as the median of the sequences.
 
 Writes ``--out`` (default ``work/learning/diagnostics.json``) and prints a Markdown table.
 """
@@ -113,6 +117,38 @@ def reuse_distances(predictions: Path, heldout: Path) -> dict:
             gaps.append(reuse_gaps(tokens, len(tokens), tokenizer.bos, tokenizer.eos))
             rows.append(len(tokens))
     return {name: gap_summary(gaps, sum(rows)) for name, (gaps, rows) in found.items()}
+
+
+def lying_summary(lying: list[tuple[int, int]]) -> dict:
+    """Item 5's figures of sequences with ``(faces, lying faces)`` each."""
+    faces = sum(f for f, _ in lying)
+    return {
+        "sequences": len(lying),
+        "faces": faces,
+        "lying_share": sum(n for _, n in lying) / max(faces, 1),
+        "lying_share_median": float(np.median([n / max(f, 1) for f, n in lying])) if lying else None,
+    }
+
+
+def faces_on_faces(predictions: Path, heldout: Path) -> dict:
+    """Item 5 for the sampled sequences of ``predictions`` and their references in ``heldout``."""
+    import torch
+
+    from mwl.geometry import normalize
+    from mwl.io import load_mesh
+    from mwl.model.generate import lying_faces
+    from mwl.model.grid import Grid
+
+    found: dict[str, list[tuple[int, int]]] = {"sampled": [], "references": []}
+    for _, tokens, tokenizer, reference in sampled_records(predictions, heldout):
+        sequences = {"sampled": tokens}
+        if reference is not None:
+            vertices, faces = load_mesh(reference)
+            sequences["references"] = tokenizer.encode(normalize(vertices, faces)[0], faces)
+        for name, rows in sequences.items():
+            closing, lying = lying_faces(Grid(tokenizer), torch.from_numpy(rows.astype(np.int64)))
+            found[name].append((int(closing.sum()), int(lying.sum())))
+    return {name: lying_summary(lying) for name, lying in found.items()}
 
 
 def teacher_forced(checkpoint: Path, shards: str, threads: int) -> dict:
@@ -409,6 +445,26 @@ def markdown(result: dict) -> str:
                 "lrrrrr",
             ),
         ]
+    if "faces_on_faces" in result:
+        lines += [
+            "",
+            "Faces laid on a face an earlier row wrote (the overlap guard's rule):",
+            "",
+            *table_lines(
+                ("", "sequences", "faces", "lying on earlier faces", "median per sequence"),
+                [
+                    (
+                        name,
+                        row["sequences"],
+                        row["faces"],
+                        f"{row['lying_share']:.3f}",
+                        "—" if row["lying_share_median"] is None else f"{row['lying_share_median']:.3f}",
+                    )
+                    for name, row in result["faces_on_faces"].items()
+                ],
+                "lrrrr",
+            ),
+        ]
     return "\n".join(lines)
 
 
@@ -430,6 +486,7 @@ def main(argv: list[str] | None = None) -> int:
         result["boundary"] = boundary_kinds(args.predictions)
         result["boundary_welded"] = boundary_kinds(args.predictions, weld=True)
         result["reuse_gaps"] = reuse_distances(args.predictions, args.heldout)
+        result["faces_on_faces"] = faces_on_faces(args.predictions, args.heldout)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1) + "\n")
     print(markdown(result))

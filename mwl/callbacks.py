@@ -61,7 +61,7 @@ class GenerationEval(pl.Callback):
             paper's). Off by default.
         prefix: metric name prefix.
         protocol: ``mwl`` (the settings above as given) or ``paper``: sample and decode as the
-            MeshWeaver paper does (temperature 0.5, the scaffold, no guards, no snap, no winding repair, no weld),
+            MeshWeaver paper does (temperature 0.5, the scaffold, no guards, no snap or stitch, no winding repair, no weld),
             as ``mwl predict --writer.protocol paper`` (``mwl.predict.sampling.PAPER_SETTINGS``: the
             ``sampling`` fields and rewind, weld).
         preview: how many of rank 0's generated meshes to draw beside their references each time

@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 from test_data import small_meshes
 
 from benchmarks.learning_diagnostics import (
@@ -13,6 +14,7 @@ from benchmarks.learning_diagnostics import (
     KINDS,
     along_sequences,
     boundary_kinds,
+    faces_on_faces,
     markdown,
     reuse_distances,
     reuse_gaps,
@@ -82,6 +84,22 @@ def test_a_sequence_that_is_its_reference_has_no_off_surface_or_flipped_faces(tm
     assert f"more than {FAR}" in markdown({"reuse_gaps": gaps})
     assert max(result["off_surface_share"]) == 0 and max(result["flipped_share"]) == 0
     assert result["first_off_surface_tenth_median"] == 1.0
+    layers = faces_on_faces(predictions, heldout)  # item 5: alike, and a patch written twice is caught
+    assert layers["sampled"] == layers["references"] and layers["sampled"]["faces"] > 0
+    assert "lying on earlier faces" in markdown({"faces_on_faces": layers})
+    originals = {path: np.load(path) for path in predictions.glob("*.tokens.npy")}
+    for path, tokens in originals.items():
+        second = int(np.flatnonzero(tokens[1:, 0] == tokenizer.bos)[0]) + 1  # the second patch's BOS
+        np.save(path, np.concatenate([tokens[:-1], tokens[:second], tokens[-1:]]))
+    doubled = faces_on_faces(predictions, heldout)["sampled"]
+
+    def lying(row: dict) -> float:
+        return row["lying_share"] * row["faces"]
+
+    added = doubled["faces"] - layers["sampled"]["faces"]  # every face of the copy lies on the first
+    assert added > 0 and lying(doubled) - lying(layers["sampled"]) == pytest.approx(added)
+    for path, tokens in originals.items():
+        np.save(path, tokens)
 
     # the same sequences with every fourth vertex row moved far away are caught
     for path in predictions.glob("*.tokens.npy"):

@@ -368,6 +368,8 @@ def test_paper_protocol_samples_and_decodes_as_the_paper(caplog):
         surface=True,
         coverage=0.9,
         snap=1,
+        stitch=2,
+        overlap=True,
         candidates=4,
         top_p=0.9,
         seed=3,
@@ -379,6 +381,7 @@ def test_paper_protocol_samples_and_decodes_as_the_paper(caplog):
     assert (sampling.temperature, sampling.scaffold, sampling.candidates) == (0.5, True, 1)
     assert not (sampling.orient or sampling.surface or writer.rewind or writer.refine)
     assert (sampling.coverage, sampling.top_p, sampling.top_k, sampling.snap) == (None, None, None, 0)
+    assert not sampling.overlap and sampling.stitch == 0
     assert (sampling.seed, sampling.max_steps) == (3, 50)
     assert "sampling.candidates 4 -> 1" in caplog.text and "sampling.orient True -> False" in caplog.text
     assert (

@@ -36,7 +36,7 @@ from mwl.model.config import ModelConfig
 from mwl.model.decoder import Decoder, VertexEmbedding
 from mwl.model.grid import PAD, Grid, VoxelLevels
 from mwl.model.groups import HeadGroups
-from mwl.model.guards import Face, Guards, Snap
+from mwl.model.guards import Face, Guards, Overlap, Snap, Stitch, prefer
 from mwl.model.reuse import VertexPointer, WrittenKeys
 
 NEG_INF = float("-inf")
@@ -81,6 +81,13 @@ class SamplingConfig:
     snap: int = 0
     """Vertex snap: a ring vertex written within this many cells of a vertex already written is
     written as that vertex (0: off; ours, an experiment)."""
+    stitch: int = 0
+    """Seam stitch: a ring vertex within this many cells of a vertex whose face would close an open
+    edge of the faces written so far, from its other side, is written as that vertex (0: off; ours,
+    an experiment)."""
+    overlap: bool = False
+    """Overlap guard: drop the cells whose face would lie on a face already written, a second layer
+    of surface (ours, an experiment)."""
     candidates: int = 1
     """Best of n in ``mwl predict``: sample this many sequences per input (the first with the input's
     own stream, so 1 is the plain output) and keep the one whose surface lies nearest the condition's
@@ -89,8 +96,8 @@ class SamplingConfig:
     def __post_init__(self) -> None:
         if self.candidates < 1:
             raise ValueError(f"candidates must be >= 1, got {self.candidates}")
-        if self.snap < 0:
-            raise ValueError(f"snap must be >= 0, got {self.snap}")
+        if self.snap < 0 or self.stitch < 0:
+            raise ValueError(f"snap and stitch must be >= 0, got {self.snap} and {self.stitch}")
         if self.coverage is not None and not 0 < self.coverage <= 1:
             raise ValueError(f"coverage must be in (0, 1], got {self.coverage}")
         if self.temperature < 0:
@@ -221,6 +228,7 @@ def sample(
     written = None
     if model.reuse is not None:
         written = WrittenKeys(model.reuse, batch=b, max_steps=max_steps, device=device)
+    overlap = Overlap(batch=b, max_steps=max_steps, device=device) if sampling.overlap else None
     picker = _RowPicker(
         _Setup(
             model=model,
@@ -233,6 +241,7 @@ def sample(
             logits_out=logits_out,
             tokens=tokens,
             written=written,
+            overlap=overlap,
         )
     )
     # a column of uniforms per level, one for the coverage guard's EOS re-draw
@@ -242,15 +251,26 @@ def sample(
     snapper = (
         Snap(batch=b, max_steps=max_steps, reach=sampling.snap, device=device) if sampling.snap else None
     )
+    stitcher = (
+        Stitch(batch=b, max_steps=max_steps, reach=sampling.stitch, device=device)
+        if sampling.stitch
+        else None
+    )
     for step in range(max_steps):
         picker.begin(state, draws(step), step)
         dec.cascade(x, picker, partial(run, start=g + step))
         row, parent = picker.row, picker.parent
+        live = ~done
+        if stitcher is not None:
+            ring = state.in_ring(grid, row)
+            row, parent = stitcher.apply(grid, row=row, fine=parent, face=picker.face, ring=ring)
+            stitcher.add(face=picker.face, fine=parent, vertex=ring & live)
         if snapper is not None:
             ring = state.in_ring(grid, row)
             row, parent = snapper.apply(grid, row=row, fine=parent, face=state.face(), ring=ring)
             snapper.add(parent, grid.is_vertex(row[:, 0]))
-        live = ~done
+        if overlap is not None:
+            overlap.add(face=picker.face, fine=parent, vertex=state.in_ring(grid, row) & live)
         tokens[:, step] = torch.where(live[:, None], row, PAD)
         lengths = torch.where(live, step + 1, lengths)
         done |= row[:, 0] == grid.eos
@@ -410,6 +430,31 @@ class _Grammar:
         )
 
 
+def lying_faces(grid: Grid, tokens: Tensor) -> tuple[Tensor, Tensor]:
+    """Bool ``[L]`` twice, for the rows of the written sequence ``tokens`` ``[L, n_levels]``: the row
+    closes a face (``closing``), and that face lies on a face an earlier row closed (``lying``), by the
+    overlap guard's rule (:class:`mwl.model.guards.Overlap`) replayed on the sequence: what the guard
+    would have dropped. Rows from the EOS on are False; implicitly closed faces are not counted."""
+    steps, device = tokens.shape[0], tokens.device
+    check = Overlap(batch=1, max_steps=steps, device=device)
+    state = _Grammar.start(1, device)
+    d = grid.partition[-1]
+    lying = torch.zeros(steps, dtype=torch.bool, device=device)
+    closing = torch.zeros_like(lying)
+    for step in range(steps):
+        row = tokens[step : step + 1]  # (1, n_levels)
+        if bool(row[0, 0] == grid.eos):
+            break
+        fine = grid.cells(row)[-1]  # (1, 3)
+        ring, face = state.in_ring(grid, row), state.face()
+        penalty = check.penalty(grid, parent=fine // d, face=face, level=grid.n_levels - 1)  # (1, d^3)
+        closing[step] = ring[0] & face.closes[0] & ~(fine[0] == face.center[0]).all()
+        lying[step] = (penalty[0, grid.index(fine[0] % d, d)] > 0) & closing[step]
+        check.add(face=face, fine=fine, vertex=ring)
+        state = state.advance(grid, row, fine)
+    return closing, lying
+
+
 @dataclass(frozen=True, kw_only=True)
 class _Setup:
     """What every row of one generation reads: the model, the voxel hierarchy of the conditions,
@@ -417,8 +462,9 @@ class _Setup:
     pointer keys, ``None`` where not cached), whether the scaffold masks, the guards, the
     sampling settings, ``batch`` ``[B]`` (``0 .. B - 1``), when asked for, the list of each
     level's raw logits ``[B, V_l]`` per row (the vertex pointer's mixture where the model has
-    one), the rows written so far ``tokens`` ``[B, max_steps, n_levels]`` and, with the vertex
-    pointer, the keys of those rows (``written``)."""
+    one), the rows written so far ``tokens`` ``[B, max_steps, n_levels]``, with the vertex
+    pointer the keys of those rows (``written``), and the faces written so far where the overlap
+    guard is on (``overlap``)."""
 
     model: SamplingModel
     voxels: VoxelLevels
@@ -430,6 +476,7 @@ class _Setup:
     logits_out: list[list[Tensor]] | None
     tokens: Tensor
     written: WrittenKeys | None
+    overlap: Overlap | None
 
 
 class _RowPicker:
@@ -506,6 +553,9 @@ class _RowPicker:
         allowed = guards.narrow(
             allowed, grid=grid, level=level, parent=self.parent, face=self.face, special=self.special
         )
+        if self.setup.overlap is not None:
+            lying = self.setup.overlap.penalty(grid, parent=self.parent, face=self.face, level=level)
+            allowed = prefer(allowed, lying, self.special, level, tie=0.0)
         coverage = guards.coverage
         if coverage is not None and bool(coverage.seeking.any()):
             rows = coverage.seeking & self.placing_center(level)

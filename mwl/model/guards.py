@@ -8,10 +8,12 @@ of a row, never to none.
   midpoints lie on the occupied voxels, else those that come nearest (:func:`_on_surface`).
 * Coverage (``coverage``): refuse EOS while the faces cover too little of the occupied voxels;
   the patch opened instead starts in a hole (:class:`Coverage`; the sampler re-draws the row).
+* Overlap (``overlap``): at the finest level, drop the cells whose face would lie on a face the
+  sequence already wrote, a second layer of surface (:class:`Overlap`).
 
 The guards read the grammar only through :class:`Face`, the face a row's vertex would close.
-Their tensors live on the model's device: orientation and surface add no host sync to a row,
-coverage does (it reads whether an input asked to stop too early).
+Their tensors live on the model's device: orientation, surface and overlap add no host sync to
+a row, coverage does (it reads whether an input asked to stop too early).
 """
 
 from __future__ import annotations
@@ -99,10 +101,10 @@ class Guards:
         choices. ``special`` ``[B]``: BOS / EOS rows, whose finer levels carry no penalty."""
         if self.points is not None:
             flipped = (~_facing(grid, self, parent, face, level)).float()  # (B, D^3)
-            allowed = _prefer(allowed, flipped, special, level, tie=0.0)
+            allowed = prefer(allowed, flipped, special, level, tie=0.0)
         if self.distance is not None:
             excess = _on_surface(grid, self.distance, parent, face, level)  # (B, D^3)
-            allowed = _prefer(allowed, excess, special, level, tie=SURFACE_TIE)
+            allowed = prefer(allowed, excess, special, level, tie=SURFACE_TIE)
         return allowed
 
 
@@ -219,6 +221,89 @@ class Coverage:
         return allowed & (penalty <= best)
 
 
+OVERLAP_NEAREST = 128  # earlier faces (nearest by centroid) a candidate face is tested against
+OVERLAP_PLANE = 0.5  # cells: a probe this near an earlier face's plane, inside it, lies on that face
+OVERLAP_PARALLEL = 0.8  # |cos| between the normals above which two faces can lie on each other
+OVERLAP_PROBES = ((0.6, 0.2, 0.2), (0.2, 0.6, 0.2), (0.2, 0.2, 0.6), (1 / 3, 1 / 3, 1 / 3))
+OVERLAP_HITS = 3  # probes of a candidate face on one earlier face that make it overlap
+
+
+class Overlap:
+    """The overlap guard (``overlap``; ours, not the paper's): the faces written so far, so that a ring
+    vertex whose face ``(center, prev, q)`` would lie on one of them is dropped at the finest level.
+    Sampled meshes of the learning model lay over a quarter of their faces on an earlier face (a
+    second layer, whose edges match neither layer: boundary edges), the references 2 %.
+
+    A candidate face overlaps an earlier face when at least ``OVERLAP_HITS`` of its interior probes
+    (``OVERLAP_PROBES``, barycentric) lie within ``OVERLAP_PLANE`` cells of that face's plane and
+    inside it, and the two normals are near parallel (``OVERLAP_PARALLEL``). A neighbour across a
+    shared edge lies beside the earlier face, not on it, so it passes; a face folded back over it
+    does not. Only the ``OVERLAP_NEAREST`` earlier faces nearest the edge ``(center, prev)`` are
+    tested: a fixed shape, no host sync. Faces the decoder closes implicitly (rule 8) are not
+    recorded.
+
+    Each earlier face is kept as its first corner ``a`` ``[B, S, 3]``, its centroid, its unit normal
+    and the map ``frame`` ``[B, S, 3, 3]`` of a point ``x`` to ``(u, v, h)`` with
+    ``x - a = u (b - a) + v (c - a) + h n``: the probe lies on the face when ``u, v > 0``,
+    ``u + v < 1`` and ``|h| < OVERLAP_PLANE``. A probe is linear in ``q``, so one product of each
+    frame with the candidate cells serves every probe."""
+
+    def __init__(self, *, batch: int, max_steps: int, device: torch.device) -> None:
+        self.corner = torch.zeros(batch, max_steps, 3, device=device)
+        self.centroid = torch.zeros(batch, max_steps, 3, device=device)
+        self.normal = torch.zeros(batch, max_steps, 3, device=device)
+        self.frame = torch.zeros(batch, max_steps, 3, 3, device=device)
+        self.written = torch.zeros(batch, max_steps, dtype=torch.bool, device=device)
+        self.count = 0
+        self.weights = torch.tensor(OVERLAP_PROBES, device=device)  # (P, 3) of (center, prev, q)
+
+    def add(self, *, face: Face, fine: Tensor, vertex: Tensor) -> None:
+        """Record the face that the row just written (finest cell ``fine`` ``[B, 3]``, a vertex
+        where ``vertex`` ``[B]``) closed, where it closed one with area."""
+        a, b, c = face.center.float(), face.prev.float(), fine.float()  # (B, 3)
+        normal = torch.linalg.cross(b - a, c - a)
+        length = normal.norm(dim=-1)
+        unit = normal / length.clamp(min=1e-9)[:, None]
+        ok = vertex & face.closes & (length > 1e-6)
+        basis = torch.stack([b - a, c - a, unit], -1)  # (B, 3, 3): columns e1, e2, n
+        basis = torch.where(ok[:, None, None], basis, torch.eye(3, device=basis.device))
+        i = self.count
+        self.corner[:, i], self.centroid[:, i], self.normal[:, i] = a, (a + b + c) / 3, unit
+        self.frame[:, i] = torch.linalg.inv(basis)
+        self.written[:, i] = ok
+        self.count += 1
+
+    def penalty(self, grid: Grid, *, parent: Tensor, face: Face, level: int) -> Tensor:
+        """Float ``[B, D^3]``: 1 for the finest-level candidate cells (in the parent cells ``[B, 3]``)
+        whose face would overlap an earlier face, else 0; 0 at coarser levels and where no face is
+        formed."""
+        cells = grid.children(parent, level)  # (B, C, 3), C = D^3
+        if self.count == 0 or grid.resolution != grid.resolutions[level]:
+            return torch.zeros(cells.shape[:2], device=cells.device)
+        k = min(self.count, OVERLAP_NEAREST)
+        written = self.written[:, : self.count]  # (B, S)
+        center, prev = face.center.float(), face.prev.float()  # (B, 3)
+        middle = ((center + prev) / 2)[:, None]  # (B, 1, 3)
+        far = (self.centroid[:, : self.count] - middle).square().sum(-1)
+        nearest = far.masked_fill(~written, float("inf")).topk(k, dim=1, largest=False).indices  # (B, K)
+        batch = torch.arange(cells.shape[0], device=cells.device)[:, None]
+        frame, corner = self.frame[batch, nearest], self.corner[batch, nearest]  # (B, K, 3, 3), (B, K, 3)
+        normal, live = self.normal[batch, nearest], written[batch, nearest]  # (B, K, 3), (B, K)
+        q = cells.float()  # (B, C, 3)
+        w = self.weights  # (P, 3)
+        fixed = w[None, :, 0, None] * center[:, None] + w[None, :, 1, None] * prev[:, None]  # (B, P, 3)
+        base = torch.einsum("bkij,bpkj->bpki", frame, fixed[:, :, None] - corner[:, None])  # (B, P, K, 3)
+        moved = torch.einsum("bkij,bcj->bcki", frame, q)  # (B, C, K, 3)
+        uvh = base[:, None] + w[None, None, :, 2, None, None] * moved[:, :, None]  # (B, C, P, K, 3)
+        u, v, h = uvh.unbind(-1)
+        on = (u > 0) & (v > 0) & (u + v < 1) & (h.abs() < OVERLAP_PLANE)  # (B, C, P, K)
+        new_normal = torch.linalg.cross((prev - center)[:, None].expand_as(q), q - center[:, None])
+        new_normal = new_normal / new_normal.norm(dim=-1, keepdim=True).clamp(min=1e-9)  # (B, C, 3)
+        parallel = (new_normal @ normal.transpose(1, 2)).abs() > OVERLAP_PARALLEL  # (B, C, K)
+        hits = (on.sum(2) >= OVERLAP_HITS) & parallel & live[:, None]
+        return torch.where(face.closes[:, None], hits.any(-1).float(), 0.0)
+
+
 class Snap:
     """The vertex snap (``snap``; ours, not the paper's): a ring vertex written within ``reach``
     cells (Chebyshev) of a vertex the sequence already wrote, without being one, is written as that
@@ -258,6 +343,102 @@ class Snap:
         self.count += 1
 
 
+STITCH_CANDIDATES = 8  # nearest stitch targets of a row checked for a fit
+
+
+class Stitch:
+    """The seam stitch (``stitch``; ours, not the paper's): a ring vertex ``q`` whose face
+    ``(center, prev, q)`` could close an open edge of the faces written so far, from the other side,
+    by being a vertex a cell or two away, is written as that vertex. The open edges are the directed
+    edges ``u -> v`` of the faces so far that no face runs the other way (``v -> u``): the face
+    closes ``u -> prev`` across its edge ``prev -> q`` when ``q = u``, and ``center -> v`` across
+    ``q -> center`` when ``q = v``. The first ring vertex of a fan (or of a segment after the center
+    row that separates it) closes no face yet, but the fan's first face ``(center, q, next)`` will
+    run ``center -> q``, so ``q = u`` of an open ``u -> center`` is taken there. So where the model writes a vertex a cell beside its neighbour's,
+    leaving a seam, the two patches share the edge instead, wound alike. A stitch never makes an
+    edge that three faces use, or two faces wound alike (:meth:`fits`). The nearest such vertex
+    within ``reach`` cells (Chebyshev) of ``q`` is taken (of the ``STITCH_CANDIDATES`` nearest, the
+    first that fits; the earliest edge on a tie); a ``q`` that closes an open edge itself stays. The rows that follow read the stitched row. Faces the decoder closes
+    implicitly (rule 8) are not recorded. Tensors ``[B, 3 max_steps, ...]`` of the directed edges
+    written, on the model's device; no host sync."""
+
+    def __init__(self, *, batch: int, max_steps: int, reach: int, device: torch.device) -> None:
+        slots = 3 * max_steps
+        self.tail = torch.zeros(batch, slots, 3, dtype=torch.long, device=device)
+        self.head = torch.zeros(batch, slots, 3, dtype=torch.long, device=device)
+        self.written = torch.zeros(batch, slots, dtype=torch.bool, device=device)
+        self.twinned = torch.zeros(batch, slots, dtype=torch.bool, device=device)  # a face runs v -> u
+        self.reach, self.count = reach, 0
+
+    def targets(self, face: Face) -> tuple[Tensor, Tensor]:
+        """The vertices ``[B, E, 3]`` whose face ``(center, prev, vertex)`` closes an open edge (for
+        a fan's first ring vertex: whose first face will), and which of the ``E`` edges written so
+        far offer one (bool ``[B, E]``)."""
+        tail, head = self.tail[:, : self.count], self.head[:, : self.count]  # (B, E, 3)
+        open_ = self.written[:, : self.count] & ~self.twinned[:, : self.count]
+        closes = face.closes[:, None]
+        into_prev = open_ & (head == face.prev[:, None]).all(-1) & closes  # u -> prev: closed by q = u
+        from_center = open_ & (tail == face.center[:, None]).all(-1) & closes  # center -> v: by q = v
+        into_center = open_ & (head == face.center[:, None]).all(-1) & ~closes  # u -> center: the fan's
+        # first face (center, q, next) runs center -> q, so q = u closes it
+        target = torch.where((into_prev | into_center)[..., None], tail, head)
+        own = (target == face.center[:, None]).all(-1) | (target == face.prev[:, None]).all(-1) & closes
+        return target, (into_prev | from_center | into_center) & ~own
+
+    def apply(
+        self, grid: Grid, *, row: Tensor, fine: Tensor, face: Face, ring: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """``row`` ``[B, n_levels]`` and its fine cell ``[B, 3]``, stitched where ``ring`` ``[B]`` (a
+        ring vertex row) allows and a vertex that closes an open edge lies within reach."""
+        if self.count == 0:
+            return row, fine
+        target, ok = self.targets(face)  # (B, E, 3), (B, E)
+        offset = target - fine[:, None]  # (B, E, 3)
+        ok &= ring[:, None] & (offset.abs().amax(-1) <= self.reach)
+        order = torch.where(ok, (offset * offset).sum(-1), torch.iinfo(torch.long).max)  # (B, E)
+        nearest = order.topk(min(STITCH_CANDIDATES, self.count), dim=1, largest=False).indices  # (B, T)
+        batch = torch.arange(len(fine), device=fine.device)[:, None]
+        candidate, good = target[batch, nearest], ok[batch, nearest]  # (B, T, 3), (B, T)
+        good &= self.fits(candidate, face)
+        first = torch.where(good, torch.arange(good.shape[1], device=fine.device), good.shape[1]).argmin(1)
+        pick = candidate[batch[:, 0], first]  # (B, 3) the nearest good one
+        stitch = good.any(1)
+        fine = torch.where(stitch[:, None], pick, fine)
+        return torch.where(stitch[:, None], grid.vertex_row(fine), row), fine
+
+    def fits(self, q: Tensor, face: Face) -> Tensor:
+        """Bool ``[B, T]``: the face ``(center, prev, q)`` of each candidate ``q`` ``[B, T, 3]`` runs
+        its new edges ``prev -> q`` and ``q -> center`` (a fan's first ring vertex: ``center -> q``)
+        where no face runs yet, and across no edge that two faces share already: it adds no edge
+        used by three faces or by two faces wound alike."""
+        tail, head = self.tail[:, None, : self.count], self.head[:, None, : self.count]  # (B, 1, E, 3)
+        written, twinned = self.written[:, None, : self.count], self.twinned[:, None, : self.count]
+        fits = torch.ones(q.shape[:2], dtype=torch.bool, device=q.device)
+        center, prev = face.center[:, None].expand_as(q), face.prev[:, None].expand_as(q)
+        closes = face.closes[:, None]
+        for u, v, where in ((prev, q, closes), (q, center, closes), (center, q, ~closes)):
+            u, v = u[:, :, None], v[:, :, None]  # (B, T, 1, 3)
+            same = written & (tail == u).all(-1) & (head == v).all(-1)  # (B, T, E)
+            full = written & twinned & (tail == v).all(-1) & (head == u).all(-1)
+            fits &= ~((same | full).any(-1) & where)
+        return fits
+
+    def add(self, *, face: Face, fine: Tensor, vertex: Tensor) -> None:
+        """Record the directed edges of the face that the row just written (finest cell ``fine``
+        ``[B, 3]``, a ring vertex where ``vertex`` ``[B]``) closed, where it closed one."""
+        formed = vertex & face.closes & ~(fine == face.center).all(-1) & ~(fine == face.prev).all(-1)
+        corners = (face.center, face.prev, fine)
+        for i in range(3):
+            u, v = corners[i], corners[(i + 1) % 3]  # (B, 3)
+            tail, head = self.tail[:, : self.count], self.head[:, : self.count]
+            twin = self.written[:, : self.count] & (tail == v[:, None]).all(-1) & (head == u[:, None]).all(-1)
+            self.twinned[:, : self.count] |= twin & formed[:, None]
+            self.tail[:, self.count], self.head[:, self.count] = u, v
+            self.written[:, self.count] = formed
+            self.twinned[:, self.count] = twin.any(1)
+            self.count += 1
+
+
 def _raster(corners: Tensor, resolution: int) -> Tensor:
     """Long ``[N, 3]``: the cells within ``COVER_REACH`` of points spaced at most half a cell
     apart over the triangle ``corners`` ``[3, 3]`` (cell coordinates)."""
@@ -273,7 +454,7 @@ def _raster(corners: Tensor, resolution: int) -> Tensor:
     return cells.clamp(0, resolution - 1).unique(dim=0)
 
 
-def _prefer(allowed: Tensor, penalty: Tensor, special: Tensor, level: int, tie: float) -> Tensor:
+def prefer(allowed: Tensor, penalty: Tensor, special: Tensor, level: int, tie: float) -> Tensor:
     """The ``allowed`` choices ``[B, V_level]`` whose ``penalty`` (``[B, D^3]``, over the vertex
     cells) lies within ``tie`` of the lowest allowed one: a guard's preference that never leaves a
     row without a choice. The BOS / EOS (and center-range) columns after the vertex cells at

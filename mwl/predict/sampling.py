@@ -68,7 +68,7 @@ def candidate_name(name: str, index: int) -> str:
 # How outputs are sampled and decoded under each named protocol. ``mwl``: the settings as given
 # (our defaults: the orientation guard and the winding repair on). ``paper``: exactly as the
 # MeshWeaver paper samples (temperature 0.5, the generation scaffold, one sample, no guard, no
-# snap, no repair, no refinement, no weld), whatever else the config says. The keys that name a
+# snap or stitch, no repair, no refinement, no weld), whatever else the config says. The keys that name a
 # ``SamplingConfig`` field replace the ``sampling`` group; the others (rewind, refine, weld) are
 # the owner's own decoding settings.
 PROTOCOLS = ("mwl", "paper")
@@ -81,6 +81,8 @@ PAPER_SETTINGS = {
     "surface": False,
     "coverage": None,
     "snap": 0,
+    "stitch": 0,
+    "overlap": False,
     "candidates": 1,
     "rewind": False,
     "refine": False,

@@ -134,8 +134,9 @@ class MeshPredictionWriter(BasePredictionWriter):
             ``mwl-data pairs`` builds preference pairs from.
         protocol: ``mwl`` (the settings above as given) or ``paper``: sample and decode exactly
             as the MeshWeaver paper does, whatever the settings above say: temperature 0.5, no
-            top-p/top-k, the generation scaffold, one candidate, no orientation, surface or
-            coverage guard, no vertex snap (the ``sampling`` fields), no winding repair, no refinement, no weld
+            top-p/top-k, the generation scaffold, one candidate, no orientation, surface, coverage
+            or overlap guard, no vertex snap or seam stitch (the ``sampling`` fields), no winding
+            repair, no refinement, no weld
             (``mwl.predict.sampling.PAPER_SETTINGS``; each replaced setting is logged). The seed and
             the row limit stay as given. See docs/evaluation.md.
     """

@@ -443,7 +443,7 @@ def test_a_generated_row_makes_no_host_sync_but_the_done_check(
     _endless(model)
     batch = batch_of(model.config)
     monkeypatch.setattr(guards, "_use_trees", lambda device: False)  # the guard on the device
-    settings = {"temperature": 1.0, "orient": True, "surface": True, "snap": 1}
+    settings = {"temperature": 1.0, "orient": True, "surface": True, "snap": 1, "stitch": 2, "overlap": True}
 
     def run(n: int):
         generator = (
@@ -529,6 +529,145 @@ def test_sampling_with_the_snap_leaves_no_vertex_a_cell_from_an_earlier_one(batc
 
     assert near_duplicates(0) > 0  # the untrained model places vertices a cell from earlier ones
     assert near_duplicates(1) == 0
+
+
+def test_stitch_closes_an_open_edge_from_its_other_side_and_nothing_else():
+    grid = tiny().grid
+    one = torch.tensor([True])
+    stitch = guards.Stitch(batch=1, max_steps=8, reach=2, device=torch.device("cpu"))
+    a, b, c = torch.tensor([[10, 10, 10]]), torch.tensor([[20, 10, 10]]), torch.tensor([[10, 20, 10]])
+    stitch.add(face=guards.Face(center=a, prev=b, closes=one), fine=c, vertex=one)  # edges a->b, b->c, c->a
+
+    def written(center, prev, fine, ring=True, closes=True):
+        face = guards.Face(
+            center=torch.tensor([center]), prev=torch.tensor([prev]), closes=torch.tensor([closes])
+        )
+        fine = torch.tensor([fine])
+        row, out = stitch.apply(
+            grid, row=grid.vertex_row(fine), fine=fine, face=face, ring=torch.tensor([ring])
+        )
+        assert torch.equal(row, grid.vertex_row(out))
+        return out[0].tolist()
+
+    assert written([15, 5, 10], [20, 10, 10], [11, 9, 10]) == [10, 10, 10]  # q = a closes a->b across b->a
+    assert written([10, 20, 10], [5, 15, 10], [11, 11, 10]) == [
+        10,
+        10,
+        10,
+    ]  # center c: closes c->a across a->c
+    assert written([15, 5, 10], [20, 10, 10], [13, 9, 10]) == [13, 9, 10]  # 3 cells away: beyond reach
+    assert written([15, 5, 10], [20, 10, 10], [11, 9, 10], ring=False) == [11, 9, 10]  # not a ring vertex
+    assert written([15, 5, 10], [20, 10, 10], [11, 9, 10], closes=False) == [11, 9, 10]  # nothing into 15,5
+    # a fan around b: its first ring vertex a, whose first face (b, a, next) will close a->b
+    assert written([20, 10, 10], [20, 10, 10], [11, 9, 10], closes=False) == [10, 10, 10]
+    assert written([15, 5, 10], [10, 10, 10], [19, 9, 10]) == [19, 9, 10]  # a->b runs from prev: no stitch
+    # the face across a->b written: the edge is shared by two faces now and offers nothing
+    stitch.add(face=guards.Face(center=torch.tensor([[15, 5, 10]]), prev=b, closes=one), fine=a, vertex=one)
+    assert written([16, 4, 10], [20, 10, 10], [11, 9, 10]) == [11, 9, 10]
+    # a face that already runs (5,15) -> a: stitching onto a would run that edge twice the same way
+    p = torch.tensor([[5, 15, 10]])
+    stitch.add(face=guards.Face(center=p, prev=a, closes=one), fine=torch.tensor([[0, 0, 10]]), vertex=one)
+    assert written([10, 20, 10], [5, 15, 10], [11, 11, 10]) == [11, 11, 10]
+
+
+def test_sampling_with_the_stitch_leaves_no_open_edge_within_reach_unclosed(batch_of):
+    model = tiny()
+    _endless(model)
+    batch = batch_of(model.config)
+    grid = model.grid
+
+    def missed(reach: int) -> int:
+        out = _run(model, batch, 80, stitch=reach)
+        b = out.tokens.shape[0]
+        replay = guards.Stitch(batch=b, max_steps=out.tokens.shape[1], reach=2, device=out.tokens.device)
+        state, count = _Grammar.start(b, out.tokens.device), 0
+        for step in range(out.tokens.shape[1]):
+            row = out.tokens[:, step]
+            fine = grid.cells(row)[-1]
+            ring, face = state.in_ring(grid, row), state.face()
+            if replay.count:
+                target, ok = replay.targets(face)
+                distance = (target - fine[:, None]).abs().amax(-1)  # (B, E)
+                ok &= replay.fits(target, face)  # the targets a stitch may take
+                near = (ok & (distance <= 2)).any(1)
+                closed = (ok & (distance == 0)).any(1)
+                count += int((ring & near & ~closed).sum())
+            replay.add(face=face, fine=fine, vertex=ring)
+            state = state.advance(grid, row, fine)
+        return count
+
+    assert missed(0) > 0  # the untrained model writes vertices beside those that would close a seam
+    assert missed(2) == 0
+
+
+def test_overlap_guard_drops_faces_that_lie_on_an_earlier_face_but_not_its_neighbours():
+    grid = tiny().grid  # partition (16, 8): a finest-level candidate is one of a parent's 8^3 cells
+    overlap = guards.Overlap(batch=1, max_steps=4, device=torch.device("cpu"))
+    # an earlier face in the plane z = 4: (0, 8), (12, 8), (0, 20)
+    earlier = guards.Face(
+        center=torch.tensor([[0, 8, 4]]), prev=torch.tensor([[12, 8, 4]]), closes=torch.tensor([True])
+    )
+    overlap.add(face=earlier, fine=torch.tensor([[0, 20, 4]]), vertex=torch.tensor([True]))
+
+    def lying(center, prev, parent, closes=True) -> dict[tuple[int, int, int], float]:
+        """The guard's penalty of each finest cell of the level-0 ``parent``."""
+        face = guards.Face(
+            center=torch.tensor([center]), prev=torch.tensor([prev]), closes=torch.tensor([closes])
+        )
+        parent = torch.tensor([parent])
+        cells = grid.children(parent, 1)[0]  # (512, 3)
+        penalty = overlap.penalty(grid, parent=parent, face=face, level=1)[0]
+        return {tuple(c): float(p) for c, p in zip(cells.tolist(), penalty.tolist(), strict=True)}
+
+    inside = lying([1, 9, 4], [6, 9, 4], [0, 1, 0])  # a face starting inside the earlier one
+    assert inside[(1, 14, 4)] == 1.0  # lies on it
+    assert inside[(1, 14, 7)] == 0.0  # tilted out of its plane
+    assert inside[(1, 14, 0)] == 0.0  # 4 cells off its plane
+    folded = lying([12, 8, 4], [0, 8, 4], [0, 1, 0])  # across the earlier face's edge (0,8)-(12,8) ...
+    assert folded[(3, 11, 4)] == 1.0  # ... folded back over it
+    assert folded[(6, 8, 4)] == 0.0  # on the edge: no area
+    beside = lying([12, 8, 4], [0, 8, 4], [0, 0, 0])  # the cells on the other side of that edge
+    assert max(v for c, v in beside.items()) == 0.0  # the neighbour across it is the surface going on
+    assert max(lying([1, 9, 4], [6, 9, 4], [0, 1, 0], closes=False).values()) == 0.0  # no face formed
+    face = guards.Face(
+        center=torch.tensor([[1, 9, 4]]), prev=torch.tensor([[6, 9, 4]]), closes=torch.tensor([True])
+    )
+    coarse = overlap.penalty(grid, parent=torch.zeros(1, 3, dtype=torch.long), face=face, level=0)
+    assert coarse.abs().sum() == 0  # coarser levels pass every cell
+
+
+def test_sampling_with_the_overlap_guard_writes_fewer_faces_on_earlier_faces(batch_of):
+    model = tiny()
+    _endless(model)
+    batch = batch_of(model.config)
+    grid = model.grid
+
+    def lying_faces(on: bool) -> int:
+        out = _run(model, batch, 80, overlap=on)
+        pairs = zip(out.tokens, out.lengths, strict=True)
+        return sum(int(generation.lying_faces(grid, tokens[:n])[1].sum()) for tokens, n in pairs)
+
+    off, on = lying_faces(False), lying_faces(True)
+    assert off > 0  # the untrained model lays faces on earlier ones
+    assert on < off / 4  # the guard keeps a face on an earlier one only where nothing else is allowed
+
+
+def test_lying_faces_finds_a_patch_written_twice_and_nothing_in_a_real_mesh():
+    import trimesh
+
+    tokenizer = MeshTokenizer(partition=(16, 8))
+    grid = tiny().grid
+    mesh = trimesh.creation.icosphere(subdivisions=2)
+    tokens = torch.from_numpy(tokenizer.encode(*normalize(mesh.vertices, mesh.faces)[:1], mesh.faces)).long()
+    closing, lying = generation.lying_faces(grid, tokens)
+    assert closing.sum() > 0 and not lying.any()
+    second = int(np.flatnonzero(tokens[1:, 0].numpy() == tokenizer.bos)[0]) + 1  # the second patch's BOS
+    twice = torch.cat([tokens[:-1], tokens[:second], tokens[-1:]])  # the first patch again, then EOS
+    closing_twice, lying = generation.lying_faces(grid, twice)
+    assert int(closing_twice.sum()) == int(closing.sum()) + second - 3
+    again = lying[len(tokens) - 1 : len(tokens) - 1 + second]
+    assert int(again.sum()) == second - 3  # BOS, center and first ring row close no face
+    assert not lying[: len(tokens) - 1].any()
 
 
 def _alone(batch: MeshBatch, b: int) -> tuple[torch.Tensor, torch.Tensor]:
