@@ -103,19 +103,11 @@ def gap_summary(gaps: list[np.ndarray], rows: int) -> dict:
 
 def reuse_distances(predictions: Path, heldout: Path) -> dict:
     """Item 4 for the sampled sequences of ``predictions`` and their references in ``heldout``."""
-    from mwl.geometry import normalize
-    from mwl.io import load_mesh
-
     found: dict[str, tuple[list[np.ndarray], list[int]]] = {"sampled": ([], []), "references": ([], [])}
-    for _, tokens, tokenizer, reference in sampled_records(predictions, heldout):
-        sequences = {"sampled": tokens}
-        if reference is not None:
-            vertices, faces = load_mesh(reference)
-            sequences["references"] = tokenizer.encode(normalize(vertices, faces)[0], faces)
-        for name, tokens in sequences.items():
-            gaps, rows = found[name]
-            gaps.append(reuse_gaps(tokens, len(tokens), tokenizer.bos, tokenizer.eos))
-            rows.append(len(tokens))
+    for name, tokens, tokenizer in sampled_and_references(predictions, heldout):
+        gaps, rows = found[name]
+        gaps.append(reuse_gaps(tokens, len(tokens), tokenizer.bos, tokenizer.eos))
+        rows.append(len(tokens))
     return {name: gap_summary(gaps, sum(rows)) for name, (gaps, rows) in found.items()}
 
 
@@ -134,20 +126,13 @@ def faces_on_faces(predictions: Path, heldout: Path) -> dict:
     """Item 5 for the sampled sequences of ``predictions`` and their references in ``heldout``."""
     import torch
 
-    from mwl.geometry import normalize
-    from mwl.io import load_mesh
     from mwl.model.generate import lying_faces
     from mwl.model.grid import Grid
 
     found: dict[str, list[tuple[int, int]]] = {"sampled": [], "references": []}
-    for _, tokens, tokenizer, reference in sampled_records(predictions, heldout):
-        sequences = {"sampled": tokens}
-        if reference is not None:
-            vertices, faces = load_mesh(reference)
-            sequences["references"] = tokenizer.encode(normalize(vertices, faces)[0], faces)
-        for name, rows in sequences.items():
-            closing, lying = lying_faces(Grid(tokenizer), torch.from_numpy(rows.astype(np.int64)))
-            found[name].append((int(closing.sum()), int(lying.sum())))
+    for name, tokens, tokenizer in sampled_and_references(predictions, heldout):
+        closing, lying = lying_faces(Grid(tokenizer), torch.from_numpy(tokens.astype(np.int64)))
+        found[name].append((int(closing.sum()), int(lying.sum())))
     return {name: lying_summary(lying) for name, lying in found.items()}
 
 
@@ -219,6 +204,20 @@ def sampled_records(predictions: Path, heldout: Path | None = None):
         tokens = np.load(token_path, allow_pickle=False)
         tokenizer = MeshTokenizer.from_config(record["tokenizer"])
         yield record, tokens, tokenizer, reference if reference is not None and reference.is_file() else None
+
+
+def sampled_and_references(predictions: Path, heldout: Path):
+    """``("sampled", tokens, tokenizer)`` for every output of ``predictions`` with saved tokens, each
+    followed by ``("references", tokens, tokenizer)``, its reference in ``heldout`` encoded the way
+    the model's sequences are, where ``heldout`` has it (items 4 and 5)."""
+    from mwl.geometry import normalize
+    from mwl.io import load_mesh
+
+    for _, tokens, tokenizer, reference in sampled_records(predictions, heldout):
+        yield "sampled", tokens, tokenizer
+        if reference is not None:
+            vertices, faces = load_mesh(reference)
+            yield "references", tokenizer.encode(normalize(vertices, faces)[0], faces), tokenizer
 
 
 def along_sequences(predictions: Path, heldout: Path, off: float, seed: int = 0) -> dict:
