@@ -11,6 +11,9 @@ of a row, never to none.
 * Overlap (``overlap``): at the finest level, drop the cells whose face would lie on a face the
   sequence already wrote, a second layer of surface (:class:`Overlap`).
 
+Beside the guards, two experiments rewrite a sampled ring vertex instead of narrowing the choices:
+the vertex snap (``snap``, :class:`Snap`) and the seam stitch (``stitch``, :class:`Stitch`).
+
 The guards read the grammar only through :class:`Face`, the face a row's vertex would close.
 Their tensors live on the model's device: orientation, surface and overlap add no host sync to
 a row, coverage does (it reads whether an input asked to stop too early).
