@@ -24,7 +24,7 @@ every output decodes:
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from functools import partial
 from typing import Protocol
@@ -256,21 +256,22 @@ def sample(
         if sampling.stitch
         else None
     )
+    reads_rings = stitcher is not None or snapper is not None or overlap is not None
     for step in range(max_steps):
         picker.begin(state, draws(step), step)
         dec.cascade(x, picker, partial(run, start=g + step))
         row, parent = picker.row, picker.parent
         live = ~done
+        # read once: the stitch and the snap rewrite ring rows into ring rows
+        ring = state.in_ring(grid, row) if reads_rings else None
         if stitcher is not None:
-            ring = state.in_ring(grid, row)
             row, parent = stitcher.apply(grid, row=row, fine=parent, face=picker.face, ring=ring)
             stitcher.add(face=picker.face, fine=parent, vertex=ring & live)
         if snapper is not None:
-            ring = state.in_ring(grid, row)
-            row, parent = snapper.apply(grid, row=row, fine=parent, face=state.face(), ring=ring)
+            row, parent = snapper.apply(grid, row=row, fine=parent, face=picker.face, ring=ring)
             snapper.add(parent, grid.is_vertex(row[:, 0]))
         if overlap is not None:
-            overlap.add(face=picker.face, fine=parent, vertex=state.in_ring(grid, row) & live)
+            overlap.add(face=picker.face, fine=parent, vertex=ring & live)
         tokens[:, step] = torch.where(live[:, None], row, PAD)
         lengths = torch.where(live, step + 1, lengths)
         done |= row[:, 0] == grid.eos
@@ -430,6 +431,18 @@ class _Grammar:
         )
 
 
+def replay(grid: Grid, tokens: Tensor) -> Iterator[tuple[Tensor, Tensor, Tensor, Face]]:
+    """The grammar replayed on written rows ``tokens`` ``[B, L, n_levels]``, as the sampler reads
+    them: for each row ``[B, n_levels]`` in order, its finest cell ``[B, 3]``, whether it places a
+    ring vertex of the open patch ``[B]`` and the :class:`Face` it would close."""
+    state = _Grammar.start(tokens.shape[0], tokens.device)
+    for step in range(tokens.shape[1]):
+        row = tokens[:, step]
+        fine = grid.cells(row)[-1]
+        yield row, fine, state.in_ring(grid, row), state.face()
+        state = state.advance(grid, row, fine)
+
+
 def lying_faces(grid: Grid, tokens: Tensor) -> tuple[Tensor, Tensor]:
     """Bool ``[L]`` twice, for the rows of the written sequence ``tokens`` ``[L, n_levels]``: the row
     closes a face (``closing``), and that face lies on a face an earlier row closed (``lying``), by the
@@ -437,21 +450,16 @@ def lying_faces(grid: Grid, tokens: Tensor) -> tuple[Tensor, Tensor]:
     would have dropped. Rows from the EOS on are False; implicitly closed faces are not counted."""
     steps, device = tokens.shape[0], tokens.device
     check = Overlap(batch=1, max_steps=steps, device=device)
-    state = _Grammar.start(1, device)
     d = grid.partition[-1]
     lying = torch.zeros(steps, dtype=torch.bool, device=device)
     closing = torch.zeros_like(lying)
-    for step in range(steps):
-        row = tokens[step : step + 1]  # (1, n_levels)
+    for step, (row, fine, ring, face) in enumerate(replay(grid, tokens[None])):
         if bool(row[0, 0] == grid.eos):
             break
-        fine = grid.cells(row)[-1]  # (1, 3)
-        ring, face = state.in_ring(grid, row), state.face()
         penalty = check.penalty(grid, parent=fine // d, face=face, level=grid.n_levels - 1)  # (1, d^3)
         closing[step] = ring[0] & face.closes[0] & ~(fine[0] == face.center[0]).all()
         lying[step] = (penalty[0, grid.index(fine[0] % d, d)] > 0) & closing[step]
         check.add(face=face, fine=fine, vertex=ring)
-        state = state.advance(grid, row, fine)
     return closing, lying
 
 

@@ -385,7 +385,7 @@ class Stitch:
         into_center = open_ & (head == face.center[:, None]).all(-1) & ~closes  # u -> center: the fan's
         # first face (center, q, next) runs center -> q, so q = u closes it
         target = torch.where((into_prev | into_center)[..., None], tail, head)
-        own = (target == face.center[:, None]).all(-1) | (target == face.prev[:, None]).all(-1) & closes
+        own = (target == face.center[:, None]).all(-1) | ((target == face.prev[:, None]).all(-1) & closes)
         return target, (into_prev | from_center | into_center) & ~own
 
     def apply(

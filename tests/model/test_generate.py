@@ -496,17 +496,6 @@ def test_snap_writes_the_earlier_vertex_a_cell_away_but_never_the_face_s_own():
     assert torch.equal(unchanged, grid.vertex_row(fine))  # not a ring vertex: never snapped
 
 
-def _replayed(grid, tokens: torch.Tensor):
-    """Each row ``[B, n_levels]`` of sampled ``tokens`` ``[B, L, n_levels]`` with its finest cell
-    ``[B, 3]``, whether it is a ring vertex ``[B]`` and the face it closes (the grammar replayed)."""
-    state = _Grammar.start(tokens.shape[0], tokens.device)
-    for step in range(tokens.shape[1]):
-        row = tokens[:, step]
-        fine = grid.cells(row)[-1]
-        yield row, fine, state.in_ring(grid, row), state.face()
-        state = state.advance(grid, row, fine)
-
-
 def test_sampling_with_the_snap_leaves_no_vertex_a_cell_from_an_earlier_one(batch_of):
     model = tiny()
     _endless(model)
@@ -516,7 +505,7 @@ def test_sampling_with_the_snap_leaves_no_vertex_a_cell_from_an_earlier_one(batc
     def near_duplicates(snap: int) -> int:
         out = _run(model, batch, 60, snap=snap)
         seen, count = [], 0
-        for row, fine, ring, face in _replayed(grid, out.tokens):
+        for row, fine, ring, face in generation.replay(grid, out.tokens):
             for b in torch.nonzero(ring).flatten().tolist():
                 cells = [c for c in seen if c[0] == b]
                 own = {tuple(face.center[b].tolist()), tuple(face.prev[b].tolist())}
@@ -587,7 +576,7 @@ def test_sampling_with_the_stitch_leaves_no_open_edge_within_reach_unclosed(batc
         b = out.tokens.shape[0]
         replay = guards.Stitch(batch=b, max_steps=out.tokens.shape[1], reach=2, device=out.tokens.device)
         count = 0
-        for _, fine, ring, face in _replayed(grid, out.tokens):
+        for _, fine, ring, face in generation.replay(grid, out.tokens):
             if replay.count:
                 target, ok = replay.targets(face)
                 distance = (target - fine[:, None]).abs().amax(-1)  # (B, E)
