@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Literal
 
 import jsonargparse
+import torch.distributed
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.cli import ArgsType, LightningArgumentParser, LightningCLI
 
@@ -177,6 +178,19 @@ def main(argv: list[str] | None = None) -> None:
     if given[:1] == ["export"]:
         raise SystemExit(export_main(given[1:]))
     cli(argv)  # None: LightningCLI reads sys.argv itself (passing both makes it warn)
+    close_process_group()
+
+
+def close_process_group() -> None:
+    """Destroy the default process group a finished DDP run leaves behind, if any.
+
+    Lightning never destroys it. A process that exits with it alive lets the interpreter shut
+    down under gloo's worker threads, which then abort the process (SIGABRT, "terminate called
+    without an active exception") now and then, after the run itself succeeded. Called only
+    after a subcommand returned: destroying it while another rank is still in a collective
+    would hang that rank instead."""
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        torch.distributed.destroy_process_group()
 
 
 if __name__ == "__main__":

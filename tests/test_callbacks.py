@@ -10,6 +10,7 @@ import trimesh
 
 from mwl.batch import MeshBatch
 from mwl.callbacks import GenerationEval
+from mwl.cli import close_process_group
 from mwl.geometry import dequantize
 from mwl.metrics import evaluate_meshes
 from mwl.model.generate import SamplingConfig
@@ -93,8 +94,8 @@ def fit(
 ) -> tuple[pl.Trainer, StandIn]:
     module = StandIn(tokens if references is None else references)
     settings = dict(max_epochs=2, logger=False, num_sanity_val_steps=1) | trainer_kwargs
+    settings = dict(callbacks=[callback]) | settings
     trainer = pl.Trainer(
-        callbacks=[callback],
         enable_checkpointing=False,
         enable_progress_bar=False,
         enable_model_summary=False,
@@ -158,11 +159,26 @@ def test_generated_faces_are_rewound_against_the_condition_normals():
     assert results[True]["cd"] == pytest.approx(results[False]["cd"], rel=0.05)  # same surface, new samples
 
 
+class CloseProcessGroup(pl.Callback):
+    """Each spawned rank destroys its process group at the end: Lightning leaves it alive, and a
+    rank exiting with it alive aborts now and then (what ``mwl.cli.main`` does for the CLI)."""
+
+    def teardown(self, trainer, pl_module, stage) -> None:
+        close_process_group()
+
+
 @pytest.mark.slow
 def test_generation_eval_reduces_over_ddp_ranks():
     tokens = sample_tokens()
     callback = GenerationEval(every_n_epochs=1, num_samples=4, preset="bpt")
-    trainer, _ = fit(callback, tokens, accelerator="cpu", devices=2, strategy="ddp_spawn")
+    trainer, _ = fit(
+        callback,
+        tokens,
+        accelerator="cpu",
+        devices=2,
+        strategy="ddp_spawn",
+        callbacks=[callback, CloseProcessGroup()],
+    )
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
     # Each rank sees the same two-item batch: 2 + 2 meshes, half of them empty, the same CD.
     assert metrics["val_gen/count"] == 4

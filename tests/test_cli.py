@@ -338,3 +338,20 @@ def test_a_printed_config_reads_back_as_the_same_config(config: Path, capsys, tm
     saved = tmp_path / "printed.yaml"
     saved.write_text(yaml.safe_dump(printed))
     assert printed_config(capsys, "-c", str(saved)) == printed
+
+
+def test_main_destroys_the_process_group_a_run_leaves(tmp_path: Path, monkeypatch) -> None:
+    """Lightning leaves DDP's process group alive; exiting with it can abort the process after a
+    successful run, so ``main`` destroys it once the subcommand has returned."""
+    import mwl.cli
+
+    def run_that_joins_a_group(argv) -> None:
+        torch.distributed.init_process_group(
+            "gloo", init_method=f"file://{tmp_path / 'pg'}", rank=0, world_size=1
+        )
+
+    monkeypatch.setattr(mwl.cli, "cli", run_that_joins_a_group)
+    mwl.cli.main(["fit"])
+    assert not torch.distributed.is_initialized()
+    mwl.cli.main(["fit"])  # and it can join again: nothing stale was left
+    assert not torch.distributed.is_initialized()
