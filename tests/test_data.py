@@ -463,14 +463,37 @@ def test_batches_are_padded_mesh_batches(shards: Path, max_tokens: int) -> None:
     assert (alone_over_budget > 0) == (max_tokens == 30)
 
 
-def test_workers_keep_the_plan_order(shards: Path) -> None:
-    def first_rows(num_workers: int) -> list[list[int]]:
-        data = MeshDataModule(shards, max_tokens=60, max_batch_size=2, num_points=16, num_workers=num_workers)
+@pytest.mark.parametrize("worker_start", ["forkserver", "spawn", "fork"])
+def test_workers_keep_the_plan_order(shards: Path, worker_start: str) -> None:
+    """Every start method gives the batches of the main process, in order, in every epoch (the
+    forkserver's and spawn's workers get the epoch's dataset pickled, fork's inherit it)."""
+
+    def epochs(num_workers: int) -> list[list[list[int]]]:
+        data = MeshDataModule(
+            shards,
+            max_tokens=60,
+            max_batch_size=2,
+            num_points=16,
+            num_workers=num_workers,
+            worker_start=worker_start,
+        )
         data.setup("fit")
         loader = data.train_dataloader()
-        return [batch.lengths.tolist() for batch in loader]
+        seen = []
+        for epoch in range(2):
+            loader._position = lambda epoch=epoch: (epoch, 0)  # (epoch, skip), as the trainer's epoch sets it
+            seen.append([batch.tokens.flatten().tolist() for batch in loader])
+        return seen
 
-    assert first_rows(0) == first_rows(2)
+    alone = epochs(0)
+    assert alone[0] != alone[1]  # the epochs differ, so each must reach the workers
+    assert epochs(2) == alone
+
+
+def test_worker_start_is_checked() -> None:
+    assert MeshDataModule().worker_start == "forkserver"
+    with pytest.raises(ValueError, match="worker_start must be one of"):
+        MeshDataModule(worker_start="thread")
 
 
 def test_ddp_ranks_get_equal_batches_with_uneven_shards(tmp_path: Path) -> None:

@@ -4,6 +4,8 @@ resumes mid-epoch."""
 
 from __future__ import annotations
 
+import multiprocessing
+import multiprocessing.context
 import warnings
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -206,6 +208,21 @@ class ShardBatches(IterableDataset):
         stack = collate_pairs if self.pairs else collate
         for rows in batches:
             yield stack(self._load_intact(rows))
+
+
+WORKER_STARTS = ("forkserver", "spawn", "fork")
+
+
+def worker_context(method: str) -> multiprocessing.context.BaseContext:
+    """The multiprocessing context the DataLoader starts its workers with (``MeshDataModule``'s
+    ``worker_start``). A forkserver first imports this module, so each worker it forks starts
+    with torch and mwl loaded: an epoch's workers start in well under a second, not a re-import."""
+    if method not in WORKER_STARTS:
+        raise ValueError(f"worker_start must be one of {WORKER_STARTS}, got {method!r}")
+    context = multiprocessing.get_context(method)
+    if method == "forkserver":
+        context.set_forkserver_preload([__name__])
+    return context
 
 
 class _PositionedLoader(DataLoader):

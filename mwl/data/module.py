@@ -15,7 +15,13 @@ from torch.utils.data import DataLoader
 
 from mwl.augment import ROTATIONS
 from mwl.data.batching import CostModel
-from mwl.data.loading import OnlineAugmentation, ShardBatches, _PositionedLoader
+from mwl.data.loading import (
+    WORKER_STARTS,
+    OnlineAugmentation,
+    ShardBatches,
+    _PositionedLoader,
+    worker_context,
+)
 from mwl.data.shards import (
     ShardIndex,
     check_tokenizer,
@@ -60,6 +66,12 @@ class MeshDataModule(L.LightningDataModule):
         shuffle: Shuffle training samples (seeded by ``seed`` and the epoch).
         seed: Seed of the data order; with the epoch it fixes every batch.
         num_workers: DataLoader worker processes per rank.
+        worker_start: How the training and evaluation workers start, each epoch anew.
+            ``forkserver`` (the default) forks them from a small server process that has
+            imported ``mwl.data`` once. ``fork`` forks them from the training process: each worker
+            then keeps the pages of the process's heap as they were when it forked, while training
+            overwrites them, so host memory reaches about (1 + workers) times the heap
+            (docs/training.md, "Host memory"). ``spawn`` starts each one afresh.
         augment_rotation: Online augmentation of the training samples in the workers (``none``:
             off): ``up`` rotates about ``up_axis`` by a random angle, ``so3`` uniformly; each
             sample is then re-quantised, re-tokenized, re-voxelized and re-sampled, deterministic
@@ -95,6 +107,7 @@ class MeshDataModule(L.LightningDataModule):
         shuffle: bool = True,
         seed: int = 0,
         num_workers: int = 2,
+        worker_start: Literal["forkserver", "spawn", "fork"] = "forkserver",
         augment_rotation: Literal["none", "up", "so3"] = "none",
         augment_scale: tuple[float, float] = (1.0, 1.0),
         up_axis: Literal["x", "y", "z"] = "y",
@@ -126,7 +139,10 @@ class MeshDataModule(L.LightningDataModule):
         self.bucket_size = bucket_size
         self.shuffle = shuffle
         self.seed = seed
+        if worker_start not in WORKER_STARTS:
+            raise ValueError(f"worker_start must be one of {WORKER_STARTS}, got {worker_start!r}")
         self.num_workers = num_workers
+        self.worker_start = worker_start
         self.augment_rotation = augment_rotation
         self.augment_scale = (float(augment_scale[0]), float(augment_scale[1]))
         self.up_axis = up_axis
@@ -332,7 +348,12 @@ class MeshDataModule(L.LightningDataModule):
             )
 
     def _loader(self, dataset: ShardBatches, position: Callable[[], tuple[int, int]]) -> DataLoader:
-        return _PositionedLoader(dataset, position, num_workers=self.num_workers)
+        return _PositionedLoader(
+            dataset,
+            position,
+            num_workers=self.num_workers,
+            multiprocessing_context=worker_context(self.worker_start) if self.num_workers else None,
+        )
 
     def train_dataloader(self) -> DataLoader:
         self._train_batches = self.batches("train")
