@@ -93,8 +93,7 @@ def fit(
     **trainer_kwargs,
 ) -> tuple[pl.Trainer, StandIn]:
     module = StandIn(tokens if references is None else references)
-    settings = dict(max_epochs=2, logger=False, num_sanity_val_steps=1) | trainer_kwargs
-    settings = dict(callbacks=[callback]) | settings
+    settings = dict(callbacks=[callback], max_epochs=2, logger=False, num_sanity_val_steps=1) | trainer_kwargs
     trainer = pl.Trainer(
         enable_checkpointing=False,
         enable_progress_bar=False,

@@ -216,9 +216,8 @@ WORKER_STARTS = ("forkserver", "spawn", "fork")
 def worker_context(method: str) -> multiprocessing.context.BaseContext:
     """The multiprocessing context the DataLoader starts its workers with (``MeshDataModule``'s
     ``worker_start``). A forkserver first imports this module, so each worker it forks starts
-    with torch and mwl loaded: an epoch's workers start in well under a second, not a re-import."""
-    if method not in WORKER_STARTS:
-        raise ValueError(f"worker_start must be one of {WORKER_STARTS}, got {method!r}")
+    with torch and mwl loaded: an epoch's workers start in well under a second, not a re-import.
+    ``method`` is one of ``WORKER_STARTS`` (``MeshDataModule`` checks it when it is built)."""
     context = multiprocessing.get_context(method)
     if method == "forkserver":
         context.set_forkserver_preload([__name__])
