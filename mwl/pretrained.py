@@ -130,7 +130,7 @@ def _read_folder(folder: Path, source: str) -> Pretrained:
     return Pretrained(config["model"], config.get("tokenizer"), state, int(config.get("steps", 0)), source)
 
 
-NEW_MODULES = {"vertex_pointer": "reuse.", "pointer_recency": "reuse.recency"}
+NEW_MODULES = {"vertex_pointer": "reuse.", "pointer_recency": "reuse.recency", "coverage_bias": "coverage."}
 """Architecture switches that only add a module (parameter-name prefix): weights without it
 load into a model with it, which starts that module from its initialisation (fine-tuning)."""
 

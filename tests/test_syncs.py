@@ -83,6 +83,7 @@ def test_training_step_syncs_do_not_grow_with_blocks(batch):
             "encoder checkpointing": {"encoder_depth": 2, "encoder_checkpointing": True},
             "vertex pointer": {"encoder_depth": 2, "vertex_pointer": True},
             "pointer recency": {"encoder_depth": 2, "vertex_pointer": True, "pointer_recency": True},
+            "coverage bias": {"encoder_depth": 2, "coverage_bias": True},
         }.items()
     }
     assert all(count == counts["encoder_depth 2"] for count in counts.values()), counts

@@ -339,6 +339,8 @@ class MeshDataModule(L.LightningDataModule):
         )
         if config.vertex_pointer:
             message += "; the vertex pointer's scores (samples x rows^2 per level) are not counted"
+        if config.coverage_bias:
+            message += "; the coverage bias's counts (rows x cells per level) are not counted"
         rank_zero_info(message)
         if self.max_memory_gb is not None and costs[worst] > self.max_memory_gb * GIB:
             over = sum(c > self.max_memory_gb * GIB for c in costs)

@@ -60,6 +60,9 @@ class ModelConfig:
     pointer_recency: bool = False
     """Ours, with ``vertex_pointer``: the pointer's scores gain a learned bias per level and
     power of two of how many rows back the candidate was written (:mod:`mwl.model.reuse`)."""
+    coverage_bias: bool = False
+    """Ours (not the paper's): every candidate cell's logit gains a learned bias from how many
+    vertex rows so far lie in the cell and in its neighbours (:mod:`mwl.model.coverage`)."""
     scaffold_loss: bool = True
     """Training: the loss ranks only the classes the scaffold allows (occupied cells, BOS/EOS)."""
     scaffold: bool = True

@@ -33,6 +33,7 @@ import torch
 from torch import Tensor
 
 from mwl.model.config import ModelConfig
+from mwl.model.coverage import CoverageBias, written_counts
 from mwl.model.decoder import Decoder, VertexEmbedding
 from mwl.model.grid import PAD, Grid, VoxelLevels
 from mwl.model.groups import HeadGroups
@@ -141,6 +142,7 @@ class SamplingModel(Protocol):
     decoder: Decoder
     embedding: VertexEmbedding
     reuse: VertexPointer | None
+    coverage: CoverageBias | None
 
     def encode(self, voxel_coords: Tensor, points: Tensor) -> tuple[VoxelLevels, Tensor]: ...
 
@@ -528,6 +530,12 @@ class _RowPicker:
                 tokens=setup.tokens,
                 parent=self.parent,
             )
+        coverage = setup.model.coverage
+        if coverage is not None:
+            counts = written_counts(
+                grid, level=level, written=setup.tokens[:, : self.step], parent=self.parent
+            )
+            logits = coverage(grid, level=level, logits=logits, h=h[:, 0], counts=counts)  # (B, V_l)
         if setup.logits_out is not None:
             setup.logits_out[level].append(logits)
         allowed = self.choices(level)

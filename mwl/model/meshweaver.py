@@ -12,6 +12,7 @@ from torch import Tensor, nn
 
 from mwl.batch import MeshBatch
 from mwl.model.config import ModelConfig
+from mwl.model.coverage import CoverageBias, teacher_counts
 from mwl.model.decoder import Decoder, LevelHead, VertexEmbedding
 from mwl.model.encoder import PointCloudEncoder, SparseVoxelEncoder
 from mwl.model.generate import DEFAULT_SAMPLING, SamplingConfig, sample
@@ -41,9 +42,12 @@ class MeshWeaver(nn.Module):
             if config.vertex_pointer
             else None
         )
+        self.coverage = CoverageBias(config.dim, config.n_levels) if config.coverage_bias else None
         self.apply(_init_weights)
         if self.reuse is not None:
             self.reuse.reset_gates()
+        if self.coverage is not None:
+            self.coverage.reset()
 
     # ------------------------------------------------------------------ conditions
     @classmethod
@@ -246,6 +250,9 @@ class MeshWeaver(nn.Module):
                 logits = self.reuse.combine(
                     lv, logits=logits, h=hidden, log_mass=mass[rows[:, 0], rows[:, 1]]
                 )
+            if self.coverage is not None:
+                counts = teacher_counts(self.grid, level=lv, tokens=tokens, rows=rows)  # (N, 2, D^3)
+                logits = self.coverage(self.grid, level=lv, logits=logits, h=hidden, counts=counts)
             allowed = self.allowed_cells(groups) if candidates else None
             results.append((logits, target, rows, allowed))
             return torch.cat([none, tokens[:, :, lv]], dim=1)  # (B, G + T)

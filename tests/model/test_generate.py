@@ -49,6 +49,8 @@ def _run(model, batch, steps, return_logits=False, use_cache=True, use_cross_cac
         {"vertex_pointer": True},
         {"partition": (8, 4, 4), "center_vocab": True, "vertex_pointer": True},
         {"vertex_pointer": True, "pointer_recency": True},
+        {"coverage_bias": True},
+        {"partition": (8, 4, 4), "center_vocab": True, "coverage_bias": True, "vertex_pointer": True},
     ],
 )
 def test_cached_generation_logits_equal_the_full_forward(batch_of, config):
@@ -56,6 +58,11 @@ def test_cached_generation_logits_equal_the_full_forward(batch_of, config):
     if config.get("pointer_recency"):  # a bias per gap bucket that generation must reproduce
         with torch.no_grad():
             model.reuse.recency.normal_(std=0.1)
+    if config.get("coverage_bias"):  # zero at first: counts that generation must reproduce
+        with torch.no_grad():
+            for linear in model.coverage.maps:
+                linear.weight.normal_(std=0.5)
+                linear.bias.normal_(std=1.0)
     batch = batch_of(model.config)
     out = _run(model, batch, 25, return_logits=True, use_cache=True, use_cross_cache=True)
     generated = MeshBatch(out.tokens, out.lengths, batch.voxel_coords, batch.points)
@@ -438,8 +445,9 @@ def test_orientation_guard_on_the_device_decides_as_the_kd_trees(batch_of, monke
 def test_a_generated_row_makes_no_host_sync_but_the_done_check(
     batch_of, monkeypatch, attention, per_input, pointer
 ):
-    # packed: the CUDA default, whose group sizes were host syncs; pointer: the vertex pointer's keys and mixture
-    model = tiny(attention=attention, vertex_pointer=pointer)
+    # packed: the CUDA default, whose group sizes were host syncs; pointer: the vertex pointer's
+    # keys and mixture, with the coverage bias's counts
+    model = tiny(attention=attention, vertex_pointer=pointer, coverage_bias=pointer)
     _endless(model)
     batch = batch_of(model.config)
     monkeypatch.setattr(guards, "_use_trees", lambda device: False)  # the guard on the device
