@@ -30,6 +30,12 @@
    of the faces a sequence writes that lie on a face an earlier row wrote, a second layer of
    surface (the overlap guard's rule, :func:`mwl.model.generate.lying_faces`; docs/model.md),
    over all faces and as the median of the sequences.
+6. **Reference rows the guards refuse** (``--guards DIR``: meshes, each encoded and conditioned as
+   ``mwl predict`` conditions it, seed 0): the share of each reference sequence's rows whose own
+   choice the orientation or the surface guard forbids (:func:`mwl.model.generate.guard_rejections`),
+   and for the orientation guard the cosine between each refused face's normal and the condition's
+   surface normal at its centroid (``mwl.geometry.surface_normals``). A model that writes the
+   reference exactly is pushed off it at each such row.
 
 Writes ``--out`` (default ``work/learning/diagnostics.json``) and prints a Markdown table.
 """
@@ -136,8 +142,72 @@ def faces_on_faces(predictions: Path, heldout: Path) -> dict:
     return {name: lying_summary(lying) for name, lying in found.items()}
 
 
-def teacher_forced(checkpoint: Path, shards: str, threads: int) -> dict:
-    """Scaffold-masked accuracy per token kind and level on the validation shards."""
+GUARDS = {"orientation": (True, False), "surface": (False, True)}  # name: (orient, surface)
+
+
+def guarded_references(meshes: Path, checkpoint: Path, num_points: int = 2048) -> dict:
+    """Item 6 for every mesh of the folder ``meshes`` with ``checkpoint``'s tokenizer."""
+    import torch
+    from scipy.spatial import cKDTree
+
+    from mwl.geometry import normalize, surface_normals
+    from mwl.io import load_mesh
+    from mwl.lit import MeshWeaverModule
+    from mwl.model.generate import guard_rejections, replay
+    from mwl.model.guards import Guards
+    from mwl.predict.inputs import PredictItem, collate_predictions
+    from mwl.predict.sampling import input_seed
+    from mwl.preprocess import condition_from_mesh
+
+    module = MeshWeaverModule.load_from_checkpoint(checkpoint, map_location="cpu", weights_only=True)
+    grid, tokenizer = module.model.grid, module.tokenizer
+    refused = {name: [] for name in GUARDS}
+    rows, cosines = [], []
+    for path in sorted(meshes.glob("*.obj")):
+        vertices, faces = load_mesh(path)
+        tokens = torch.from_numpy(tokenizer.encode(normalize(vertices, faces)[0], faces).astype(np.int64))
+        rng = np.random.default_rng(input_seed(0, path.stem))
+        condition = condition_from_mesh(vertices, faces, tokenizer.resolution, num_points, rng)
+        item = PredictItem(0, path.stem, str(path), voxels=condition.voxels, points=condition.points)
+        batch = collate_predictions([item])
+        rows.append(len(tokens))
+        for name, (orient, surface) in GUARDS.items():
+            guards = Guards.build(
+                batch.voxel_coords,
+                batch.points,
+                tokenizer.resolution,
+                orient=orient,
+                surface=surface,
+                coverage=None,
+            )
+            rejected = guard_rejections(grid, tokens, guards)
+            refused[name].append(int(rejected.sum()))
+            if name != "orientation":
+                continue
+            points = condition.points.astype(np.float64)
+            tree = cKDTree(points[:, :3])
+            for step, (_, fine, _, face) in enumerate(replay(grid, tokens[None])):
+                if step < len(rejected) and bool(rejected[step]):
+                    corners = torch.stack([face.center[0], face.prev[0], fine[0]]).double()  # (3, 3) cells
+                    normal = torch.linalg.cross(corners[1] - corners[0], corners[2] - corners[0]).numpy()
+                    anchor = ((corners.mean(0).numpy() + 0.5) / tokenizer.resolution - 0.5)[None]
+                    surface_normal = surface_normals(tree, points[:, 3:], anchor)[0]
+                    length = np.linalg.norm(normal) * np.linalg.norm(surface_normal)
+                    cosines.append(float(normal @ surface_normal / length) if length > 0 else 0.0)
+    total = max(sum(rows), 1)
+    out = {
+        name: {"rows": sum(rows), "refused": sum(r), "share": sum(r) / total} for name, r in refused.items()
+    }
+    out["orientation"]["refused_cosine_quartiles"] = (
+        np.percentile(cosines, [25, 50, 75]).round(3).tolist() if cosines else None
+    )
+    out["meshes"] = len(rows)
+    return out
+
+
+def teacher_forced(checkpoint: Path, shards: str, threads: int, val: str | None = None) -> dict:
+    """Scaffold-masked accuracy per token kind and level on the validation shards (``val``; by
+    default the ``val-*`` shards beside ``shards``)."""
     import torch
 
     from mwl.data import MeshDataModule
@@ -148,7 +218,7 @@ def teacher_forced(checkpoint: Path, shards: str, threads: int) -> dict:
     module = MeshWeaverModule.load_from_checkpoint(checkpoint, map_location="cpu", weights_only=True)
     model = module.model.float().eval()
     tokenizer = module.tokenizer
-    data = MeshDataModule(train=shards, max_tokens=4096, max_batch_size=8, num_workers=0)
+    data = MeshDataModule(train=shards, val=val, max_tokens=4096, max_batch_size=8, num_workers=0)
     data.setup("fit")
     n_levels = tokenizer.n_levels
     right = np.zeros((len(KINDS), n_levels))
@@ -464,6 +534,25 @@ def markdown(result: dict) -> str:
                 "lrrrr",
             ),
         ]
+    if "guards" in result:
+        guarded = result["guards"]
+        quartiles = guarded["orientation"]["refused_cosine_quartiles"]
+        lines += [
+            "",
+            f"Reference rows the guards refuse ({guarded['meshes']} meshes, conditioned as `mwl predict` does):",
+            "",
+            *table_lines(
+                ("guard", "rows", "refused", "share"),
+                [
+                    (name, guarded[name]["rows"], guarded[name]["refused"], f"{guarded[name]['share']:.4f}")
+                    for name in GUARDS
+                ],
+                "lrrr",
+            ),
+            "",
+            "Cosine of the refused faces' normals with the surface normal at their centroids (quartiles): "
+            + ("—" if quartiles is None else ", ".join(f"{q:.2f}" for q in quartiles)),
+        ]
     return "\n".join(lines)
 
 
@@ -474,6 +563,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--predictions", type=Path, default=None, help="predict output with tokens")
     parser.add_argument("--heldout", type=Path, default=REPO / "work" / "learning" / "heldout" / "seed99")
     parser.add_argument("--off", type=float, default=1.5, help="off-surface distance in grid cells")
+    parser.add_argument("--guards", type=Path, default=None, help="meshes for item 6")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", type=Path, default=REPO / "work" / "learning" / "diagnostics.json")
     args = parser.parse_args(argv)
@@ -486,6 +576,8 @@ def main(argv: list[str] | None = None) -> int:
         result["boundary_welded"] = boundary_kinds(args.predictions, weld=True)
         result["reuse_gaps"] = reuse_distances(args.predictions, args.heldout)
         result["faces_on_faces"] = faces_on_faces(args.predictions, args.heldout)
+    if args.guards is not None:
+        result["guards"] = guarded_references(args.guards, args.checkpoint)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1) + "\n")
     print(markdown(result))

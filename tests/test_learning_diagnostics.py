@@ -9,12 +9,14 @@ import numpy as np
 import pytest
 from test_data import small_meshes
 
+from benchmarks import REPO
 from benchmarks.learning_diagnostics import (
     FAR,
     KINDS,
     along_sequences,
     boundary_kinds,
     faces_on_faces,
+    guarded_references,
     markdown,
     reuse_distances,
     reuse_gaps,
@@ -144,3 +146,26 @@ def test_boundary_kinds_tell_seams_beside_each_other_from_holes(tmp_path: Path) 
     assert shares["beside_1"] == 2 / 18
     assert shares["beside_2"] == 2 / 18
     assert shares["loop_3_4"] == 1.0 and shares["loop_5_12"] == shares["loop_13_up"] == 0
+
+
+def test_guarded_references_count_the_rows_the_orientation_guard_refuses(tmp_path: Path, monkeypatch) -> None:
+    """Item 6: a sphere's own sequence passes both guards. Conditioned on the sphere wound the other
+    way (its normals pointing in), the orientation guard refuses the sequence's faces, and the
+    surface guard, which reads only where the surface is, still refuses none."""
+    import trimesh
+
+    import mwl.preprocess
+
+    mesh = trimesh.creation.icosphere(subdivisions=2)
+    save_mesh(tmp_path / "sphere.obj", mesh.vertices, mesh.faces)
+    checkpoint = REPO / "checkpoints" / "learning.ckpt"
+    own = guarded_references(tmp_path, checkpoint)
+    assert own["meshes"] == 1 and own["orientation"]["rows"] > 0
+    assert own["orientation"]["refused"] == 0 and own["surface"]["refused"] == 0
+    condition = mwl.preprocess.condition_from_mesh
+    monkeypatch.setattr(
+        mwl.preprocess, "condition_from_mesh", lambda v, f, *args: condition(v, f[:, ::-1], *args)
+    )
+    inward = guarded_references(tmp_path, checkpoint)
+    assert inward["orientation"]["share"] > 0.3 and inward["surface"]["refused"] == 0
+    assert max(inward["orientation"]["refused_cosine_quartiles"]) < 0  # they face against the condition

@@ -669,6 +669,40 @@ def test_lying_faces_finds_a_patch_written_twice_and_nothing_in_a_real_mesh():
     assert not lying[: len(tokens) - 1].any()
 
 
+def test_guard_rejections_pass_a_sphere_s_own_sequence_and_refuse_it_wound_inward():
+    import trimesh
+
+    from mwl.predict.inputs import PredictItem, collate_predictions
+    from mwl.preprocess import condition_from_mesh
+
+    tokenizer = MeshTokenizer(partition=(16, 8))
+    grid = tiny().grid
+    mesh = trimesh.creation.icosphere(subdivisions=2)
+    condition = condition_from_mesh(mesh.vertices, mesh.faces, 128, 2048, np.random.default_rng(0))
+    batch = collate_predictions(
+        [PredictItem(0, "sphere", "", voxels=condition.voxels, points=condition.points)]
+    )
+    build = partial(guards.Guards.build, batch.voxel_coords, batch.points, 128, coverage=None)
+    orient, surface = build(orient=True, surface=False), build(orient=False, surface=True)
+    off = build(orient=False, surface=False)
+
+    def sequence(faces: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(tokenizer.encode(normalize(mesh.vertices, faces)[0], faces)).long()
+
+    def rejected(faces: np.ndarray, which: guards.Guards) -> torch.Tensor:
+        return generation.guard_rejections(grid, sequence(faces), which)
+
+    outward = mesh.faces
+    assert not rejected(outward, orient).any() and not rejected(outward, surface).any()
+    inward = outward[:, ::-1]
+    flipped = rejected(inward, orient)
+    closing, _ = generation.lying_faces(grid, sequence(inward))
+    assert int(flipped.sum()) >= 0.9 * int(closing.sum()) > 0  # (every one of them, measured)
+    assert (
+        not rejected(inward, surface).any() and not rejected(inward, off).any()
+    )  # on the surface all the same
+
+
 def _alone(batch: MeshBatch, b: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Input ``b`` of ``batch`` as a batch of one: its voxel coords ``[M_b, 4]`` and points ``[1, P, 6]``."""
     mine = batch.voxel_coords[batch.voxel_coords[:, 0] == b]
