@@ -34,8 +34,10 @@
    ``mwl predict`` conditions it, seed 0): the share of each reference sequence's rows whose own
    choice the orientation or the surface guard forbids (:func:`mwl.model.generate.guard_rejections`),
    and for the orientation guard the cosine between each refused face's normal and the condition's
-   surface normal at its centroid (``mwl.geometry.surface_normals``). A model that writes the
-   reference exactly is pushed off it at each such row.
+   surface normal at its centroid (``mwl.geometry.surface_normals``); and the share of the
+   quantised reference faces that face against that normal, with their median area in cells²
+   (faces that quantising turned over). A model that writes the reference exactly is pushed off
+   it at each refused row.
 
 Writes ``--out`` (default ``work/learning/diagnostics.json``) and prints a Markdown table.
 """
@@ -162,7 +164,7 @@ def guarded_references(meshes: Path, checkpoint: Path, num_points: int = 2048) -
     module = MeshWeaverModule.load_from_checkpoint(checkpoint, map_location="cpu", weights_only=True)
     grid, tokenizer = module.model.grid, module.tokenizer
     refused = {name: [] for name in GUARDS}
-    rows, cosines = [], []
+    rows, cosines, against, areas, decoded = [], [], 0, [], 0
     for path in sorted(meshes.glob("*.obj")):
         vertices, faces = load_mesh(path)
         tokens = torch.from_numpy(tokenizer.encode(normalize(vertices, faces)[0], faces).astype(np.int64))
@@ -171,6 +173,16 @@ def guarded_references(meshes: Path, checkpoint: Path, num_points: int = 2048) -
         item = PredictItem(0, path.stem, str(path), voxels=condition.voxels, points=condition.points)
         batch = collate_predictions([item])
         rows.append(len(tokens))
+        cells, quantised = tokenizer.decode(tokens.numpy())
+        corners = cells[quantised].astype(np.float64)  # (F, 3, 3) finest cells
+        normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        anchors = (corners.mean(1) + 0.5) / tokenizer.resolution - 0.5
+        points = condition.points.astype(np.float64)
+        tree = cKDTree(points[:, :3])
+        facing = (normals * surface_normals(tree, points[:, 3:], anchors)).sum(1)
+        against += int((facing < 0).sum())
+        areas += (np.linalg.norm(normals[facing < 0], axis=1) / 2).tolist()
+        decoded += len(quantised)
         for name, (orient, surface) in GUARDS.items():
             guards = Guards.build(
                 batch.voxel_coords,
@@ -184,8 +196,6 @@ def guarded_references(meshes: Path, checkpoint: Path, num_points: int = 2048) -
             refused[name].append(int(rejected.sum()))
             if name != "orientation":
                 continue
-            points = condition.points.astype(np.float64)
-            tree = cKDTree(points[:, :3])
             for step, (_, fine, _, face) in enumerate(replay(grid, tokens[None])):
                 if step < len(rejected) and bool(rejected[step]):
                     corners = torch.stack([face.center[0], face.prev[0], fine[0]]).double()  # (3, 3) cells
@@ -202,6 +212,11 @@ def guarded_references(meshes: Path, checkpoint: Path, num_points: int = 2048) -
         np.percentile(cosines, [25, 50, 75]).round(3).tolist() if cosines else None
     )
     out["meshes"] = len(rows)
+    out["faces_against"] = {
+        "faces": decoded,
+        "share": against / max(decoded, 1),
+        "area_median": float(np.median(areas)) if areas else None,
+    }
     return out
 
 
@@ -552,6 +567,15 @@ def markdown(result: dict) -> str:
             "",
             "Cosine of the refused faces' normals with the surface normal at their centroids (quartiles): "
             + ("—" if quartiles is None else ", ".join(f"{q:.2f}" for q in quartiles)),
+            "",
+            "Quantised reference faces that face against the condition's surface normal: "
+            + f"{guarded['faces_against']['share']:.4f} of {guarded['faces_against']['faces']}, median area "
+            + (
+                "—"
+                if guarded["faces_against"]["area_median"] is None
+                else f"{guarded['faces_against']['area_median']:.2f}"
+            )
+            + " cell².",
         ]
     return "\n".join(lines)
 

@@ -162,6 +162,7 @@ def test_guarded_references_count_the_rows_the_orientation_guard_refuses(tmp_pat
     own = guarded_references(tmp_path, checkpoint)
     assert own["meshes"] == 1 and own["orientation"]["rows"] > 0
     assert own["orientation"]["refused"] == 0 and own["surface"]["refused"] == 0
+    assert own["faces_against"]["faces"] > 0 and own["faces_against"]["share"] == 0
     condition = mwl.preprocess.condition_from_mesh
     monkeypatch.setattr(
         mwl.preprocess, "condition_from_mesh", lambda v, f, *args: condition(v, f[:, ::-1], *args)
@@ -169,3 +170,4 @@ def test_guarded_references_count_the_rows_the_orientation_guard_refuses(tmp_pat
     inward = guarded_references(tmp_path, checkpoint)
     assert inward["orientation"]["share"] > 0.3 and inward["surface"]["refused"] == 0
     assert max(inward["orientation"]["refused_cosine_quartiles"]) < 0  # they face against the condition
+    assert inward["faces_against"]["share"] > 0.9
