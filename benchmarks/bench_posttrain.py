@@ -195,10 +195,12 @@ def _fmt(value: float | None) -> str:
     return "—" if value is None else f"{value:.3f}"
 
 
-def validation_loss(checkpoint: Path, shards: Path, log: Path) -> float | None:
-    """``mwl validate`` of a checkpoint on the pre-training validation split: its teacher-forced loss."""
+def validation_loss(checkpoint: Path, shards: Path, log: Path, val: Path | None = None) -> float | None:
+    """``mwl validate`` of a checkpoint on the validation split beside ``shards`` (or on the shards
+    ``val``): its teacher-forced loss. The log ``log`` is written anew."""
     argv = [sys.executable, "-m", "mwl.cli", "validate", "-c", str(LEARNING), "--ckpt_path", str(checkpoint)]
-    argv += [f"--data.train={shards}", "--trainer.logger=false"]
+    argv += [f"--data.train={shards}", "--trainer.logger=false"] + ([f"--data.val={val}"] if val else [])
+    log.unlink(missing_ok=True)
     run(argv, log)
     rows = [line.strip("│ ").split("│") for line in log.read_text().splitlines() if "│" in line]  # rich table
     losses = [float(row[-1]) for row in rows if len(row) == 2 and row[0].strip() == "val/loss"]

@@ -32,7 +32,8 @@
    over all faces and as the median of the sequences.
 6. **Reference rows the guards refuse** (``--guards DIR``: meshes, each encoded and conditioned as
    ``mwl predict`` conditions it, seed 0): the share of each reference sequence's rows whose own
-   choice the orientation or the surface guard forbids (:func:`mwl.model.generate.guard_rejections`),
+   choice the orientation or the surface guard forbids where the scaffold and the grammar allow it
+   (:func:`mwl.model.generate.guard_rejections`, with the checkpoint's scaffold),
    and for the orientation guard the cosine between each refused face's normal and the condition's
    surface normal at its centroid (``mwl.geometry.surface_normals``); and the share of the
    quantised reference faces that face against that normal, with their median area in cells²
@@ -162,7 +163,8 @@ def guarded_references(meshes: Path, checkpoint: Path, num_points: int = 2048) -
     from mwl.preprocess import condition_from_mesh
 
     module = MeshWeaverModule.load_from_checkpoint(checkpoint, map_location="cpu", weights_only=True)
-    grid, tokenizer = module.model.grid, module.tokenizer
+    model, tokenizer = module.model.float().eval(), module.tokenizer
+    grid = model.grid
     refused = {name: [] for name in GUARDS}
     rows, cosines, against, areas, decoded = [], [], 0, [], 0
     for path in sorted(meshes.glob("*.obj")):
@@ -172,6 +174,8 @@ def guarded_references(meshes: Path, checkpoint: Path, num_points: int = 2048) -
         condition = condition_from_mesh(vertices, faces, tokenizer.resolution, num_points, rng)
         item = PredictItem(0, path.stem, str(path), voxels=condition.voxels, points=condition.points)
         batch = collate_predictions([item])
+        with torch.no_grad():  # the sampler's scaffold: the encoder's voxel hierarchy of the condition
+            scaffold = model.encode(batch.voxel_coords, batch.points)[0] if model.config.scaffold else None
         rows.append(len(tokens))
         cells, quantised = tokenizer.decode(tokens.numpy())
         corners = cells[quantised].astype(np.float64)  # (F, 3, 3) finest cells
@@ -192,15 +196,15 @@ def guarded_references(meshes: Path, checkpoint: Path, num_points: int = 2048) -
                 surface=surface,
                 coverage=None,
             )
-            rejected = guard_rejections(grid, tokens, guards)
+            rejected = guard_rejections(grid, tokens, guards, scaffold=scaffold)
             refused[name].append(int(rejected.sum()))
             if name != "orientation":
                 continue
             for step, (_, fine, _, face) in enumerate(replay(grid, tokens[None])):
-                if step < len(rejected) and bool(rejected[step]):
-                    corners = torch.stack([face.center[0], face.prev[0], fine[0]]).double()  # (3, 3) cells
-                    normal = torch.linalg.cross(corners[1] - corners[0], corners[2] - corners[0]).numpy()
-                    anchor = ((corners.mean(0).numpy() + 0.5) / tokenizer.resolution - 0.5)[None]
+                if bool(rejected[step]):
+                    corner = torch.stack([face.center[0], face.prev[0], fine[0]]).double()  # (3, 3) cells
+                    normal = torch.linalg.cross(corner[1] - corner[0], corner[2] - corner[0]).numpy()
+                    anchor = ((corner.mean(0).numpy() + 0.5) / tokenizer.resolution - 0.5)[None]
                     surface_normal = surface_normals(tree, points[:, 3:], anchor)[0]
                     length = np.linalg.norm(normal) * np.linalg.norm(surface_normal)
                     cosines.append(float(normal @ surface_normal / length) if length > 0 else 0.0)

@@ -33,37 +33,52 @@ It resumes: finished checkpoints, samples and scores are kept.
 
 from __future__ import annotations
 
+import argparse
 import json
 import shutil
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
 
 from benchmarks import REPO, RESULTS
-from benchmarks.bench_learning import prepare
-from benchmarks.bench_posttrain import evaluate, over_seeds, run, sample_job, side_by_side
+from benchmarks.bench_learning import _shown, prepare
+from benchmarks.bench_posttrain import evaluate, over_seeds, run, sample_job, side_by_side, validation_loss
 from benchmarks.common import arguments, command_line, heading, publish, table_lines
 from benchmarks.learning_diagnostics import guarded_references, teacher_forced
-from data_tools.pipeline import FRESH_PROCESS, LEARNING_CONFIG, render_sheet, synth_meshes, write_listing
+from data_tools.pipeline import (
+    FRESH_PROCESS,
+    LEARNING_CONFIG,
+    MWL_DATA,
+    render_sheet,
+    synth_args,
+    synth_meshes,
+    synthesised,
+    write_listing,
+)
+
+if TYPE_CHECKING:
+    from mwl.tokenizer import MeshTokenizer
 
 SYNTH_SEED = 7  # the learning corpus uses seeds 1 and 2, the held-out solids 99
 AS_SAMPLED = ("candidates=1", "refine=false", "weld=false")
 COLUMNS = ("NC", "CD", "boundary edges", "watertight", "v/f", "completeness", "EOS")
-KINDS = ("center", "ring", "reuse")
+TEACHER_KINDS = ("center", "ring", "reuse")  # whole-row accuracy shown for these kinds (learning_diagnostics)
 VARIANTS = {  # name: writer options on top of AS_SAMPLED, at the last sampled step
     "as sampled (temperature 0.85, guards)": (),
     "temperature 0.85, no guards": ("orient=false", "surface=false"),
     "greedy, guards": ("temperature=0",),
     "greedy, no guards": ("temperature=0", "orient=false", "surface=false"),
-}  # whole-row accuracy shown for these kinds (learning_diagnostics)
+}
 
 
 def solids(work: Path, count: int) -> tuple[list[Path], Path]:
     """``count`` synth solids in ``work/solids`` and their train-only shards in ``work/shards``."""
     folder = work / "solids"
-    if len(synth_meshes(folder)) != count:
-        FRESH_PROCESS("mwl-data", "synth", str(folder), "--count", str(count), "--seed", str(SYNTH_SEED),
-                      "--min-faces", "150", "--max-faces", "600", "--quiet")  # fmt: skip
+    if not synthesised(folder, count):
+        FRESH_PROCESS(MWL_DATA, *synth_args(folder, count, SYNTH_SEED), "--quiet")
     meshes = synth_meshes(folder)
     shards = work / "shards"
     if not (shards / "train-000000.tar").is_file():
@@ -71,7 +86,7 @@ def solids(work: Path, count: int) -> tuple[list[Path], Path]:
     return meshes, shards
 
 
-def fit(args, shards: Path, runs: Path) -> float:
+def fit(args: argparse.Namespace, shards: Path, runs: Path) -> float:
     """Fine-tune ``args.checkpoint`` on ``shards`` alone, a checkpoint every ``args.every`` steps;
     its wall time (0 when the last checkpoint is there)."""
     folder = runs / "checkpoints"
@@ -88,7 +103,7 @@ def fit(args, shards: Path, runs: Path) -> float:
     return run(argv, runs / "fit.log", threads=2)
 
 
-def checkpoint_of(args, folder: Path, step: int) -> Path:
+def checkpoint_of(args: argparse.Namespace, folder: Path, step: int) -> Path:
     """The checkpoint after ``step`` steps (0: the starting checkpoint)."""
     if step == 0:
         return args.checkpoint
@@ -98,37 +113,18 @@ def checkpoint_of(args, folder: Path, step: int) -> Path:
     return found[0]
 
 
-def validation_loss(checkpoint: Path, shards: Path, log: Path) -> float:
-    """``mwl validate`` of ``checkpoint`` on the train shard: its teacher-forced loss there."""
-    shard = shards / "train-000000.tar"
-    argv = [
-        sys.executable,
-        "-m",
-        "mwl.cli",
-        "validate",
-        "-c",
-        str(LEARNING_CONFIG),
-        "--ckpt_path",
-        str(checkpoint),
-    ]
-    argv += [f"--data.train={shards}", f"--data.val={shard}", "--trainer.logger=false"]
-    log.unlink(missing_ok=True)
-    run(argv, log)
-    rows = [line.strip("│ ").split("│") for line in log.read_text().splitlines() if "│" in line]  # rich table
-    losses = [float(row[-1]) for row in rows if len(row) == 2 and row[0].strip() == "val/loss"]
-    if not losses:
-        raise RuntimeError(f"{log}: mwl validate printed no val/loss")
-    return losses[-1]
-
-
-def point(args, step: int, checkpoint: Path, shards: Path, listing: Path, meshes_dir: Path) -> dict:
+def point(
+    args: argparse.Namespace, *, step: int, checkpoint: Path, shards: Path, listing: Path, meshes_dir: Path
+) -> dict:
     """Every figure of one step: teacher-forced loss and accuracy, then as sampled over the seeds."""
     folder = args.work / "steps" / f"step{step:05d}"
     folder.mkdir(parents=True, exist_ok=True)
     cached = folder / "teacher.json"
     if not cached.is_file():
         teacher = {
-            "loss": validation_loss(checkpoint, shards, folder / "validate.log"),
+            "loss": validation_loss(
+                checkpoint, shards, folder / "validate.log", val=shards / "train-000000.tar"
+            ),
             "kinds": teacher_forced(checkpoint, str(shards), 2, val=str(shards / "train-000000.tar")),
         }
         cached.write_text(json.dumps(teacher, indent=1))
@@ -146,9 +142,8 @@ def point(args, step: int, checkpoint: Path, shards: Path, listing: Path, meshes
     return {"step": step, "teacher": teacher, "sampled": sampled, "sample_seconds": seconds}
 
 
-def face_recall(tokenizer, tokens, reference) -> float:
+def face_recall(tokenizer: MeshTokenizer, tokens: np.ndarray, reference: np.ndarray) -> float:
     """Share of the reference sequence's faces (as quantised cells, any order) the sequence writes."""
-    import numpy as np
 
     def faces_of(sequence) -> set:
         cells, faces = tokenizer.decode(np.asarray(sequence))
@@ -158,9 +153,10 @@ def face_recall(tokenizer, tokens, reference) -> float:
     return len(faces_of(tokens) & wanted) / max(len(wanted), 1)
 
 
-def variants(args, step: int, checkpoint: Path, listing: Path, meshes_dir: Path) -> dict:
+def variants(
+    args: argparse.Namespace, *, step: int, checkpoint: Path, listing: Path, meshes_dir: Path
+) -> dict:
     """The decodings of :data:`VARIANTS` at ``step``, seed 0, two side by side; with face recall."""
-    import numpy as np
 
     from mwl.geometry import normalize
     from mwl.io import load_mesh
@@ -178,7 +174,11 @@ def variants(args, step: int, checkpoint: Path, listing: Path, meshes_dir: Path)
             tokenizer = MeshTokenizer.from_config(record["tokenizer"])
             vertices, faces = load_mesh(meshes_dir / f"{record['name']}.obj")
             reference = tokenizer.encode(normalize(vertices, faces)[0], faces)
-            recalls.append(face_recall(tokenizer, np.load(out / f"{record['name']}.tokens.npy"), reference))
+            recalls.append(
+                face_recall(
+                    tokenizer, np.load(out / f"{record['name']}.tokens.npy", allow_pickle=False), reference
+                )
+            )
         row["face recall"] = float(np.median(recalls))
         table[name] = row
     return table
@@ -192,7 +192,6 @@ def own_condition(checkpoint: Path, shards: Path) -> dict:
     import io
     import tarfile
 
-    import numpy as np
     import torch
 
     from mwl.geometry import dequantize
@@ -213,7 +212,9 @@ def own_condition(checkpoint: Path, shards: Path) -> dict:
         members = {m.name: m for m in tar.getmembers()}
 
         def array(key: str, part: str) -> np.ndarray:
-            return np.load(io.BytesIO(tar.extractfile(members[f"{key}.{part}.npy"]).read()))
+            return np.load(
+                io.BytesIO(tar.extractfile(members[f"{key}.{part}.npy"]).read()), allow_pickle=False
+            )
 
         for key in sorted({name.split(".")[0] for name in members}):
             source = Path(json.loads(tar.extractfile(members[f"{key}.meta.json"]).read())["source"])
@@ -248,7 +249,10 @@ def own_condition(checkpoint: Path, shards: Path) -> dict:
     return out
 
 
-def markdown(rows: list[dict], args, fit_seconds: float, sheet: Path | None, last: dict) -> list[str]:
+def markdown(
+    rows: list[dict], args: argparse.Namespace, *, fit_seconds: float, sheet: Path | None, last: dict
+) -> list[str]:
+    """The report: the curve, the decodings and conditions at the last step, the guards' refusals."""
     argv = [f"--count {args.count}", f"--steps {args.steps}", f"--every {args.every}"]
     argv += [f"--sample {','.join(map(str, args.sample))}", f"--seeds {','.join(map(str, args.seeds))}"]
     lines = heading(
@@ -269,7 +273,7 @@ def markdown(rows: list[dict], args, fit_seconds: float, sheet: Path | None, las
         "write a new vertex and ring rows that reuse one.",
         "",
     ]
-    header = ["step", "loss", *[f"rows right: {k}" for k in KINDS], *COLUMNS]
+    header = ["step", "loss", *[f"rows right: {k}" for k in TEACHER_KINDS], *COLUMNS]
     body = []
     for row in rows:
         kinds = row["teacher"]["kinds"]
@@ -278,7 +282,7 @@ def markdown(rows: list[dict], args, fit_seconds: float, sheet: Path | None, las
             [
                 row["step"],
                 f"{row['teacher']['loss']:.3f}",
-                *[f"{kinds[k]['row_accuracy']:.3f}" for k in KINDS],
+                *[f"{kinds[k]['row_accuracy']:.3f}" for k in TEACHER_KINDS],
                 *[f"{sampled[c]['mean']:.3f}" for c in COLUMNS],
             ]
         )
@@ -328,14 +332,7 @@ def markdown(rows: list[dict], args, fit_seconds: float, sheet: Path | None, las
     return lines
 
 
-def _shown(path: Path) -> str:
-    try:
-        return str(path.resolve().relative_to(REPO))
-    except ValueError:
-        return str(path)
-
-
-def sheet_of(args, rows: list[dict], meshes: list[Path]) -> Path:
+def sheet_of(args: argparse.Namespace, rows: list[dict], meshes: list[Path]) -> Path:
     """The first four solids beside their seed-0 samples at the first, a middle and the last step,
     then at the last step decoded greedily without guards (the last of :data:`VARIANTS`)."""
     last = rows[-1]["step"]
@@ -349,13 +346,16 @@ def sheet_of(args, rows: list[dict], meshes: list[Path]) -> Path:
         folder = args.work / "steps" / f"step{step:05d}" / sub
         title = f"step {step}" + (", greedy, no guards" if sub.startswith("variants") else ", as sampled")
         sheet = args.work / f"sheet_step{step}_{sub.replace('/', '_')}.png"
-        sheets.append(render_sheet(FRESH_PROCESS, folder, meshes[:4], sheet, title, 160))
+        sheets.append(
+            render_sheet(
+                FRESH_PROCESS, predictions=folder, meshes=meshes[:4], sheet=sheet, title=title, cell_size=160
+            )
+        )
     return _side_by_side_png(sheets, RESULTS / "learning_fit_curve.png")
 
 
 def _side_by_side_png(sheets: list[Path], out: Path) -> Path:
     """The sheets two to a row in one PNG."""
-    import numpy as np
     from PIL import Image
 
     images = [np.asarray(Image.open(p).convert("RGB")) for p in sheets]
@@ -397,17 +397,35 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for step in args.sample:
         checkpoint = checkpoint_of(args, args.work / "runs" / "checkpoints", step)
-        rows.append(point(args, step, checkpoint, shards, listing, meshes[0].parent))
+        rows.append(
+            point(
+                args,
+                step=step,
+                checkpoint=checkpoint,
+                shards=shards,
+                listing=listing,
+                meshes_dir=meshes[0].parent,
+            )
+        )
         print(f"step {step}: {json.dumps(rows[-1]['sampled']['boundary edges'])}", flush=True)
     last_checkpoint = checkpoint_of(args, args.work / "runs" / "checkpoints", args.sample[-1])
     last = {
-        "variants": variants(args, args.sample[-1], last_checkpoint, listing, meshes[0].parent),
+        "variants": variants(
+            args,
+            step=args.sample[-1],
+            checkpoint=last_checkpoint,
+            listing=listing,
+            meshes_dir=meshes[0].parent,
+        ),
         "own_condition": own_condition(last_checkpoint, shards),
         "guards": guarded_references(meshes[0].parent, args.checkpoint),
     }
     (args.work / "fit_curve.json").write_text(json.dumps({"steps": rows, "last": last}, indent=1))
     sheet = sheet_of(args, rows, meshes)
-    publish(RESULTS / "learning_fit_curve.md", markdown(rows, args, fit_seconds, sheet, last))
+    publish(
+        RESULTS / "learning_fit_curve.md",
+        markdown(rows, args, fit_seconds=fit_seconds, sheet=sheet, last=last),
+    )
     return 0
 
 

@@ -171,3 +171,6 @@ def test_guarded_references_count_the_rows_the_orientation_guard_refuses(tmp_pat
     assert inward["orientation"]["share"] > 0.3 and inward["surface"]["refused"] == 0
     assert max(inward["orientation"]["refused_cosine_quartiles"]) < 0  # they face against the condition
     assert inward["faces_against"]["share"] > 0.9
+    report = markdown({"guards": inward})
+    assert f"| orientation | {inward['orientation']['rows']} | {inward['orientation']['refused']} |" in report
+    assert "| surface |" in report and "median area" in report

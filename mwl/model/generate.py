@@ -465,28 +465,35 @@ def lying_faces(grid: Grid, tokens: Tensor) -> tuple[Tensor, Tensor]:
     return closing, lying
 
 
-def guard_rejections(grid: Grid, tokens: Tensor, guards: Guards) -> Tensor:
+def guard_rejections(
+    grid: Grid, tokens: Tensor, guards: Guards, *, scaffold: VoxelLevels | None = None
+) -> Tensor:
     """Bool ``[L]``: the rows of the written sequence ``tokens`` ``[L, n_levels]`` whose own choice,
-    at some level, the grammar allows and ``guards`` (built for this sequence's condition, a batch
-    of one) forbid, replayed as the sampler reads the sequence's prefix (no scaffold). On a
-    reference sequence this is how often the guards would push a model that writes the reference
-    off it. Rows from the EOS on are False."""
+    at some level, the scaffold and the grammar allow and ``guards`` (built for this sequence's
+    condition, a batch of one) forbid, replayed as :class:`_RowPicker` narrows a row's choices.
+    ``scaffold``: the encoder's voxel hierarchy of the condition (``MeshWeaver.encode``) when the
+    sampler masks empty voxels (the default), so a guard that would leave only empty cells keeps
+    the row's choices, as it does in sampling; ``None``: no scaffold. On a reference sequence this
+    is how often the guards would push a model that writes the reference off it. Rows from the EOS
+    on are False."""
     state = _Grammar.start(1, tokens.device)
     rejected = torch.zeros(tokens.shape[0], dtype=torch.bool, device=tokens.device)
-    no_special = torch.zeros(1, dtype=torch.bool, device=tokens.device)
+    vertex_row = torch.zeros(1, dtype=torch.bool, device=tokens.device)  # the picker's `special`
     for step in range(tokens.shape[0]):
         row = tokens[step : step + 1]  # (1, n_levels)
         if bool(row[0, 0] == grid.eos):
             break
         cells = grid.cells(row)  # per level (1, 3) at that level's resolution
-        special = ~grid.is_vertex(row[:, 0])
-        center_row = grid.is_center(row[:, 0])
         face = state.face()
-        for level in range(1 if bool(special[0]) else grid.n_levels):
+        levels = 1 if bool(~grid.is_vertex(row[:, 0])[0]) else grid.n_levels  # BOS: level 0 only
+        for level in range(levels):
             parent = torch.zeros_like(cells[0]) if level == 0 else cells[level - 1]
-            allowed = state.allowed(grid, level=level, parent=parent, scaffold=None, center_row=center_row)
+            center_row = vertex_row if level == 0 else grid.is_center(row[:, 0])  # as the picker sets it
+            allowed = state.allowed(
+                grid, level=level, parent=parent, scaffold=scaffold, center_row=center_row
+            )
             narrowed = guards.narrow(
-                allowed, grid=grid, level=level, parent=parent, face=face, special=no_special
+                allowed, grid=grid, level=level, parent=parent, face=face, special=vertex_row
             )
             token = row[0, level]
             rejected[step] |= allowed[0, token] & ~narrowed[0, token]

@@ -669,6 +669,27 @@ def test_lying_faces_finds_a_patch_written_twice_and_nothing_in_a_real_mesh():
     assert not lying[: len(tokens) - 1].any()
 
 
+def test_guard_rejections_find_nothing_the_guarded_sampler_wrote(batch_of):
+    """The replay narrows each row as the sampler does: on sequences the sampler wrote with both
+    guards and the scaffold on, it finds no row the guards forbid, and on the same model's
+    unguarded sequences it does (it fails when the replay reads other parents, faces or masks)."""
+    model = tiny()
+    batch = batch_of(model.config)
+    both = {"orient": True, "surface": True}
+    guarded, unguarded = _run(model, batch, 60, **both), _run(model, batch, 60)
+    found = {"guarded": 0, "unguarded": 0}
+    for b in range(2):
+        coords, points = _alone(batch, b)
+        checks = guards.Guards.build(coords, points, model.grid.resolution, coverage=None, **both)
+        scaffold, _ = model.encode(coords, points)
+        for name, out in (("guarded", guarded), ("unguarded", unguarded)):
+            tokens = out.tokens[b, : out.lengths[b]]
+            found[name] += int(
+                generation.guard_rejections(model.grid, tokens, checks, scaffold=scaffold).sum()
+            )
+    assert found["guarded"] == 0 and found["unguarded"] > 0
+
+
 def test_guard_rejections_pass_a_sphere_s_own_sequence_and_refuse_it_wound_inward():
     import trimesh
 
@@ -697,7 +718,7 @@ def test_guard_rejections_pass_a_sphere_s_own_sequence_and_refuse_it_wound_inwar
     inward = outward[:, ::-1]
     flipped = rejected(inward, orient)
     closing, _ = generation.lying_faces(grid, sequence(inward))
-    assert int(flipped.sum()) >= 0.9 * int(closing.sum()) > 0  # (every one of them, measured)
+    assert closing.any() and torch.equal(flipped, closing)  # every row that closes a face, and only those
     assert (
         not rejected(inward, surface).any() and not rejected(inward, off).any()
     )  # on the surface all the same
