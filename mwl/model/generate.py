@@ -484,11 +484,12 @@ def guard_rejections(
         if bool(row[0, 0] == grid.eos):
             break
         cells = grid.cells(row)  # per level (1, 3) at that level's resolution
-        face = state.face()
+        before = state.face()
         levels = 1 if bool(~grid.is_vertex(row[:, 0])[0]) else grid.n_levels  # BOS: level 0 only
         for level in range(levels):
             parent = torch.zeros_like(cells[0]) if level == 0 else cells[level - 1]
             center_row = vertex_row if level == 0 else grid.is_center(row[:, 0])  # as the picker sets it
+            face = before if level == 0 else before.except_where(center_row)
             allowed = state.allowed(
                 grid, level=level, parent=parent, scaffold=scaffold, center_row=center_row
             )
@@ -582,6 +583,7 @@ class _RowPicker:
         if level == 0:
             self.special = ~grid.is_vertex(choice)
             self.center_row = grid.is_center(choice)
+            self.face = self.face.except_where(self.center_row)  # a new patch's center closes no face
             self.parent = grid.digits(choice % grid.cells0, grid.partition[0])
         else:
             choice = torch.where(self.special, PAD, choice)

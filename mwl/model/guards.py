@@ -42,6 +42,12 @@ class Face:
     prev: Tensor
     closes: Tensor
 
+    def except_where(self, opening: Tensor) -> Face:
+        """This face for rows of which ``opening`` ``[B]`` open a new patch (a center id of the
+        ``center_vocab`` form, known once level 0 is chosen): such a row closes no face, so its
+        finer levels are not narrowed against the previous patch's face."""
+        return Face(center=self.center, prev=self.prev, closes=self.closes & ~opening)
+
 
 @dataclass
 class Guards:

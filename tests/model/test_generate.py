@@ -669,11 +669,12 @@ def test_lying_faces_finds_a_patch_written_twice_and_nothing_in_a_real_mesh():
     assert not lying[: len(tokens) - 1].any()
 
 
-def test_guard_rejections_find_nothing_the_guarded_sampler_wrote(batch_of):
+@pytest.mark.parametrize("center_vocab", [False, True])
+def test_guard_rejections_find_nothing_the_guarded_sampler_wrote(batch_of, center_vocab):
     """The replay narrows each row as the sampler does: on sequences the sampler wrote with both
     guards and the scaffold on, it finds no row the guards forbid, and on the same model's
     unguarded sequences it does (it fails when the replay reads other parents, faces or masks)."""
-    model = tiny()
+    model = tiny(center_vocab=center_vocab)
     batch = batch_of(model.config)
     both = {"orient": True, "surface": True}
     guarded, unguarded = _run(model, batch, 60, **both), _run(model, batch, 60)
@@ -690,14 +691,18 @@ def test_guard_rejections_find_nothing_the_guarded_sampler_wrote(batch_of):
     assert found["guarded"] == 0 and found["unguarded"] > 0
 
 
-def test_guard_rejections_pass_a_sphere_s_own_sequence_and_refuse_it_wound_inward():
+@pytest.mark.parametrize("center_vocab", [False, True])
+def test_guard_rejections_pass_a_sphere_s_own_sequence_and_refuse_it_wound_inward(center_vocab):
+    """With center_vocab a patch's center is a row of its own kind, whose finer levels close no
+    face: the guards must not narrow them against the previous patch's face (they refused 49 of
+    the sphere's 400 rows, every one a center row, before they were told)."""
     import trimesh
 
     from mwl.predict.inputs import PredictItem, collate_predictions
     from mwl.preprocess import condition_from_mesh
 
-    tokenizer = MeshTokenizer(partition=(16, 8))
-    grid = tiny().grid
+    model = tiny(center_vocab=center_vocab)
+    tokenizer, grid = model.config.tokenizer(), model.grid
     mesh = trimesh.creation.icosphere(subdivisions=2)
     condition = condition_from_mesh(mesh.vertices, mesh.faces, 128, 2048, np.random.default_rng(0))
     batch = collate_predictions(
