@@ -62,6 +62,7 @@ from data_tools.pipeline import (
 if TYPE_CHECKING:
     from mwl.tokenizer import MeshTokenizer
 
+SHARD = "train-000000.tar"  # the one shard the 16 solids prepare into (--val-fraction 0)
 SYNTH_SEED = 7  # the learning corpus uses seeds 1 and 2, the held-out solids 99
 AS_SAMPLED = ("candidates=1", "refine=false", "weld=false")
 COLUMNS = ("NC", "CD", "boundary edges", "watertight", "v/f", "completeness", "EOS")
@@ -81,7 +82,7 @@ def solids(work: Path, count: int) -> tuple[list[Path], Path]:
         FRESH_PROCESS(MWL_DATA, *synth_args(folder, count, SYNTH_SEED), "--quiet")
     meshes = synth_meshes(folder)
     shards = work / "shards"
-    if not (shards / "train-000000.tar").is_file():
+    if not (shards / SHARD).is_file():
         prepare(work, meshes, ("--val-fraction", "0"))
     return meshes, shards
 
@@ -92,7 +93,7 @@ def fit(args: argparse.Namespace, shards: Path, runs: Path) -> float:
     folder = runs / "checkpoints"
     if (folder / "last.ckpt").is_file():
         return 0.0
-    shard = shards / "train-000000.tar"
+    shard = shards / SHARD
     argv = [sys.executable, "-m", "mwl.cli", "fit", "-c", str(LEARNING_CONFIG)]
     argv += [f"--model.init_weights={args.checkpoint}", f"--data.train={shards}", f"--data.val={shard}"]
     argv += [f"--model.lr={args.lr}", f"--model.min_lr={args.lr}", "--model.warmup_steps=10"]
@@ -122,10 +123,8 @@ def point(
     cached = folder / "teacher.json"
     if not cached.is_file():
         teacher = {
-            "loss": validation_loss(
-                checkpoint, shards, folder / "validate.log", val=shards / "train-000000.tar"
-            ),
-            "kinds": teacher_forced(checkpoint, str(shards), 2, val=str(shards / "train-000000.tar")),
+            "loss": validation_loss(checkpoint, shards, folder / "validate.log", val=shards / SHARD),
+            "kinds": teacher_forced(checkpoint, str(shards), 2, val=str(shards / SHARD)),
         }
         cached.write_text(json.dumps(teacher, indent=1))
     teacher = json.loads(cached.read_text())
@@ -208,7 +207,7 @@ def own_condition(checkpoint: Path, shards: Path) -> dict:
     model, tokenizer = module.model.float().eval(), module.tokenizer
     items: dict[str, list] = {"training condition": [], "condition of mwl predict": []}
     references = []
-    with tarfile.open(shards / "train-000000.tar") as tar:
+    with tarfile.open(shards / SHARD) as tar:
         members = {m.name: m for m in tar.getmembers()}
 
         def array(key: str, part: str) -> np.ndarray:
