@@ -390,7 +390,7 @@ def main(argv: list[str] | None = None) -> int:
         checkpoint, shards, heldout, out, args.threads, args.temperature, tuple(args.writer)
     )
     diagnostics = {
-        "kinds": teacher_forced(checkpoint, str(shards), args.threads),
+        **teacher_forced(checkpoint, str(shards), args.threads),
         "sequences": along_sequences(predictions, heldout_dir, off=1.5),
     }
     report = evaluate(predictions, heldout_dir, out / "eval.json")

@@ -225,8 +225,10 @@ def guarded_references(meshes: Path, checkpoint: Path, num_points: int = 2048) -
 
 
 def teacher_forced(checkpoint: Path, shards: str, threads: int, val: str | None = None) -> dict:
-    """Scaffold-masked accuracy per token kind and level on the validation shards (``val``; by
-    default the ``val-*`` shards beside ``shards``)."""
+    """Scaffold-masked accuracy on the validation shards (``val``; by default the ``val-*`` shards
+    beside ``shards``): ``kinds``, per token kind and level, and ``whole_sequences``, how many
+    sequences have every row right (each such one greedy decoding from the same condition, guards
+    off, writes token for token: its grammar masks no less than the scaffold does)."""
     import torch
 
     from mwl.data import MeshDataModule
@@ -244,6 +246,7 @@ def teacher_forced(checkpoint: Path, shards: str, threads: int, val: str | None 
     counted = np.zeros((len(KINDS), n_levels))
     rows_right = np.zeros(len(KINDS))
     rows_total = np.zeros(len(KINDS))
+    sequences = sequences_right = 0
     with torch.no_grad():
         for batch in data.val_dataloader():
             tokens = batch.tokens.numpy()
@@ -264,6 +267,8 @@ def teacher_forced(checkpoint: Path, shards: str, threads: int, val: str | None 
             kind = kinds[present]
             np.add.at(rows_right, kind, correct[present])
             np.add.at(rows_total, kind, 1)
+            sequences += len(tokens)
+            sequences_right += int(every_row_right(correct, present).sum())
     table = {}
     for k, name in enumerate(KINDS):
         table[name] = {
@@ -275,7 +280,13 @@ def teacher_forced(checkpoint: Path, shards: str, threads: int, val: str | None 
                 for lv in range(n_levels)
             },
         }
-    return table
+    return {"kinds": table, "whole_sequences": {"count": sequences, "right": sequences_right}}
+
+
+def every_row_right(correct: np.ndarray, present: np.ndarray) -> np.ndarray:
+    """(B,) whether every scored row of each sequence is right; ``correct``, ``present``: (B, L)
+    bool, a row's every level right and whether it was scored at all (padding is not)."""
+    return (correct | ~present).all(axis=1)
 
 
 def sampled_records(predictions: Path, heldout: Path | None = None):
@@ -475,6 +486,9 @@ def markdown(result: dict) -> str:
             ),
             "",
         ]
+        if "whole_sequences" in result:
+            whole = result["whole_sequences"]
+            lines += [f"Sequences with every row right: {whole['right']} of {whole['count']}.", ""]
     if "sequences" in result:
         seq = result["sequences"]
         lines += [
@@ -597,7 +611,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     result: dict = {"checkpoint": str(args.checkpoint)}
     if args.shards:
-        result["kinds"] = teacher_forced(args.checkpoint, args.shards, args.threads)
+        result.update(teacher_forced(args.checkpoint, args.shards, args.threads))
     if args.predictions is not None:
         result["sequences"] = along_sequences(args.predictions, args.heldout, args.off)
         result["boundary"] = boundary_kinds(args.predictions)

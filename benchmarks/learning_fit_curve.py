@@ -63,6 +63,7 @@ if TYPE_CHECKING:
     from mwl.tokenizer import MeshTokenizer
 
 SHARD = "train-000000.tar"  # the one shard the 16 solids prepare into (--val-fraction 0)
+WATERTIGHT_TARGET = 0.25  # the watertight share issue 22 asks of one candidate as sampled
 SYNTH_SEED = 7  # the learning corpus uses seeds 1 and 2, the held-out solids 99
 AS_SAMPLED = ("candidates=1", "refine=false", "weld=false")
 COLUMNS = ("NC", "CD", "boundary edges", "watertight", "v/f", "completeness", "EOS")
@@ -124,7 +125,7 @@ def point(
     if not cached.is_file():
         teacher = {
             "loss": validation_loss(checkpoint, shards, folder / "validate.log", val=shards / SHARD),
-            "kinds": teacher_forced(checkpoint, str(shards), 2, val=str(shards / SHARD)),
+            **teacher_forced(checkpoint, str(shards), 2, val=str(shards / SHARD)),
         }
         cached.write_text(json.dumps(teacher, indent=1))
     teacher = json.loads(cached.read_text())
@@ -186,13 +187,12 @@ def variants(
 def own_condition(checkpoint: Path, shards: Path) -> dict:
     """Greedy, guard-free generation of every solid of ``shards`` (one batch, one thread) from its
     training condition (the stored voxels and the first 2,048 stored points) and from the condition
-    ``mwl predict`` builds from its mesh file (seed 0): median boundary-edge ratio, watertight share
-    and median face recall of each."""
-    import io
-    import tarfile
-
+    ``mwl predict`` builds from its mesh file (seed 0): median boundary-edge ratio, watertight share,
+    median face recall, the share of samples that are their reference sequence token for token
+    (``exact``) and how many samples that are not are watertight all the same."""
     import torch
 
+    from mwl.data.streaming import stream_records
     from mwl.geometry import dequantize
     from mwl.io import load_mesh
     from mwl.lit import MeshWeaverModule
@@ -200,6 +200,7 @@ def own_condition(checkpoint: Path, shards: Path) -> dict:
     from mwl.predict.inputs import PredictItem, collate_predictions
     from mwl.predict.sampling import input_seed
     from mwl.preprocess import condition_from_mesh
+    from mwl.schema import FIELDS
     from mwl.topology import topology_metrics
 
     torch.set_num_threads(1)
@@ -207,45 +208,64 @@ def own_condition(checkpoint: Path, shards: Path) -> dict:
     model, tokenizer = module.model.float().eval(), module.tokenizer
     items: dict[str, list] = {"training condition": [], "condition of mwl predict": []}
     references = []
-    with tarfile.open(shards / SHARD) as tar:
-        members = {m.name: m for m in tar.getmembers()}
-
-        def array(key: str, part: str) -> np.ndarray:
-            return np.load(
-                io.BytesIO(tar.extractfile(members[f"{key}.{part}.npy"]).read()), allow_pickle=False
-            )
-
-        for key in sorted({name.split(".")[0] for name in members}):
-            source = Path(json.loads(tar.extractfile(members[f"{key}.meta.json"]).read())["source"])
-            references.append(array(key, "tokens").astype(np.int64))
-            stored = PredictItem(0, source.stem, "", voxels=array(key, "voxels"), points=array(key, "points"))
-            stored.points = stored.points.astype(np.float32)[:2048]
-            vertices, faces = load_mesh(source)
-            rng = np.random.default_rng(input_seed(0, source.stem))
-            fresh = condition_from_mesh(vertices, faces, tokenizer.resolution, 2048, rng)
-            items["training condition"].append(stored)
-            items["condition of mwl predict"].append(
-                PredictItem(0, source.stem, "", voxels=fresh.voxels, points=fresh.points)
-            )
+    for _, record in sorted(stream_records(str(shards / SHARD), FIELDS), key=lambda item: item[0]):
+        source = Path(record["meta"]["source"])
+        references.append(record["tokens"].astype(np.int64))
+        points = record["points"].astype(np.float32)[:2048]
+        items["training condition"].append(
+            PredictItem(0, source.stem, "", voxels=record["voxels"], points=points)
+        )
+        vertices, faces = load_mesh(source)
+        rng = np.random.default_rng(input_seed(0, source.stem))
+        fresh = condition_from_mesh(vertices, faces, tokenizer.resolution, 2048, rng)
+        items["condition of mwl predict"].append(
+            PredictItem(0, source.stem, "", voxels=fresh.voxels, points=fresh.points)
+        )
     greedy = SamplingConfig(temperature=0.0, orient=False, surface=False, max_faces=1000)
     out = {}
     for name, conditions in items.items():
         batch = collate_predictions(conditions)
         with torch.no_grad():
             sequences = model.generate(batch.voxel_coords, batch.points, greedy)
-        boundary, watertight, recall = [], [], []
+        boundary, watertight, recall, exact = [], [], [], []
         for tokens, reference in zip(sequences, references, strict=True):
-            cells, faces = tokenizer.decode(np.asarray(tokens))
+            tokens = np.asarray(tokens)
+            cells, faces = tokenizer.decode(tokens)
             metrics = topology_metrics(dequantize(cells, tokenizer.resolution), faces)
             boundary.append(metrics["boundary_edge_ratio"])
-            watertight.append(metrics["watertight"])
+            watertight.append(bool(metrics["watertight"]))
             recall.append(face_recall(tokenizer, tokens, reference))
+            exact.append(tokens.shape == reference.shape and bool((tokens == reference).all()))
+        watertight, exact = np.array(watertight), np.array(exact)
         out[name] = {
             "boundary edges": float(np.nanmedian(boundary)),
-            "watertight": float(np.mean(watertight)),
+            "watertight": float(watertight.mean()),
             "face recall": float(np.median(recall)),
+            "exact": float(exact.mean()),
+            "watertight, not exact": int((watertight & ~exact).sum()),
         }
     return out
+
+
+def accuracy_for_exact(rows: np.ndarray, share: float) -> float:
+    """The per-row accuracy ``a`` at which sequences of ``rows`` rows come out exact with mean
+    probability ``share`` (``mean(a ** rows) == share``), were every row right with probability
+    ``a`` on its own: what a model that never recovers from a wrong row needs for that share."""
+    from scipy.optimize import brentq
+
+    return float(brentq(lambda a: np.mean(a ** rows.astype(float)) - share, 1e-9, 1.0))
+
+
+def closure_budget(shards: Path, share: float = WATERTIGHT_TARGET) -> dict:
+    """The solids' reference rows (median, range) and :func:`accuracy_for_exact` for ``share``."""
+    from mwl.data.shards import ShardIndex
+
+    rows = ShardIndex.build([shards / SHARD]).lengths
+    return {
+        "share": share,
+        "rows": [int(rows.min()), float(np.median(rows)), int(rows.max())],
+        "accuracy": accuracy_for_exact(rows, share),
+    }
 
 
 def markdown(
@@ -269,19 +289,22 @@ def markdown(
         "these unseen solids it stands where it stands on the held-out ones. *Loss*: teacher-forced "
         "loss on the same solids (nats a row, levels summed); *rows right*: whole-row accuracy "
         "(every level right, scaffold-masked) of centers (a patch's first vertex), ring rows that "
-        "write a new vertex and ring rows that reuse one.",
+        "write a new vertex and ring rows that reuse one; *every row right*: solids whose every row is "
+        "right under teacher forcing.",
         "",
     ]
-    header = ["step", "loss", *[f"rows right: {k}" for k in TEACHER_KINDS], *COLUMNS]
+    header = ["step", "loss", *[f"rows right: {k}" for k in TEACHER_KINDS], "every row right", *COLUMNS]
     body = []
     for row in rows:
         kinds = row["teacher"]["kinds"]
+        whole = row["teacher"]["whole_sequences"]
         sampled = row["sampled"]
         body.append(
             [
                 row["step"],
                 f"{row['teacher']['loss']:.3f}",
                 *[f"{kinds[k]['row_accuracy']:.3f}" for k in TEACHER_KINDS],
+                f"{whole['right']} of {whole['count']}",
                 *[f"{sampled[c]['mean']:.3f}" for c in COLUMNS],
             ]
         )
@@ -304,13 +327,25 @@ def markdown(
         "(fresh points of the same surface):",
         "",
         *table_lines(
-            ["condition", "boundary edges", "watertight", "face recall"],
+            ["condition", "boundary edges", "watertight", "face recall", "exact", "watertight, not exact"],
             [
-                [name, *[f"{row[c]:.3f}" for c in ("boundary edges", "watertight", "face recall")]]
+                [
+                    name,
+                    *[f"{row[c]:.3f}" for c in ("boundary edges", "watertight", "face recall", "exact")],
+                    str(row["watertight, not exact"]),
+                ]
                 for name, row in last["own_condition"].items()
             ],
-            align="lrrr",
+            align="lrrrrr",
         ),
+    ]
+    budget = last["budget"]
+    low, median, high = budget["rows"]
+    lines += [
+        "",
+        f"The solids' reference sequences hold {low}-{high} rows (median {median:g}). If only exact "
+        f"sequences close, a share of {budget['share']:.0%} watertight needs every row right with "
+        f"probability {budget['accuracy']:.4f} on its own (`mean(a ** rows) = {budget['share']}`).",
     ]
     guarded = last["guards"]
     quartiles = guarded["orientation"]["refused_cosine_quartiles"]
@@ -417,6 +452,7 @@ def main(argv: list[str] | None = None) -> int:
             meshes_dir=meshes[0].parent,
         ),
         "own_condition": own_condition(last_checkpoint, shards),
+        "budget": closure_budget(shards),
         "guards": guarded_references(meshes[0].parent, args.checkpoint),
     }
     (args.work / "fit_curve.json").write_text(json.dumps({"steps": rows, "last": last}, indent=1))

@@ -15,6 +15,7 @@ from benchmarks.learning_diagnostics import (
     KINDS,
     along_sequences,
     boundary_kinds,
+    every_row_right,
     faces_on_faces,
     guarded_references,
     markdown,
@@ -48,6 +49,21 @@ def test_token_kinds_follow_the_patch_grammar() -> None:
             written = (tokens[:row] == tokens[row]).all(axis=1).any()
             assert written == (names[row] == "reuse"), row
         assert (names == "reuse").any() and (names == "ring").any()
+
+
+def test_a_sequence_is_right_only_when_every_scored_row_is() -> None:
+    correct = np.array([[True, True, False], [True, False, True], [False, False, False]])
+    present = np.array([[True, True, False], [True, True, True], [False, False, False]])
+    # right up to its padding; one wrong row; nothing scored (no row can be wrong)
+    assert every_row_right(correct, present).tolist() == [True, False, True]
+    report = markdown(
+        {
+            "checkpoint": "c.ckpt",
+            "kinds": {"ring": {"rows": 3, "share": 1.0, "acc_l0": 1.0, "row_accuracy": 1.0}},
+            "whole_sequences": {"count": 3, "right": 2},
+        }
+    )
+    assert "every row right: 2 of 3" in report
 
 
 def test_reuse_gaps_count_rows_back_to_the_last_equal_row_of_reuse_rows_only() -> None:
