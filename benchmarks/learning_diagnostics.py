@@ -227,8 +227,9 @@ def guarded_references(meshes: Path, checkpoint: Path, num_points: int = 2048) -
 def teacher_forced(checkpoint: Path, shards: str, threads: int, val: str | None = None) -> dict:
     """Scaffold-masked accuracy on the validation shards (``val``; by default the ``val-*`` shards
     beside ``shards``): ``kinds``, per token kind and level, and ``whole_sequences``, how many
-    sequences have every row right (each such one greedy decoding from the same condition, guards
-    off, writes token for token: its grammar masks no less than the scaffold does)."""
+    sequences have every row right. Greedy decoding from the same condition with the guards off
+    would write each of those token for token, up to rounding in near ties: it masks with the
+    scaffold and the grammar, never less than the scaffold alone."""
     import torch
 
     from mwl.data import MeshDataModule
