@@ -1,8 +1,9 @@
 """Preference pairs from a model's own samples: sample N per input, score, write chosen/rejected shards.
 
 ``mwl-data pairs SHARDS OUT --checkpoint CKPT`` takes the train split of prepared ``SHARDS``,
-samples ``--candidates`` token sequences per record with ``mwl predict`` (the record's source
-mesh as input, the config's sampling settings, every candidate's tokens saved), decodes and
+samples ``--candidates`` token sequences per record with ``mwl predict`` (the record itself as
+input, ``SHARD.tar:KEY``: its stored voxels and points, the condition the pair carries; the
+config's sampling settings; every candidate's tokens saved), decodes and
 scores each candidate with :func:`reward` (mesh quality and fidelity to the record's surface
 points, computed, never annotated), and writes the best and the worst of each group as a pair
 into webdataset shards ``OUT/train-NNNNNN.tar``: ``tokens.npy`` the chosen sequence,
@@ -13,7 +14,8 @@ them is rejection-sampling fine-tuning, and ``model.preference`` trains DPO on t
 (docs/posttraining.md).
 
 Resumable: the sampling (the expensive part) skips inputs whose outputs exist, so re-running the
-same command continues; scoring and shard writing are redone, each shard written atomically.
+same command continues; scoring and shard writing are redone (this part's earlier shards removed
+first), each shard written atomically. The source meshes are not read.
 Shardable over nodes like ``prepare``: ``--shard-index I --num-shards N`` takes every N-th record
 and numbers its shards so the parts never collide; ``mwl-data merge-stats``-style merging is not
 needed because each part writes its own ``index.part-*.json`` and the shards of all parts form
@@ -37,7 +39,6 @@ from pathlib import Path
 
 import numpy as np
 
-from data_tools.pipeline import write_listing
 from mwl.io import write_json
 
 log = logging.getLogger("mwl.pairs")
@@ -55,9 +56,17 @@ class Record:
     """One train record of the input shards: its key, source mesh and arrays (as stored)."""
 
     key: str
+    shard: Path
     source: str
     tokenizer: dict
     arrays: dict[str, bytes]  # tokens.npy, voxels.npy, points.npy as stored
+
+    def as_input(self):
+        """The record as an ``mwl predict`` input (``SHARD.tar:KEY``): sampled from its own
+        stored condition, the one its pairs carry."""
+        from mwl.predict.inputs import ShardRecord
+
+        return ShardRecord(self.shard.resolve(), self.key)
 
 
 def read_records(shards: Path) -> list[Record]:
@@ -76,7 +85,7 @@ def read_records(shards: Path) -> list[Record]:
         for key, fields in members.items():
             meta = json.loads(fields["meta.json"])
             arrays = {f: fields[f] for f in ("tokens.npy", "voxels.npy", "points.npy")}
-            out.append(Record(key, meta["source"], meta["tokenizer"], arrays))
+            out.append(Record(key, shards / name, meta["source"], meta["tokenizer"], arrays))
     return out
 
 
@@ -149,17 +158,17 @@ def select_pairs(scores: list[dict], pairs: int, margin: float) -> list[tuple[in
     return out
 
 
-def sample(args: argparse.Namespace, sources: list[Path], folder: Path) -> float:
-    """``mwl predict`` of ``sources`` into ``folder`` with every candidate's tokens saved (resumes:
-    predict skips inputs whose outputs exist; nothing runs when all are there); its wall time."""
+def sample(args: argparse.Namespace, inputs: list, folder: Path) -> float:
+    """``mwl predict`` of the records ``inputs`` (``ShardRecord``s) into ``folder`` with every
+    candidate's tokens saved (resumes: predict skips inputs whose outputs exist; nothing runs when
+    all are there); its wall time."""
     from mwl.predict.inputs import input_names
     from mwl.predict.sampling import writer_flag
 
-    if all((folder / f"{name}.json").is_file() for name in input_names(sources)):
+    if all((folder / f"{name}.json").is_file() for name in input_names(inputs)):
         return 0.0
-    # absolute lines: predict reads a list's relative lines against the list's folder, and the
-    # shards may store sources relative to the working directory (prepare work/corpus ...)
-    listing = write_listing(args.out / f".pairs{_part_suffix(args)}.txt", sources)
+    listing = args.out / f".pairs{_part_suffix(args)}.txt"
+    listing.write_text("".join(f"{record}\n" for record in inputs))  # absolute SHARD.tar:KEY lines
     argv = [
         sys.executable,
         "-m",
@@ -222,7 +231,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     from rich.progress import track
 
-    from data_tools.shards import ShardWriter, remove_temporaries
+    from data_tools.shards import ShardWriter, remove_shards, remove_temporaries
     from mwl.predict.inputs import input_names
     from mwl.predict.writer import read_candidates
     from mwl.schema import npy_bytes
@@ -242,24 +251,23 @@ def main(args: argparse.Namespace) -> int:
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
     folder = args.samples or args.out / "samples"
-    sources = [Path(r.source) for r in records]
-    missing = [str(s) for s in sources if not s.is_file()]
-    if missing:
-        log.error("%d sources of the shards are gone, e.g. %s", len(missing), missing[0])
-        return 2
+    inputs = [record.as_input() for record in records]
     stats_path = args.out / f"stats{_part_suffix(args)}.json"
     earlier = json.loads(stats_path.read_text()).get("sample_seconds", 0.0) if stats_path.is_file() else 0.0
-    sample_seconds = earlier + sample(args, sources, folder)  # a resumed run adds its part
+    sample_seconds = earlier + sample(args, inputs, folder)  # a resumed run adds its part
 
     begin = time.perf_counter()
     tokenizer = MeshTokenizer.from_config(records[0].tokenizer)
     suffix = _part_suffix(args)
     remove_temporaries(args.out, args.shard_index, args.num_shards, _part_suffix(args))
+    # the pairs are written anew: an earlier run's shards of this part would otherwise outlive
+    # it (a run with fewer pairs leaves higher-numbered ones that data.train would still read)
+    remove_shards(args.out, args.shard_index, args.num_shards)
     writer = ShardWriter(args.out, "train", args.samples_per_shard, args.shard_index, args.num_shards)
     groups, written, skipped = [], 0, 0
     try:
         for record, name in track(
-            list(zip(records, input_names(sources), strict=True)),
+            list(zip(records, input_names(inputs), strict=True)),
             description="scoring",
             disable=args.quiet,
             transient=True,

@@ -164,7 +164,8 @@ class MeshWeaverModule(L.LightningModule):
         policy = self.model.sequence_logprobs(both, focus)  # (2B,)
         with torch.no_grad():
             reference = self.reference_model().sequence_logprobs(both, focus)  # (2B,)
-        out = preference_loss(policy, reference, both.lengths, self.preference)
+        rows = both.lengths if focus is None else focus.sum(1)  # (2B,) the rows each sum covers
+        out = preference_loss(policy, reference, rows, self.preference)
         for name, value in out.items():
             self.log(
                 f"train/{name}", value, batch_size=batch.batch_size, on_step=True, prog_bar=name == "loss"

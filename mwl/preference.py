@@ -58,7 +58,8 @@ def preference_loss(
     policy: Tensor, reference: Tensor, lengths: Tensor, config: PreferenceConfig
 ) -> dict[str, Tensor]:
     """The DPO loss of B pairs from sequence log-probabilities ``[2B]`` (chosen first, then
-    rejected) of the policy and the frozen reference, and the sequences' rows ``[2B]``.
+    rejected) of the policy and the frozen reference, and the rows each log-probability sums
+    over ``[2B]`` (the sequence's rows; its focus rows when the loss is masked).
 
     Returns ``loss`` and, detached, what a run logs: ``dpo`` (the preference term), ``accuracy``
     (pairs whose margin is positive), ``margin`` (mean of ``beta * (ratio_chosen -

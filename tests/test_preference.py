@@ -24,6 +24,7 @@ from mwl.model import ModelConfig
 from mwl.model.grid import Grid
 from mwl.predict.writer import read_candidates, stack_candidates
 from mwl.preference import PreferenceConfig, focus_rows, preference_loss, seam_rows
+from mwl.schema import npy_bytes
 
 PARTITION = [4, 8]
 
@@ -109,29 +110,36 @@ def _broken(tokens: np.ndarray) -> np.ndarray:
 def pair_shards(prepared: Path, tmp_path_factory) -> Path:
     """``mwl-data pairs`` with the sampling replaced: every input's candidates are its own tokens
     (closed, faithful) and a broken copy, so the chosen and rejected sequences are known."""
+
+    out = tmp_path_factory.mktemp("pair_out") / "pairs"
+    _fake_pairs(prepared, out)
+    return out
+
+
+def _fake_pairs(prepared: Path, out: Path, *more: str, broken=_broken) -> None:
+    """``mwl-data pairs PREPARED OUT ...`` with the sampling replaced: each input's candidates are
+    a ``broken`` copy of its record's own tokens and the tokens themselves (found by the input's key)."""
     from data_tools.cli import main as mwl_data
     from mwl.io import write_json, write_npy
     from mwl.predict.inputs import input_names
 
-    records = {Path(r.source): r for r in pairs_tool.read_records(prepared)}
+    records = {r.key: r for r in pairs_tool.read_records(prepared)}
 
-    def fake_sample(args, sources, folder):
+    def fake_sample(args, inputs, folder):
         folder.mkdir(parents=True, exist_ok=True)
-        for source, name in zip(sources, input_names(sources), strict=True):
-            tokens = np.load(io.BytesIO(records[source].arrays["tokens.npy"])).astype(np.int64)
-            write_npy(folder / f"{name}.candidates.npy", stack_candidates([_broken(tokens), tokens]))
+        for record, name in zip(inputs, input_names(inputs), strict=True):
+            tokens = np.load(io.BytesIO(records[record.key].arrays["tokens.npy"])).astype(np.int64)
+            write_npy(folder / f"{name}.candidates.npy", stack_candidates([broken(tokens), tokens]))
             write_json(folder / f"{name}.json", {"name": name})
         return 0.0
 
-    out = tmp_path_factory.mktemp("pair_out") / "pairs"
     original = pairs_tool.sample
     pairs_tool.sample = fake_sample
     try:
         argv = ["pairs", str(prepared), str(out), "--checkpoint", "none.ckpt", "--candidates", "2", "--quiet"]
-        assert mwl_data(argv) == 0
+        assert mwl_data([*argv, *more]) == 0
     finally:
         pairs_tool.sample = original
-    return out
 
 
 def test_pairs_command_writes_the_better_candidate_as_chosen(prepared: Path, pair_shards: Path) -> None:
@@ -160,23 +168,110 @@ def test_pairs_command_writes_the_better_candidate_as_chosen(prepared: Path, pai
     assert seen == 4
 
 
-def test_the_sampling_list_finds_sources_stored_relative_to_the_working_directory(
-    prepared: Path, tmp_path: Path, monkeypatch
-) -> None:
-    """``prepare work/corpus ...`` stores ``work/corpus/x.obj``; ``mwl predict`` reads a list's
-    relative lines against the list's folder, so the list ``pairs`` writes under OUT must hold
-    absolute paths (written relative, every source was "not a file" and no pair was made)."""
-    from mwl.predict.inputs import find_inputs
+def _pair_members(out: Path) -> dict[str, dict[str, bytes]]:
+    """Every pair record of the shards in ``out``: key -> member name -> bytes."""
+    from mwl.schema import split_member
 
-    sources = sorted(p.resolve() for p in (prepared.parent / "sources").glob("*.obj"))
-    monkeypatch.chdir(prepared.parent)
-    relative = [source.relative_to(prepared.parent) for source in sources]
-    out = tmp_path / "out"
-    out.mkdir()
-    listing = pairs_tool.write_listing(out / ".pairs.txt", relative)
+    members: dict[str, dict[str, bytes]] = {}
+    for shard in sorted(out.glob("train-*.tar")):
+        with tarfile.open(shard) as tar:
+            for member in tar:
+                key, field = split_member(member.name)
+                members.setdefault(key, {})[field] = tar.extractfile(member).read()
+    return members
+
+
+def test_records_are_sampled_by_key_so_parts_and_shared_stems_never_mix(tmp_path: Path) -> None:
+    """Sources that share a stem (ShapeNet's model_normalized.obj) sampled in two parts into one
+    samples folder: each record's candidates are named by its key, and each pair holds its own
+    record's tokens. (Named by stem within each part, both parts wrote model_normalized_obj_0..1
+    and the second scored the first one's candidates.)"""
+    import trimesh
+
+    from data_tools.cli import main as mwl_data
+
+    for i, (vertices, faces) in enumerate(small_meshes(4, seed=9)):
+        folder = tmp_path / "sources" / f"shape{i}"
+        folder.mkdir(parents=True)
+        trimesh.Trimesh(vertices, faces, process=False).export(folder / "model_normalized.obj")
+    prepared = tmp_path / "shards"
+    argv = ["prepare", str(tmp_path / "sources"), str(prepared), "--tokenizer-partition", "4,8"]
+    argv += ["--points", "128", "--val-fraction", "0", "--min-faces", "4", "--quiet", "--workers", "0"]
+    assert mwl_data(argv) == 0
+    out = tmp_path / "pairs"
+    for part in ("0", "1"):
+        _fake_pairs(
+            prepared, out, "--shard-index", part, "--num-shards", "2", "--samples", str(tmp_path / "s")
+        )
+    originals = {r.key: r for r in pairs_tool.read_records(prepared)}
+    assert sorted(p.stem for p in (tmp_path / "s").glob("*.json")) == sorted(originals)
+    members = _pair_members(out)
+    assert len(members) == 4
+    for fields in members.values():
+        original = originals[json.loads(fields["meta.json"])["key"]]
+        assert fields["tokens.npy"] == npy_bytes(
+            np.load(io.BytesIO(original.arrays["tokens.npy"])).astype(np.int32)
+        )
+        assert fields["voxels.npy"] == original.arrays["voxels.npy"]
+
+
+def test_a_run_with_fewer_pairs_leaves_none_of_the_earlier_run_s_shards(
+    prepared: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "pairs"
+    _fake_pairs(prepared, out, "--samples-per-shard", "1")
+    assert len(list(out.glob("train-*.tar"))) == 4
+    _fake_pairs(prepared, out, "--samples-per-shard", "1", "--limit", "1")
+    assert [p.name for p in out.glob("train-*.tar")] == ["train-000000.tar"]
+    assert len(_pair_members(out)) == 1
+
+
+def test_pairs_refuse_the_memory_budget_and_keep_max_length_for_rejected_sequences_too(
+    prepared: Path, tmp_path: Path
+) -> None:
+    with pytest.raises(ValueError, match="max_memory_gb does not price preference pairs"):
+        MeshDataModule(train=str(prepared), pairs=True, max_memory_gb=1.0)
+
+    def running_on(tokens: np.ndarray) -> np.ndarray:  # no EOS, and 40 rows longer
+        return np.concatenate([tokens[:-1], np.repeat(tokens[1:2], 40, axis=0)])
+
+    out = tmp_path / "long_rejected"
+    _fake_pairs(prepared, out, broken=running_on)
+    chosen = {
+        r.key: len(np.load(io.BytesIO(r.arrays["tokens.npy"]))) for r in pairs_tool.read_records(prepared)
+    }
+    longest = max(chosen.values())  # every chosen sequence fits; a rejected one only if 39 rows shorter
+    fitting = sum(c + 39 <= longest for c in chosen.values())
+    assert fitting < len(chosen)
+    for max_length, expected in ((None, len(chosen)), (longest, fitting), (longest + 39, len(chosen))):
+        data = MeshDataModule(train=str(out), pairs=True, num_workers=0, max_length=max_length)
+        data.setup("fit")
+        kept = data.batches("train")
+        assert (0 if kept is None else len(kept.index)) == expected, max_length
+
+
+def test_the_sampling_list_names_each_record_and_predict_reads_its_stored_condition(
+    prepared: Path, tmp_path: Path
+) -> None:
+    """The list ``pairs`` hands to ``mwl predict`` names records (``SHARD.tar:KEY``); predict
+    conditions each on the record's stored voxels and points, the condition its pairs carry."""
+    from mwl.predict.inputs import PredictionInputs, ShardRecord, find_inputs
+
+    records = pairs_tool.read_records(prepared)
+    listing = tmp_path / "list.txt"
+    listing.write_text("".join(f"{record.as_input()}\n" for record in records))
     found = find_inputs(str(listing))
-    assert found == sources
-    assert all(source.is_file() for source in found)
+    assert found == [ShardRecord(r.shard.resolve(), r.key) for r in records]
+    inputs = PredictionInputs(found, [r.key for r in records], range(len(found)), 32, 64, batch_size=4)
+    for position, record in enumerate(records):
+        item = inputs.condition(position)
+        stored = {k: np.load(io.BytesIO(record.arrays[f"{k}.npy"])) for k in ("voxels", "points")}
+        assert item.error is None and item.kind == "record"
+        assert np.array_equal(item.voxels, stored["voxels"])
+        assert np.array_equal(item.points, stored["points"][:64].astype(np.float32))
+    missing = PredictionInputs([ShardRecord(records[0].shard, "nope")], ["nope"], [0], 32, 64, batch_size=1)
+    error = missing.condition(0).error
+    assert str(records[0].shard) in error and "'nope'" in error
 
 
 def test_pair_batches_hold_chosen_then_rejected_with_one_condition(pair_shards: Path) -> None:

@@ -15,7 +15,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from mwl.batch import MeshBatch
 from mwl.data.batching import CostModel, collate, collate_pairs, deal_batches, pack_batches
-from mwl.data.shards import DamagedRecord, ShardIndex, _load_npy, _ShardFiles, check_crc32
+from mwl.data.shards import DamagedRecord, ShardIndex, _ShardFiles, read_arrays
 from mwl.schema import ARRAY_FIELDS, FIELDS, MESH_FIELDS, PAIR_FIELDS, npy_shape
 
 # Each worker loads its own slice of this rank's batch plan, so the length Lightning warns about is exact.
@@ -62,6 +62,30 @@ def draw_points(points: np.ndarray, count: int, shuffle: bool, rng: np.random.Ge
     repeats when ``P < count``) for training, else the first ``count``."""
     pick = rng.choice(len(points), count, replace=len(points) < count)
     return points[np.sort(pick)] if shuffle else points[:count]
+
+
+def pair_rows(index: ShardIndex, files: _ShardFiles | None = None) -> np.ndarray:
+    """(N,) ``max(chosen rows, rejected rows)`` of every preference pair of ``index`` (the rejected
+    rows from its ``.npy`` header); ``ValueError`` naming a record that holds no rejected sequence."""
+    import io
+
+    column = ARRAY_FIELDS.index(PAIR_FIELDS[0])
+    missing = np.flatnonzero(index.offsets[:, column] < 0)
+    if len(missing):
+        first = f"{index.paths[index.shard[missing[0]]]}:{index.keys[missing[0]]}"
+        raise ValueError(
+            f"data.pairs needs preference pairs, but {len(missing)} samples have no rejected sequence"
+            f" (e.g. {first}); make them with `mwl-data pairs`"
+        )
+    files = files or _ShardFiles(index.paths)
+    rejected = np.array(
+        [
+            npy_shape(io.BytesIO(files.read(int(shard), int(offset), 256)), "rejected.npy")[0]
+            for shard, offset in zip(index.shard, index.offsets[:, column], strict=True)
+        ],
+        dtype=np.int64,
+    )
+    return np.maximum(index.lengths, rejected)
 
 
 class ShardBatches(IterableDataset):
@@ -129,25 +153,8 @@ class ShardBatches(IterableDataset):
         return pack_batches(self.lengths, epoch=epoch, **self.plan_args)
 
     def _pair_lengths(self) -> np.ndarray:
-        """``2 * max(chosen, rejected)`` rows of every pair (the rejected rows from its ``.npy`` header)."""
-        column = ARRAY_FIELDS.index(PAIR_FIELDS[0])
-        missing = np.flatnonzero(self.index.offsets[:, column] < 0)
-        if len(missing):
-            first = f"{self.index.paths[self.index.shard[missing[0]]]}:{self.index.keys[missing[0]]}"
-            raise ValueError(
-                f"data.pairs needs preference pairs, but {len(missing)} samples have no rejected sequence"
-                f" (e.g. {first}); make them with `mwl-data pairs`"
-            )
-        import io
-
-        rejected = np.array(
-            [
-                npy_shape(io.BytesIO(self.files.read(int(shard), int(offset), 256)), "rejected.npy")[0]
-                for shard, offset in zip(self.index.shard, self.index.offsets[:, column], strict=True)
-            ],
-            dtype=np.int64,
-        )
-        return 2 * np.maximum(self.index.lengths, rejected)
+        """``2 * max(chosen, rejected)`` rows of every pair: what it occupies in the padded batch."""
+        return 2 * pair_rows(self.index, self.files)
 
     def rank_batches(self, epoch: int) -> list[np.ndarray]:
         """This rank's batches (sample rows) for ``epoch``, before skipping."""
@@ -174,17 +181,7 @@ class ShardBatches(IterableDataset):
 
     def _read(self, row: int, fields: Sequence[str]) -> dict[str, np.ndarray]:
         """The arrays ``fields`` (members of ``ARRAY_FIELDS``) of sample ``row``, by name stem."""
-        index = self.index
-        name = f"{index.paths[index.shard[row]]}:{index.keys[row]}"
-        columns = [ARRAY_FIELDS.index(field) for field in fields]
-        arrays = {}
-        for field, i in zip(fields, columns, strict=True):
-            data = self.files.read(
-                int(index.shard[row]), int(index.offsets[row, i]), int(index.sizes[row, i])
-            )
-            check_crc32(data, int(index.crc32[row, i]), f"{name}.{field}")
-            arrays[field.split(".")[0]] = _load_npy(data, f"{name}.{field}")
-        return arrays
+        return read_arrays(self.files, self.index, row, fields)
 
     def _load_intact(self, rows: np.ndarray) -> list[dict[str, np.ndarray]]:
         """The samples of ``rows``, leaving out (with a warning naming it) any whose bytes fail

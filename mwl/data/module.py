@@ -20,6 +20,7 @@ from mwl.data.loading import (
     OnlineAugmentation,
     ShardBatches,
     _PositionedLoader,
+    pair_rows,
     worker_context,
 )
 from mwl.data.shards import (
@@ -118,6 +119,11 @@ class MeshDataModule(L.LightningDataModule):
         super().__init__()
         if pairs and stream:
             raise ValueError("data.pairs reads pairs by offset: it cannot be combined with data.stream")
+        if pairs and max_memory_gb is not None:
+            raise ValueError(
+                "data.max_memory_gb does not price preference pairs (a chosen and a rejected sequence"
+                " a pair, and the frozen reference's forward besides): budget them with data.max_tokens"
+            )
         if augment_rotation not in ROTATIONS:
             raise ValueError(f"augment_rotation must be one of {ROTATIONS}, got {augment_rotation!r}")
         if not 0 < augment_scale[0] <= augment_scale[1]:
@@ -245,6 +251,8 @@ class MeshDataModule(L.LightningDataModule):
         augmentation = self._augmentation(index.paths[0]) if split == "train" else None
         cost = self._budget()
         pairs = self.pairs and split == "train"
+        if pairs and self.max_length is not None:  # the index kept chosen sequences that fit; rejected too
+            index = index.subset(np.flatnonzero(pair_rows(index) <= self.max_length))
         dataset = ShardBatches(
             index,
             shuffle=self.shuffle and split == "train",

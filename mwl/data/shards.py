@@ -251,6 +251,33 @@ class _ShardFiles:
         self.__init__(state["paths"])
 
 
+def read_arrays(
+    files: _ShardFiles, index: ShardIndex, row: int, fields: Sequence[str]
+) -> dict[str, np.ndarray]:
+    """The arrays ``fields`` (members of ``ARRAY_FIELDS``) of sample ``row`` of ``index``, by
+    name stem, each checked against its CRC-32 (``DamagedRecord`` naming it when it differs)."""
+    name = f"{index.paths[index.shard[row]]}:{index.keys[row]}"
+    arrays = {}
+    for field in fields:
+        column = ARRAY_FIELDS.index(field)
+        data = files.read(
+            int(index.shard[row]), int(index.offsets[row, column]), int(index.sizes[row, column])
+        )
+        check_crc32(data, int(index.crc32[row, column]), f"{name}.{field}")
+        arrays[field.split(".")[0]] = _load_npy(data, f"{name}.{field}")
+    return arrays
+
+
+def read_record(shard: str | Path, key: str, fields: Sequence[str]) -> dict[str, np.ndarray]:
+    """The arrays ``fields`` of the record ``key`` of one shard (``ValueError`` naming the shard
+    when it holds no such record)."""
+    index = ShardIndex.build([Path(shard)])
+    rows = np.flatnonzero(index.keys == key)
+    if not len(rows):
+        raise ValueError(f"{shard}: no record {key!r}")
+    return read_arrays(_ShardFiles(index.paths), index, int(rows[0]), fields)
+
+
 class DamagedRecord(ValueError):
     """A record member whose bytes no longer match the CRC-32 its record table holds."""
 

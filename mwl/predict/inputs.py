@@ -28,17 +28,57 @@ INPUT_SUFFIXES = tuple(sorted(set(MESH_SUFFIXES) | set(POINT_SUFFIXES)))
 warnings.filterwarnings("ignore", message=r"Couldn't infer the batch indices fetched from your dataloader")
 
 
-def find_inputs(spec: str | Sequence[str]) -> list[Path]:
-    """Input files named by ``spec``: files, folders (searched recursively), globs, or ``.txt`` lists of these.
+@dataclass(frozen=True)
+class ShardRecord:
+    """One record of a prepared shard as a prediction input, named ``SHARD.tar:KEY`` (a shard
+    named alone stands for all its records). It is conditioned on its stored voxels and points,
+    the condition training saw, in the prepared frame (normalised, turned to +Y, augmented as
+    stored), and its output is written in that frame. Named by its key."""
+
+    shard: Path
+    key: str
+
+    @property
+    def stem(self) -> str:  # what input_names names an input by
+        return self.key
+
+    @property
+    def suffix(self) -> str:
+        return ".tar"
+
+    def __str__(self) -> str:
+        return f"{self.shard}:{self.key}"
+
+
+def _shard_records(item: str) -> list[ShardRecord] | None:
+    """The records ``item`` names (``SHARD.tar:KEY``, or ``SHARD.tar`` for all of them); None when
+    it names no shard."""
+    shard, _, key = item.rpartition(":") if ".tar:" in item else (item, "", "")
+    path = Path(shard)
+    if path.suffix != ".tar" or not path.is_file():
+        return None
+    if key:
+        return [ShardRecord(path.resolve(), key)]
+    from mwl.schema import shard_table
+
+    return [ShardRecord(path.resolve(), k) for k in shard_table(path).keys]
+
+
+def find_inputs(spec: str | Sequence[str]) -> list[Path | ShardRecord]:
+    """Inputs named by ``spec``: files, folders (searched recursively), globs, records of prepared
+    shards (``SHARD.tar:KEY``, or ``SHARD.tar`` for all its records), or ``.txt`` lists of these.
 
     Only files with a mesh or point-cloud suffix are taken from folders and globs;
     a named file is taken as is (a bad one is reported when it is read).
     """
     items = [spec] if isinstance(spec, str | os.PathLike) else list(spec)
-    found: list[Path] = []
+    found: list[Path | ShardRecord] = []
     for item in map(str, items):
         path = Path(item)
-        if path.is_dir():
+        records = _shard_records(item)
+        if records is not None:
+            found += records
+        elif path.is_dir():
             found += sorted(p for p in path.rglob("*") if p.is_file() and p.suffix.lower() in INPUT_SUFFIXES)
         elif path.suffix.lower() == ".txt" and path.is_file() and not _is_point_text(path):
             lines = [line.strip() for line in path.read_text().splitlines()]
@@ -51,7 +91,7 @@ def find_inputs(spec: str | Sequence[str]) -> list[Path]:
             )
         else:
             found.append(path)
-    unique = list(dict.fromkeys(p.resolve() if p.exists() else p for p in found))
+    unique = list(dict.fromkeys(p.resolve() if isinstance(p, Path) and p.exists() else p for p in found))
     return unique
 
 
@@ -66,7 +106,7 @@ def _is_point_text(path: Path) -> bool:
     return len(first) in (3, 6)
 
 
-def input_names(paths: Sequence[Path]) -> list[str]:
+def input_names(paths: Sequence[Path | ShardRecord]) -> list[str]:
     """Output names: the file stem; `stem_suffix` where stems collide, numbered `stem_suffix_N` if that still collides."""
     stems = Counter(p.stem for p in paths)
     base = [f"{p.stem}_{p.suffix.lstrip('.').lower()}" if stems[p.stem] > 1 else p.stem for p in paths]
@@ -155,7 +195,7 @@ class PredictionInputs(IterableDataset):
 
     def __init__(
         self,
-        paths: Sequence[Path],
+        paths: Sequence[Path | ShardRecord],
         names: Sequence[str],
         indices: Sequence[int],
         resolution: int,
@@ -178,6 +218,8 @@ class PredictionInputs(IterableDataset):
         path, index = self.paths[position], self.indices[position]
         item = PredictItem(index=index, name=self.names[position], path=str(path))
         rng = np.random.default_rng(input_seed(self.seed, self.names[position]))
+        if isinstance(path, ShardRecord):
+            return self.stored_condition(item, path, rng)
         try:
             item.kind, data, faces = read_input(path)
             item.source, item.source_faces = data, faces
@@ -194,6 +236,28 @@ class PredictionInputs(IterableDataset):
             condition.points,
             condition.normalization,
         )
+        return item
+
+    def stored_condition(
+        self, item: PredictItem, record: ShardRecord, rng: np.random.Generator
+    ) -> PredictItem:
+        """``item`` conditioned on ``record``'s stored voxels and its first ``num_points`` stored
+        points (drawn with repeats when it has fewer), as the evaluation loader reads them; the
+        stored points stand in for the input surface, in the prepared frame."""
+        from mwl.data.loading import draw_points
+        from mwl.data.shards import read_record
+
+        item.kind = "record"
+        try:
+            arrays = read_record(record.shard, record.key, ("voxels.npy", "points.npy"))
+        except (OSError, ValueError) as error:
+            item.error = f"{record}: {error}"
+            return item
+        points = arrays["points"].astype(np.float32)  # (P, 6)
+        item.voxels = arrays["voxels"]
+        item.points = draw_points(points, self.num_points, len(points) < self.num_points, rng)
+        item.source, item.source_faces = points, None
+        item.normalization = Normalization((0.0, 0.0, 0.0), 1.0)
         return item
 
     def __iter__(self) -> Iterator[PredictBatch]:

@@ -276,7 +276,7 @@ class MeshPredictionWriter(BasePredictionWriter):
             )
         reference = input_reference(item, self.metrics_preset, self.sampling.seed)
         result = evaluate_meshes(vertices, faces, reference=reference)
-        if item.kind == "points":
+        if item.kind in ("points", "record"):
             result["reference"] = f"input points ({len(reference.points)})"
         return result
 
