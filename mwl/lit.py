@@ -100,8 +100,11 @@ class MeshWeaverModule(L.LightningModule):
             arch = ModelConfig.from_dict(start.model) if start is not None else ModelConfig.preset("tiny")
         self.save_hyperparameters()
         self.hparams["init_weights"] = None  # the weights travel in the checkpoint itself
-        if preference is not None and preference.reference is None:  # a resumed run finds it again
-            preference = replace(preference, reference=str(init_weights))
+        if preference is not None:  # a resumed run finds it again, from any working directory
+            reference = preference.reference or str(init_weights)
+            if Path(reference).exists():
+                reference = str(Path(reference).resolve())
+            preference = replace(preference, reference=reference)
         self.preference = preference
         self.hparams["preference"] = None if preference is None else asdict(preference)
         self._reference: list[torch.nn.Module] = []  # the frozen reference, built on first use

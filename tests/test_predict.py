@@ -404,3 +404,35 @@ def test_paper_protocol_samples_and_decodes_as_the_paper(caplog):
     )
     with pytest.raises(ValueError, match="protocol must be one of"):
         MeshPredictionWriter("unused", protocol="bpt")
+
+
+def test_records_of_prepared_shards_are_inputs_written_in_the_prepared_frame(tmp_path: Path) -> None:
+    """``SHARD.tar`` as ``--data.predict``: every record an input named by its key, conditioned on
+    its stored arrays; the echo of its stored tokens comes out as those tokens decode, unmoved."""
+    import trimesh
+
+    from data_tools.cli import main as mwl_data
+    from mwl.data.streaming import stream_records
+    from mwl.predict.writer import decode_mesh
+    from mwl.schema import FIELDS
+
+    sources = tmp_path / "sources"
+    sources.mkdir()
+    for i, (vertices, faces) in enumerate(small_meshes(2, seed=3)):
+        trimesh.Trimesh(vertices * 5.0 + 3.0, faces, process=False).export(sources / f"m{i}.obj")
+    argv = ["prepare", str(sources), str(tmp_path / "shards"), "--tokenizer-partition", "4,8"]
+    argv += ["--points", "128", "--val-fraction", "0", "--min-faces", "4", "--quiet", "--workers", "0"]
+    assert mwl_data(argv) == 0
+    shard = tmp_path / "shards" / "train-000000.tar"
+    stored = {key: record for key, record in stream_records(str(shard), FIELDS)}
+    module = EchoModule({key: r["tokens"].astype(np.int64) for key, r in stored.items()})
+    out = tmp_path / "out"
+    writer = predict(module, shard, out, sampling=SamplingConfig(temperature=0.0), rewind=False)
+    assert sorted(r["name"] for r in writer.written) == sorted(stored) and not writer.failed
+    for key, arrays in stored.items():
+        record = json.loads((out / f"{key}.json").read_text())
+        assert record["kind"] == "record" and record["input"] == f"{shard.resolve()}:{key}"
+        expected, faces, _, _ = decode_mesh(module.tokenizer, arrays["tokens"].astype(np.int64))
+        vertices, written_faces = load_mesh(out / f"{key}.obj")
+        assert len(written_faces) == len(faces) > 0
+        assert np.allclose(np.sort(vertices, axis=0), np.sort(expected, axis=0), atol=1e-5)

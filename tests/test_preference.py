@@ -462,6 +462,19 @@ def test_dpo_training_moves_the_policy_toward_the_chosen_and_keeps_the_reference
     assert again.preference == module.preference
 
 
+def test_a_relative_reference_is_kept_as_an_absolute_path(
+    tmp_path: Path, prepared: Path, monkeypatch
+) -> None:
+    """So that ``--ckpt_path`` resumes against the same reference from any working directory."""
+    reference_path = _checkpoint(tmp_path, prepared)
+    monkeypatch.chdir(reference_path.parent)
+    for given in ({"init_weights": reference_path.name}, {"preference": {"reference": reference_path.name}}):
+        preference = PreferenceConfig(**given.get("preference", {}))
+        module = MeshWeaverModule(init_weights=given.get("init_weights"), preference=preference)
+        assert module.preference.reference == str(reference_path.resolve())
+        assert module.hparams["preference"]["reference"] == str(reference_path.resolve())
+
+
 def test_preference_and_pairs_must_come_together(tmp_path: Path, prepared: Path, pair_shards: Path) -> None:
     with pytest.raises(ValueError, match="reference"):
         MeshWeaverModule(preference=PreferenceConfig())
