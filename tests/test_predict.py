@@ -105,6 +105,55 @@ def test_find_inputs_and_names(tmp_path: Path) -> None:
     ]
 
 
+def test_names_never_repeat_and_a_run_s_outputs_are_not_its_inputs(tmp_path: Path) -> None:
+    # a file whose stem is the number another input would get: each keeps an output of its own
+    names = input_names([Path("x/a.obj"), Path("y/a.obj"), Path("a_obj_0.obj")])
+    assert names == ["a_obj_1", "a_obj_2", "a_obj_0"]
+    folder = tmp_path / "scans"
+    write_inputs(folder)
+    save_mesh(folder / "predictions" / "part0.obj", *small_meshes(1)[0])  # an earlier run's output
+    everything = find_inputs(str(folder))
+    assert "predictions" in {p.parent.name for p in everything}
+    found = find_inputs(str(folder), exclude=folder / "predictions")
+    assert sorted(p.name for p in found) == sorted(p.name for p in everything if p.parent == folder)
+    assert find_inputs(f"{folder}/*.obj", exclude=folder / "predictions") == sorted(folder.glob("*.obj"))
+
+
+def test_a_missing_input_and_a_long_ply_header_are_read_as_they_are(tmp_path: Path) -> None:
+    from mwl.predict.inputs import PredictionInputs, is_point_cloud
+
+    gone = PredictionInputs([tmp_path / "gone.ply"], ["gone"], [0], 32, 64, batch_size=1).condition(0)
+    assert gone.error is not None and "gone.ply" in gone.error  # skipped with its reason, no crash
+    vertices, faces = small_meshes(1)[0]
+    mesh = tmp_path / "commented.ply"
+    save_mesh(mesh, vertices, faces)
+    text = mesh.read_bytes()
+    header_end = text.index(b"\n") + 1  # after "ply": a comment longer than any fixed read
+    mesh.write_bytes(text[:header_end] + b"comment " + b"x" * 5000 + b"\n" + text[header_end:])
+    assert not is_point_cloud(mesh)
+    item = PredictionInputs([mesh], ["commented"], [0], 32, 64, batch_size=1).condition(0)
+    assert item.error is None and item.kind == "mesh"
+
+
+def test_records_of_another_tokenizer_are_refused(tmp_path: Path) -> None:
+    from data_tools.cli import main as mwl_data
+    from mwl.predict.inputs import prediction_loader
+
+    sources = tmp_path / "sources"
+    sources.mkdir()
+    save_mesh(sources / "part0.obj", *small_meshes(1)[0])
+    argv = ["prepare", str(sources), str(tmp_path / "shards"), "--tokenizer-partition", "4,8"]
+    argv += ["--points", "64", "--val-fraction", "0", "--min-faces", "4", "--quiet", "--workers", "0"]
+    assert mwl_data(argv) == 0
+    shard = str(tmp_path / "shards" / "train-000000.tar")
+    own = ModelConfig.preset("tiny", partition=PARTITION).tokenizer().config()
+    other = ModelConfig.preset("tiny", partition=[8, 8]).tokenizer().config()
+    common = dict(resolution=32, num_points=64, num_workers=0, batch_size=1)
+    assert len(prediction_loader(shard, tokenizer=own, **common).dataset.paths) == 1
+    with pytest.raises(ValueError, match="tokenized with"):
+        prediction_loader(shard, tokenizer=other, **common)
+
+
 @pytest.mark.slow
 def test_writer_outputs_in_input_frame_and_skips_bad_and_finished(tmp_path: Path, umask: int) -> None:
     meshes = write_inputs(tmp_path / "in")

@@ -64,14 +64,16 @@ def _shard_records(item: str) -> list[ShardRecord] | None:
     return [ShardRecord(path.resolve(), k) for k in shard_table(path).keys]
 
 
-def find_inputs(spec: str | Sequence[str]) -> list[Path | ShardRecord]:
+def find_inputs(spec: str | Sequence[str], exclude: Path | None = None) -> list[Path | ShardRecord]:
     """Inputs named by ``spec``: files, folders (searched recursively), globs, records of prepared
     shards (``SHARD.tar:KEY``, or ``SHARD.tar`` for all its records), or ``.txt`` lists of these.
 
-    Only files with a mesh or point-cloud suffix are taken from folders and globs;
-    a named file is taken as is (a bad one is reported when it is read).
+    Only files with a mesh or point-cloud suffix are taken from folders and globs, and none inside
+    ``exclude`` (the outputs' folder: a run over ``.`` must not take its own outputs for inputs
+    when it is run again); a named file is taken as is (a bad one is reported when it is read).
     """
     items = [spec] if isinstance(spec, str | os.PathLike) else list(spec)
+    outside = _outside(exclude)
     found: list[Path | ShardRecord] = []
     for item in map(str, items):
         path = Path(item)
@@ -79,20 +81,34 @@ def find_inputs(spec: str | Sequence[str]) -> list[Path | ShardRecord]:
         if records is not None:
             found += records
         elif path.is_dir():
-            found += sorted(p for p in path.rglob("*") if p.is_file() and p.suffix.lower() in INPUT_SUFFIXES)
+            found += sorted(
+                p
+                for p in path.rglob("*")
+                if p.is_file() and p.suffix.lower() in INPUT_SUFFIXES and outside(p)
+            )
         elif path.suffix.lower() == ".txt" and path.is_file() and not _is_point_text(path):
             lines = [line.strip() for line in path.read_text().splitlines()]
             found += find_inputs(
-                [str(path.parent / line) for line in lines if line and not line.startswith("#")]
+                [str(path.parent / line) for line in lines if line and not line.startswith("#")], exclude
             )
         elif glob.has_magic(item):
             found += sorted(
-                Path(p) for p in glob.glob(item, recursive=True) if Path(p).suffix.lower() in INPUT_SUFFIXES
+                Path(p)
+                for p in glob.glob(item, recursive=True)
+                if Path(p).suffix.lower() in INPUT_SUFFIXES and outside(Path(p))
             )
         else:
             found.append(path)
     unique = list(dict.fromkeys(p.resolve() if isinstance(p, Path) and p.exists() else p for p in found))
     return unique
+
+
+def _outside(folder: Path | None) -> Callable[[Path], bool]:
+    """Whether a found file lies outside ``folder`` (always, without one)."""
+    if folder is None:
+        return lambda path: True
+    root = folder.resolve()
+    return lambda path: root not in path.resolve().parents
 
 
 def _is_point_text(path: Path) -> bool:
@@ -107,14 +123,22 @@ def _is_point_text(path: Path) -> bool:
 
 
 def input_names(paths: Sequence[Path | ShardRecord]) -> list[str]:
-    """Output names: the file stem; `stem_suffix` where stems collide, numbered `stem_suffix_N` if that still collides."""
+    """Output names: the file stem; `stem_suffix` where stems collide, numbered `stem_suffix_N` if
+    that still collides. A number is never one another input's name already is (``a_obj_0`` as a
+    file of its own), so no two inputs share an output."""
     stems = Counter(p.stem for p in paths)
     base = [f"{p.stem}_{p.suffix.lstrip('.').lower()}" if stems[p.stem] > 1 else p.stem for p in paths]
-    repeats, seen = Counter(base), Counter()
-    names = []
+    repeats = Counter(base)
+    taken = {name for name in base if repeats[name] == 1}
+    names, number = [], Counter()
     for name in base:  # same stem and suffix in different folders: number them
-        names.append(f"{name}_{seen[name]}" if repeats[name] > 1 else name)
-        seen[name] += 1
+        if repeats[name] > 1:
+            while f"{name}_{number[name]}" in taken:
+                number[name] += 1
+            numbered = f"{name}_{number[name]}"
+            taken.add(numbered)
+            name = numbered
+        names.append(name)
     return names
 
 
@@ -125,8 +149,11 @@ def is_point_cloud(path: Path) -> bool:
         return True
     if suffix != ".ply":
         return False
-    with open(path, "rb") as handle:
-        header = handle.read(4096).split(b"end_header")[0]
+    header = b""
+    with open(path, "rb") as handle:  # the whole header, however long its comments
+        while b"end_header" not in header and (chunk := handle.read(65536)):
+            header += chunk
+    header = header.split(b"end_header")[0]
     return b"element face 0" in header or b"element face" not in header
 
 
@@ -227,7 +254,7 @@ class PredictionInputs(IterableDataset):
                 condition = condition_from_points(data, self.resolution, self.num_points, rng)
             else:
                 condition = condition_from_mesh(data, faces, self.resolution, self.num_points, rng)
-        except ValueError as error:
+        except (ValueError, OSError) as error:  # a bad file, or a missing or unreadable one
             message = str(error)
             item.error = message if str(path) in message else f"{path}: {message}"
             return item
@@ -281,13 +308,22 @@ def prediction_loader(
     world_size: int = 1,
     rank: int = 0,
     is_done: Callable[[str], bool] | None = None,
+    tokenizer: dict | None = None,
+    exclude: Path | None = None,
 ) -> DataLoader:
     """The DataLoader of ``mwl predict``: this rank's inputs (input ``i`` goes to rank
     ``i % world_size``) without those ``is_done`` reports finished, in batches of ``batch_size``,
-    conditioned at ``resolution`` with ``num_points`` points from the input's own ``seed`` stream."""
-    paths = find_inputs(spec)
+    conditioned at ``resolution`` with ``num_points`` points from the input's own ``seed`` stream.
+    Records of shards made with another ``tokenizer`` than the model's are refused; folders and
+    globs skip what lies in ``exclude`` (the outputs' folder)."""
+    paths = find_inputs(spec, exclude)
     if not paths:
         raise ValueError(f"no prediction inputs found in {spec}")
+    shards = sorted({str(p.shard) for p in paths if isinstance(p, ShardRecord)})
+    if shards and tokenizer is not None:  # stored voxels and cells are the shard's grid, not the model's
+        from mwl.data.shards import check_tokenizer
+
+        check_tokenizer(shards, tokenizer)
     names = input_names(paths)
     pending = [i for i in range(len(paths)) if not (is_done is not None and is_done(names[i]))]
     if len(pending) < len(paths) and rank == 0:
