@@ -65,7 +65,8 @@ def _results(sources: list[Source], first: int, workers: int, config: dict, time
     ``workers == 0`` runs in this process (for debugging). Otherwise each file is
     handled in a worker process, so a crash or an out-of-memory kill on one file
     costs that file only: it is dropped with reason ``timeout`` after ``timeout``
-    seconds, like a file that takes too long, and the pool replaces the worker.
+    seconds, like a file that takes too long. The pool is then started anew, so a worker still
+    stuck on that file holds up none of the files after it.
     """
     if first >= len(sources):
         return  # nothing to do: no pool, no tokenizer, no worker imports for a run that only re-reads
@@ -79,24 +80,42 @@ def _results(sources: list[Source], first: int, workers: int, config: dict, time
     workers = min(workers, len(sources) - first)
     preload()
     window = 4 * workers  # bounded memory: at most this many finished-but-unwritten sources
-    with multiprocessing.get_context("fork").Pool(
-        workers, init_worker, (config,), maxtasksperchild=200
-    ) as pool:
+
+    def start_pool():
+        return multiprocessing.get_context("fork").Pool(workers, init_worker, (config,), maxtasksperchild=200)
+
+    def submit(pool, position: int):
+        return position, pool.apply_async(safe_process, (position, sources[position]))
+
+    pool = start_pool()
+    try:
         pending: deque = deque()
         index = first
         while index < len(sources) or pending:
             while index < len(sources) and len(pending) < window:
-                pending.append((index, pool.apply_async(safe_process, (index, sources[index]))))
+                pending.append(submit(pool, index))
                 index += 1
             position, result = pending.popleft()
             try:
                 yield result.get(timeout=timeout)
             except multiprocessing.TimeoutError:
+                # the worker may still be busy with the file (hung rather than crashed): a new pool,
+                # so that the sources queued behind it are not timed out in its place
+                pool.terminate()
+                pool.join()
+                pool = start_pool()
+                pending = deque(
+                    (queued, waiting) if waiting.ready() else submit(pool, queued)
+                    for queued, waiting in pending
+                )
                 entry = new_entry(position, sources[position])
                 message = (
                     f"no result after {timeout:g} s (worker crashed, was killed, or the file is too slow)"
                 )
                 yield mark_dropped(entry, "timeout", message), [], {}
+    finally:
+        pool.terminate()
+        pool.join()
 
 
 def _progress(quiet: bool):
@@ -167,6 +186,18 @@ def _trim_to_stream(
             done[split] = dict(list(done[split].items())[:-1])
 
 
+def _other_layouts(state: Path, suffix: str) -> list[str]:
+    """The part layouts of earlier runs in ``state`` other than this run's (``suffix``: its part
+    suffix): ``"1 part"``, ``"4 parts"``, from their signature files."""
+
+    def parts_of(name: str) -> int:
+        return int(name.rsplit("-of-", 1)[1]) if "-of-" in name else 1
+
+    mine = parts_of(suffix) if suffix else 1
+    found = {parts_of(path.name.removesuffix(".json")) for path in state.glob("signature*.json")}
+    return [f"{n} part{'s' if n > 1 else ''}" for n in sorted(found - {mine})]
+
+
 def _open_run(settings: PrepareSettings, out: Path, current: list[Source], signature: dict) -> Run | None:
     """Start, resume or grow the run in OUT; None if refused (a run with other settings).
 
@@ -184,6 +215,14 @@ def _open_run(settings: PrepareSettings, out: Path, current: list[Source], signa
     signature_path = state / f"signature{suffix}.json"
     order_path = _order_path(state, suffix)
     journal = Journal(state / f"journal{suffix}.jsonl")
+    layouts = _other_layouts(state, suffix)
+    if layouts:
+        log.error(
+            "%s holds a run split into another number of parts (%s); its shards would be taken for"
+            " this run's or overwritten: use another OUT",
+            out, ", ".join(layouts),
+        )  # fmt: skip
+        return None
     if signature_path.exists() and json.loads(signature_path.read_text()) != signature:
         if not settings.overwrite:
             log.error(
@@ -191,6 +230,7 @@ def _open_run(settings: PrepareSettings, out: Path, current: list[Source], signa
                 out,
             )
             return None
+    if settings.overwrite:  # rebuilt from the sources as they are now, whatever the earlier run was
         remove_shards(out, *parts)
         journal.path.unlink(missing_ok=True)
         order_path.unlink(missing_ok=True)
@@ -201,10 +241,13 @@ def _open_run(settings: PrepareSettings, out: Path, current: list[Source], signa
     done = {s: finished_shards(out, s, *parts) for s in SPLITS}
     entries = journal.read(previous)
     present = set(current)
-    if any(source not in present for source in previous[len(entries) :]):
+    point = resume_point(entries, {s: sum(done[s].values()) for s in SPLITS})
+    # the sources from the resume point on are processed again: if one has left the input, the
+    # stream of records the finished shards were cut from changes
+    if any(source not in present for source in previous[point:]):
         entries, done = _trim_to_stream(entries, done, out)
     else:
-        entries = entries[: resume_point(entries, {s: sum(done[s].values()) for s in SPLITS})]
+        entries = entries[:point]
     kept = previous[: len(entries)]
     planned = [source for source in previous[len(entries) :] if source in present]
     known = set(kept) | set(planned)

@@ -412,3 +412,92 @@ def test_list_sources_and_merge_refuses_missing_parts(tmp_path):
     out.mkdir()
     (out / "stats.part-00001-of-00002.json").write_text("{}")
     assert _call(merge_stats, out) == 1  # part 0 missing
+
+
+def test_a_hanging_file_costs_only_itself(corpus, tmp_path, monkeypatch):
+    """A worker stuck on one file (it never returns): the files queued behind it in the same
+    worker are not timed out with it (they were, all of them, before the pool was restarted)."""
+    import shutil
+    import time
+
+    folder = tmp_path / "in"
+    folder.mkdir()
+    for mesh in sorted((corpus / "meshes").glob("*.obj"))[:3]:
+        shutil.copy(mesh, folder / mesh.name)
+    first = sorted(folder.glob("*.obj"))[0].name
+    real = prepare_worker.process_source
+
+    def hanging(index, source):
+        if source.path.endswith(first):
+            time.sleep(600)
+        return real(index, source)
+
+    monkeypatch.setattr(prepare_worker, "process_source", hanging)
+    argv = ["--points", "16", "--timeout", "3", "--workers", "1", "--val-fraction", "0", "--quiet"]
+    assert _call(prepare, folder, tmp_path / "out", *argv) == 0
+    stats = json.loads((tmp_path / "out" / "stats.json").read_text())
+    assert stats["sources"]["dropped_by_reason"] == {"timeout": 1} and stats["samples"]["total"] == 2
+
+
+def test_overwrite_rebuilds_and_another_part_layout_is_refused(corpus, tmp_path, caplog):
+    import shutil
+
+    folder = tmp_path / "in"
+    folder.mkdir()
+    meshes = sorted((corpus / "meshes").glob("*.obj"))[:3]
+    for mesh in meshes:
+        shutil.copy(mesh, folder / mesh.name)
+    out = tmp_path / "out"
+    argv = ["--points", "16", "--val-fraction", "0", "--quiet"]
+    assert _call(prepare, folder, out, *argv) == 0
+    (folder / meshes[0].name).unlink()  # e.g. withdrawn for its licence
+    assert _call(prepare, folder, out, *argv) == 0  # kept, and reported
+    assert json.loads((out / "stats.json").read_text())["samples"]["total"] == 3
+    assert _call(prepare, folder, out, *argv, "--overwrite") == 0  # the same settings: rebuilt all the same
+    stats = json.loads((out / "stats.json").read_text())
+    assert stats["samples"]["total"] == 2 and not stats.get("removed_sources")
+    # a two-part job into the same OUT would take the one-part run's shards for its own
+    assert _call(prepare, folder, out, *argv, "--shard-index", "0", "--num-shards", "2") == 2
+    assert "another number of parts (1 part)" in caplog.text
+
+
+def test_a_source_that_leaves_after_a_kill_leaves_no_record_and_costs_no_other(tmp_path, monkeypatch):
+    """Killed with sources journaled past the resume point, one of them with its record in a
+    finished shard of the other split, then those removed from the input: the resumed run holds
+    exactly the records of the sources journaled ok (before the fix a later val source's record
+    was skipped as if written, and the removed one's stayed)."""
+    from data_tools.journal import resume_point
+    from data_tools.shards import finished_shards
+    from mwl.schema import SPLITS
+
+    folder = tmp_path / "in"  # 12 solids: the splits interleave so that the kill below comes
+    assert _call(synth, folder, "--count", "12", "--seed", "1", "--quiet") == 0
+    argv = ["--points", "16", "--samples-per-shard", "2", "--val-fraction", "0.5", "--quiet"]
+    out = tmp_path / "out"
+    real_write = ShardWriter.write
+    opened_with = {}  # val shards finished when the open train shard was started
+
+    def interrupting_write(self, record):  # in a train shard begun before the last val shard finished
+        finished_val = len(list(out.glob("val-*.tar")))
+        if self.split == "train" and self._in_shard == 0:
+            opened_with["val"] = finished_val
+        elif self.split == "train" and finished_val > opened_with["val"]:
+            raise KeyboardInterrupt
+        real_write(self, record)
+
+    monkeypatch.setattr(ShardWriter, "write", interrupting_write)
+    with pytest.raises(KeyboardInterrupt):
+        _call(prepare, folder, out, *argv)
+    monkeypatch.setattr(ShardWriter, "write", real_write)
+    journal = [json.loads(line) for line in (out / ".prepare" / "journal.jsonl").read_text().splitlines()]
+    done = {s: sum(finished_shards(out, s, 0, 1).values()) for s in SPLITS}
+    point = resume_point(journal, done)
+    redone = [Path(e["source"]) for e in journal[point:] if e["status"] == "ok"]
+    assert redone and done["val"] > 0
+    for source in redone:
+        source.unlink()
+    assert _call(prepare, folder, out, *argv) == 0
+    journal = [json.loads(line) for line in (out / ".prepare" / "journal.jsonl").read_text().splitlines()]
+    expected = sorted(s["key"] for e in journal if e["status"] == "ok" for s in e["samples"])
+    stored = sorted(r["__key__"] for split in SPLITS for r in _records(out, split))
+    assert stored == expected
