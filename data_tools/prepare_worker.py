@@ -200,13 +200,23 @@ def shape_hash(vertices: np.ndarray, faces: np.ndarray) -> str:
     return hashlib.sha1(np.concatenate([[len(faces)], figures]).astype("<i8").tobytes()).hexdigest()
 
 
+def record_stem(entry: dict) -> str:
+    """The first part of a source's record keys: its content hash, and with manifest options
+    (an up axis, a split, ...) a hash of both, so that the same bytes under other options (a file
+    listed twice, a row whose up axis changed) never give two records one key."""
+    if not entry.get("options"):
+        return entry["hash"][:16]
+    options = json.dumps(entry["options"], sort_keys=True)
+    return hashlib.sha1(f"{entry['hash']}\n{options}".encode()).hexdigest()[:16]
+
+
 def _record(
     sample: dict, entry: dict, copy: int, augmentation: Augmentation, normalizations: dict, config: dict
 ):
     """The shard record of one prepared copy and its summary for the journal."""
     from mwl.topology import surface_report
 
-    key = f"{entry['hash'][:16]}_{copy:03d}"
+    key = f"{record_stem(entry)}_{copy:03d}"
     topology = surface_report(sample["vertices"], sample["faces"])
     faces, tokens = int(len(sample["faces"])), int(len(sample["tokens"]))
     summary = {"key": key, "faces": faces, "tokens": tokens, "voxels": int(len(sample["voxels"])), **topology}

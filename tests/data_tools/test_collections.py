@@ -137,6 +137,26 @@ def test_a_manifest_turns_each_source_up_and_sets_split_weight_and_tags(tmp_path
     assert list_sources(jsonl)[0].tags == ("a",)
 
 
+def test_the_same_bytes_under_other_options_give_records_of_their_own_keys(tmp_path):
+    """A file listed twice with other up axes (two records) and a row whose up axis changed
+    (a new source beside the old one's records): every record keeps a key of its own, so a
+    record table never merges two records' members under one key."""
+    from mwl.schema import shard_table
+
+    trimesh.creation.box(extents=(0.2, 0.4, 1.0)).export(tmp_path / "a.obj")
+    (tmp_path / "b.obj").write_bytes((tmp_path / "a.obj").read_bytes())
+    manifest = tmp_path / "collection.csv"
+    manifest.write_text("path,up_axis\na.obj,y\nb.obj,z\n")
+    out = tmp_path / "out"
+    argv = [*FAST, "--val-fraction", "0"]
+    assert _call(prepare, manifest, out, *argv) == 0
+    manifest.write_text("path,up_axis\na.obj,x\nb.obj,z\n")  # a's row changed: a new source
+    assert _call(prepare, manifest, out, *argv) == 0
+    keys = [key for shard in sorted(out.glob("train-*.tar")) for key in shard_table(shard).keys]
+    assert len(keys) == len(set(keys)) == sum(json.loads((out / "index.json").read_text())["train"].values())
+    assert len(keys) == 3
+
+
 @pytest.mark.parametrize(
     ("text", "needle"),
     [
