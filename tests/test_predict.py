@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import stat
+import tarfile
 from collections.abc import Iterator
 from dataclasses import asdict
 from pathlib import Path
@@ -152,6 +153,11 @@ def test_records_of_another_tokenizer_are_refused(tmp_path: Path) -> None:
     assert len(prediction_loader(shard, tokenizer=own, **common).dataset.paths) == 1
     with pytest.raises(ValueError, match="tokenized with"):
         prediction_loader(shard, tokenizer=other, **common)
+    archive = tmp_path / "meshes.tar"  # an archive of meshes is no shard: said, not skipped silently
+    with tarfile.open(archive, "w") as tar:
+        tar.add(sources / "part0.obj", arcname="part0.obj")
+    with pytest.raises(ValueError, match="no records of a prepared shard"):
+        find_inputs(str(archive))
 
 
 @pytest.mark.slow

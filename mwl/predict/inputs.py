@@ -61,7 +61,13 @@ def _shard_records(item: str) -> list[ShardRecord] | None:
         return [ShardRecord(path.resolve(), key)]
     from mwl.schema import shard_table
 
-    return [ShardRecord(path.resolve(), k) for k in shard_table(path).keys]
+    keys = shard_table(path).keys
+    if not keys:
+        raise ValueError(
+            f"{path}: no records of a prepared shard in it (mwl predict reads .tar files as shards;"
+            " unpack an archive of meshes and name the folder)"
+        )
+    return [ShardRecord(path.resolve(), k) for k in keys]
 
 
 def find_inputs(spec: str | Sequence[str], exclude: Path | None = None) -> list[Path | ShardRecord]:
