@@ -175,3 +175,10 @@ def condition_from_points(
     chosen = rng.choice(len(points), size=n_points, replace=len(points) < n_points)
     sampled = np.concatenate([normalized[chosen], normals[chosen]], axis=1).astype(np.float32)
     return Condition(voxels=voxelize_points(normalized, resolution), points=sampled, normalization=transform)
+
+
+def draw_points(points: np.ndarray, count: int, shuffle: bool, rng: np.random.Generator) -> np.ndarray:
+    """``count`` of a sample's stored points ``[P, 6]``: a random subset in stored order (with
+    repeats when ``P < count``) for training, else the first ``count``."""
+    pick = rng.choice(len(points), count, replace=len(points) < count)
+    return points[np.sort(pick)] if shuffle else points[:count]

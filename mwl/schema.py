@@ -283,3 +283,65 @@ def read_records(shard: str | Path) -> ShardTable | None:
 def shard_table(shard: str | Path) -> ShardTable:
     """The record table of ``shard``: from its ``.records.json`` when valid, else by a scan."""
     return read_records(shard) or scan_shard(shard)
+
+
+# --------------------------------------------------------------------------- reading records
+
+
+class DamagedRecord(ValueError):
+    """A record member whose bytes no longer match the CRC-32 its record table holds."""
+
+
+def check_crc32(data: bytes, expected: int, name: str) -> None:
+    """Raise ``DamagedRecord`` naming ``name`` unless the CRC-32 of ``data`` is ``expected`` (-1: unknown)."""
+    if expected >= 0 and zlib.crc32(data) != expected:
+        raise DamagedRecord(
+            f"{name}: its bytes differ from the CRC-32 recorded at prepare time (a damaged copy or bit rot;"
+            " `mwl-data inspect --verify` checks every shard; restore the shard or prepare it again)"
+        )
+
+
+def load_npy(data: bytes, name: str) -> np.ndarray:
+    """One ``.npy`` member's array (``allow_pickle=False``); ``ValueError`` naming ``name``."""
+    try:
+        return np.load(io.BytesIO(data), allow_pickle=False)
+    except ValueError as error:
+        raise ValueError(f"{name}: cannot decode .npy ({error})") from error
+
+
+def decode_members(
+    read, *, offsets: np.ndarray, sizes: np.ndarray, crc32: np.ndarray | None, fields, name: str
+) -> dict[str, np.ndarray]:
+    """The arrays ``fields`` (members of ``ARRAY_FIELDS``) of one record, by name stem: each read
+    with ``read(offset, size) -> bytes`` at the record's ``offsets``/``sizes`` (its row of a record
+    table), checked against its CRC-32 (-1 or no ``crc32``: unknown) and decoded."""
+    arrays = {}
+    for field in fields:
+        column = ARRAY_FIELDS.index(field)
+        data = read(int(offsets[column]), int(sizes[column]))
+        check_crc32(data, -1 if crc32 is None else int(crc32[column]), f"{name}.{field}")
+        arrays[field.split(".")[0]] = load_npy(data, f"{name}.{field}")
+    return arrays
+
+
+def read_record(shard: str | Path, key: str, fields) -> dict[str, np.ndarray]:
+    """The arrays ``fields`` of the record ``key`` of one shard, through its record table
+    (``ValueError`` naming the shard when it holds no such record)."""
+    table = shard_table(shard)
+    if key not in table.keys:
+        raise ValueError(f"{shard}: no record {key!r}")
+    row = table.keys.index(key)
+    with open_binary(shard) as handle:
+
+        def read(offset: int, size: int) -> bytes:
+            handle.seek(offset)
+            return handle.read(size)
+
+        return decode_members(
+            read,
+            offsets=table.offsets[row],
+            sizes=table.sizes[row],
+            crc32=None if table.crc32 is None else table.crc32[row],
+            fields=fields,
+            name=f"{shard}:{key}",
+        )

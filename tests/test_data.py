@@ -299,9 +299,8 @@ def test_record_tables_spare_the_tar_scan_and_stale_ones_are_ignored(tmp_path: P
 def test_a_flipped_bit_is_named_and_its_sample_left_out_of_the_batch(tmp_path: Path) -> None:
     import warnings
 
-    from mwl.data.shards import DamagedRecord
     from mwl.io import write_json
-    from mwl.schema import ARRAY_FIELDS, records_json, records_path, scan_shard
+    from mwl.schema import ARRAY_FIELDS, DamagedRecord, records_json, records_path, scan_shard
 
     root = write_random_shards(tmp_path / "s", {"train": [4]})
     shard = root / "train-000000.tar"

@@ -138,7 +138,6 @@ def test_a_missing_input_and_a_long_ply_header_are_read_as_they_are(tmp_path: Pa
 
 def test_records_of_another_tokenizer_are_refused(tmp_path: Path) -> None:
     from data_tools.cli import main as mwl_data
-    from mwl.predict.inputs import prediction_loader
 
     sources = tmp_path / "sources"
     sources.mkdir()
@@ -147,12 +146,14 @@ def test_records_of_another_tokenizer_are_refused(tmp_path: Path) -> None:
     argv += ["--points", "64", "--val-fraction", "0", "--min-faces", "4", "--quiet", "--workers", "0"]
     assert mwl_data(argv) == 0
     shard = str(tmp_path / "shards" / "train-000000.tar")
-    own = ModelConfig.preset("tiny", partition=PARTITION).tokenizer().config()
-    other = ModelConfig.preset("tiny", partition=[8, 8]).tokenizer().config()
-    common = dict(resolution=32, num_points=64, num_workers=0, batch_size=1)
-    assert len(prediction_loader(shard, tokenizer=own, **common).dataset.paths) == 1
-    with pytest.raises(ValueError, match="tokenized with"):
-        prediction_loader(shard, tokenizer=other, **common)
+    for partition, refused in ((PARTITION, False), ([8, 8], True)):  # the model's grid, then another
+        data = MeshDataModule(predict=shard, num_points=64, num_workers=0)
+        data.attach(ModelConfig.preset("tiny", partition=partition))
+        if refused:
+            with pytest.raises(ValueError, match="tokenized with"):
+                data.predict_dataloader()
+        else:
+            assert len(data.predict_dataloader().dataset.paths) == 1
     archive = tmp_path / "meshes.tar"  # an archive of meshes is no shard: said, not skipped silently
     with tarfile.open(archive, "w") as tar:
         tar.add(sources / "part0.obj", arcname="part0.obj")

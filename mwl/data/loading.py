@@ -15,8 +15,9 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from mwl.batch import MeshBatch
 from mwl.data.batching import CostModel, collate, collate_pairs, deal_batches, pack_batches
-from mwl.data.shards import DamagedRecord, ShardIndex, _ShardFiles, read_arrays
-from mwl.schema import ARRAY_FIELDS, FIELDS, MESH_FIELDS, PAIR_FIELDS, npy_shape
+from mwl.data.shards import ShardIndex, _ShardFiles, read_arrays
+from mwl.preprocess import draw_points
+from mwl.schema import ARRAY_FIELDS, FIELDS, MESH_FIELDS, PAIR_FIELDS, DamagedRecord, npy_shape
 
 # Each worker loads its own slice of this rank's batch plan, so the length Lightning warns about is exact.
 warnings.filterwarnings("ignore", message=r"Your `IterableDataset` has `__len__` defined")
@@ -55,13 +56,6 @@ class OnlineAugmentation:
         except (SampleRejected, ValueError):  # e.g. every face collapsed: train on the stored sample
             return None
         return {key: sample[key] for key in ("tokens", "voxels", "points")}
-
-
-def draw_points(points: np.ndarray, count: int, shuffle: bool, rng: np.random.Generator) -> np.ndarray:
-    """``count`` of a sample's stored points ``[P, 6]``: a random subset in stored order (with
-    repeats when ``P < count``) for training, else the first ``count``."""
-    pick = rng.choice(len(points), count, replace=len(points) < count)
-    return points[np.sort(pick)] if shuffle else points[:count]
 
 
 def pair_rows(index: ShardIndex, files: _ShardFiles | None = None) -> np.ndarray:

@@ -399,7 +399,7 @@ class MeshDataModule(L.LightningDataModule):
             world_size=world_size,
             rank=rank,
             is_done=writer.is_done if writer is not None else None,
-            tokenizer=self._tokenizer_config(),
+            check_shards=lambda shards: check_tokenizer(shards, self._tokenizer_config()),
             exclude=writer.output_dir if writer is not None else None,
         )
 

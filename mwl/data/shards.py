@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 import os
 import tarfile
-import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +20,7 @@ from mwl.schema import (
     INDEX_NAME,
     STATS_NAME,
     child_of,
+    decode_members,
     is_url,
     open_binary,
     parent_of,
@@ -256,45 +256,12 @@ def read_arrays(
 ) -> dict[str, np.ndarray]:
     """The arrays ``fields`` (members of ``ARRAY_FIELDS``) of sample ``row`` of ``index``, by
     name stem, each checked against its CRC-32 (``DamagedRecord`` naming it when it differs)."""
-    name = f"{index.paths[index.shard[row]]}:{index.keys[row]}"
-    arrays = {}
-    for field in fields:
-        column = ARRAY_FIELDS.index(field)
-        data = files.read(
-            int(index.shard[row]), int(index.offsets[row, column]), int(index.sizes[row, column])
-        )
-        check_crc32(data, int(index.crc32[row, column]), f"{name}.{field}")
-        arrays[field.split(".")[0]] = _load_npy(data, f"{name}.{field}")
-    return arrays
-
-
-def read_record(shard: str | Path, key: str, fields: Sequence[str]) -> dict[str, np.ndarray]:
-    """The arrays ``fields`` of the record ``key`` of one shard (``ValueError`` naming the shard
-    when it holds no such record)."""
-    index = ShardIndex.build([Path(shard)])
-    rows = np.flatnonzero(index.keys == key)
-    if not len(rows):
-        raise ValueError(f"{shard}: no record {key!r}")
-    return read_arrays(_ShardFiles(index.paths), index, int(rows[0]), fields)
-
-
-class DamagedRecord(ValueError):
-    """A record member whose bytes no longer match the CRC-32 its record table holds."""
-
-
-def check_crc32(data: bytes, expected: int, name: str) -> None:
-    """Raise ``DamagedRecord`` naming ``name`` unless the CRC-32 of ``data`` is ``expected`` (-1: unknown)."""
-    if expected >= 0 and zlib.crc32(data) != expected:
-        raise DamagedRecord(
-            f"{name}: its bytes differ from the CRC-32 recorded at prepare time (a damaged copy or bit rot;"
-            " `mwl-data inspect --verify` checks every shard; restore the shard or prepare it again)"
-        )
-
-
-def _load_npy(data: bytes, name: str) -> np.ndarray:
-    import io
-
-    try:
-        return np.load(io.BytesIO(data), allow_pickle=False)
-    except ValueError as error:
-        raise ValueError(f"{name}: cannot decode .npy ({error})") from error
+    shard = int(index.shard[row])
+    return decode_members(
+        lambda offset, size: files.read(shard, offset, size),
+        offsets=index.offsets[row],
+        sizes=index.sizes[row],
+        crc32=index.crc32[row],
+        fields=fields,
+        name=f"{index.paths[shard]}:{index.keys[row]}",
+    )

@@ -24,9 +24,10 @@ from torch.utils.data import IterableDataset, get_worker_info
 
 from mwl.batch import MeshBatch
 from mwl.data.batching import CostModel, collate, pack_batches
-from mwl.data.loading import OnlineAugmentation, draw_points
-from mwl.data.shards import _canonical, _load_npy, resolve_shards
-from mwl.schema import FIELDS, MESH_FIELDS, META_FIELD, open_binary, split_member
+from mwl.data.loading import OnlineAugmentation
+from mwl.data.shards import _canonical, resolve_shards
+from mwl.preprocess import draw_points
+from mwl.schema import FIELDS, MESH_FIELDS, META_FIELD, load_npy, open_binary, split_member
 
 
 def open_stream(location: str):
@@ -59,7 +60,7 @@ def stream_records(location: str, fields: Sequence[str]) -> Iterator[tuple[str, 
                     data = tar.extractfile(member).read()
                     name = f"{location}:{member.name}"
                     stem = parts[1].split(".")[0]
-                    record[stem] = json.loads(data) if parts[1] == META_FIELD else _load_npy(data, name)
+                    record[stem] = json.loads(data) if parts[1] == META_FIELD else load_npy(data, name)
     except (tarfile.TarError, EOFError, OSError, zlib.error) as error:
         warnings.warn(f"{location}: {error}; the stream goes on after its last complete record", stacklevel=2)
         return

@@ -277,8 +277,8 @@ class PredictionInputs(IterableDataset):
         """``item`` conditioned on ``record``'s stored voxels and its first ``num_points`` stored
         points (drawn with repeats when it has fewer), as the evaluation loader reads them; the
         stored points stand in for the input surface, in the prepared frame."""
-        from mwl.data.loading import draw_points
-        from mwl.data.shards import read_record
+        from mwl.preprocess import draw_points
+        from mwl.schema import read_record
 
         item.kind = "record"
         try:
@@ -314,22 +314,21 @@ def prediction_loader(
     world_size: int = 1,
     rank: int = 0,
     is_done: Callable[[str], bool] | None = None,
-    tokenizer: dict | None = None,
+    check_shards: Callable[[list[str]], None] | None = None,
     exclude: Path | None = None,
 ) -> DataLoader:
     """The DataLoader of ``mwl predict``: this rank's inputs (input ``i`` goes to rank
     ``i % world_size``) without those ``is_done`` reports finished, in batches of ``batch_size``,
     conditioned at ``resolution`` with ``num_points`` points from the input's own ``seed`` stream.
-    Records of shards made with another ``tokenizer`` than the model's are refused; folders and
+    ``check_shards`` is called with the shards whose records are inputs (``mwl.data`` passes its
+    tokenizer check, which refuses those of another tokenizer than the model's); folders and
     globs skip what lies in ``exclude`` (the outputs' folder)."""
     paths = find_inputs(spec, exclude)
     if not paths:
         raise ValueError(f"no prediction inputs found in {spec}")
     shards = sorted({str(p.shard) for p in paths if isinstance(p, ShardRecord)})
-    if shards and tokenizer is not None:  # stored voxels and cells are the shard's grid, not the model's
-        from mwl.data.shards import check_tokenizer
-
-        check_tokenizer(shards, tokenizer)
+    if shards and check_shards is not None:  # stored voxels and cells are the shard's grid
+        check_shards(shards)
     names = input_names(paths)
     pending = [i for i in range(len(paths)) if not (is_done is not None and is_done(names[i]))]
     if len(pending) < len(paths) and rank == 0:
