@@ -324,10 +324,13 @@ def decode_members(
     return arrays
 
 
-def read_record(shard: str | Path, key: str, fields) -> dict[str, np.ndarray]:
-    """The arrays ``fields`` of the record ``key`` of one shard, through its record table
-    (``ValueError`` naming the shard when it holds no such record)."""
-    table = shard_table(shard)
+def read_record(
+    shard: str | Path, key: str, fields, table: ShardTable | None = None
+) -> dict[str, np.ndarray]:
+    """The arrays ``fields`` of the record ``key`` of one shard, through its record ``table``
+    (read when not given; a caller reading many records passes it) (``ValueError`` naming the
+    shard when it holds no such record)."""
+    table = table or shard_table(shard)
     if key not in table.keys:
         raise ValueError(f"{shard}: no record {key!r}")
     row = table.keys.index(key)

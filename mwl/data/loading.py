@@ -87,7 +87,9 @@ class ShardBatches(IterableDataset):
 
     ``len()`` is the fixed number of batches per rank and epoch. With ``pairs`` the records are
     preference pairs (``mwl-data pairs``) and the batches ``PreferenceBatch``es; a pair is planned
-    as ``2 * max(chosen rows, rejected rows)``, the rows it occupies in the padded batch.
+    as ``2 * max(chosen rows, rejected rows)``, the rows it occupies in the padded batch, and with
+    ``max_length`` a pair either of whose sequences is longer is left out (plain samples longer
+    than it are dropped by ``ShardIndex.build``).
     """
 
     def __init__(
@@ -106,13 +108,19 @@ class ShardBatches(IterableDataset):
         cost: CostModel | None = None,
         max_bytes: float | None = None,
         pairs: bool = False,
+        max_length: int | None = None,
     ) -> None:
+        files = _ShardFiles(index.paths)
+        rows = pair_rows(index, files) if pairs else index.lengths
+        if pairs and max_length is not None:  # the index kept the chosen sequences that fit; rejected too
+            keep = np.flatnonzero(rows <= max_length)
+            index, rows = index.subset(keep), rows[keep]
         if len(index) == 0:
             raise ValueError(f"no samples in {', '.join(index.paths) or 'an empty shard list'}")
         self.index = index
-        self.files = _ShardFiles(index.paths)
+        self.files = files
         self.pairs = pairs
-        self.lengths = self._pair_lengths() if pairs else index.lengths
+        self.lengths = 2 * rows if pairs else rows  # a pair occupies both sequences' padded rows
         if pairs and augmentation is not None:
             raise ValueError("preference pairs are trained as sampled: turn off the online augmentation")
         self.plan_args = dict(
@@ -145,10 +153,6 @@ class ShardBatches(IterableDataset):
 
     def plan(self, epoch: int) -> list[np.ndarray]:
         return pack_batches(self.lengths, epoch=epoch, **self.plan_args)
-
-    def _pair_lengths(self) -> np.ndarray:
-        """``2 * max(chosen, rejected)`` rows of every pair: what it occupies in the padded batch."""
-        return 2 * pair_rows(self.index, self.files)
 
     def rank_batches(self, epoch: int) -> list[np.ndarray]:
         """This rank's batches (sample rows) for ``epoch``, before skipping."""

@@ -20,7 +20,6 @@ from mwl.data.loading import (
     OnlineAugmentation,
     ShardBatches,
     _PositionedLoader,
-    pair_rows,
     worker_context,
 )
 from mwl.data.shards import (
@@ -251,12 +250,11 @@ class MeshDataModule(L.LightningDataModule):
         augmentation = self._augmentation(index.paths[0]) if split == "train" else None
         cost = self._budget()
         pairs = self.pairs and split == "train"
-        if pairs and self.max_length is not None:  # the index kept chosen sequences that fit; rejected too
-            index = index.subset(np.flatnonzero(pair_rows(index) <= self.max_length))
         dataset = ShardBatches(
             index,
             shuffle=self.shuffle and split == "train",
             pairs=pairs,
+            max_length=self.max_length,
             **self._loading_args(augmentation, None if pairs else cost),
         )
         if split == "train" and cost is not None and not pairs:

@@ -243,6 +243,7 @@ class PredictionInputs(IterableDataset):
             batch_size,
             seed,
         )
+        self._tables: dict = {}  # shard -> its record table (mwl.schema.ShardTable), read once
 
     def __len__(self) -> int:
         return -(-len(self.paths) // self.batch_size)
@@ -278,11 +279,14 @@ class PredictionInputs(IterableDataset):
         points (drawn with repeats when it has fewer), as the evaluation loader reads them; the
         stored points stand in for the input surface, in the prepared frame."""
         from mwl.preprocess import draw_points
-        from mwl.schema import read_record
+        from mwl.schema import read_record, shard_table
 
         item.kind = "record"
         try:
-            arrays = read_record(record.shard, record.key, ("voxels.npy", "points.npy"))
+            if record.shard not in self._tables:  # one read of a shard's table for all its records
+                self._tables[record.shard] = shard_table(record.shard)
+            table = self._tables[record.shard]
+            arrays = read_record(record.shard, record.key, ("voxels.npy", "points.npy"), table)
         except (OSError, ValueError) as error:
             item.error = f"{record}: {error}"
             return item
